@@ -1,0 +1,32 @@
+# `make run`: set up a virtual environment and run the main job (CPU by default).
+# `make test`: set up the same environment and run the test suite.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: run test bench lint clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	# torch first, pinned: the local CPU wheel (a looser pin downloads a multi-GB CUDA build)
+	$(BIN)/python -m pip install -q torch==2.13.0
+	$(BIN)/python -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+run: $(STAMP)
+	$(BIN)/tisim experiment seed
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/python bench/kernel.py
+	$(BIN)/python bench/closed_loop.py
+
+lint: $(STAMP)
+	$(BIN)/ruff check tisim tests bench training
+
+clean:
+	rm -rf $(VENV)

@@ -1,0 +1,122 @@
+"""Gain-kernel solver against closed forms, convergence orders and an independent numpy sweep."""
+
+import numpy as np
+import pytest
+from conftest import observed_orders
+
+import tisim
+from tisim import reference
+from tisim.validation import constant_kernel, triangle_rel_l2
+
+
+def _error(c, nx, scheme):
+    k = tisim.solve_kernel(np.full(nx, c), scheme=scheme)
+    return float(triangle_rel_l2(k, constant_kernel(c, np.linspace(0, 1, nx))))
+
+
+@pytest.mark.parametrize("c", [5.0, 25.0, 50.0, -20.0])
+def test_constant_lambda_matches_closed_form_at_101(c):
+    second = _error(c, 101, "second_order")
+    seed = _error(c, 101, "seed")
+    assert second < 5e-3, f"second_order rel L2 error {second:.2e} at N = 101, c = {c}"
+    # first order: the error is about C dx with C between 1 and 4.3 for these c
+    assert 0.5 / 100 < seed < 5.0 / 100, f"seed rel L2 error {seed:.2e} is not the first-order size at N = 101"
+    assert second < seed / 10
+
+
+@pytest.mark.parametrize("c", [25.0, -20.0])
+def test_convergence_orders(c):
+    sizes = [26, 51, 101, 201]  # dx halves each time
+    second = [_error(c, n, "second_order") for n in sizes]
+    seed = [_error(c, n, "seed") for n in sizes]
+    rates_second, rates_seed = observed_orders(second), observed_orders(seed)
+    assert rates_second.min() >= 1.9, f"second_order rates {rates_second}, errors {second}"
+    assert np.all((rates_seed > 0.8) & (rates_seed < 1.2)), f"seed rates {rates_seed}, errors {seed}"
+
+
+def test_seed_scheme_equals_python_loop_and_numpy():
+    a = tisim.families.chebyshev(101, 9.0)
+    k = tisim.solve_kernel(a, scheme="seed")
+    scale = np.abs(k).max()
+    assert np.abs(k - reference.kernel_python_loop(a)).max() <= 1e-13 * scale
+    assert np.abs(k - reference.kernel_numpy(a, "seed")).max() <= 1e-13 * scale
+
+
+def test_second_order_equals_numpy_and_seed_scales():
+    a = tisim.families.chebyshev(101, 9.0)
+    k = tisim.solve_kernel(a)
+    assert np.abs(k - reference.kernel_numpy(a, "second_order")).max() <= 1e-13 * np.abs(k).max()
+    # SPEC section 2: k(1,1) = -1/2 int lambda = -13.75, max |k| about 68.5 near y = 0.265
+    assert k[-1, -1] == pytest.approx(-13.75, rel=2e-3)
+    row = np.abs(k[-1])
+    assert row.max() == pytest.approx(68.5, rel=0.01)
+    assert abs(np.argmax(row) / 100 - 0.265) <= 0.02
+
+
+def test_upper_triangle_is_zero_and_boundary_condition():
+    k = tisim.solve_kernel(tisim.families.chebyshev(51, 9.0))
+    assert np.all(np.triu(k, 1) == 0)
+    assert np.all(k[:, 0] == 0)
+
+
+def test_batch_equals_each_plant_alone():
+    g = np.array([8.5, 9.0, 9.5, 8.7])
+    lam = tisim.families.chebyshev(101, g)
+    batch = tisim.solve_kernel(lam)
+    assert batch.shape == (4, 101, 101)
+    for b in range(4):
+        np.testing.assert_array_equal(batch[b], tisim.solve_kernel(lam[b]))
+    # large batches take the parallel path; it must agree too
+    big = np.repeat(lam, 16, axis=0)
+    np.testing.assert_array_equal(tisim.solve_kernel(big)[::16], batch)
+
+
+def test_out_argument_is_reused():
+    lam = tisim.families.chebyshev(21, np.array([8.5, 9.5]))
+    out = np.zeros((2, 21, 21))
+    result = tisim.solve_kernel(lam, out=out)
+    assert result is out
+    np.testing.assert_array_equal(out, tisim.solve_kernel(lam))
+    with pytest.raises(ValueError, match="out must be"):
+        tisim.solve_kernel(lam, out=np.zeros((2, 21, 20)))
+
+
+def test_f32_close_to_f64(reinit):
+    lam = tisim.families.chebyshev(101, 9.0)
+    k64 = tisim.solve_kernel(lam)
+    reinit(arch="cpu", precision="f32")
+    k32 = tisim.solve_kernel(lam)
+    assert k32.dtype == np.float32
+    assert float(triangle_rel_l2(k32.astype(np.float64), k64)) < 1e-5
+
+
+def test_debug_mode_bounds_checked(reinit):
+    """Taichi's debug mode checks every index: the sweep must stay inside its arrays."""
+    reinit(arch="cpu", precision="f64", debug=True)
+    lam = tisim.families.chebyshev(11, np.array([8.5, 9.5]))
+    for scheme in tisim.SCHEMES:
+        tisim.solve_kernel(lam, scheme=scheme)
+        tisim.solve_kernel(np.repeat(lam, 40, axis=0), scheme=scheme)
+
+
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [
+        (np.array([1.0, np.nan, 2.0, 3.0]), "finite"),
+        (np.array([1.0, np.inf, 2.0, 3.0]), "finite"),
+        (np.ones((2, 3, 4)), "shape"),
+        (np.ones(2), "N >= 3"),
+        (np.ones((0, 5)), "empty"),
+        (np.ones(5, dtype=complex), "real"),
+        (np.array(["a", "b", "c"]), "real"),
+        (np.ones(5, dtype=bool), "real"),
+    ],
+)
+def test_bad_lambda_refused(value, message):
+    with pytest.raises(ValueError, match=message):
+        tisim.solve_kernel(value)
+
+
+def test_unknown_scheme_refused():
+    with pytest.raises(ValueError, match="second_order"):
+        tisim.solve_kernel(np.ones(5), scheme="third_order")

@@ -1,0 +1,87 @@
+"""Plant stepper against the exact mode solution (second order in space) and a numpy FTCS."""
+
+import numpy as np
+import pytest
+from conftest import observed_orders
+
+import tisim
+from tisim import reference
+from tisim.validation import plant_mode_solution
+
+
+def test_mode_decay_second_order_in_space():
+    c, t_end = 5.0, 0.1
+    errors = []
+    for nx in (11, 21, 41, 81):
+        dx = 1.0 / (nx - 1)
+        dt = 0.25 * dx * dx
+        steps = round(t_end / dt)
+        grid = tisim.Grid(nx, dt=t_end / steps)
+        stepper = tisim.PlantStepper(grid, np.full(nx, c))
+        u = stepper.initial_state(np.sin(np.pi * grid.x))
+        stepper.advance(u, steps)
+        exact = plant_mode_solution(c, grid.x, t_end)
+        errors.append(np.sqrt(dx * np.sum((u[0] - exact) ** 2)) / np.sqrt(dx * np.sum(exact**2)))
+    rates = observed_orders(errors)
+    assert errors[-1] < 1e-3, errors
+    assert rates.min() >= 1.9, f"rates {rates}, errors {errors}"
+
+
+def test_growth_rate_of_unstable_mode():
+    """lambda = 25 > pi^2: the sin mode grows like exp((25 - pi^2) t)."""
+    grid = tisim.Grid(101, dt=1e-5)
+    stepper = tisim.PlantStepper(grid, np.full(101, 25.0))
+    u = stepper.initial_state(np.sin(np.pi * grid.x))
+    stepper.advance(u, 10000)
+    ratio = u[0, 50] / 1.0
+    assert ratio == pytest.approx(np.exp((25 - np.pi**2) * 0.1), rel=1e-3)
+
+
+def test_matches_numpy_ftcs_with_varying_lambda_and_boundary():
+    grid = tisim.Grid(41, dt=2e-4)
+    lam = tisim.families.chebyshev(41, np.array([8.5, 9.0, 9.5]))
+    stepper = tisim.PlantStepper(grid, lam)
+    u0 = np.random.default_rng(1).normal(size=(3, 41))
+    u = stepper.initial_state(u0)
+    stepper.advance(u, 200, boundary=np.array([0.0, 1.0, -2.0]))
+    expected = np.stack([reference.ftcs_numpy(u0[b], lam[b], 2e-4, 200, boundary=v) for b, v in enumerate([0.0, 1.0, -2.0])])
+    np.testing.assert_allclose(u, expected, rtol=1e-12, atol=1e-12)
+
+
+def test_boundary_schedule_and_batch_consistency():
+    grid = tisim.Grid(21, dt=1e-3)
+    stepper = tisim.PlantStepper(grid, np.full(21, 3.0))
+    schedule = np.linspace(0, 1, 50)[None, :].repeat(2, axis=0)
+    u = stepper.initial_state(0.0, batch=2)
+    stepper.advance(u, 50, boundary=schedule)
+    assert u[0, -1] == 1.0 and u[0, 0] == 0.0
+    np.testing.assert_array_equal(u[0], u[1])
+
+
+def test_unstable_dt_refused_with_the_bound():
+    with pytest.raises(ValueError, match=r"largest stable dt is 5e-05"):
+        tisim.Grid(101, dt=6e-5)
+    grid = tisim.Grid(101, dt=5e-5)  # exactly dx^2/2 is stable for lambda >= 0
+    with pytest.raises(ValueError, match="min lambda = -100"):
+        tisim.PlantStepper(grid, np.full(101, -100.0))
+    assert tisim.max_stable_dt(101, -100.0) < 5e-5
+
+
+@pytest.mark.parametrize("nx", [2, 0, 2.5, True])
+def test_bad_grid_refused(nx):
+    with pytest.raises(ValueError, match="nx"):
+        tisim.Grid(nx)
+
+
+def test_bad_state_refused():
+    stepper = tisim.PlantStepper(tisim.Grid(11, dt=1e-3), np.zeros(11))
+    with pytest.raises(ValueError, match="C-contiguous"):
+        stepper.advance(np.zeros((1, 11), dtype=np.float32), 1)
+    with pytest.raises(ValueError, match="shape"):
+        stepper.advance(np.zeros((1, 12)), 1)
+    with pytest.raises(ValueError, match="boundary"):
+        stepper.advance(np.zeros((1, 11)), 3, boundary=np.zeros((1, 4)))
+    with pytest.raises(ValueError, match="finite"):
+        stepper.advance(np.zeros((1, 11)), 3, boundary=np.nan)
+    with pytest.raises(ValueError, match="finite"):
+        tisim.PlantStepper(tisim.Grid(11, dt=1e-3), np.full(11, np.nan))

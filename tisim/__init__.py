@@ -1,0 +1,28 @@
+"""tisim: adaptive boundary control of reaction-diffusion PDEs with neural-operator gain kernels.
+
+Numerics run in Taichi; :func:`init` picks the backend (nothing starts Taichi at import).
+"""
+
+from . import families, validation
+from .backend import init
+from .grid import Grid, max_stable_dt
+from .kernel import SCHEMES, solve_kernel
+from .plant import PlantStepper
+from .transforms import QUADRATURES, adjoint_integral, backstepping_transform
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "init",
+    "Grid",
+    "max_stable_dt",
+    "solve_kernel",
+    "SCHEMES",
+    "QUADRATURES",
+    "PlantStepper",
+    "backstepping_transform",
+    "adjoint_integral",
+    "families",
+    "validation",
+    "__version__",
+]

@@ -1,0 +1,60 @@
+"""A lean launcher for Taichi kernels whose arguments are all numpy arrays.
+
+Taichi's ``Kernel.__call__`` spends about 10 us of Python per argument (type
+dispatch, template lookup, launch-context assembly) before a launch that itself
+costs a few microseconds.  For an N = 101 kernel solve (a ~5 us sweep) that is
+most of the time.  :class:`Launcher` lets the first call of each argument
+signature go through Taichi normally (which compiles it), captures the compiled
+kernel, and afterwards fills the launch context directly.
+
+It relies on Taichi 1.7's internal ``Kernel.compiled_kernels`` and
+``prog.compile_kernel``/``launch_kernel``; tisim pins Taichi 1.7.x, and if these
+names are missing the launcher silently uses the normal call.  Only used on the
+CPU backend (on CUDA, host arrays are staged by Taichi's own path).
+"""
+
+import numpy as np
+
+from . import backend
+
+__all__ = ["Launcher"]
+
+
+class Launcher:
+    """Wrap a ``@ti.kernel`` whose every argument is a C-contiguous numpy array."""
+
+    def __init__(self, kernel) -> None:
+        self._kernel = kernel
+        self._compiled: dict = {}
+        self._fast = True
+
+    def __call__(self, *arrays: np.ndarray) -> None:
+        runtime = backend.ensure_initialized()
+        if not self._fast or runtime.arch != "cpu":
+            self._kernel(*arrays)
+            return
+        signature = (backend.generation(),) + tuple((array.dtype.str, array.ndim) for array in arrays)
+        entry = self._compiled.get(signature)
+        if entry is None:
+            self._kernel(*arrays)  # compiles, runs, checks the arguments
+            self._compiled[signature] = self._capture(arrays)
+            return
+        t_kernel, compiled, prog = entry
+        context = t_kernel.make_launch_context()
+        for index, array in enumerate(arrays):
+            context.set_arg_external_array_with_shape((index,), array.ctypes.data, array.nbytes, array.shape, 0)
+        prog.launch_kernel(compiled, context)
+
+    def _capture(self, arrays):
+        try:
+            from taichi.lang import impl
+
+            primal = self._kernel._primal
+            key = primal.ensure_compiled(*arrays)
+            t_kernel = primal.compiled_kernels[key]
+            prog = impl.get_runtime().prog
+            compiled = prog.compile_kernel(prog.config(), prog.get_device_caps(), t_kernel)
+        except (AttributeError, KeyError, TypeError):  # a Taichi without these internals
+            self._fast = False
+            return None
+        return t_kernel, compiled, prog

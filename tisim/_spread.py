@@ -1,0 +1,28 @@
+"""Making Taichi's CPU backend use every core for a small outer loop.
+
+Measured with Taichi 1.7.4 on the 2-core machines: a top-level ``for b in
+range(B)`` runs on one thread unless it has about 1024 iterations or more,
+whatever the work per iteration (8 plants x 5 ms each took as long as on one
+thread).  Looping over ``B * spread`` iterations and working on every
+``spread``-th one gives the pool enough items to split, and the 2x comes back
+(bench/kernel.py shows it).  On CUDA the extra iterations are idle threads of
+a launch that is tiny anyway.
+
+Pattern inside a kernel::
+
+    spread = spread_factor(batch)
+    for task in range(batch * spread):   # parallel
+        if task % spread == 0:
+            work(task // spread)
+"""
+
+import taichi as ti
+
+#: Outer-loop iterations below which Taichi's CPU pool stays on one thread.
+MIN_PARALLEL_ITEMS = 1024
+
+
+@ti.func
+def spread_factor(batch):
+    """How many loop iterations to spend on each of ``batch`` work items."""
+    return (MIN_PARALLEL_ITEMS + batch - 1) // batch

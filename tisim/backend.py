@@ -1,0 +1,101 @@
+"""The one place that starts Taichi and fixes the floating-point precision.
+
+Nothing in tisim calls ``ti.init`` at import.  :func:`init` is the entry point;
+every public function that needs Taichi calls :func:`ensure_initialized`, which
+runs ``init()`` with the defaults on first use (the CPU backend unless a CUDA
+driver is present).  Calling :func:`init` again with other settings resets
+Taichi; objects holding Taichi fields from before must be rebuilt.
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["init", "ensure_initialized", "runtime", "generation", "Runtime"]
+
+_ARCHES = ("auto", "cpu", "cuda")
+_PRECISIONS = {"f64": np.float64, "f32": np.float32}
+
+
+@dataclass(frozen=True)
+class Runtime:
+    """What :func:`init` chose: the Taichi arch actually running and the float type."""
+
+    arch: str  # "cpu" or "cuda" (the arch Taichi really started on)
+    precision: str  # "f64" or "f32"
+
+    @property
+    def dtype(self) -> type:
+        """The numpy dtype every array handed to a Taichi kernel is converted to."""
+        return _PRECISIONS[self.precision]
+
+
+_runtime: Runtime | None = None
+_generation = 0  # bumped by every init(): compiled kernels from before are invalid
+
+
+def _cuda_driver_present() -> bool:
+    # Probing with ti.init(arch=ti.gpu) segfaults on GPU-less machines (it tries
+    # OpenGL); the CUDA driver library is a safe, cheap test.
+    return ctypes.util.find_library("cuda") is not None or os.path.exists("/dev/nvidia0")
+
+
+def init(arch: str = "auto", precision: str = "f64", *, debug: bool = False) -> Runtime:
+    """Start Taichi on ``arch`` ("auto", "cpu" or "cuda") with ``precision`` ("f64" or "f32").
+
+    ``auto`` takes CUDA where a CUDA driver is present and the CPU elsewhere.
+    ``cuda`` on a machine without a GPU falls back to the CPU with Taichi's
+    warning.  ``debug=True`` turns on Taichi's bounds checks (about 35x slower).
+    Returns the :class:`Runtime` actually started.
+    """
+    global _runtime, _generation
+    if arch not in _ARCHES:
+        raise ValueError(f"arch must be one of {_ARCHES}, got {arch!r}")
+    if precision not in _PRECISIONS:
+        raise ValueError(f"precision must be one of {tuple(_PRECISIONS)}, got {precision!r}")
+    import taichi as ti
+
+    if arch == "auto":
+        arch = "cuda" if _cuda_driver_present() else "cpu"
+    ti_arch = ti.cuda if arch == "cuda" else ti.cpu
+    default_fp = ti.f64 if precision == "f64" else ti.f32
+    ti.init(
+        arch=ti_arch,
+        default_fp=default_fp,
+        default_ip=ti.i32,
+        debug=debug,
+        log_level=ti.WARN,
+        offline_cache=True,
+    )
+    actual = ti.lang.impl.current_cfg().arch
+    _generation += 1
+    _runtime = Runtime(arch="cuda" if actual == ti.cuda else "cpu", precision=precision)
+    return _runtime
+
+
+def ensure_initialized() -> Runtime:
+    """Return the running :class:`Runtime`, starting Taichi with the defaults if needed.
+
+    The defaults can be set from the environment: ``TISIM_ARCH`` and
+    ``TISIM_PRECISION``.
+    """
+    if _runtime is None:
+        return init(
+            arch=os.environ.get("TISIM_ARCH", "auto"),
+            precision=os.environ.get("TISIM_PRECISION", "f64"),
+        )
+    return _runtime
+
+
+def runtime() -> Runtime | None:
+    """The running :class:`Runtime`, or None before :func:`init`."""
+    return _runtime
+
+
+def generation() -> int:
+    """How many times :func:`init` has run; caches of compiled kernels key on it."""
+    return _generation

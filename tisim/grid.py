@@ -1,0 +1,90 @@
+"""The spatial grid and time step, checked once and never recomputed.
+
+Convention (SPEC section 1): ``nx`` points ``x_j = j / (nx - 1)``, ``j = 0..nx-1``,
+both boundaries included, so ``dx = 1 / (nx - 1)``.  Index 0 is the Dirichlet
+end ``u(0) = 0``; index ``nx - 1`` is the actuated end ``u(1) = U(t)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+__all__ = ["Grid", "max_stable_dt"]
+
+
+def max_stable_dt(nx: int, lambda_min: float = 0.0) -> float:
+    """Largest dt for which explicit FTCS on ``nx`` points is stable.
+
+    The amplification factor of mode ``s`` is ``1 - 4 (dt/dx^2) s + dt lambda``
+    with ``s in (0, 1]``; it must stay >= -1.  A negative reaction coefficient
+    tightens the bound: ``dt <= 2 dx^2 / (4 - min(lambda_min, 0) dx^2)``, which
+    is ``dx^2 / 2`` for ``lambda >= 0``.  A positive lambda only adds physical
+    growth, so it does not relax the bound here.
+    """
+    dx = 1.0 / (nx - 1)
+    lam = min(float(lambda_min), 0.0)
+    return 2.0 * dx * dx / (4.0 - lam * dx * dx)
+
+
+@dataclass(frozen=True)
+class Grid:
+    """``nx`` grid points on [0, 1] and (optionally) the time step ``dt``.
+
+    Good values: ``Grid(nx=101, dt=1e-5)`` (the seed's; ``dx^2/2 = 5e-5``).
+    ``dt`` above the explicit stability bound is refused here, with the bound in
+    the message, so no run ever starts into NaNs.
+    """
+
+    nx: int
+    dt: float | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.nx, bool) or not isinstance(self.nx, (int, np.integer)):
+            raise ValueError(f"nx must be an integer >= 3, got {self.nx!r}")
+        if self.nx < 3:
+            raise ValueError(f"nx must be >= 3 (both boundaries and one interior point), got {self.nx}")
+        object.__setattr__(self, "nx", int(self.nx))
+        if self.dt is not None:
+            dt = float(self.dt)
+            if not math.isfinite(dt) or dt <= 0:
+                raise ValueError(f"dt must be a positive finite number, got {self.dt!r}")
+            object.__setattr__(self, "dt", dt)
+            self.check_dt()
+
+    @property
+    def dx(self) -> float:
+        return 1.0 / (self.nx - 1)
+
+    @cached_property
+    def x(self) -> np.ndarray:
+        """The grid points, shape (nx,), float64."""
+        return np.linspace(0.0, 1.0, self.nx)
+
+    def max_stable_dt(self, lambda_min: float = 0.0) -> float:
+        """See :func:`max_stable_dt`."""
+        return max_stable_dt(self.nx, lambda_min)
+
+    def check_dt(self, lambda_min: float = 0.0) -> None:
+        """Raise ``ValueError`` unless ``dt`` is stable for a reaction term >= ``lambda_min``."""
+        if self.dt is None:
+            raise ValueError("this Grid has no dt; build it as Grid(nx, dt=...) to step a plant")
+        bound = self.max_stable_dt(lambda_min)
+        if self.dt > bound:
+            raise ValueError(
+                f"dt = {self.dt:.6g} is above the explicit (FTCS) stability bound for nx = {self.nx}"
+                f" (dx = {self.dx:.6g}, min lambda = {min(lambda_min, 0.0):.6g}): the largest stable"
+                f" dt is {bound:.6g}. Use dt <= {bound:.6g} or fewer grid points."
+            )
+
+    def steps_for(self, duration: float) -> int:
+        """Number of steps of size ``dt`` that make up ``duration`` (must divide evenly)."""
+        if self.dt is None:
+            raise ValueError("this Grid has no dt")
+        steps = round(duration / self.dt)
+        if steps < 1 or abs(steps * self.dt - duration) > 1e-9 * max(duration, 1.0):
+            raise ValueError(f"duration {duration} is not a positive whole number of steps dt = {self.dt}")
+        return steps

@@ -1,0 +1,172 @@
+"""Gain-kernel solver: the triangle sweep for k_xx - k_yy = lambda_hat(y) k.
+
+    k_xx - k_yy = lambda_hat(y) k   on 0 <= y <= x <= 1
+    k(x, 0) = 0,   k(x, x) = -1/2 int_0^x lambda_hat(s) ds
+
+``k[..., i, j]`` approximates ``k(x_i, y_j)`` for ``j <= i`` (zero above the
+diagonal).  Row ``i + 1`` depends on rows ``i`` and ``i - 1`` only, so a sweep
+needs three rows of storage.
+
+Parallelism: one thread per plant (the outermost loop, over the batch), each
+thread sweeping its whole triangle serially.  Per-row parallel launches would be
+launch-bound (a launch costs 10-35 us, a whole N = 101 sweep about 5 us).
+
+The building blocks :func:`kernel_first_rows` and :func:`kernel_next_row` are
+``ti.func`` so that other kernels (the closed loop) run the same sweep inside
+their own per-plant loop, on a rolling three-row buffer.
+"""
+
+
+import numpy as np
+import taichi as ti
+
+from . import _checks
+from ._launch import Launcher
+from ._spread import spread_factor
+from .backend import ensure_initialized
+
+__all__ = ["SCHEMES", "solve_kernel", "kernel_first_rows", "kernel_next_row", "scheme_code"]
+
+#: Kernel schemes: name -> compile-time code used by the Taichi functions.
+SCHEMES = {"seed": 0, "second_order": 1}
+
+
+def scheme_code(scheme: str) -> int:
+    """The integer code of a scheme name, or a ValueError naming the choices."""
+    return _checks.choose(scheme, SCHEMES, "kernel scheme")
+
+
+@ti.func
+def kernel_first_rows(a: ti.template(), b, rows: ti.template(), off0, off1, dx):
+    """Rows 0 and 1: k(0,0) = 0, k(x1,0) = 0, k(x1,x1) = -(a0 + a1) dx / 4.
+
+    ``a[b, j]`` is plant b's lambda_hat at x_j; ``rows[off + j]`` is entry j of a row.
+    """
+    rows[off0] = 0.0
+    rows[off1] = 0.0
+    rows[off1 + 1] = -(a[b, 1] + a[b, 0]) * dx * 0.25
+
+
+@ti.func
+def kernel_next_row(a: ti.template(), b, rows: ti.template(), off_prev, off_cur, off_next, i, dx,
+                    scheme: ti.template()):
+    """Row ``i + 1`` (entries 0..i+1) from rows ``i`` (at ``off_cur``) and ``i - 1`` (``off_prev``), i >= 1.
+
+    Arrays are flat (1-D) with explicit offsets: indexing a 1-D ndarray runs about
+    twice as fast as a 3-D one.  ``off_next`` may be the row of ``i - 2`` (a rolling
+    three-row buffer).  Interior (1 <= j <= i-1):
+
+        k[i+1,j] = -k[i-1,j] + (k[i,j+1] + k[i,j-1]) (1 + a[j] dx^2 / 2)
+
+    seed (scheme 0, first order):
+        k[i+1,i] = k[i,i] - dx/2 a[i];  k[i+1,i+1] = k[i,i] - dx/4 (a[i-1] + a[i])
+    second order (scheme 1): the characteristic-rectangle identity with a midpoint diagonal,
+        k[i+1,i] = k[i,i-1] - dx/2 a[i] + dx^2/2 a[i] k[i,i];  k[i+1,i+1] = k[i,i] - dx/4 (a[i] + a[i+1])
+    """
+    half_dx2 = 0.5 * dx * dx
+    rows[off_next] = 0.0
+    left = rows[off_cur]  # k[i, j-1], k[i, j] carried in registers along the row
+    middle = rows[off_cur + 1]
+    for j in range(1, i):
+        right = rows[off_cur + j + 1]
+        rows[off_next + j] = -rows[off_prev + j] + (left + right) * (1.0 + a[b, j] * half_dx2)
+        left = middle
+        middle = right
+    diagonal = rows[off_cur + i]
+    a_i = a[b, i]
+    if ti.static(scheme == 0):
+        rows[off_next + i] = diagonal - 0.5 * dx * a_i
+        rows[off_next + i + 1] = diagonal - 0.25 * dx * (a[b, i - 1] + a_i)
+    else:
+        rows[off_next + i] = rows[off_cur + i - 1] - 0.5 * dx * a_i + half_dx2 * a_i * diagonal
+        rows[off_next + i + 1] = diagonal - 0.25 * dx * (a_i + a[b, i + 1])
+
+
+@ti.func
+def _sweep_full(a: ti.template(), k: ti.template(), b, n, dx, scheme: ti.template()):
+    # Plant b's whole triangle, written into its (n, n) block of the flat output.
+    k_off = b * n * n
+    kernel_first_rows(a, b, k, k_off, k_off + n, dx)
+    for i in range(1, n - 1):
+        kernel_next_row(a, b, k, k_off + (i - 1) * n, k_off + i * n, k_off + (i + 1) * n, i, dx, scheme)
+
+
+def _make_solve_kernels(scheme: int):
+    """The serial and parallel full-triangle kernels for one scheme.
+
+    Only the two arrays are arguments (n, dx and the batch come from the shapes,
+    the scheme from the closure): Taichi's Python-side argument handling costs
+    about 10 us per argument, several times the N = 101 sweep itself.
+    """
+
+    @ti.kernel
+    def parallel(a: ti.types.ndarray(ndim=2), k: ti.types.ndarray(ndim=1)):
+        # Parallel over plants: the outermost loop, spread (see tisim._spread) so that
+        # Taichi's CPU pool really uses every core for small batches; one thread
+        # sweeps one triangle serially.
+        n = a.shape[1]
+        dx = 1.0 / (n - 1)
+        batch = a.shape[0]
+        spread = spread_factor(batch)
+        for task in range(batch * spread):
+            if task % spread == 0:
+                _sweep_full(a, k, task // spread, n, dx, scheme)
+
+    @ti.kernel
+    def serial(a: ti.types.ndarray(ndim=2), k: ti.types.ndarray(ndim=1)):
+        # The same loop run by one thread: for a handful of plants the thread pool's
+        # wake-up (up to ~100 us here) costs more than the sweeps themselves.
+        n = a.shape[1]
+        dx = 1.0 / (n - 1)
+        ti.loop_config(serialize=True)
+        for b in range(a.shape[0]):
+            _sweep_full(a, k, b, n, dx, scheme)
+
+    return Launcher(serial), Launcher(parallel)
+
+
+_SOLVE_KERNELS = {code: _make_solve_kernels(code) for code in SCHEMES.values()}
+
+#: Below this many plants the CPU backend sweeps on one thread (see _make_solve_kernels).
+SERIAL_BELOW = 32
+
+
+def launch_solve(a: np.ndarray, k: np.ndarray, scheme_id: int, arch: str) -> None:
+    """Run the sweep on checked, C-contiguous arrays ``a`` (B, N) and zeroed ``k`` (B, N, N)."""
+    serial, parallel = _SOLVE_KERNELS[scheme_id]
+    kernel = serial if (arch == "cpu" and a.shape[0] < SERIAL_BELOW) else parallel
+    kernel(a, k.reshape(-1))
+
+
+def solve_kernel(lambda_hat, scheme: str = "second_order", *, out: np.ndarray | None = None) -> np.ndarray:
+    """Solve the gain-kernel PDE for ``lambda_hat``.
+
+    Args:
+        lambda_hat: shape (N,) or (B, N), sampled on ``x_j = j / (N - 1)``; N >= 3.
+        scheme: ``"second_order"`` (default, O(dx^2), about 0.3% at N = 101) or ``"seed"``
+            (the paper's first-order recursion, kept to reproduce its numbers).
+        out: optional preallocated, zeroed, C-contiguous array of shape (B, N, N) in the
+            running precision, reused across calls (entries above the diagonal are never
+            written, so they stay as they were).
+
+    Returns:
+        ``k`` of shape (N, N) or (B, N, N): ``k[..., i, j] ~ k(x_i, y_j)`` for j <= i, 0 above.
+
+    Good values: ``solve_kernel(25 * np.cos(9 * np.arccos(np.linspace(0, 1, 101))) + 25)``
+    has ``k[-1, -1] = -13.75`` and ``max |k| = 68.5``.
+    """
+    runtime = ensure_initialized()
+    code = scheme_code(scheme)
+    a, batched = _checks.as_profile_batch(lambda_hat, "lambda_hat", runtime.dtype)
+    batch, n = a.shape
+    if out is None:
+        k = np.zeros((batch, n, n), dtype=runtime.dtype)
+    else:
+        if out.shape != (batch, n, n) or out.dtype != runtime.dtype or not out.flags.c_contiguous:
+            raise ValueError(
+                f"out must be a C-contiguous {np.dtype(runtime.dtype).name} array of shape {(batch, n, n)},"
+                f" got {out.dtype} {out.shape}"
+            )
+        k = out
+    launch_solve(a, k, code, runtime.arch)
+    return k if batched else k[0]

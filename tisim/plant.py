@@ -1,0 +1,108 @@
+"""Batched explicit (FTCS) stepping of the reaction-diffusion plant.
+
+    u_t = u_xx + lambda(x) u,   u(0, t) = 0,   u(1, t) = U(t)
+    u_j^{n+1} = u_j^n + (dt/dx^2)(u_{j-1}^n - 2 u_j^n + u_{j+1}^n) + dt lambda_j u_j^n   (0 < j < N-1)
+
+then ``u_0^{n+1} = 0`` and ``u_{N-1}^{n+1} = U^{n+1}``.  At t = 0 the state may
+be anything (the seed starts from u = 20 at every node, x = 0 included).
+
+Parallelism: one thread per plant, each thread advancing its plant through all
+the steps of a launch; the interior update runs in place with two carried
+values, so a plant needs no scratch memory.
+"""
+
+import numpy as np
+import taichi as ti
+
+from . import _checks
+from ._spread import spread_factor
+from .backend import ensure_initialized
+from .grid import Grid
+
+__all__ = ["PlantStepper", "ftcs_interior"]
+
+
+@ti.func
+def ftcs_interior(u: ti.template(), reaction: ti.template(), b, n, ratio, dt):
+    """One FTCS step of the interior of plant ``b`` in place (``ratio = dt / dx^2``)."""
+    left = u[b, 0]
+    middle = u[b, 1]
+    for j in range(1, n - 1):
+        right = u[b, j + 1]
+        u[b, j] = middle + ratio * (left - 2.0 * middle + right) + dt * reaction[b, j] * middle
+        left = middle
+        middle = right
+
+
+@ti.kernel
+def _advance(u: ti.types.ndarray(ndim=2), reaction: ti.types.ndarray(ndim=2),
+             boundary: ti.types.ndarray(ndim=2), steps: ti.i32, ratio: float, dt: float):
+    # Parallel over plants (spread outer loop); each thread runs all `steps` of its plant.
+    batch, n = u.shape[0], u.shape[1]
+    per_step = boundary.shape[1] > 1
+    spread = spread_factor(batch)
+    for task in range(batch * spread):
+        if task % spread == 0:
+            b = task // spread
+            for s in range(steps):
+                ftcs_interior(u, reaction, b, n, ratio, dt)
+                u[b, 0] = 0.0
+                u[b, n - 1] = boundary[b, s] if per_step else boundary[b, 0]
+
+
+class PlantStepper:
+    """Advances B plants ``u_t = u_xx + lambda_b(x) u`` with explicit FTCS, many steps per launch.
+
+    Args:
+        grid: a :class:`~tisim.grid.Grid` with ``dt``; dt is checked against the stability
+            bound for the most negative ``reaction`` value.
+        reaction: lambda(x) on the grid, shape (N,) (shared by all plants) or (B, N).
+
+    Good values: ``PlantStepper(Grid(101, dt=1e-5), reaction=np.full(101, 25.0))``.
+    """
+
+    def __init__(self, grid: Grid, reaction) -> None:
+        runtime = ensure_initialized()
+        self.grid = grid
+        self.reaction, _ = _checks.as_profile_batch(reaction, "reaction (lambda)", runtime.dtype, nx=grid.nx)
+        grid.check_dt(lambda_min=float(self.reaction.min()))
+        self._dtype = runtime.dtype
+
+    @property
+    def batch(self) -> int:
+        return self.reaction.shape[0]
+
+    def advance(self, u: np.ndarray, steps: int, boundary=0.0) -> np.ndarray:
+        """Advance ``u`` (B, N), in place, by ``steps`` steps and return it.
+
+        ``boundary`` is U at each new time level: a number, shape (B,) (held), or
+        (B, steps) (one value per step).  ``u`` must be a C-contiguous array of the
+        running precision (use :meth:`initial_state` to make one).
+        """
+        if not isinstance(u, np.ndarray) or u.dtype != self._dtype or not u.flags.c_contiguous:
+            raise ValueError(f"u must be a C-contiguous {np.dtype(self._dtype).name} numpy array; "
+                             "make one with PlantStepper.initial_state(u0)")
+        batch = self.batch if self.batch > 1 else u.shape[0]
+        if u.shape != (batch, self.grid.nx):
+            raise ValueError(f"u must have shape {(batch, self.grid.nx)}, got {u.shape}")
+        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
+            raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
+        values = _checks.as_real_array(boundary, "boundary", self._dtype)
+        if values.ndim == 0:
+            values = np.full((batch, 1), values, dtype=self._dtype)
+        elif values.shape == (batch,):
+            values = values.reshape(batch, 1).copy()
+        elif values.shape != (batch, steps):
+            raise ValueError(f"boundary must be a number, shape ({batch},) or ({batch}, {steps}), got {values.shape}")
+        reaction = self.reaction if self.reaction.shape[0] == batch else np.repeat(self.reaction, batch, axis=0)
+        if steps:
+            _advance(u, reaction, values, int(steps), self.grid.dt / self.grid.dx**2, self.grid.dt)
+        return u
+
+    def initial_state(self, u0, batch: int | None = None) -> np.ndarray:
+        """A fresh state array (B, N) from ``u0``: a number, (N,) or (B, N)."""
+        batch = batch or self.batch
+        values = _checks.as_real_array(u0, "u0", self._dtype)
+        if values.ndim == 0:
+            return np.full((batch, self.grid.nx), values, dtype=self._dtype)
+        return np.ascontiguousarray(np.broadcast_to(values, (batch, self.grid.nx)), dtype=self._dtype).copy()
