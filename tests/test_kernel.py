@@ -71,16 +71,6 @@ def test_batch_equals_each_plant_alone():
     np.testing.assert_array_equal(tisim.solve_kernel(big)[::16], batch)
 
 
-def test_out_argument_is_reused():
-    lam = tisim.families.chebyshev(21, np.array([8.5, 9.5]))
-    out = np.zeros((2, 21, 21))
-    result = tisim.solve_kernel(lam, out=out)
-    assert result is out
-    np.testing.assert_array_equal(out, tisim.solve_kernel(lam))
-    with pytest.raises(ValueError, match="out must be"):
-        tisim.solve_kernel(lam, out=np.zeros((2, 21, 20)))
-
-
 def test_f32_close_to_f64(reinit):
     lam = tisim.families.chebyshev(101, 9.0)
     k64 = tisim.solve_kernel(lam)
@@ -120,3 +110,10 @@ def test_bad_lambda_refused(value, message):
 def test_unknown_scheme_refused():
     with pytest.raises(ValueError, match="second_order"):
         tisim.solve_kernel(np.ones(5), scheme="third_order")
+
+
+@pytest.mark.parametrize("scheme", ["seed", "second_order"])
+def test_boundary_row_equals_last_row_of_full_solve(scheme):
+    lam = tisim.families.chebyshev(101, np.linspace(8.5, 9.5, 40))
+    np.testing.assert_array_equal(tisim.solve_kernel_boundary(lam, scheme), tisim.solve_kernel(lam, scheme)[:, -1, :])
+    np.testing.assert_array_equal(tisim.solve_kernel_boundary(lam[3], scheme), tisim.solve_kernel(lam[3], scheme)[-1])

@@ -6,7 +6,7 @@ Numerics run in Taichi; :func:`init` picks the backend (nothing starts Taichi at
 from . import families, validation
 from .backend import init
 from .grid import Grid, max_stable_dt
-from .kernel import SCHEMES, solve_kernel
+from .kernel import SCHEMES, solve_kernel, solve_kernel_boundary
 from .plant import PlantStepper
 from .transforms import QUADRATURES, adjoint_integral, backstepping_transform
 
@@ -17,6 +17,7 @@ __all__ = [
     "Grid",
     "max_stable_dt",
     "solve_kernel",
+    "solve_kernel_boundary",
     "SCHEMES",
     "QUADRATURES",
     "PlantStepper",

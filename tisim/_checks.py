@@ -9,6 +9,10 @@ _SUFFIX = "sampled on x_j = j/(N-1), j = 0..N-1"
 
 def as_real_array(value, name: str, dtype) -> np.ndarray:
     """``value`` as a C-contiguous array of ``dtype``; refuses non-real or non-finite data."""
+    if type(value) is np.ndarray and value.dtype == dtype and value.flags.c_contiguous:
+        # fast path (the common case): a sum is NaN/inf iff an entry is (or it overflows)
+        if np.isfinite(value.sum()):
+            return value
     array = np.asarray(value)
     if array.dtype == object or not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
         raise ValueError(f"{name} must be a real (float or integer) array, got dtype {array.dtype}")
@@ -18,6 +22,8 @@ def as_real_array(value, name: str, dtype) -> np.ndarray:
     if not np.isfinite(array).all():
         bad = np.argwhere(~np.isfinite(array))[0]
         raise ValueError(f"{name} must be finite; found {array[tuple(bad)]} at index {tuple(int(i) for i in bad)}")
+    if not np.isfinite(array.sum()):
+        raise ValueError(f"{name} is too large: its entries overflow when summed (max |value| {np.abs(array).max():.3g})")
     return array
 
 

@@ -33,7 +33,7 @@ class Launcher:
         if not self._fast or runtime.arch != "cpu":
             self._kernel(*arrays)
             return
-        signature = (backend.generation(),) + tuple((array.dtype.str, array.ndim) for array in arrays)
+        signature = (backend.generation(), *[(array.dtype, array.ndim) for array in arrays])
         entry = self._compiled.get(signature)
         if entry is None:
             self._kernel(*arrays)  # compiles, runs, checks the arguments
