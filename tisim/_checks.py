@@ -18,7 +18,7 @@ def as_real_array(value, name: str, dtype) -> np.ndarray:
         raise ValueError(f"{name} must be a real (float or integer) array, got dtype {array.dtype}")
     if np.issubdtype(array.dtype, np.bool_):
         raise ValueError(f"{name} must be a real (float or integer) array, got dtype bool")
-    array = np.ascontiguousarray(array, dtype=dtype)
+    array = np.asarray(array, dtype=dtype, order="C")  # (ascontiguousarray would make 0-d arrays 1-d)
     if not np.isfinite(array).all():
         bad = np.argwhere(~np.isfinite(array))[0]
         raise ValueError(f"{name} must be finite; found {array[tuple(bad)]} at index {tuple(int(i) for i in bad)}")

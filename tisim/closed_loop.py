@@ -1,0 +1,460 @@
+"""The adaptive closed loop for B plants at once, in one Taichi kernel per chunk of steps.
+
+One step n -> n+1 (SPEC section 3, the seed's order):
+
+1. k_hat from lambda_hat^n (the kernel backend: a fresh sweep, or a stored kernel);
+2. w_hat = u^n - int_0^x k_hat u^n and the adjoint A = int_x^1 k_hat(y, x) w_hat(y) dy,
+   accumulated row by row as the kernel rows appear;
+3. phi = gain u^n (w_hat - A) / (1 + ||w_hat||^2), lambda_hat^{n+1} = lambda_hat^n + dt Proj(phi);
+4. interior of u^{n+1} by FTCS from u^n, u_0 = 0, then U = int_0^1 k_hat(1, y) u^{n+1}(y) dy at x = 1
+   (with the trapezoid rule U appears on both sides and is solved for).
+
+Projection (bound ``lambda_bar``): the update is zeroed where |lambda_hat| >= lambda_bar and
+phi lambda_hat > 0, and the discrete step is clipped to [-lambda_bar, lambda_bar] so the
+bound holds exactly at every step.
+
+Parallelism: one thread per plant (spread outer loop), each thread running every
+step of a chunk for its plant: sweep, integrals, update, plant step, control,
+logging.  With the ``fd`` backend and ``update_every = 1`` no (N, N) kernel is
+stored: a plant needs 3N state values (u, lambda, lambda_hat) and 7N scratch values
+(factor row, three kernel rows, u copy, w_hat, A).  Other backends keep one (N, N) kernel
+per plant.
+
+Logs (every ``log_every`` steps, from t = 0 to the end inclusive) go into
+preallocated arrays: the scalars for every plant, the fields u and lambda_hat
+for the first ``field_plants`` plants.  A plant whose state becomes non-finite or
+exceeds ``divergence_bound`` is stopped and flagged; its later log entries stay NaN.
+"""
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import taichi as ti
+
+from . import _checks
+from ._launch import Launcher
+from ._spread import spread_factor
+from .backend import ensure_initialized
+from .grid import Grid
+from .kernel import kernel_factors, kernel_first_rows, kernel_next_row, scheme_code, solve_kernel
+from .plant import ftcs_interior
+from .transforms import adjoint_weight, forward_weight, quadrature_code
+
+__all__ = ["BACKENDS", "SCALARS", "ClosedLoop", "LoopLogs", "KernelFunction"]
+
+#: Kernel backends: fd (sweep), frozen (k of lambda_hat(0)), exact (k of lambda), open (U = 0),
+#: neural (a Python callable lambda_hat (B, N) -> kernels (B, N, N)).
+BACKENDS = ("fd", "frozen", "exact", "open", "neural")
+
+#: Logged scalar series, in column order.
+SCALARS = ("U", "u_l2", "u_max", "lambda_err_l2", "w_hat_l2", "lyapunov")
+
+KernelFunction = Callable[[np.ndarray], np.ndarray]
+
+# parameter slots (float and int arrays handed to the kernel)
+_F_DT, _F_GAIN, _F_BAR, _F_BOUND = range(4)
+_I_N0, _I_N1, _I_LOG_EVERY, _I_UPDATE_EVERY, _I_FINAL, _I_ADAPT, _I_CONTROL, _I_FIELD_PLANTS, _I_SWEEP = range(9)
+_WORK_ROWS = 7  # factor, three kernel rows, u copy, w_hat, A
+
+
+@ti.func
+def _process_row(rows: ti.template(), off, work: ti.template(), u_off, w_off, a_off, m, n, dx,
+                 quadrature: ti.template()):
+    """Row m of the kernel (at ``rows[off:]``): w_hat[m] = u[m] - int_0^{x_m} k u, then A[j] += k[m, j] w_hat[m] dx-weights.
+
+    The weights of :func:`tisim.transforms.forward_weight` / ``adjoint_weight``, written as a plain
+    inner loop plus end corrections (branch-free inner loops run about twice as fast).
+    """
+    total = 0.0
+    for j in range(m):
+        total += rows[off + j] * work[u_off + j]
+    if ti.static(quadrature == 1):
+        if m > 0:
+            total += 0.5 * (rows[off + m] * work[u_off + m] - rows[off] * work[u_off])
+    w_m = work[u_off + m] - dx * total
+    work[w_off + m] = w_m
+    scale, diagonal = w_m, w_m
+    if ti.static(quadrature == 1):
+        if m == n - 1:
+            scale, diagonal = 0.5 * w_m, 0.0
+        else:
+            diagonal = 0.5 * w_m
+    for j in range(m):
+        work[a_off + j] += rows[off + j] * scale
+    work[a_off + m] += rows[off + m] * diagonal
+
+
+def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
+    """The chunk kernel for one (scheme, quadrature, storage) combination."""
+
+    @ti.func
+    def evaluate(b, n, dx, u: ti.template(), lam_hat: ti.template(), work: ti.template(),
+                 store: ti.template(), sweep_now, transforms):
+        """Kernel rows for plant b (sweep or stored), and w_hat, A if ``transforms``.
+
+        Returns the offset of k(1, .) and the array it lives in (0: work, 1: store).
+        """
+        wb = b * _WORK_ROWS * n
+        f_off, base = wb, wb + n
+        u_off, w_off, a_off = wb + 4 * n, wb + 5 * n, wb + 6 * n
+        for j in range(n):
+            work[u_off + j] = u[b, j]
+            work[a_off + j] = 0.0
+        last = 0
+        if ti.static(not stored):
+            kernel_factors(lam_hat, b, work, f_off, n, dx)
+            kernel_first_rows(lam_hat, b, work, base, base + n, dx)
+            if transforms:
+                _process_row(work, base, work, u_off, w_off, a_off, 0, n, dx, quadrature)
+                _process_row(work, base + n, work, u_off, w_off, a_off, 1, n, dx, quadrature)
+            for i in range(1, n - 1):
+                nxt = base + ((i + 1) % 3) * n
+                kernel_next_row(lam_hat, b, work, f_off, base + ((i - 1) % 3) * n, base + (i % 3) * n, nxt, i, dx,
+                                scheme)
+                if transforms:
+                    _process_row(work, nxt, work, u_off, w_off, a_off, i + 1, n, dx, quadrature)
+            last = base + ((n - 1) % 3) * n
+        else:
+            kb = b * n * n
+            if sweep_now:
+                kernel_factors(lam_hat, b, work, f_off, n, dx)
+                kernel_first_rows(lam_hat, b, store, kb, kb + n, dx)
+                for i in range(1, n - 1):
+                    kernel_next_row(lam_hat, b, store, f_off, kb + (i - 1) * n, kb + i * n, kb + (i + 1) * n, i, dx,
+                                    scheme)
+            if transforms:
+                for m in range(n):
+                    _process_row(store, kb + m * n, work, u_off, w_off, a_off, m, n, dx, quadrature)
+            last = kb + (n - 1) * n
+        return last
+
+    @ti.func
+    def log_state(b, entry, n, dx, gain, u: ti.template(), lam: ti.template(), lam_hat: ti.template(),
+                  work: ti.template(), log_scalars: ti.template(), log_u: ti.template(), log_lam_hat: ti.template(),
+                  field_plants, batch):
+        wb = b * _WORK_ROWS * n
+        w_off = wb + 5 * n
+        u2, umax, e2, w2 = 0.0, 0.0, 0.0, 0.0
+        for j in range(n):
+            u2 += u[b, j] * u[b, j]
+            umax = ti.max(umax, ti.abs(u[b, j]))
+            e = lam[b, j] - lam_hat[b, j]
+            e2 += e * e
+            w2 += work[w_off + j] * work[w_off + j]
+        u2 *= dx
+        e2 *= dx
+        w2 *= dx
+        s = (entry * batch + b) * 6
+        log_scalars[s + 0] = u[b, n - 1]
+        log_scalars[s + 1] = ti.sqrt(u2)
+        log_scalars[s + 2] = umax
+        log_scalars[s + 3] = ti.sqrt(e2)
+        log_scalars[s + 4] = ti.sqrt(w2)
+        log_scalars[s + 5] = 0.5 * ti.log(1.0 + w2) + e2 / (2.0 * gain)
+        if b < field_plants:
+            o = (entry * field_plants + b) * n
+            for j in range(n):
+                log_u[o + j] = u[b, j]
+                log_lam_hat[o + j] = lam_hat[b, j]
+
+    @ti.kernel
+    def run(u: ti.types.ndarray(ndim=2), lam: ti.types.ndarray(ndim=2), lam_hat: ti.types.ndarray(ndim=2),
+            work: ti.types.ndarray(ndim=1), store: ti.types.ndarray(ndim=1), fparams: ti.types.ndarray(ndim=1),
+            iparams: ti.types.ndarray(ndim=1), status: ti.types.ndarray(ndim=1),
+            log_scalars: ti.types.ndarray(ndim=1), log_u: ti.types.ndarray(ndim=1),
+            log_lam_hat: ti.types.ndarray(ndim=1)):
+        # Parallel over plants (spread outer loop); each thread runs its plant through
+        # every step of the chunk.
+        batch, n = u.shape[0], u.shape[1]
+        dx = 1.0 / (n - 1)
+        dt, gain, bar, bound = fparams[_F_DT], fparams[_F_GAIN], fparams[_F_BAR], fparams[_F_BOUND]
+        n0, n1, log_every = iparams[_I_N0], iparams[_I_N1], iparams[_I_LOG_EVERY]
+        update_every, final = iparams[_I_UPDATE_EVERY], iparams[_I_FINAL]
+        adapt, control = iparams[_I_ADAPT], iparams[_I_CONTROL]
+        field_plants, sweeps = iparams[_I_FIELD_PLANTS], iparams[_I_SWEEP]
+        ratio = dt / (dx * dx)
+        spread = spread_factor(batch)
+        for task in range(batch * spread):
+            if task % spread == 0:
+                b = task // spread
+                wb = b * _WORK_ROWS * n
+                u_off, w_off, a_off = wb + 4 * n, wb + 5 * n, wb + 6 * n
+                last_step = n1 + (1 if final != 0 else 0)
+                for step in range(n0, last_step):
+                    if status[2 * b] == 0:
+                        due = step % log_every == 0
+                        advancing = step < n1
+                        sweep_now = sweeps != 0 and (step % update_every) == 0
+                        last = evaluate(b, n, dx, u, lam_hat, work, store, sweep_now,
+                                        due or (adapt != 0 and advancing))
+                        if due:
+                            log_state(b, step // log_every, n, dx, gain, u, lam, lam_hat, work,
+                                      log_scalars, log_u, log_lam_hat, field_plants, batch)
+                        if advancing:
+                            # 3. update law with projection (uses u^n, w_hat, A)
+                            if adapt != 0:
+                                w2 = 0.0
+                                for j in range(n):
+                                    w2 += forward_weight(j, n - 1, quadrature) * work[w_off + j] * work[w_off + j]
+                                if ti.static(quadrature == 0):
+                                    w2 += work[w_off + n - 1] * work[w_off + n - 1]  # the seed sums every node
+                                scale = gain / (1.0 + dx * w2)
+                                for j in range(n):
+                                    phi = scale * work[u_off + j] * (work[w_off + j] - dx * work[a_off + j])
+                                    current = lam_hat[b, j]
+                                    if ti.abs(current) >= bar and phi * current > 0:
+                                        phi = 0.0
+                                    lam_hat[b, j] = ti.min(ti.max(current + dt * phi, -bar), bar)
+                            # 4. plant step, then the control law with the new interior
+                            ftcs_interior(u, lam, b, n, ratio, dt)
+                            u[b, 0] = 0.0
+                            boundary = 0.0
+                            if control != 0:
+                                total = 0.0
+                                for j in range(n - 1):
+                                    k_j = 0.0
+                                    if ti.static(stored):
+                                        k_j = store[last + j]
+                                    else:
+                                        k_j = work[last + j]
+                                    total += forward_weight(j, n - 1, quadrature) * k_j * u[b, j]
+                                k_end = 0.0
+                                if ti.static(stored):
+                                    k_end = store[last + n - 1]
+                                else:
+                                    k_end = work[last + n - 1]
+                                boundary = dx * total / (1.0 - dx * forward_weight(n - 1, n - 1, quadrature) * k_end)
+                            u[b, n - 1] = boundary
+                            peak, total = 0.0, 0.0
+                            for j in range(n):
+                                peak = ti.max(peak, ti.abs(u[b, j]))
+                                total += ti.abs(u[b, j]) + ti.abs(lam_hat[b, j])
+                            # NaN fails the equality, inf the size test
+                            if not (total == total and total < 1e300) or peak > bound:
+                                status[2 * b] = 1
+                                status[2 * b + 1] = step + 1
+
+    return Launcher(run)
+
+
+_LOOP_KERNELS: dict = {}
+
+
+def _loop_kernel(scheme: int, quadrature: int, stored: bool):
+    key = (scheme, quadrature, stored)
+    if key not in _LOOP_KERNELS:
+        _LOOP_KERNELS[key] = _make_loop_kernel(scheme, quadrature, stored)
+    return _LOOP_KERNELS[key]
+
+
+@dataclass
+class LoopLogs:
+    """What a run logged.  ``time`` (L,), ``scalars`` (L, B, len(SCALARS)), fields (L, Bf, N)."""
+
+    time: np.ndarray
+    scalars: np.ndarray
+    u: np.ndarray
+    lambda_hat: np.ndarray
+    diverged: np.ndarray
+    diverged_time: np.ndarray
+    kernel_error: np.ndarray | None = None  # (L, B) rel. L2 of the backend's kernel vs FD, when asked
+    extra: dict = field(default_factory=dict)
+
+    def series(self, name: str) -> np.ndarray:
+        """One logged scalar, shape (L, B)."""
+        return self.scalars[:, :, SCALARS.index(name)]
+
+
+class ClosedLoop:
+    """B adaptive closed loops built once from the physics and the grid, then run.
+
+    Args:
+        grid: :class:`Grid` with dt (checked against the stability bound of ``lam``).
+        lam: true reaction coefficients, (N,) or (B, N).
+        lambda_hat0: initial estimates, a number, (N,) or (B, N).
+        u0: initial states, a number, (N,) or (B, N).
+        gain: adaptation gain (the paper's gamma), > 0.
+        lambda_bar: projection bound (None: no projection, the seed's choice).
+        backend: one of :data:`BACKENDS`; for "neural" pass ``kernel_function``.
+        scheme, quadrature: kernel scheme and quadrature rule (see :mod:`tisim.kernel`,
+            :mod:`tisim.transforms`).
+        update_every: steps between kernel updates (fd and neural).
+        log_every: steps between log entries.
+        field_plants: how many plants (the first ones) get u and lambda_hat logged (default min(B, 64)).
+        divergence_bound: max |u| above which a plant is stopped and flagged.
+
+    Good values (the seed): ``ClosedLoop(Grid(101, dt=1e-5), chebyshev(101, 9.0), lambda_hat0=25.0,
+    u0=20.0, gain=50.0, scheme="seed", quadrature="seed")`` run for 50000 steps.
+    """
+
+    def __init__(self, grid: Grid, lam, *, lambda_hat0=25.0, u0=20.0, gain: float = 50.0,
+                 lambda_bar: float | None = None, backend: str = "fd", scheme: str = "second_order",
+                 quadrature: str = "trapezoid", update_every: int = 1, log_every: int = 100,
+                 field_plants: int | None = None, divergence_bound: float = 1e8,
+                 kernel_function: KernelFunction | None = None) -> None:
+        runtime = ensure_initialized()
+        self._dtype = runtime.dtype
+        if grid.dt is None:
+            raise ValueError("the closed loop needs a Grid with dt")
+        self.grid = grid
+        n = grid.nx
+        self.lam, _ = _checks.as_profile_batch(lam, "lambda", self._dtype, nx=n)
+        batch = self.lam.shape[0]
+        self.lambda_hat0 = self._broadcast(lambda_hat0, "lambda_hat0", batch)
+        self.u0 = self._broadcast(u0, "u0", batch)
+        batch = max(batch, self.lambda_hat0.shape[0], self.u0.shape[0])
+        self.lam = np.ascontiguousarray(np.broadcast_to(self.lam, (batch, n)))
+        self.lambda_hat0 = np.ascontiguousarray(np.broadcast_to(self.lambda_hat0, (batch, n)))
+        self.u0 = np.ascontiguousarray(np.broadcast_to(self.u0, (batch, n)))
+        self.batch = batch
+        grid.check_dt(lambda_min=float(self.lam.min()))
+        if not (isinstance(gain, (int, float)) and math.isfinite(gain) and gain > 0):
+            raise ValueError(f"gain must be a positive finite number, got {gain!r}")
+        self.gain = float(gain)
+        if lambda_bar is not None:
+            if not (math.isfinite(lambda_bar) and lambda_bar > 0):
+                raise ValueError(f"lambda_bar must be a positive finite number or None, got {lambda_bar!r}")
+            if np.abs(self.lambda_hat0).max() > lambda_bar:
+                raise ValueError(f"|lambda_hat0| reaches {np.abs(self.lambda_hat0).max():.4g}, above lambda_bar = {lambda_bar}")
+        self.lambda_bar = None if lambda_bar is None else float(lambda_bar)
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown kernel backend {backend!r}; expected one of {list(BACKENDS)}")
+        if backend == "neural" and kernel_function is None:
+            raise ValueError("backend 'neural' needs kernel_function (lambda_hat (B, N) -> kernels (B, N, N))")
+        self.backend = backend
+        self.kernel_function = kernel_function
+        self.scheme, self.quadrature = scheme, quadrature
+        self._scheme_id, self._quadrature_id = scheme_code(scheme), quadrature_code(quadrature)
+        for name, value in (("update_every", update_every), ("log_every", log_every)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        self.update_every, self.log_every = int(update_every), int(log_every)
+        self.field_plants = min(batch, 64) if field_plants is None else int(field_plants)
+        if not 0 <= self.field_plants <= batch:
+            raise ValueError(f"field_plants must be in [0, {batch}], got {field_plants}")
+        if not divergence_bound > 0:
+            raise ValueError("divergence_bound must be positive")
+        self.divergence_bound = float(divergence_bound)
+
+    def _broadcast(self, value, name, batch):
+        array = _checks.as_real_array(value, name, self._dtype)
+        if array.ndim == 0:
+            return np.full((1, self.grid.nx), array, dtype=self._dtype)
+        array, _ = _checks.as_profile_batch(array, name, self._dtype, nx=self.grid.nx)
+        if array.shape[0] not in (1, batch) and batch != 1:
+            raise ValueError(f"{name} has batch {array.shape[0]}, expected 1 or {batch}")
+        return array
+
+    @property
+    def stored(self) -> bool:
+        """Whether a full (N, N) kernel is kept per plant (all but fd with update_every = 1)."""
+        return not (self.backend == "fd" and self.update_every == 1)
+
+    def memory_per_plant_bytes(self, steps: int) -> int:
+        """State, scratch, stored kernel and logs of one plant for a run of ``steps`` steps."""
+        n, item = self.grid.nx, np.dtype(self._dtype).itemsize
+        logs = (steps // self.log_every + 1) * (len(SCALARS) + 2 * n * self.field_plants / self.batch)
+        return int(item * (3 * n + _WORK_ROWS * n + (n * n if self.stored else 0) + logs))
+
+    def run(self, steps: int, *, progress: Callable[[int], None] | None = None,
+            reference_kernels: bool = False, chunk_steps: int = 5000) -> LoopLogs:
+        """Run ``steps`` steps from the initial state; returns the :class:`LoopLogs`.
+
+        ``reference_kernels=True`` also solves the FD kernel (``scheme``) for lambda_hat at
+        each log time and records the backend kernel's relative L2 error on the triangle.
+        ``progress(steps_done)`` is called after every chunk.
+        """
+        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
+            raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
+        batch, n = self.batch, self.grid.nx
+        dtype = self._dtype
+        u = self.u0.copy()
+        lam_hat = self.lambda_hat0.copy()
+        work = np.zeros(batch * _WORK_ROWS * n, dtype=dtype)
+        store = np.zeros(batch * n * n if self.stored else 1, dtype=dtype)
+        entries = steps // self.log_every + 1
+        log_scalars = np.full(entries * batch * len(SCALARS), np.nan, dtype=dtype)
+        log_u = np.full(max(entries * self.field_plants * n, 1), np.nan, dtype=dtype)
+        log_lam_hat = np.full_like(log_u, np.nan)
+        status = np.zeros(2 * batch, dtype=np.int32)
+        adapt = self.backend in ("fd", "neural")
+        bar = self.lambda_bar if self.lambda_bar is not None else np.finfo(np.float64).max
+        fparams = np.array([self.grid.dt, self.gain, bar, self.divergence_bound], dtype=dtype)
+        iparams = np.zeros(9, dtype=np.int32)
+        iparams[_I_LOG_EVERY] = self.log_every
+        iparams[_I_ADAPT] = int(adapt)
+        iparams[_I_CONTROL] = int(self.backend != "open")
+        iparams[_I_FIELD_PLANTS] = self.field_plants
+        iparams[_I_UPDATE_EVERY] = self.update_every
+        iparams[_I_SWEEP] = int(self.backend == "fd")
+        kernel = _loop_kernel(self._scheme_id, self._quadrature_id, self.stored)
+        kernel_view = store.reshape(batch, n, n) if self.stored else None
+        if self.backend in ("frozen", "exact"):
+            kernel_view[:] = solve_kernel(self.lambda_hat0 if self.backend == "frozen" else self.lam, self.scheme)
+        if self.backend == "exact":
+            lam_hat[:] = self.lam
+        # chunk boundaries: the neural backend returns to Python every update_every steps
+        chunk = self.update_every if self.backend == "neural" else max(1, int(chunk_steps))
+        done = 0
+        while True:
+            end = min(steps, done + chunk)
+            if self.backend == "neural":
+                kernel_view[:] = self._neural_kernels(lam_hat)
+            iparams[_I_N0], iparams[_I_N1], iparams[_I_FINAL] = done, end, int(end == steps)
+            kernel(u, self.lam, lam_hat, work, store, fparams, iparams, status, log_scalars, log_u, log_lam_hat)
+            done = end
+            if progress is not None:
+                progress(done)
+            if done >= steps:
+                break
+        time = np.arange(entries) * self.log_every * self.grid.dt
+        logs = LoopLogs(
+            time=time,
+            scalars=log_scalars.reshape(entries, batch, len(SCALARS)).astype(np.float64),
+            u=log_u[: entries * self.field_plants * n].reshape(entries, self.field_plants, n),
+            lambda_hat=log_lam_hat[: entries * self.field_plants * n].reshape(entries, self.field_plants, n),
+            diverged=status[0::2].astype(bool),
+            diverged_time=np.where(status[0::2] == 1, status[1::2] * self.grid.dt, np.nan),
+        )
+        logs.extra["final_u"] = u
+        logs.extra["final_lambda_hat"] = lam_hat
+        if reference_kernels:
+            logs.kernel_error = self._kernel_errors(logs)
+        return logs
+
+    def _neural_kernels(self, lam_hat: np.ndarray) -> np.ndarray:
+        kernels = np.asarray(self.kernel_function(lam_hat))
+        expected = (self.batch, self.grid.nx, self.grid.nx)
+        if kernels.shape != expected:
+            raise ValueError(f"kernel_function returned shape {kernels.shape}, expected {expected}")
+        if not np.isfinite(kernels).all():
+            raise ValueError("kernel_function returned non-finite kernels")
+        return kernels
+
+    def _kernel_errors(self, logs: LoopLogs) -> np.ndarray:
+        """Relative L2 error on the triangle of the backend's kernel against FD, at the log times (field plants)."""
+        from .validation import triangle_rel_l2
+
+        errors = np.full((len(logs.time), self.field_plants), np.nan)
+        for entry in range(len(logs.time)):
+            lam_hat = logs.lambda_hat[entry]
+            ok = np.isfinite(lam_hat).all(axis=1)
+            if not ok.any():
+                continue
+            reference = solve_kernel(lam_hat[ok], self.scheme)
+            if self.backend == "neural":
+                full = np.zeros((self.batch, self.grid.nx), dtype=self._dtype)
+                full[: self.field_plants][ok] = lam_hat[ok]
+                candidate = self._neural_kernels(full)[: self.field_plants][ok]
+            elif self.backend == "frozen":
+                candidate = solve_kernel(self.lambda_hat0[: self.field_plants][ok], self.scheme)
+            elif self.backend == "exact":
+                candidate = solve_kernel(self.lam[: self.field_plants][ok], self.scheme)
+            elif self.backend == "open":
+                candidate = np.zeros_like(reference)
+            else:
+                candidate = reference
+            errors[entry, ok] = triangle_rel_l2(candidate, reference)
+        return errors
