@@ -7,7 +7,9 @@ from . import families, validation
 from .backend import init
 from .grid import Grid, max_stable_dt
 from .kernel import SCHEMES, solve_kernel, solve_kernel_boundary
+from .closed_loop import BACKENDS, ClosedLoop
 from .plant import PlantStepper
+from .simulate import SimulationResult, simulate
 from .transforms import QUADRATURES, adjoint_integral, backstepping_transform
 
 __version__ = "0.1.0"
@@ -23,6 +25,10 @@ __all__ = [
     "PlantStepper",
     "backstepping_transform",
     "adjoint_integral",
+    "ClosedLoop",
+    "BACKENDS",
+    "simulate",
+    "SimulationResult",
     "families",
     "validation",
     "__version__",

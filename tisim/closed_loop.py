@@ -38,7 +38,7 @@ from ._launch import Launcher
 from ._spread import spread_factor
 from .backend import ensure_initialized
 from .grid import Grid
-from .kernel import kernel_factors, kernel_first_rows, kernel_next_row, scheme_code, solve_kernel
+from .kernel import kernel_factors, kernel_first_rows, kernel_next_row, scheme_code, solve_kernel, sweep_full
 from .plant import ftcs_interior
 from .transforms import adjoint_weight, forward_weight, quadrature_code
 
@@ -119,11 +119,7 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
         else:
             kb = b * n * n
             if sweep_now:
-                kernel_factors(lam_hat, b, work, f_off, n, dx)
-                kernel_first_rows(lam_hat, b, store, kb, kb + n, dx)
-                for i in range(1, n - 1):
-                    kernel_next_row(lam_hat, b, store, f_off, kb + (i - 1) * n, kb + i * n, kb + (i + 1) * n, i, dx,
-                                    scheme)
+                sweep_full(lam_hat, store, b, n, dx, scheme)  # store: B kernels, then B factor rows
             if transforms:
                 for m in range(n):
                     _process_row(store, kb + m * n, work, u_off, w_off, a_off, m, n, dx, quadrature)
@@ -373,7 +369,7 @@ class ClosedLoop:
         u = self.u0.copy()
         lam_hat = self.lambda_hat0.copy()
         work = np.zeros(batch * _WORK_ROWS * n, dtype=dtype)
-        store = np.zeros(batch * n * n if self.stored else 1, dtype=dtype)
+        store = np.zeros(batch * (n * n + n) if self.stored else 1, dtype=dtype)  # kernels, then sweep scratch
         entries = steps // self.log_every + 1
         log_scalars = np.full(entries * batch * len(SCALARS), np.nan, dtype=dtype)
         log_u = np.full(max(entries * self.field_plants * n, 1), np.nan, dtype=dtype)
@@ -390,7 +386,7 @@ class ClosedLoop:
         iparams[_I_UPDATE_EVERY] = self.update_every
         iparams[_I_SWEEP] = int(self.backend == "fd")
         kernel = _loop_kernel(self._scheme_id, self._quadrature_id, self.stored)
-        kernel_view = store.reshape(batch, n, n) if self.stored else None
+        kernel_view = store[: batch * n * n].reshape(batch, n, n) if self.stored else None
         if self.backend in ("frozen", "exact"):
             kernel_view[:] = solve_kernel(self.lambda_hat0 if self.backend == "frozen" else self.lam, self.scheme)
         if self.backend == "exact":

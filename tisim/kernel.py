@@ -25,7 +25,7 @@ from ._launch import Launcher
 from ._spread import spread_factor
 from .backend import ensure_initialized
 
-__all__ = ["SCHEMES", "solve_kernel", "solve_kernel_boundary", "sweep_rolling", "kernel_first_rows", "kernel_next_row", "scheme_code"]
+__all__ = ["SCHEMES", "solve_kernel", "solve_kernel_boundary", "sweep_rolling", "sweep_full", "kernel_first_rows", "kernel_next_row", "scheme_code"]
 
 #: Kernel schemes: name -> compile-time code used by the Taichi functions.
 SCHEMES = {"seed": 0, "second_order": 1}
@@ -94,9 +94,11 @@ def kernel_next_row(a: ti.template(), b, rows: ti.template(), f_off, off_prev, o
 
 
 @ti.func
-def _sweep_full(a: ti.template(), k: ti.template(), b, n, dx, scheme: ti.template()):
-    # Plant b's whole triangle, written into its (n, n) block of the flat buffer; its
-    # interior factors go after all the triangles (offset B n^2 + b n).
+def sweep_full(a: ti.template(), k: ti.template(), b, n, dx, scheme: ti.template()):
+    """Plant b's whole triangle into its (n, n) block of the flat buffer ``k``.
+
+    ``k`` holds B triangles and then B factor rows (offset ``B n^2 + b n``), B = a.shape[0].
+    """
     k_off = b * n * n
     f_off = a.shape[0] * n * n + b * n
     kernel_factors(a, b, k, f_off, n, dx)
@@ -124,7 +126,7 @@ def _make_solve_kernels(scheme: int):
         spread = spread_factor(batch)
         for task in range(batch * spread):
             if task % spread == 0:
-                _sweep_full(a, k, task // spread, n, dx, scheme)
+                sweep_full(a, k, task // spread, n, dx, scheme)
 
     @ti.kernel
     def serial(a: ti.types.ndarray(ndim=2), k: ti.types.ndarray(ndim=1)):
@@ -134,7 +136,7 @@ def _make_solve_kernels(scheme: int):
         dx = 1.0 / (n - 1)
         ti.loop_config(serialize=True)
         for b in range(a.shape[0]):
-            _sweep_full(a, k, b, n, dx, scheme)
+            sweep_full(a, k, b, n, dx, scheme)
 
     return Launcher(serial), Launcher(parallel)
 

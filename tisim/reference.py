@@ -92,3 +92,37 @@ def adjoint_numpy(k: np.ndarray, w: np.ndarray, quadrature: str) -> np.ndarray:
     """int_x^1 k(y, x) w(y) dy for (B, N, N), (B, N)."""
     n = w.shape[-1]
     return np.einsum("im,bmi,bm->bi", _adjoint_weights(n, quadrature), k, w) / (n - 1)
+
+
+def closed_loop_numpy(lam, lambda_hat0, u0, *, gain, dt, steps, scheme="seed", quadrature="seed",
+                      lambda_bar=None, update_every=1, kernel_of=None):
+    """The adaptive loop of SPEC section 3 in plain numpy, one plant at a time; returns (u, lambda_hat).
+
+    Written from the SPEC's step order, sharing nothing with the Taichi loop but the
+    numpy kernel sweep above.  ``kernel_of(lambda_hat)`` replaces the FD kernel if given.
+    """
+    u = np.array(u0, dtype=np.float64)
+    a = np.array(lambda_hat0, dtype=np.float64)
+    n = u.size
+    dx = 1.0 / (n - 1)
+    forward = _forward_weights(n, quadrature)
+    adjoint = _adjoint_weights(n, quadrature)
+    norm_weights = np.ones(n) if quadrature == "seed" else forward[-1]
+    k = None
+    for step in range(steps):
+        if step % update_every == 0:
+            k = kernel_numpy(a, scheme) if kernel_of is None else kernel_of(a)
+        w = u - dx * (forward * k) @ u
+        integral = dx * (adjoint * k.T) @ w  # int_x^1 k(y, x) w(y) dy
+        phi = gain * u * (w - integral) / (1 + dx * np.sum(norm_weights * w**2))
+        if lambda_bar is not None:
+            phi = np.where((np.abs(a) >= lambda_bar) & (phi * a > 0), 0.0, phi)
+            a = np.clip(a + dt * phi, -lambda_bar, lambda_bar)
+        else:
+            a = a + dt * phi
+        interior = u[1:-1] + dt / dx**2 * (u[:-2] - 2 * u[1:-1] + u[2:]) + dt * lam[1:-1] * u[1:-1]
+        u[1:-1] = interior
+        u[0] = 0.0
+        weights = forward[-1]
+        u[-1] = dx * np.sum(weights[:-1] * k[-1, :-1] * u[:-1]) / (1 - dx * weights[-1] * k[-1, -1])
+    return u, a

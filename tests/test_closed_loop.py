@@ -1,0 +1,202 @@
+"""The adaptive closed loop: the seed's figures, an independent numpy loop, baselines, batching, refusals."""
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+import tisim
+from tisim import reference
+from tisim.cli import main
+from tisim.closed_loop import ClosedLoop
+from tisim.scenario import ScenarioError, resolve
+from tisim.simulate import l2_norm
+
+
+@pytest.fixture(scope="module")
+def seed_run():
+    return tisim.simulate("seed")
+
+
+def test_seed_scenario_reproduces_spec_figures(seed_run):
+    logs, summary = seed_run.logs, seed_run.summary
+    at = {round(t, 6): i for i, t in enumerate(logs.time)}
+    assert logs.series("lambda_err_l2")[at[0.0], 0] == pytest.approx(17.76, abs=0.01)
+    transient = at[0.01]
+    assert logs.series("u_l2")[transient, 0] == pytest.approx(49.31, rel=0.01)
+    assert logs.series("u_max")[transient, 0] == pytest.approx(148.6, rel=0.01)
+    assert logs.series("lambda_err_l2")[transient, 0] == pytest.approx(17.71, rel=0.01)
+    assert summary["final_u_l2"][0] == pytest.approx(7.77e-4, rel=0.02)
+    assert summary["final_u_max"][0] == pytest.approx(1.24e-3, rel=0.02)
+    assert summary["final_lambda_err_l2"][0] == pytest.approx(28.13, rel=0.01)
+    assert logs.series("u_l2")[-1, 0] == pytest.approx(summary["final_u_l2"][0], rel=1e-12)
+    assert np.nanmax(logs.lambda_hat) == pytest.approx(92, abs=1.5)  # the overshoot SPEC describes
+    assert summary["diverged"] == [False]
+
+
+@pytest.mark.parametrize(("scheme", "quadrature", "lambda_bar", "update_every"),
+                         [("seed", "seed", None, 1), ("second_order", "trapezoid", None, 1),
+                          ("second_order", "trapezoid", 30.0, 1), ("seed", "trapezoid", None, 3)])
+def test_matches_independent_numpy_loop(scheme, quadrature, lambda_bar, update_every):
+    nx, steps, dt = 21, 300, 1e-4
+    g = np.array([8.6, 9.0, 9.4])
+    lam = tisim.families.chebyshev(nx, g)
+    u0 = 20.0 * np.sin(np.linspace(0, 1, nx) * 2.0) + 5.0
+    loop = ClosedLoop(tisim.Grid(nx, dt=dt), lam, lambda_hat0=25.0, u0=u0, gain=50.0, lambda_bar=lambda_bar,
+                      scheme=scheme, quadrature=quadrature, update_every=update_every, log_every=50)
+    logs = loop.run(steps, chunk_steps=70)  # chunks that do not divide the run
+    for b in range(3):
+        u_ref, a_ref = reference.closed_loop_numpy(lam[b], np.full(nx, 25.0), u0, gain=50.0, dt=dt, steps=steps,
+                                                   scheme=scheme, quadrature=quadrature, lambda_bar=lambda_bar,
+                                                   update_every=update_every)
+        np.testing.assert_allclose(logs.extra["final_u"][b], u_ref, rtol=1e-9, atol=1e-11)
+        np.testing.assert_allclose(logs.extra["final_lambda_hat"][b], a_ref, rtol=1e-9, atol=1e-9)
+
+
+def test_open_loop_grows_and_exact_kernel_gives_target_decay():
+    open_run = tisim.simulate("seed", kernel={"backend": "open"}, grid={"t_end": 0.1})
+    u_l2 = open_run.logs.series("u_l2")[:, 0]
+    assert u_l2[-1] > 3 * u_l2[0]
+    assert np.all(np.diff(u_l2[len(u_l2) // 2 :]) > 0)  # unstable: growing once the transient is over
+    exact = tisim.simulate("seed", kernel={"backend": "exact", "scheme": "second_order", "quadrature": "trapezoid"},
+                           grid={"t_end": 0.3}, output={"log_every": 500})
+    w = exact.logs.series("w_hat_l2")[:, 0]
+    t = exact.logs.time
+    later = t >= 0.02
+    bound = w[later][0] * np.exp(-np.pi**2 * (t[later] - t[later][0]))
+    assert np.all(w[later] <= bound * 1.02), (w[later] / bound).max()
+
+
+def test_trapezoid_control_law_solves_for_the_boundary_value():
+    nx = 31
+    lam = tisim.families.chebyshev(nx, 9.0)
+    loop = ClosedLoop(tisim.Grid(nx, dt=2e-4), lam, backend="exact", scheme="second_order", quadrature="trapezoid")
+    logs = loop.run(37)
+    u = logs.extra["final_u"][0]
+    k_row = tisim.solve_kernel(lam, "second_order")[-1]
+    f = k_row * u
+    trapezoid = (f.sum() - 0.5 * (f[0] + f[-1])) / (nx - 1)
+    assert u[-1] == pytest.approx(trapezoid, rel=1e-12)
+
+
+def test_projection_keeps_the_bound():
+    run = tisim.simulate("seed", adaptation={"lambda_bar": 40.0}, grid={"t_end": 0.2}, output={"log_every": 20})
+    assert np.nanmax(np.abs(run.logs.lambda_hat)) <= 40.0
+    assert np.nanmax(np.abs(run.logs.lambda_hat)) == pytest.approx(40.0)  # it is reached (no projection: 92)
+
+
+def test_batch_equals_each_plant_alone():
+    g = [8.5, 9.1, 9.5]
+    batch = tisim.simulate("seed", plants=3, plant={"lambda": {"family": "array", "values": list(tisim.families.chebyshev(101, 9.0))}},
+                           grid={"t_end": 0.02})
+    assert batch.summary["plants"] == 3
+    lam = tisim.families.chebyshev(101, np.array(g))
+    loop = ClosedLoop(tisim.Grid(101, dt=1e-5), lam, scheme="seed", quadrature="seed")
+    together = loop.run(2000)
+    for b in range(3):
+        alone = ClosedLoop(tisim.Grid(101, dt=1e-5), lam[b], scheme="seed", quadrature="seed").run(2000)
+        np.testing.assert_array_equal(together.extra["final_u"][b], alone.extra["final_u"][0])
+        np.testing.assert_array_equal(together.scalars[:, b], alone.scalars[:, 0])
+
+
+def test_diverging_plant_is_stopped_without_disturbing_the_others():
+    nx = 101
+    good = tisim.families.chebyshev(nx, 9.0)
+    lam = np.stack([good, np.full(nx, 3000.0), good])
+    loop = ClosedLoop(tisim.Grid(nx, dt=1e-5), lam, backend="open", divergence_bound=1e6)
+    logs = loop.run(3000)
+    assert logs.diverged.tolist() == [False, True, False]
+    assert 0 < logs.diverged_time[1] < 0.03
+    alone = ClosedLoop(tisim.Grid(nx, dt=1e-5), good, backend="open", divergence_bound=1e6).run(3000)
+    np.testing.assert_array_equal(logs.extra["final_u"][0], alone.extra["final_u"][0])
+    assert np.isnan(logs.series("u_l2")[-1, 1]) and np.isfinite(logs.series("u_l2")[-1, 0])
+
+
+def test_neural_plug_in_point_equals_fd():
+    nx = 41
+    lam = tisim.families.chebyshev(nx, np.array([8.8, 9.2]))
+    calls = []
+
+    def kernel_function(lambda_hat):
+        calls.append(lambda_hat.shape)
+        return tisim.solve_kernel(lambda_hat)
+
+    neural = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="neural", kernel_function=kernel_function,
+                        update_every=5).run(200)
+    fd = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="fd", update_every=5).run(200)
+    assert len(calls) == 40 and calls[0] == (2, nx)
+    np.testing.assert_allclose(neural.extra["final_u"], fd.extra["final_u"], rtol=1e-12, atol=1e-12)
+
+    def broken(lambda_hat):
+        return np.zeros((2, nx, nx - 1))
+
+    with pytest.raises(ValueError, match="kernel_function returned shape"):
+        ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="neural", kernel_function=broken).run(3)
+
+
+def test_reference_kernels_measure_the_backend_error():
+    fd = tisim.simulate("seed", grid={"t_end": 0.01}, kernel={"reference": True})
+    assert fd.summary["kernel_rel_l2_max"] == 0.0
+    lam = tisim.families.chebyshev(41, 9.0)
+    scaled = ClosedLoop(tisim.Grid(41, dt=1e-4), lam, backend="neural", log_every=10,
+                        kernel_function=lambda a: 1.01 * tisim.solve_kernel(a)).run(50, reference_kernels=True)
+    np.testing.assert_allclose(scaled.kernel_error, 0.01, rtol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"grid": {"nx": 101, "dx": 0.1}}, "grid.dx"),
+        ({"kernel": {"backend": "spectral"}}, "kernel.backend"),
+        ({"grid": {"dt": 1e-4}}, "largest stable dt is 5e-05"),
+        ({"adaptation": {"gain": -1.0}}, "adaptation.gain"),
+        ({"grid": {"nx": 2}}, "grid.nx"),
+        ({"kernel": {"scheme": "upwind"}}, "kernel.scheme"),
+        ({"plant": {"lambda": {"family": "chebyshev", "h": 2}}}, "plant.lambda.h"),
+        ({"stuff": {"a": 1}}, "stuff"),
+        ({"grid": {"t_end": 0.123456789}}, "whole number"),
+        ({"kernel": {"backend": "neural"}}, "kernel.model"),
+    ],
+)
+def test_bad_scenarios_are_refused_naming_the_key(overrides, message):
+    with pytest.raises(ScenarioError, match=message.replace(".", r"\.")):
+        resolve("seed", overrides=overrides)
+
+
+def test_toml_file_and_cli(tmp_path):
+    scenario = tmp_path / "many.toml"
+    scenario.write_text(
+        '[grid]\nt_end = 0.005\n[plant]\nlambda = { family = "chebyshev", amplitude = 25.0, offset = 25.0 }\n'
+        'plants = 5\ng_range = [8.5, 9.5]\nseed = 7\n[output]\nlog_every = 50\n'
+    )
+    out = tmp_path / "run"
+    result = CliRunner().invoke(main, ["simulate", str(scenario), "--out", str(out), "--set", "kernel.backend=frozen"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("plants", "steps", "wall_s", "plant_steps_per_s", "final_u_l2", "final_u_max",
+                "final_lambda_err_l2", "diverged", "config"):
+        assert key in summary
+    assert summary["plants"] == 5 and summary["steps"] == 500 and summary["config"]["kernel"]["backend"] == "frozen"
+    g = summary["parameters"]["g"]
+    assert np.allclose(g, tisim.families.uniform(np.random.default_rng(7), 8.5, 9.5, 5))
+    data = np.load(out / "trajectory.npz")
+    assert data["u"].shape == (11, 5, 101) and data["time"][-1] == pytest.approx(0.005)
+    np.testing.assert_allclose(data["u_l2"][-1], l2_norm(data["u"][-1]))
+    bad = CliRunner().invoke(main, ["simulate", "seed", "--out", str(out), "--set", "grid.bogus=1"])
+    assert bad.exit_code != 0 and "grid.bogus" in bad.output
+
+
+def test_loop_refusals():
+    grid = tisim.Grid(11, dt=1e-3)
+    lam = np.zeros(11)
+    with pytest.raises(ValueError, match="gain"):
+        ClosedLoop(grid, lam, gain=0.0)
+    with pytest.raises(ValueError, match="backend"):
+        ClosedLoop(grid, lam, backend="magic")
+    with pytest.raises(ValueError, match="lambda_bar"):
+        ClosedLoop(grid, lam, lambda_bar=10.0, lambda_hat0=25.0)
+    with pytest.raises(ValueError, match="finite"):
+        ClosedLoop(grid, np.full(11, np.nan))
+    with pytest.raises(ValueError, match="kernel_function"):
+        ClosedLoop(grid, lam, backend="neural")

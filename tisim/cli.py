@@ -1,0 +1,110 @@
+"""The ``tisim`` command line.  Every command is a thin layer over the Python API."""
+
+from __future__ import annotations
+
+import json
+import sys
+import click
+
+from .scenario import ScenarioError, parse_assignment
+
+
+def _overrides(assignments: tuple[str, ...]) -> dict:
+    merged: dict = {}
+    for text in assignments:
+        section, key, value = parse_assignment(text)
+        merged.setdefault(section, {})[key] = value
+    return merged
+
+
+def _progress_bar(total: int, unit: str, desc: str):
+    """A tqdm bar on a terminal, nothing in scripts and CI (tqdm's disable=None)."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit=unit, desc=desc, disable=None, dynamic_ncols=True, file=sys.stderr)
+
+
+_arch = click.option("--arch", type=click.Choice(["auto", "cpu", "cuda"]), default="cpu", show_default=True,
+                     help="Taichi backend (auto: CUDA where a GPU is present).")
+_precision = click.option("--precision", type=click.Choice(["f64", "f32"]), default="f64", show_default=True)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="tisim")
+def main() -> None:
+    """tisim: adaptive boundary control of reaction-diffusion PDEs with neural-operator gain kernels."""
+
+
+@main.command()
+@click.argument("scenario")
+@click.option("--plants", type=int, default=None, help="Number of plants (overrides plant.plants).")
+@click.option("--set", "assignments", multiple=True, metavar="SECTION.KEY=VALUE",
+              help="Override a scenario value (TOML syntax), e.g. --set kernel.backend=frozen. Repeatable.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
+              help="Folder for summary.json and trajectory.npz.")
+@click.option("--record", "record_path", type=click.Path(dir_okay=False), default=None,
+              help="Also write a Rerun recording (.rrd) of the run.")
+@click.option("--record-plants", default="0", show_default=True,
+              help="Comma-separated plant indices to record (among the logged field plants).")
+@_arch
+@_precision
+def simulate(scenario, plants, assignments, out_dir, record_path, record_plants, arch, precision):
+    """Run SCENARIO (a TOML file or a built-in name: seed, seed-T1) and save its logs."""
+    import tisim
+
+    tisim.init(arch=arch, precision=precision)
+    try:
+        overrides = _overrides(assignments)
+        bar = None
+
+        def progress(done, total):
+            nonlocal bar
+            if bar is None:
+                bar = _progress_bar(total, "step", "simulate")
+            bar.update(done - bar.n)
+
+        result = tisim.simulate(scenario, plants=plants, overrides=overrides, progress=progress)
+        if bar is not None:
+            bar.close()
+    except (ScenarioError, ValueError) as error:
+        raise click.ClickException(str(error)) from None
+    out = result.save(out_dir)
+    if record_path:
+        from .recording import record_simulation
+
+        indices = [int(i) for i in record_plants.split(",") if i.strip()]
+        record_simulation(result, record_path, plants=indices)
+    summary = result.summary
+    diverged = sum(summary["diverged"])
+    click.echo(f"{summary['plants']} plant(s), {summary['steps']} steps in {summary['wall_s']:.3f} s "
+               f"({summary['plant_steps_per_s']:.3g} plant-steps/s); diverged: {diverged}")
+    finals = [v for v in summary["final_u_l2"] if v is not None]
+    if finals:
+        click.echo(f"final ||u||: median {sorted(finals)[len(finals) // 2]:.4g}, max {max(finals):.4g}")
+    click.echo(f"wrote {out / 'summary.json'} and {out / 'trajectory.npz'}")
+
+
+@main.command()
+@click.argument("lambda_spec", default="seed")
+@click.option("--nx", type=int, default=101, show_default=True)
+@click.option("--scheme", type=click.Choice(["second_order", "seed"]), default="second_order", show_default=True)
+@_arch
+@_precision
+def kernel(lambda_spec, nx, scheme, arch, precision):
+    """Solve and print the gain kernel for LAMBDA_SPEC ('seed' = the Chebyshev g = 9 plant, or a number c)."""
+    import numpy as np
+
+    import tisim
+
+    tisim.init(arch=arch, precision=precision)
+    lam = tisim.families.chebyshev(nx, 9.0) if lambda_spec == "seed" else tisim.families.constant(nx, float(lambda_spec))
+    k = tisim.solve_kernel(lam, scheme=scheme)
+    row = k[-1]
+    click.echo(json.dumps({"nx": nx, "scheme": scheme, "k_1_1": float(k[-1, -1]),
+                           "max_abs_k": float(np.abs(k).max()),
+                           "argmax_y_on_x1": float(np.argmax(np.abs(row)) / (nx - 1)),
+                           "k_1_y_every_10": [round(float(v), 4) for v in row[:: max(1, (nx - 1) // 10)]]}, indent=2))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,232 @@
+"""Scenario files: a documented TOML schema, built-in scenarios, validation with named keys.
+
+Schema (every key optional; the defaults are the seed's values)::
+
+    [grid]
+    nx = 101            # grid points, x_j = j/(nx-1), >= 3
+    dt = 1e-5           # time step, checked against the FTCS stability bound
+    t_end = 0.5         # final time, a whole number of steps
+
+    [plant]
+    lambda = { family = "chebyshev", g = 9.0, amplitude = 25.0, offset = 25.0 }
+                        # family "chebyshev" (g, amplitude, offset), "constant" (c),
+                        # "random_smooth" (modes, bound, mean, decay) or "array" (values = [...])
+    u0 = 20.0           # initial state: a number or a list of nx values
+    plants = 1          # number of plants run at once
+    g_range = [8.5, 9.5]  # chebyshev: draw g ~ U(a, b) per plant (else every plant has g)
+    c_range = [5.0, 25.0] # constant: draw c ~ U(a, b) per plant
+    seed = 0            # seed of the generator for every draw
+
+    [adaptation]
+    gain = 50.0         # adaptation gain (gamma), > 0
+    lambda_hat0 = 25.0  # initial estimate: a number or a list of nx values
+    lambda_bar = 100.0  # projection bound; absent means no projection (the seed)
+
+    [kernel]
+    backend = "fd"      # fd | frozen | exact | open | neural
+    scheme = "second_order"   # second_order | seed
+    quadrature = "trapezoid"  # trapezoid | seed
+    update_every = 1    # steps between kernel updates (fd, neural)
+    model = "models/seed"     # neural: the model directory
+    reference = false   # also compute the FD kernel at log times and log the kernel error
+
+    [output]
+    log_every = 100     # steps between log entries
+    field_plants = 64   # plants whose u and lambda_hat fields are logged (default min(plants, 64))
+    divergence_bound = 1e8    # max |u| above which a plant is stopped and flagged
+
+Built-in scenarios: ``seed`` (SPEC section 4: seed scheme and sums, T = 0.5) and
+``seed-T1`` (the same to T = 1).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+__all__ = ["DEFAULTS", "BUILTIN", "load_scenario", "resolve", "parse_assignment", "ScenarioError"]
+
+
+class ScenarioError(ValueError):
+    """A scenario that does not fit the schema; the message names the key."""
+
+
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "grid": {"nx": 101, "dt": 1e-5, "t_end": 0.5},
+    "plant": {
+        "lambda": {"family": "chebyshev", "g": 9.0, "amplitude": 25.0, "offset": 25.0},
+        "u0": 20.0,
+        "plants": 1,
+        "g_range": None,
+        "c_range": None,
+        "seed": 0,
+    },
+    "adaptation": {"gain": 50.0, "lambda_hat0": 25.0, "lambda_bar": None},
+    "kernel": {"backend": "fd", "scheme": "second_order", "quadrature": "trapezoid", "update_every": 1,
+               "model": None, "reference": False},
+    "output": {"log_every": 100, "field_plants": None, "divergence_bound": 1e8},
+}
+
+BUILTIN: dict[str, dict[str, dict[str, Any]]] = {
+    "seed": {"grid": {"t_end": 0.5}, "kernel": {"scheme": "seed", "quadrature": "seed"}},
+    "seed-T1": {"grid": {"t_end": 1.0}, "kernel": {"scheme": "seed", "quadrature": "seed"}},
+}
+
+_FAMILY_KEYS = {
+    "chebyshev": {"family", "g", "amplitude", "offset"},
+    "constant": {"family", "c"},
+    "random_smooth": {"family", "modes", "bound", "mean", "decay"},
+    "array": {"family", "values"},
+}
+
+
+def _number(value, key, *, positive=False, minimum=None, integer=False, allow_none=False):
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ScenarioError(f"{key} must be a number, got {value!r}")
+    if integer and not float(value).is_integer():
+        raise ScenarioError(f"{key} must be an integer, got {value!r}")
+    if not math.isfinite(value):
+        raise ScenarioError(f"{key} must be finite, got {value!r}")
+    if positive and value <= 0:
+        raise ScenarioError(f"{key} must be > 0, got {value!r}")
+    if minimum is not None and value < minimum:
+        raise ScenarioError(f"{key} must be >= {minimum}, got {value!r}")
+    return int(value) if integer else float(value)
+
+
+def _profile(value, key, nx):
+    if isinstance(value, list):
+        if len(value) != nx:
+            raise ScenarioError(f"{key} has {len(value)} values, expected nx = {nx}")
+        return [_number(v, f"{key}[{i}]") for i, v in enumerate(value)]
+    return _number(value, key)
+
+
+def _range(value, key):
+    if value is None:
+        return None
+    if not (isinstance(value, list) and len(value) == 2):
+        raise ScenarioError(f"{key} must be a list [low, high], got {value!r}")
+    low, high = (_number(v, key) for v in value)
+    if low > high:
+        raise ScenarioError(f"{key} must have low <= high, got {value!r}")
+    return [low, high]
+
+
+def _merge(base: dict, update: dict, where: str = "") -> None:
+    for section, values in update.items():
+        if section not in DEFAULTS:
+            raise ScenarioError(f"unknown section [{section}]{where}; expected one of {sorted(DEFAULTS)}")
+        if not isinstance(values, dict):
+            raise ScenarioError(f"[{section}] must be a table{where}")
+        for key, value in values.items():
+            if key not in DEFAULTS[section]:
+                raise ScenarioError(f"unknown key {section}.{key}{where}; expected one of {sorted(DEFAULTS[section])}")
+            if key == "lambda" and isinstance(value, dict) and isinstance(base[section].get(key), dict):
+                if value.get("family", base[section][key].get("family")) != base[section][key].get("family"):
+                    base[section][key] = dict(value)
+                else:
+                    base[section][key] = {**base[section][key], **value}
+            else:
+                base[section][key] = value
+
+
+def load_scenario(source: str | Path | dict) -> dict:
+    """The unresolved scenario: a built-in name, a TOML file path, or a dict of sections."""
+    if isinstance(source, dict):
+        return copy.deepcopy(source)
+    name = str(source)
+    if name in BUILTIN:
+        return copy.deepcopy(BUILTIN[name])
+    path = Path(name)
+    if not path.exists():
+        raise ScenarioError(f"no built-in scenario or file named {name!r}; built-ins: {sorted(BUILTIN)}")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as error:
+        raise ScenarioError(f"{path}: not valid TOML ({error})") from None
+
+
+def parse_assignment(text: str) -> tuple[str, str, Any]:
+    """``section.key=value`` (value in TOML syntax; a bare word is a string) -> (section, key, value)."""
+    if "=" not in text or "." not in text.split("=", 1)[0]:
+        raise ScenarioError(f"--set takes section.key=value, got {text!r}")
+    target, raw = text.split("=", 1)
+    section, key = target.strip().split(".", 1)
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return section, key, value
+
+
+def resolve(source: str | Path | dict, *, plants: int | None = None, overrides: dict | None = None) -> dict:
+    """The scenario with every default filled in and every value checked.
+
+    ``overrides`` is a dict of sections (``{"kernel": {"backend": "exact"}}``), applied
+    after the scenario; ``plants`` overrides ``plant.plants``.
+    """
+    config = copy.deepcopy(DEFAULTS)
+    _merge(config, load_scenario(source))
+    if overrides:
+        _merge(config, overrides, " (in the overrides)")
+    if plants is not None:
+        config["plant"]["plants"] = plants
+    grid, plant, adaptation, kernel, output = (config[s] for s in ("grid", "plant", "adaptation", "kernel", "output"))
+    grid["nx"] = _number(grid["nx"], "grid.nx", integer=True, minimum=3)
+    grid["dt"] = _number(grid["dt"], "grid.dt", positive=True)
+    grid["t_end"] = _number(grid["t_end"], "grid.t_end", positive=True)
+    steps = round(grid["t_end"] / grid["dt"])
+    if steps < 1 or abs(steps * grid["dt"] - grid["t_end"]) > 1e-9 * grid["t_end"]:
+        raise ScenarioError(f"grid.t_end = {grid['t_end']} is not a whole number of steps of grid.dt = {grid['dt']}")
+    from .grid import max_stable_dt
+
+    if grid["dt"] > max_stable_dt(grid["nx"]):
+        raise ScenarioError(
+            f"grid.dt = {grid['dt']:.6g} is above the explicit stability bound for grid.nx = {grid['nx']}:"
+            f" the largest stable dt is {max_stable_dt(grid['nx']):.6g}"
+        )
+    lam = plant["lambda"]
+    if not isinstance(lam, dict) or lam.get("family") not in _FAMILY_KEYS:
+        raise ScenarioError(f"plant.lambda.family must be one of {sorted(_FAMILY_KEYS)}, got {lam!r}")
+    unknown = set(lam) - _FAMILY_KEYS[lam["family"]]
+    if unknown:
+        raise ScenarioError(f"unknown key plant.lambda.{sorted(unknown)[0]} for family {lam['family']!r};"
+                            f" expected {sorted(_FAMILY_KEYS[lam['family']])}")
+    for key in set(lam) - {"family", "values"}:
+        lam[key] = _number(lam[key], f"plant.lambda.{key}", integer=(key == "modes"))
+    if lam["family"] == "array":
+        lam["values"] = _profile(lam.get("values"), "plant.lambda.values", grid["nx"])
+        if not isinstance(lam["values"], list):
+            raise ScenarioError("plant.lambda.values must be a list of nx numbers")
+    plant["u0"] = _profile(plant["u0"], "plant.u0", grid["nx"])
+    plant["plants"] = _number(plant["plants"], "plant.plants", integer=True, minimum=1)
+    plant["g_range"] = _range(plant["g_range"], "plant.g_range")
+    plant["c_range"] = _range(plant["c_range"], "plant.c_range")
+    plant["seed"] = _number(plant["seed"], "plant.seed", integer=True, minimum=0)
+    adaptation["gain"] = _number(adaptation["gain"], "adaptation.gain", positive=True)
+    adaptation["lambda_hat0"] = _profile(adaptation["lambda_hat0"], "adaptation.lambda_hat0", grid["nx"])
+    adaptation["lambda_bar"] = _number(adaptation["lambda_bar"], "adaptation.lambda_bar", positive=True,
+                                       allow_none=True)
+    from .closed_loop import BACKENDS
+    from .kernel import SCHEMES
+    from .transforms import QUADRATURES
+
+    for key, options in (("backend", BACKENDS), ("scheme", SCHEMES), ("quadrature", QUADRATURES)):
+        if kernel[key] not in options:
+            raise ScenarioError(f"kernel.{key} must be one of {sorted(options)}, got {kernel[key]!r}")
+    kernel["update_every"] = _number(kernel["update_every"], "kernel.update_every", integer=True, minimum=1)
+    if kernel["backend"] == "neural" and not kernel["model"]:
+        raise ScenarioError("kernel.model must name a model directory when kernel.backend = 'neural'")
+    if not isinstance(kernel["reference"], bool):
+        raise ScenarioError(f"kernel.reference must be true or false, got {kernel['reference']!r}")
+    output["log_every"] = _number(output["log_every"], "output.log_every", integer=True, minimum=1)
+    output["field_plants"] = _number(output["field_plants"], "output.field_plants", integer=True, minimum=0,
+                                     allow_none=True)
+    output["divergence_bound"] = _number(output["divergence_bound"], "output.divergence_bound", positive=True)
+    return config

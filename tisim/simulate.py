@@ -1,0 +1,151 @@
+"""Running a scenario: resolve it, build the plants and the loop, run, summarise, save.
+
+    result = tisim.simulate("seed")                                   # the paper's run
+    result = tisim.simulate("seed", plants=100, plant={"g_range": [8.5, 9.5]}, kernel={"backend": "frozen"})
+    result.save("runs/seed")                                          # summary.json + trajectory.npz
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import families
+from .backend import ensure_initialized
+from .closed_loop import SCALARS, ClosedLoop, LoopLogs
+from .grid import Grid
+from .scenario import resolve
+
+__all__ = ["simulate", "SimulationResult", "build_plants", "build_loop", "l2_norm"]
+
+
+def l2_norm(f: np.ndarray) -> np.ndarray:
+    """``||f|| = sqrt(dx sum_j f_j^2)`` along the last axis (SPEC's norm)."""
+    n = f.shape[-1]
+    return np.sqrt(np.sum(np.asarray(f, dtype=np.float64) ** 2, axis=-1) / (n - 1))
+
+
+def build_plants(config: dict) -> tuple[np.ndarray, dict]:
+    """True lambda (B, N) of a resolved scenario, and the drawn per-plant parameters."""
+    nx, plant = config["grid"]["nx"], config["plant"]
+    count, spec = plant["plants"], plant["lambda"]
+    rng = np.random.default_rng(plant["seed"])
+    family = spec["family"]
+    if family == "chebyshev":
+        if plant["g_range"] is not None:
+            g = families.uniform(rng, *plant["g_range"], count)
+        else:
+            g = np.full(count, spec.get("g", 9.0))
+        lam = families.chebyshev(nx, g, amplitude=spec.get("amplitude", 25.0), offset=spec.get("offset", 25.0))
+        return lam, {"g": g.tolist()}
+    if family == "constant":
+        c = families.uniform(rng, *plant["c_range"], count) if plant["c_range"] is not None else np.full(count, spec.get("c", 25.0))
+        return families.constant(nx, c), {"c": c.tolist()}
+    if family == "random_smooth":
+        options = {k: spec[k] for k in ("modes", "bound", "mean", "decay") if k in spec}
+        return families.random_smooth(rng, nx, count, **options), {}
+    values = np.asarray(spec["values"], dtype=np.float64)
+    return np.repeat(values[None, :], count, axis=0), {}
+
+
+def build_loop(config: dict, kernel_function: Callable | None = None) -> tuple[ClosedLoop, np.ndarray, dict]:
+    """The :class:`ClosedLoop` of a resolved scenario (with its lambda and drawn parameters)."""
+    grid = Grid(config["grid"]["nx"], dt=config["grid"]["dt"])
+    lam, parameters = build_plants(config)
+    kernel, output, adaptation = config["kernel"], config["output"], config["adaptation"]
+    if kernel["backend"] == "neural" and kernel_function is None:
+        from .operator import load_operator  # torch only when asked for
+
+        kernel_function = load_operator(kernel["model"], nx=grid.nx).kernel_function()
+    loop = ClosedLoop(
+        grid, lam,
+        lambda_hat0=np.asarray(adaptation["lambda_hat0"], dtype=np.float64),
+        u0=np.asarray(config["plant"]["u0"], dtype=np.float64),
+        gain=adaptation["gain"], lambda_bar=adaptation["lambda_bar"],
+        backend=kernel["backend"], scheme=kernel["scheme"], quadrature=kernel["quadrature"],
+        update_every=kernel["update_every"], log_every=output["log_every"],
+        field_plants=output["field_plants"], divergence_bound=output["divergence_bound"],
+        kernel_function=kernel_function,
+    )
+    return loop, lam, parameters
+
+
+@dataclass
+class SimulationResult:
+    """A finished run: the resolved ``config``, the :class:`LoopLogs`, the true ``lam`` and the summary."""
+
+    config: dict
+    logs: LoopLogs
+    lam: np.ndarray
+    x: np.ndarray
+    summary: dict
+
+    def save(self, out_dir: str | Path) -> Path:
+        """Write ``summary.json`` and ``trajectory.npz`` (time vector, logged arrays) under ``out_dir``."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        arrays = {"time": self.logs.time, "x": self.x, "lambda": self.lam, "u": self.logs.u,
+                  "lambda_hat": self.logs.lambda_hat, "diverged": self.logs.diverged}
+        for index, name in enumerate(SCALARS):
+            arrays[name] = self.logs.scalars[:, :, index]
+        if self.logs.kernel_error is not None:
+            arrays["kernel_rel_l2"] = self.logs.kernel_error
+        np.savez_compressed(out / "trajectory.npz", **arrays)
+        (out / "summary.json").write_text(json.dumps(self.summary, indent=2))
+        return out
+
+
+def _finite_or_none(values: np.ndarray, diverged: np.ndarray) -> list:
+    return [None if (d or not np.isfinite(v)) else float(v) for v, d in zip(values, diverged)]
+
+
+def simulate(scenario="seed", *, plants: int | None = None, overrides: dict | None = None,
+             progress: Callable[[int, int], None] | None = None, kernel_function: Callable | None = None,
+             **sections) -> SimulationResult:
+    """Run a scenario (built-in name, TOML path or dict) and return a :class:`SimulationResult`.
+
+    Section keywords override the scenario: ``simulate("seed", kernel={"backend": "exact"})``.
+    ``progress(steps_done, steps_total)`` is called as chunks finish.
+    """
+    merged = dict(overrides or {})
+    for section, values in sections.items():
+        merged.setdefault(section, {}).update(values)
+    config = resolve(scenario, plants=plants, overrides=merged)
+    runtime = ensure_initialized()
+    loop, lam, parameters = build_loop(config, kernel_function)
+    steps = round(config["grid"]["t_end"] / config["grid"]["dt"])
+    callback = (lambda done: progress(done, steps)) if progress else None
+    start = time.perf_counter()
+    logs = loop.run(steps, progress=callback, reference_kernels=config["kernel"]["reference"])
+    wall = time.perf_counter() - start
+    final_u, final_lambda_hat = logs.extra["final_u"], logs.extra["final_lambda_hat"]
+    diverged = logs.diverged
+    summary = {
+        "plants": loop.batch,
+        "steps": steps,
+        "t_end": config["grid"]["t_end"],
+        "wall_s": wall,
+        "plant_steps_per_s": loop.batch * steps / wall if wall > 0 else None,
+        "final_u_l2": _finite_or_none(l2_norm(final_u), diverged),
+        "final_u_max": _finite_or_none(np.abs(final_u).max(axis=-1), diverged),
+        "final_lambda_err_l2": _finite_or_none(l2_norm(lam - final_lambda_hat), diverged),
+        "diverged": diverged.tolist(),
+        "diverged_time": [None if np.isnan(t) else float(t) for t in logs.diverged_time],
+        "parameters": parameters,
+        "memory_per_plant_bytes": loop.memory_per_plant_bytes(steps),
+        "runtime": {"arch": runtime.arch, "precision": runtime.precision},
+        "config": config,
+    }
+    if logs.kernel_error is not None:
+        errors = logs.kernel_error
+        summary["kernel_rel_l2_mean"] = float(np.nanmean(errors)) if np.isfinite(errors).any() else None
+        summary["kernel_rel_l2_max"] = float(np.nanmax(errors)) if np.isfinite(errors).any() else None
+    from . import __version__
+
+    summary["tisim_version"] = __version__
+    return SimulationResult(config=config, logs=logs, lam=lam, x=loop.grid.x, summary=summary)
