@@ -16,7 +16,8 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/tisim experiment seed
+	$(BIN)/tisim kernel seed
+	$(BIN)/tisim simulate seed --out runs/seed
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

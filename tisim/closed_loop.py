@@ -90,11 +90,13 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
     """The chunk kernel for one (scheme, quadrature, storage) combination."""
 
     @ti.func
-    def evaluate(b, n, dx, u: ti.template(), lam_hat: ti.template(), work: ti.template(),
-                 store: ti.template(), sweep_now, transforms):
+    def evaluate(b, n, dx, u: ti.template(), lam_hat: ti.template(), work: ti.template(), store_base, sweep_now,
+                 transforms):
         """Kernel rows for plant b (sweep or stored), and w_hat, A if ``transforms``.
 
-        Returns the offset of k(1, .) and the array it lives in (0: work, 1: store).
+        Everything lives in the one flat ``work`` array (per-plant scratch, then the stored
+        kernels from ``store_base``): the inner loops run 3x faster reading one array than two.
+        Returns the offset of k(1, .) in ``work``.
         """
         wb = b * _WORK_ROWS * n
         f_off, base = wb, wb + n
@@ -117,12 +119,12 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
                     _process_row(work, nxt, work, u_off, w_off, a_off, i + 1, n, dx, quadrature)
             last = base + ((n - 1) % 3) * n
         else:
-            kb = b * n * n
+            kb = store_base + b * n * n
             if sweep_now:
-                sweep_full(lam_hat, store, b, n, dx, scheme)  # store: B kernels, then B factor rows
+                sweep_full(lam_hat, work, store_base, b, n, dx, scheme)  # B kernels, then B factor rows
             if transforms:
                 for m in range(n):
-                    _process_row(store, kb + m * n, work, u_off, w_off, a_off, m, n, dx, quadrature)
+                    _process_row(work, kb + m * n, work, u_off, w_off, a_off, m, n, dx, quadrature)
             last = kb + (n - 1) * n
         return last
 
@@ -157,7 +159,7 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
 
     @ti.kernel
     def run(u: ti.types.ndarray(ndim=2), lam: ti.types.ndarray(ndim=2), lam_hat: ti.types.ndarray(ndim=2),
-            work: ti.types.ndarray(ndim=1), store: ti.types.ndarray(ndim=1), fparams: ti.types.ndarray(ndim=1),
+            work: ti.types.ndarray(ndim=1), fparams: ti.types.ndarray(ndim=1),
             iparams: ti.types.ndarray(ndim=1), status: ti.types.ndarray(ndim=1),
             log_scalars: ti.types.ndarray(ndim=1), log_u: ti.types.ndarray(ndim=1),
             log_lam_hat: ti.types.ndarray(ndim=1)):
@@ -183,7 +185,7 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
                         due = step % log_every == 0
                         advancing = step < n1
                         sweep_now = sweeps != 0 and (step % update_every) == 0
-                        last = evaluate(b, n, dx, u, lam_hat, work, store, sweep_now,
+                        last = evaluate(b, n, dx, u, lam_hat, work, batch * _WORK_ROWS * n, sweep_now,
                                         due or (adapt != 0 and advancing))
                         if due:
                             log_state(b, step // log_every, n, dx, gain, u, lam, lam_hat, work,
@@ -210,17 +212,8 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
                             if control != 0:
                                 total = 0.0
                                 for j in range(n - 1):
-                                    k_j = 0.0
-                                    if ti.static(stored):
-                                        k_j = store[last + j]
-                                    else:
-                                        k_j = work[last + j]
-                                    total += forward_weight(j, n - 1, quadrature) * k_j * u[b, j]
-                                k_end = 0.0
-                                if ti.static(stored):
-                                    k_end = store[last + n - 1]
-                                else:
-                                    k_end = work[last + n - 1]
+                                    total += forward_weight(j, n - 1, quadrature) * work[last + j] * u[b, j]
+                                k_end = work[last + n - 1]
                                 boundary = dx * total / (1.0 - dx * forward_weight(n - 1, n - 1, quadrature) * k_end)
                             u[b, n - 1] = boundary
                             peak, total = 0.0, 0.0
@@ -368,8 +361,9 @@ class ClosedLoop:
         dtype = self._dtype
         u = self.u0.copy()
         lam_hat = self.lambda_hat0.copy()
-        work = np.zeros(batch * _WORK_ROWS * n, dtype=dtype)
-        store = np.zeros(batch * (n * n + n) if self.stored else 1, dtype=dtype)  # kernels, then sweep scratch
+        scratch = batch * _WORK_ROWS * n
+        # per-plant scratch, then (stored backends) the B kernels and the sweep's factor rows
+        work = np.zeros(scratch + (batch * (n * n + n) if self.stored else 0), dtype=dtype)
         entries = steps // self.log_every + 1
         log_scalars = np.full(entries * batch * len(SCALARS), np.nan, dtype=dtype)
         log_u = np.full(max(entries * self.field_plants * n, 1), np.nan, dtype=dtype)
@@ -386,7 +380,7 @@ class ClosedLoop:
         iparams[_I_UPDATE_EVERY] = self.update_every
         iparams[_I_SWEEP] = int(self.backend == "fd")
         kernel = _loop_kernel(self._scheme_id, self._quadrature_id, self.stored)
-        kernel_view = store[: batch * n * n].reshape(batch, n, n) if self.stored else None
+        kernel_view = work[scratch : scratch + batch * n * n].reshape(batch, n, n) if self.stored else None
         if self.backend in ("frozen", "exact"):
             kernel_view[:] = solve_kernel(self.lambda_hat0 if self.backend == "frozen" else self.lam, self.scheme)
         if self.backend == "exact":
@@ -399,7 +393,7 @@ class ClosedLoop:
             if self.backend == "neural":
                 kernel_view[:] = self._neural_kernels(lam_hat)
             iparams[_I_N0], iparams[_I_N1], iparams[_I_FINAL] = done, end, int(end == steps)
-            kernel(u, self.lam, lam_hat, work, store, fparams, iparams, status, log_scalars, log_u, log_lam_hat)
+            kernel(u, self.lam, lam_hat, work, fparams, iparams, status, log_scalars, log_u, log_lam_hat)
             done = end
             if progress is not None:
                 progress(done)

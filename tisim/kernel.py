@@ -94,13 +94,14 @@ def kernel_next_row(a: ti.template(), b, rows: ti.template(), f_off, off_prev, o
 
 
 @ti.func
-def sweep_full(a: ti.template(), k: ti.template(), b, n, dx, scheme: ti.template()):
+def sweep_full(a: ti.template(), k: ti.template(), base, b, n, dx, scheme: ti.template()):
     """Plant b's whole triangle into its (n, n) block of the flat buffer ``k``.
 
-    ``k`` holds B triangles and then B factor rows (offset ``B n^2 + b n``), B = a.shape[0].
+    From offset ``base``, ``k`` holds B triangles and then B factor rows
+    (``base + B n^2 + b n``), B = a.shape[0].
     """
-    k_off = b * n * n
-    f_off = a.shape[0] * n * n + b * n
+    k_off = base + b * n * n
+    f_off = base + a.shape[0] * n * n + b * n
     kernel_factors(a, b, k, f_off, n, dx)
     kernel_first_rows(a, b, k, k_off, k_off + n, dx)
     for i in range(1, n - 1):
@@ -126,7 +127,7 @@ def _make_solve_kernels(scheme: int):
         spread = spread_factor(batch)
         for task in range(batch * spread):
             if task % spread == 0:
-                sweep_full(a, k, task // spread, n, dx, scheme)
+                sweep_full(a, k, 0, task // spread, n, dx, scheme)
 
     @ti.kernel
     def serial(a: ti.types.ndarray(ndim=2), k: ti.types.ndarray(ndim=1)):
@@ -136,7 +137,7 @@ def _make_solve_kernels(scheme: int):
         dx = 1.0 / (n - 1)
         ti.loop_config(serialize=True)
         for b in range(a.shape[0]):
-            sweep_full(a, k, b, n, dx, scheme)
+            sweep_full(a, k, 0, b, n, dx, scheme)
 
     return Launcher(serial), Launcher(parallel)
 
