@@ -179,7 +179,7 @@ def test_toml_file_and_cli(tmp_path):
         assert key in summary
     assert summary["plants"] == 5 and summary["steps"] == 500 and summary["config"]["kernel"]["backend"] == "frozen"
     g = summary["parameters"]["g"]
-    assert np.allclose(g, tisim.families.uniform(np.random.default_rng(7), 8.5, 9.5, 5))
+    assert np.allclose(g, [tisim.families.uniform(np.random.default_rng([7, b]), 8.5, 9.5, 1)[0] for b in range(5)])
     data = np.load(out / "trajectory.npz")
     assert data["u"].shape == (11, 5, 101) and data["time"][-1] == pytest.approx(0.005)
     np.testing.assert_allclose(data["u_l2"][-1], l2_norm(data["u"][-1]))

@@ -85,6 +85,44 @@ def simulate(scenario, plants, assignments, out_dir, record_path, record_plants,
 
 
 @main.command()
+@click.argument("recipe")
+@click.option("--out", "out_path", type=click.Path(), required=True, help="The zarr store to create or resume.")
+@click.option("--plants", type=int, default=None, help="Number of plants (overrides plant.plants).")
+@click.option("--set", "assignments", multiple=True, metavar="SECTION.KEY=VALUE",
+              help="Override a recipe value, e.g. --set dataset.sample_every=50. Repeatable.")
+@_arch
+@_precision
+def generate(recipe, out_path, plants, assignments, arch, precision):
+    """Generate (lambda_hat, kernel) pairs for RECIPE (a TOML file or built-in: seed, smooth) into OUT.
+
+    Interrupted runs resume where they stopped when the same command is run again.
+    """
+    import tisim
+    from tisim.dataset import DatasetError
+    from tisim.generate import generate as run_generate
+
+    tisim.init(arch=arch, precision=precision)
+    bar = None
+
+    def progress(done, total, rows):
+        nonlocal bar
+        if bar is None:
+            bar = _progress_bar(total, "plant", "generate")
+        bar.update(done - bar.n)
+        bar.set_postfix(pairs=rows)
+
+    try:
+        report = run_generate(recipe, out_path, plants=plants, overrides=_overrides(assignments), progress=progress)
+    except (ScenarioError, DatasetError, ValueError) as error:
+        raise click.ClickException(str(error)) from None
+    finally:
+        if bar is not None:
+            bar.close()
+    click.echo(f"{report.rows} pairs in {report.path} ({report.batches} batches, {report.new_batches} new) in"
+               f" {report.wall_s:.2f} s, {report.pairs_per_s:.0f} pairs/s, {report.bytes_on_disk / 2**20:.1f} MiB on disk")
+
+
+@main.command()
 @click.argument("lambda_spec", default="seed")
 @click.option("--nx", type=int, default=101, show_default=True)
 @click.option("--scheme", type=click.Choice(["second_order", "seed"]), default="second_order", show_default=True)

@@ -30,33 +30,41 @@ def l2_norm(f: np.ndarray) -> np.ndarray:
     return np.sqrt(np.sum(np.asarray(f, dtype=np.float64) ** 2, axis=-1) / (n - 1))
 
 
-def build_plants(config: dict) -> tuple[np.ndarray, dict]:
-    """True lambda (B, N) of a resolved scenario, and the drawn per-plant parameters."""
+def build_plants(config: dict, indices=None) -> tuple[np.ndarray, dict]:
+    """True lambda of a resolved scenario for plants ``indices`` (default all), and the drawn parameters.
+
+    Plant b draws its parameters from its own stream ``default_rng([seed, b])``, so a plant
+    is the same whatever batch it is run in (simulate, or generate in batches).
+    """
     nx, plant = config["grid"]["nx"], config["plant"]
-    count, spec = plant["plants"], plant["lambda"]
-    rng = np.random.default_rng(plant["seed"])
-    family = spec["family"]
+    spec, family = plant["lambda"], plant["lambda"]["family"]
+    indices = np.arange(plant["plants"]) if indices is None else np.asarray(indices)
+    streams = [np.random.default_rng([plant["seed"], int(b)]) for b in indices]
     if family == "chebyshev":
         if plant["g_range"] is not None:
-            g = families.uniform(rng, *plant["g_range"], count)
+            g = np.array([families.uniform(rng, *plant["g_range"], 1)[0] for rng in streams])
         else:
-            g = np.full(count, spec.get("g", 9.0))
+            g = np.full(len(indices), spec.get("g", 9.0))
         lam = families.chebyshev(nx, g, amplitude=spec.get("amplitude", 25.0), offset=spec.get("offset", 25.0))
         return lam, {"g": g.tolist()}
     if family == "constant":
-        c = families.uniform(rng, *plant["c_range"], count) if plant["c_range"] is not None else np.full(count, spec.get("c", 25.0))
+        if plant["c_range"] is not None:
+            c = np.array([families.uniform(rng, *plant["c_range"], 1)[0] for rng in streams])
+        else:
+            c = np.full(len(indices), spec.get("c", 25.0))
         return families.constant(nx, c), {"c": c.tolist()}
     if family == "random_smooth":
         options = {k: spec[k] for k in ("modes", "bound", "mean", "decay") if k in spec}
-        return families.random_smooth(rng, nx, count, **options), {}
+        return np.concatenate([families.random_smooth(rng, nx, 1, **options) for rng in streams]), {}
     values = np.asarray(spec["values"], dtype=np.float64)
-    return np.repeat(values[None, :], count, axis=0), {}
+    return np.repeat(values[None, :], len(indices), axis=0), {}
 
 
-def build_loop(config: dict, kernel_function: Callable | None = None) -> tuple[ClosedLoop, np.ndarray, dict]:
-    """The :class:`ClosedLoop` of a resolved scenario (with its lambda and drawn parameters)."""
+def build_loop(config: dict, kernel_function: Callable | None = None, *, indices=None,
+               log_every: int | None = None, field_plants: int | None = None) -> tuple[ClosedLoop, np.ndarray, dict]:
+    """The :class:`ClosedLoop` of a resolved scenario for plants ``indices`` (with their lambda and parameters)."""
     grid = Grid(config["grid"]["nx"], dt=config["grid"]["dt"])
-    lam, parameters = build_plants(config)
+    lam, parameters = build_plants(config, indices)
     kernel, output, adaptation = config["kernel"], config["output"], config["adaptation"]
     if kernel["backend"] == "neural" and kernel_function is None:
         from .operator import load_operator  # torch only when asked for
@@ -68,8 +76,9 @@ def build_loop(config: dict, kernel_function: Callable | None = None) -> tuple[C
         u0=np.asarray(config["plant"]["u0"], dtype=np.float64),
         gain=adaptation["gain"], lambda_bar=adaptation["lambda_bar"],
         backend=kernel["backend"], scheme=kernel["scheme"], quadrature=kernel["quadrature"],
-        update_every=kernel["update_every"], log_every=output["log_every"],
-        field_plants=output["field_plants"], divergence_bound=output["divergence_bound"],
+        update_every=kernel["update_every"], log_every=log_every or output["log_every"],
+        field_plants=output["field_plants"] if field_plants is None else field_plants,
+        divergence_bound=output["divergence_bound"],
         kernel_function=kernel_function,
     )
     return loop, lam, parameters

@@ -1,0 +1,136 @@
+"""Dataset generation: determinism, resume after a kill, metadata, refusals, readers."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import tisim
+from tisim.dataset import DatasetError, KernelStore, pack_triangle, unpack_triangle
+from tisim.generate import generate, resolve_recipe
+from tisim.scenario import ScenarioError
+
+TINY = {
+    "grid": {"nx": 21, "dt": 1e-4, "t_end": 0.02},
+    "plant": {"lambda": {"family": "chebyshev", "amplitude": 25.0, "offset": 25.0}, "plants": 7,
+              "g_range": [8.5, 9.5], "seed": 3},
+    "dataset": {"sample_every": 20, "batch_plants": 2, "chunk_rows": 16},
+}
+
+
+def _files(path: Path) -> dict:
+    return {str(f.relative_to(path)): f.read_bytes() for f in sorted(path.rglob("*")) if f.is_file()}
+
+
+def test_deterministic_and_batch_independent(tmp_path):
+    a = generate(TINY, tmp_path / "a.zarr")
+    b = generate(TINY, tmp_path / "b.zarr")
+    assert a.rows == 7 * 10 and a.batches == 4
+    assert _files(tmp_path / "a.zarr") == _files(tmp_path / "b.zarr")
+    other = {**TINY, "dataset": {**TINY["dataset"], "batch_plants": 3}}
+    generate(other, tmp_path / "c.zarr")
+    first, third = KernelStore(tmp_path / "a.zarr"), KernelStore(tmp_path / "c.zarr")
+    np.testing.assert_array_equal(first.lambda_hat(), third.lambda_hat())
+    np.testing.assert_array_equal(first.kernels_packed(), third.kernels_packed())
+
+
+def test_stored_kernels_and_metadata(tmp_path):
+    generate(TINY, tmp_path / "d.zarr")
+    store = KernelStore(tmp_path / "d.zarr")
+    lam_hat = store.lambda_hat()
+    np.testing.assert_array_equal(store.kernels(), tisim.solve_kernel(lam_hat, "second_order"))
+    assert store.attrs["recipe"] == resolve_recipe(TINY)
+    assert store.attrs["seed"] == 3 and store.attrs["scheme"] == "second_order"
+    assert store.attrs["tisim_version"] == tisim.__version__
+    ids, times = store.plant_ids(), store.times()
+    assert ids.tolist() == [p for p in range(7) for _ in range(10)]
+    np.testing.assert_allclose(times[:10], np.arange(10) * 20 * 1e-4)
+    # lambda_hat(0) = 25 and the true lambda is the plant's chebyshev profile
+    np.testing.assert_array_equal(lam_hat[0], np.full(21, 25.0))
+    g0 = tisim.families.uniform(np.random.default_rng([3, 0]), 8.5, 9.5, 1)[0]
+    np.testing.assert_allclose(store.lambda_true([0])[0], tisim.families.chebyshev(21, g0))
+
+
+def test_torch_dataset(tmp_path):
+    torch = pytest.importorskip("torch")
+    generate(TINY, tmp_path / "e.zarr")
+    store = KernelStore(tmp_path / "e.zarr")
+    data = store.torch_dataset(indices=np.arange(5, 40))
+    assert len(data) == 35
+    lam, k = data[3]
+    assert lam.shape == (21,) and k.shape == (21, 21) and lam.dtype == torch.float32
+    np.testing.assert_allclose(k.numpy(), store.kernels([8])[0].astype(np.float32))
+    loader = torch.utils.data.DataLoader(data, batch_size=8, shuffle=False)
+    batch_lam, batch_k = next(iter(loader))
+    assert batch_lam.shape == (8, 21) and batch_k.shape == (8, 21, 21)
+    all_lam, all_k = data.load()
+    np.testing.assert_allclose(all_lam[3].numpy(), lam.numpy())
+
+
+def test_pack_roundtrip():
+    k = np.tril(np.random.default_rng(0).normal(size=(3, 6, 6)))
+    np.testing.assert_array_equal(unpack_triangle(pack_triangle(k), 6), k)
+
+
+def test_recipe_mismatch_and_corruption_refused(tmp_path):
+    path = tmp_path / "f.zarr"
+    generate(TINY, path)
+    with pytest.raises(DatasetError, match="different recipe"):
+        generate({**TINY, "plant": {**TINY["plant"], "seed": 4}}, path)
+    with pytest.raises(DatasetError, match="not a tisim dataset"):
+        KernelStore(tmp_path)
+    (path / "commit.json").write_text("{not json")
+    with pytest.raises(DatasetError, match="damaged"):
+        KernelStore(path)
+    (path / "commit.json").write_text(json.dumps({"rows": 70, "batches": 4}))
+    chunk = next(p for p in (path / "kernel_tri").rglob("*") if p.is_file() and p.name != "zarr.json")
+    chunk.write_bytes(b"garbage")
+    with pytest.raises(DatasetError, match="damaged"):
+        KernelStore(path).kernels()
+    (path / "commit.json").write_text(json.dumps({"rows": 999, "batches": 4}))
+    with pytest.raises(DatasetError, match="committed"):
+        KernelStore(path)
+
+
+def test_bad_recipes_refused():
+    with pytest.raises(ScenarioError, match="dataset.bogus"):
+        resolve_recipe({"dataset": {"bogus": 1}})
+    with pytest.raises(ScenarioError, match="samples_per_plant"):
+        resolve_recipe({**TINY, "dataset": {"samples_per_plant": 10**6}})
+    with pytest.raises(ScenarioError, match="backend"):
+        resolve_recipe({"kernel": {"backend": "frozen"}})
+
+
+def test_resume_after_kill_gives_the_same_bytes(tmp_path):
+    recipe = tmp_path / "long.toml"
+    recipe.write_text(
+        "[grid]\nnx = 41\ndt = 1e-4\nt_end = 0.6\n"
+        '[plant]\nlambda = { family = "chebyshev", amplitude = 25.0, offset = 25.0 }\nplants = 24\n'
+        "g_range = [8.5, 9.5]\nseed = 5\n[dataset]\nsample_every = 600\nbatch_plants = 2\nchunk_rows = 8\n"
+    )
+    command = [sys.executable, "-m", "tisim.cli", "generate", str(recipe), "--out", str(tmp_path / "killed.zarr")]
+    env = {**os.environ, "TISIM_ARCH": "cpu"}
+    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    commit = tmp_path / "killed.zarr" / "commit.json"
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if commit.exists():
+            try:
+                if json.loads(commit.read_text())["batches"] >= 2:
+                    break
+            except (json.JSONDecodeError, KeyError):
+                pass
+        time.sleep(0.005)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    interrupted = json.loads(commit.read_text())["batches"]
+    assert 2 <= interrupted < 12, f"the kill came at batch {interrupted}; the test needs it mid-run"
+    subprocess.run(command, env=env, check=True, capture_output=True)
+    generate(recipe, tmp_path / "whole.zarr")
+    assert _files(tmp_path / "killed.zarr") == _files(tmp_path / "whole.zarr")

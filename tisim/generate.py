@@ -1,0 +1,183 @@
+"""Batch generation of (lambda_hat, kernel) training pairs from adaptive closed loops.
+
+A recipe is a scenario (see :mod:`tisim.scenario`) plus a ``[dataset]`` section::
+
+    [dataset]
+    sample_every = 100        # steps between samples of lambda_hat
+    samples_per_plant = 500   # default: t_end / (dt sample_every)
+    memory_budget_mb = 512    # sets the plants per batch
+    batch_plants = 0          # > 0 fixes the plants per batch instead
+    chunk_rows = 500          # zarr chunk length along the sample axis
+
+Built-in recipe ``seed`` (SPEC section 5): 10 plants with g ~ U(8.5, 9.5), the FD loop with the
+seed's scheme and sums, a pair every 100 steps over T = 0.5: 5000 pairs on the 101-point grid.
+
+Each batch of plants is an independent unit of work (its plants draw from their own random
+streams), committed atomically; a killed run started again with the same command continues
+where it stopped and ends with the same bytes an uninterrupted run writes.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .closed_loop import _WORK_ROWS
+from .dataset import DatasetError, KernelStore, pack_triangle, triangle_size
+from .kernel import solve_kernel
+from .scenario import BUILTIN, ScenarioError, load_scenario, resolve
+from .simulate import build_loop
+
+__all__ = ["RECIPES", "resolve_recipe", "generate", "GenerateReport"]
+
+DATASET_DEFAULTS = {"sample_every": 100, "samples_per_plant": None, "memory_budget_mb": 512, "batch_plants": 0,
+                    "chunk_rows": 500}
+
+RECIPES = {
+    "seed": {
+        **copy.deepcopy(BUILTIN["seed"]),
+        "plant": {"lambda": {"family": "chebyshev", "amplitude": 25.0, "offset": 25.0}, "plants": 10,
+                  "g_range": [8.5, 9.5], "seed": 0},
+        "dataset": {"sample_every": 100},
+    },
+    # plants the seed never saw: random smooth lambda with |lambda| <= 50, second-order kernels
+    "smooth": {
+        "plant": {"lambda": {"family": "random_smooth", "modes": 8, "bound": 50.0, "mean": 25.0}, "plants": 200,
+                  "seed": 1},
+        "dataset": {"sample_every": 500},
+    },
+}
+
+
+def resolve_recipe(source, *, plants: int | None = None, overrides: dict | None = None) -> dict:
+    """A recipe with every default filled in; the scenario part checked by :func:`tisim.scenario.resolve`."""
+    raw = copy.deepcopy(RECIPES[source]) if isinstance(source, str) and source in RECIPES else load_scenario(source)
+    overrides = copy.deepcopy(overrides or {})
+    dataset = {**DATASET_DEFAULTS, **raw.pop("dataset", {})}
+    extra = overrides.pop("dataset", {})
+    for key in list(dataset) + list(extra):
+        if key not in DATASET_DEFAULTS:
+            raise ScenarioError(f"unknown key dataset.{key}; expected one of {sorted(DATASET_DEFAULTS)}")
+    dataset.update(extra)
+    config = resolve(raw, plants=plants, overrides=overrides)
+    steps = round(config["grid"]["t_end"] / config["grid"]["dt"])
+    for key in ("sample_every", "memory_budget_mb", "chunk_rows"):
+        value = dataset[key]
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ScenarioError(f"dataset.{key} must be an integer >= 1, got {value!r}")
+    if not isinstance(dataset["batch_plants"], int) or dataset["batch_plants"] < 0:
+        raise ScenarioError(f"dataset.batch_plants must be an integer >= 0, got {dataset['batch_plants']!r}")
+    available = steps // dataset["sample_every"]
+    if dataset["samples_per_plant"] is None:
+        dataset["samples_per_plant"] = max(available, 1)
+    if not isinstance(dataset["samples_per_plant"], int) or not 1 <= dataset["samples_per_plant"] <= available + 1:
+        raise ScenarioError(f"dataset.samples_per_plant must be in [1, {available + 1}], got {dataset['samples_per_plant']!r}")
+    if config["kernel"]["backend"] != "fd":
+        raise ScenarioError("datasets are generated with kernel.backend = 'fd'")
+    config["dataset"] = dataset
+    return config
+
+
+def _fingerprint(config: dict) -> str:
+    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def batch_plants_for(config: dict) -> int:
+    """Plants per batch: fixed, or what the memory budget allows (state, logs, kernels of a plant)."""
+    dataset = config["dataset"]
+    if dataset["batch_plants"]:
+        return dataset["batch_plants"]
+    nx, samples = config["grid"]["nx"], dataset["samples_per_plant"]
+    per_plant = 8 * (10 * nx + _WORK_ROWS * nx + samples * (3 * nx + 2 * triangle_size(nx)) + 2 * nx * nx)
+    return max(1, min(config["plant"]["plants"], dataset["memory_budget_mb"] * 2**20 // per_plant))
+
+
+@dataclass
+class GenerateReport:
+    path: Path
+    rows: int
+    batches: int
+    new_batches: int
+    wall_s: float
+    pairs_per_s: float
+    bytes_on_disk: int
+    skipped_diverged_rows: int
+
+
+def _run_batch(config: dict, indices: np.ndarray) -> tuple[dict, int]:
+    """Run one batch of plants and return its rows (plant-major, time order) and the rows dropped."""
+    dataset = config["dataset"]
+    samples, every = dataset["samples_per_plant"], dataset["sample_every"]
+    loop, lam, _ = build_loop(config, indices=indices, log_every=every, field_plants=len(indices))
+    logs = loop.run((samples - 1) * every)  # samples at steps 0, every, ..., (samples - 1) every
+    lam_hat = np.ascontiguousarray(np.swapaxes(logs.lambda_hat[:samples], 0, 1))  # (plants, samples, N)
+    times = logs.time[:samples]
+    nx = config["grid"]["nx"]
+    keep = np.isfinite(lam_hat).all(axis=2)
+    packed = np.zeros((len(indices), samples, triangle_size(nx)))
+    for b in range(len(indices)):  # one plant at a time keeps the (samples, N, N) kernels small
+        if keep[b].any():
+            packed[b, keep[b]] = pack_triangle(solve_kernel(lam_hat[b, keep[b]], config["kernel"]["scheme"]))
+    flat_keep = keep.reshape(-1)
+    rows = {
+        "lambda_hat": lam_hat.reshape(-1, nx)[flat_keep],
+        "kernel_tri": packed.reshape(-1, packed.shape[-1])[flat_keep],
+        "lambda_true": np.repeat(lam, samples, axis=0)[flat_keep],
+        "plant_id": np.repeat(indices, samples)[flat_keep].astype(np.int64),
+        "time": np.tile(times, len(indices))[flat_keep],
+    }
+    return rows, int((~flat_keep).sum())
+
+
+def generate(recipe="seed", out: str | Path = "data/seed.zarr", *, plants: int | None = None,
+             overrides: dict | None = None, progress: Callable[[int, int, int], None] | None = None) -> GenerateReport:
+    """Generate (or resume) the dataset of ``recipe`` at ``out``; see the module docstring.
+
+    ``progress(plants_done, plants_total, rows)`` is called after every committed batch.
+    """
+    from . import __version__
+    from .backend import ensure_initialized
+
+    ensure_initialized()
+    config = resolve_recipe(recipe, plants=plants, overrides=overrides)
+    fingerprint = _fingerprint(config)
+    out = Path(out)
+    if out.exists():
+        store = KernelStore(out, mode="a")
+        if store.attrs.get("fingerprint") != fingerprint:
+            raise DatasetError(
+                f"{out} was made by a different recipe (fingerprint {store.attrs.get('fingerprint')}, this recipe"
+                f" {fingerprint}); choose another --out or remove it"
+            )
+        store.truncate_to_commit()
+    else:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        store = KernelStore.create(out, nx=config["grid"]["nx"], chunk_rows=config["dataset"]["chunk_rows"], attrs={
+            "recipe": config, "fingerprint": fingerprint, "seed": config["plant"]["seed"],
+            "scheme": config["kernel"]["scheme"], "tisim_version": __version__,
+        })
+    total = config["plant"]["plants"]
+    per_batch = batch_plants_for(config)
+    batches = math.ceil(total / per_batch)
+    start, first, skipped = time.perf_counter(), store.batches, 0
+    rows_before = store.rows
+    for batch in range(store.batches, batches):
+        indices = np.arange(batch * per_batch, min(total, (batch + 1) * per_batch))
+        rows, dropped = _run_batch(config, indices)
+        store.append_batch(rows)
+        skipped += dropped
+        if progress is not None:
+            progress(int(indices[-1]) + 1, total, store.rows)
+    wall = time.perf_counter() - start
+    new_rows = store.rows - rows_before
+    return GenerateReport(path=out, rows=store.rows, batches=store.batches, new_batches=store.batches - first,
+                          wall_s=wall, pairs_per_s=new_rows / wall if wall > 0 and new_rows else 0.0,
+                          bytes_on_disk=store.nbytes_on_disk(), skipped_diverged_rows=skipped)

@@ -1,0 +1,52 @@
+"""The torch view of a dataset store (imported only when torch is wanted)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from .dataset import unpack_triangle
+
+
+class KernelTorchDataset(Dataset):
+    """(lambda_hat (N,), kernel (N, N)) float32 pairs, read from the store a chunk at a time.
+
+    Rows are read lazily; the most recent zarr chunk of rows is cached, so a sequential
+    or shuffled-within-chunk pass reads each chunk once.  Use :meth:`load` for a small
+    store that fits in memory.
+    """
+
+    def __init__(self, store, indices=None) -> None:
+        self.store = store
+        self.indices = np.arange(store.rows) if indices is None else np.asarray(indices, dtype=np.int64)
+        self.nx = store.nx
+        self._chunk = store._arrays["lambda_hat"].chunks[0]
+        self._cache_key = None
+        self._cache = None
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def _chunk_of(self, row: int):
+        key = row // self._chunk
+        if key != self._cache_key:
+            start = key * self._chunk
+            stop = min(start + self._chunk, self.store.rows)
+            self._cache = (self.store.lambda_hat(slice(start, stop)), self.store.kernels_packed(slice(start, stop)))
+            self._cache_key = key
+        return self._cache, row - key * self._chunk
+
+    def __getitem__(self, item: int):
+        (lam, packed), offset = self._chunk_of(int(self.indices[item]))
+        kernel = unpack_triangle(packed[offset], self.nx)
+        return torch.from_numpy(lam[offset].astype(np.float32)), torch.from_numpy(kernel.astype(np.float32))
+
+    def load(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """All pairs at once as tensors (B, N) and (B, N, N)."""
+        order = np.argsort(self.indices)
+        lam = self.store.lambda_hat(self.indices[order])
+        kernels = self.store.kernels(self.indices[order])
+        inverse = np.empty_like(order)
+        inverse[order] = np.arange(len(order))
+        return (torch.from_numpy(lam[inverse].astype(np.float32)), torch.from_numpy(kernels[inverse].astype(np.float32)))
