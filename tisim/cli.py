@@ -123,6 +123,43 @@ def generate(recipe, out_path, plants, assignments, arch, precision):
 
 
 @main.command()
+@click.option("--data", "data_path", type=click.Path(exists=True, file_okay=False), required=True,
+              help="A dataset store written by tisim generate.")
+@click.option("--config", "config_name", type=click.Choice(["seed", "light", "tiny"]), default="light",
+              show_default=True, help="Architecture and optimiser plan.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Model directory.")
+@click.option("--epochs", type=int, default=None, help="Override the plan's number of epochs.")
+@click.option("--max-minutes", type=float, default=None, help="Stop (resumably) after this many minutes.")
+@click.option("--seed", type=int, default=0, show_default=True)
+def train(data_path, config_name, out_dir, epochs, max_minutes, seed):
+    """Train a DeepONet on DATA; resumes from OUT/train_state.pt if present. Torch picks CUDA where present."""
+    from tisim.training import train as run_train
+
+    bar = None
+
+    def progress(epoch, total, loss, test_error):
+        nonlocal bar
+        if bar is None:
+            bar = _progress_bar(total, "epoch", "train")
+            bar.update(epoch - 1)
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss:.3g}", test_rel_l2=f"{test_error:.3%}")
+
+    try:
+        metrics = run_train(data_path, config_name, out_dir, epochs=epochs, seed=seed, max_minutes=max_minutes,
+                            progress=progress)
+    except ValueError as error:
+        raise click.ClickException(str(error)) from None
+    finally:
+        if bar is not None:
+            bar.close()
+    test = metrics["test"] or {}
+    click.echo(f"{metrics['epochs_done']} epochs in {metrics['train_seconds']:.1f} s; test rel. L2 mean "
+               f"{test.get('mean', float('nan')):.3%}, median {test.get('median', float('nan')):.3%}, "
+               f"max {test.get('max', float('nan')):.3%}; model in {out_dir}")
+
+
+@main.command()
 @click.argument("lambda_spec", default="seed")
 @click.option("--nx", type=int, default=101, show_default=True)
 @click.option("--scheme", type=click.Choice(["second_order", "seed"]), default="second_order", show_default=True)

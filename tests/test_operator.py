@@ -1,0 +1,112 @@
+"""DeepONet: shapes, gradients, a tiny training run, checkpoints, and the neural backend in the loop."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import tisim
+from tisim.generate import generate
+from tisim.operator import ARCHITECTURES, DeepONet, OperatorError, load_operator
+from tisim.training import split_by_plant, train
+
+TINY = {
+    "grid": {"nx": 21, "dt": 1e-4, "t_end": 0.05},
+    "plant": {"lambda": {"family": "chebyshev", "amplitude": 25.0, "offset": 25.0}, "plants": 10,
+              "g_range": [8.5, 9.5], "seed": 3},
+    "kernel": {"scheme": "second_order"},
+    "dataset": {"sample_every": 10, "batch_plants": 10, "chunk_rows": 64},
+}
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    root = tmp_path_factory.mktemp("operator")
+    generate(TINY, root / "tiny.zarr")
+    metrics = train(root / "tiny.zarr", "tiny", root / "model", epochs=8, seed=0)
+    return root, metrics
+
+
+@pytest.mark.parametrize("name", ["tiny", "light", "seed"])
+def test_shapes_backward_and_every_parameter_used(name):
+    nx = 21 if name != "seed" else 31
+    model = DeepONet(nx, ARCHITECTURES[name])
+    lam = torch.randn(3, nx)
+    out = model(lam)
+    assert out.shape == (3, nx, nx)
+    assert torch.all(torch.triu(out, 1) == 0)
+    out.sum().backward()
+    unused = [n for n, p in model.named_parameters() if p.grad is None or not torch.any(p.grad != 0)]
+    assert unused == []
+
+
+def test_seed_architecture_size():
+    assert abs(sum(p.numel() for p in DeepONet(101, ARCHITECTURES["seed"]).parameters()) - 18.8e6) < 0.1e6
+
+
+def test_trunk_is_cached_in_eval_mode():
+    model = DeepONet(11, ARCHITECTURES["tiny"]).eval()
+    first = model.trunk_basis()
+    assert model.trunk_basis() is first
+    model.train()
+    assert model.trunk_basis() is not first
+
+
+def test_split_is_by_plant():
+    ids = np.repeat(np.arange(20), 5)
+    train_rows, test_rows = split_by_plant(ids, 0.1, seed=0)
+    assert set(ids[train_rows]).isdisjoint(ids[test_rows]) and len(set(ids[test_rows])) == 2
+
+
+def test_training_lowers_the_loss_and_checkpoint_round_trips(tiny_model):
+    root, metrics = tiny_model
+    history = metrics["history"]
+    assert history[-1]["train_loss"] < 0.5 * history[0]["train_loss"]
+    loaded = load_operator(root / "model", nx=21, device=torch.device("cpu"))
+    model = DeepONet(21, ARCHITECTURES["tiny"])
+    from safetensors.torch import load_file
+
+    state = load_file(str(root / "model" / "model.safetensors"))
+    for key, value in loaded.model.state_dict().items():
+        assert torch.equal(value.cpu(), state[key]), key
+    model.load_state_dict(state)
+    info = json.loads((root / "model" / "model.json").read_text())
+    assert info["nx"] == 21 and info["config"] == "tiny" and "data_fingerprint" in info
+    assert info["metrics"]["test"]["count"] > 0
+
+
+def test_resume_continues_from_the_saved_epoch(tiny_model, tmp_path):
+    root, _ = tiny_model
+    first = train(root / "tiny.zarr", "tiny", tmp_path / "m", epochs=2)
+    again = train(root / "tiny.zarr", "tiny", tmp_path / "m", epochs=4)
+    assert first["epochs_done"] == 2 and again["epochs_done"] == 4
+    assert [h["epoch"] for h in again["history"]] == [1, 2, 3, 4]
+
+
+def test_wrong_grid_and_damaged_files_refused(tiny_model, tmp_path):
+    root, _ = tiny_model
+    with pytest.raises(OperatorError, match="nx = 21"):
+        load_operator(root / "model", nx=101)
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "model.json").write_text((root / "model" / "model.json").read_text())
+    (broken / "model.safetensors").write_bytes(b"\x00" * 64)
+    with pytest.raises(OperatorError, match="cannot be loaded"):
+        load_operator(broken)
+    (broken / "model.json").write_text("{")
+    with pytest.raises(OperatorError, match="damaged"):
+        load_operator(broken)
+    with pytest.raises(OperatorError, match="no model.json"):
+        load_operator(tmp_path)
+
+
+def test_neural_backend_runs_in_the_loop(tiny_model):
+    root, _ = tiny_model
+    run = tisim.simulate({**{k: v for k, v in TINY.items() if k != "dataset"}},
+                         kernel={"backend": "neural", "model": str(root / "model"), "reference": True},
+                         plant={"plants": 2}, output={"log_every": 50})
+    assert run.summary["plants"] == 2 and not any(run.summary["diverged"])
+    assert run.summary["kernel_rel_l2_mean"] > 0
+    with pytest.raises(OperatorError, match="nx = 21"):
+        tisim.simulate("seed", kernel={"backend": "neural", "model": str(root / "model")}, grid={"t_end": 0.001})

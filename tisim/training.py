@@ -1,0 +1,147 @@
+"""Training the DeepONet on a dataset store: split by plant, Adam + StepLR, resumable, honest metrics."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .dataset import KernelStore
+from .operator import ARCHITECTURES, DeepONet, default_device, save_operator
+
+__all__ = ["TrainingPlan", "PLANS", "train", "relative_triangle_error", "split_by_plant"]
+
+
+@dataclass(frozen=True)
+class TrainingPlan:
+    """Optimiser settings of a configuration (SPEC section 5 for ``seed``)."""
+
+    epochs: int
+    batch_size: int = 100
+    learning_rate: float = 1e-3
+    weight_decay: float = 1e-4
+    step_size: int = 50
+    gamma: float = 0.5
+
+
+PLANS = {
+    "seed": TrainingPlan(epochs=500, step_size=50),
+    "light": TrainingPlan(epochs=150, batch_size=50, step_size=40, weight_decay=0.0),
+    "tiny": TrainingPlan(epochs=5, batch_size=32, step_size=2),
+}
+
+
+def relative_triangle_error(k_hat: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+    """||k - k_hat||_T / ||k||_T per sample over the triangle j <= i, shape (B,)."""
+    n = k.shape[-1]
+    mask = torch.tril(torch.ones(n, n, device=k.device, dtype=k.dtype))
+    return torch.sqrt((((k_hat - k) * mask) ** 2).sum((-2, -1)) / ((k * mask) ** 2).sum((-2, -1)).clamp_min(1e-30))
+
+
+def split_by_plant(plant_ids: np.ndarray, test_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row indices (train, test): the test rows come from plants never seen in training."""
+    plants = np.unique(plant_ids)
+    rng = np.random.default_rng(seed)
+    count = max(1, round(test_fraction * len(plants))) if len(plants) > 1 else 0
+    test_plants = rng.permutation(plants)[:count]
+    test = np.isin(plant_ids, test_plants)
+    return np.flatnonzero(~test), np.flatnonzero(test)
+
+
+def _summary(errors: torch.Tensor) -> dict:
+    values = errors.detach().cpu().numpy()
+    return {"mean": float(values.mean()), "median": float(np.median(values)), "max": float(values.max()),
+            "count": int(values.size)}
+
+
+def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None = None, seed: int = 0,
+          test_fraction: float = 0.1, device: torch.device | None = None, max_minutes: float | None = None,
+          progress: Callable[[int, int, float, float], None] | None = None) -> dict:
+    """Train configuration ``config`` on the store ``data``; write the model to ``out``; return its metrics.
+
+    A run that stops (interrupted, or ``max_minutes``) leaves ``out/train_state.pt``; the same
+    call continues from it.  ``progress(epoch, epochs, train_loss, test_error_mean)`` per epoch.
+    """
+    if config not in ARCHITECTURES:
+        raise ValueError(f"unknown configuration {config!r}; expected one of {sorted(ARCHITECTURES)}")
+    plan = PLANS[config]
+    epochs = plan.epochs if epochs is None else int(epochs)
+    device = device or default_device()
+    store = KernelStore(data)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    train_rows, test_rows = split_by_plant(store.plant_ids(), test_fraction, seed)
+    train_lam, train_k = store.torch_dataset(train_rows).load()
+    test_lam, test_k = store.torch_dataset(test_rows).load() if len(test_rows) else (train_lam[:0], train_k[:0])
+    model = DeepONet(store.nx, ARCHITECTURES[config])
+    model.set_normalisation(train_lam, train_k)
+    model.to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=plan.learning_rate, weight_decay=plan.weight_decay)
+    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=plan.step_size, gamma=plan.gamma)
+    fingerprint = store.fingerprint()
+    state_path = out / "train_state.pt"
+    start_epoch, history = 0, []
+    if state_path.exists():
+        state = torch.load(state_path, map_location=device, weights_only=True)
+        if state["fingerprint"] != fingerprint or state["config"] != config:
+            raise ValueError(f"{state_path} belongs to another dataset or configuration; remove it or use another --out")
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        start_epoch, history = int(state["epoch"]), json.loads(state["history"])
+        torch.set_rng_state(state["rng"])
+    mask = model.mask
+    train_lam, train_k = train_lam.to(device), train_k.to(device)
+    target = (train_k - model.output_mean) / model.output_std
+    started = time.perf_counter()
+    generator = torch.Generator().manual_seed(seed)
+    for epoch in range(start_epoch, epochs):
+        model.train()
+        order = torch.randperm(len(train_lam), generator=generator).to(device)
+        total, batches = 0.0, 0
+        for i in range(0, len(order), plan.batch_size):
+            index = order[i : i + plan.batch_size]
+            prediction = model.forward_normalised(train_lam[index])
+            loss = (((prediction - target[index]) * mask) ** 2).sum() / (mask.sum() * len(index))
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            total, batches = total + loss.item(), batches + 1
+        scheduler.step()
+        test_error = evaluate(model, test_lam, test_k)["mean"] if len(test_rows) else float("nan")
+        history.append({"epoch": epoch + 1, "train_loss": total / max(batches, 1), "test_rel_l2_mean": test_error})
+        torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                    "scheduler": scheduler.state_dict(), "epoch": epoch + 1, "history": json.dumps(history),
+                    "fingerprint": fingerprint, "config": config, "rng": torch.get_rng_state()}, state_path)
+        if progress is not None:
+            progress(epoch + 1, epochs, history[-1]["train_loss"], test_error)
+        if max_minutes is not None and time.perf_counter() - started > 60 * max_minutes:
+            break
+    model.eval()
+    metrics = {"train": evaluate(model, train_lam, train_k),
+               "test": evaluate(model, test_lam, test_k) if len(test_rows) else None,
+               "epochs_done": history[-1]["epoch"] if history else 0, "epochs_planned": epochs,
+               "train_seconds": time.perf_counter() - started, "history": history}
+    save_operator(model, out, metadata={"config": config, "data": str(data), "data_fingerprint": fingerprint,
+                                        "plan": plan.__dict__, "seed": seed, "metrics": metrics,
+                                        "test_plants": np.unique(store.plant_ids()[test_rows]).tolist()})
+    return metrics
+
+
+def evaluate(model: DeepONet, lambda_hat: torch.Tensor, kernels: torch.Tensor, batch: int = 500) -> dict:
+    """Relative L2 errors over the triangle: mean, median, max."""
+    model.eval()
+    device = next(model.parameters()).device
+    errors = []
+    with torch.no_grad():
+        for i in range(0, len(lambda_hat), batch):
+            errors.append(relative_triangle_error(model(lambda_hat[i : i + batch].to(device)),
+                                                  kernels[i : i + batch].to(device)))
+    return _summary(torch.cat(errors)) if errors else {"mean": float("nan"), "median": float("nan"),
+                                                        "max": float("nan"), "count": 0}
