@@ -16,8 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/tisim kernel seed
-	$(BIN)/tisim simulate seed --out runs/seed
+	$(BIN)/tisim experiment seed
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
@@ -25,6 +24,8 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/kernel.py
 	$(BIN)/python bench/closed_loop.py
+	$(BIN)/python bench/generate.py
+	$(BIN)/python bench/kernel_vs_operator.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check tisim tests bench training

@@ -4,20 +4,9 @@ from __future__ import annotations
 
 import json
 import platform
-import time
 from pathlib import Path
 
-
-def best_time(fn, *, budget_s: float = 0.3, min_repeats: int = 3, max_repeats: int = 1000) -> float:
-    """Smallest wall time of one call of ``fn`` over repeats filling about ``budget_s`` (after a warm-up)."""
-    fn()
-    best, spent, repeats = float("inf"), 0.0, 0
-    while repeats < min_repeats or (spent < budget_s and repeats < max_repeats):
-        start = time.perf_counter()
-        fn()
-        elapsed = time.perf_counter() - start
-        best, spent, repeats = min(best, elapsed), spent + elapsed, repeats + 1
-    return best
+from tisim.timing import best_time  # noqa: F401  (re-exported for the bench scripts)
 
 
 def machine() -> dict:

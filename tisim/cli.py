@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 import click
 
 from .scenario import ScenarioError, parse_assignment
@@ -157,6 +158,53 @@ def train(data_path, config_name, out_dir, epochs, max_minutes, seed):
     click.echo(f"{metrics['epochs_done']} epochs in {metrics['train_seconds']:.1f} s; test rel. L2 mean "
                f"{test.get('mean', float('nan')):.3%}, median {test.get('median', float('nan')):.3%}, "
                f"max {test.get('max', float('nan')):.3%}; model in {out_dir}")
+
+
+@main.group()
+def experiment() -> None:
+    """End-to-end experiments (the paper's seed experiment; a plant sweep)."""
+
+
+@experiment.command("seed")
+@click.option("--quick", is_flag=True, help="A minutes-long version (tiny data and network) for CI.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/seed", show_default=True,
+              help="Folder for report.md, report.json, the dataset and the model.")
+@click.option("--recordings", "recordings_dir", type=click.Path(file_okay=False), default=None,
+              help="Folder for the .rrd recordings (default recordings/, or OUT when --out is given).")
+@click.option("--config", "config_name", type=click.Choice(["light", "seed"]), default="light", show_default=True,
+              help="DeepONet configuration to train.")
+@click.option("--max-train-minutes", type=float, default=8.0, show_default=True)
+@_arch
+def experiment_seed(quick, out_dir, recordings_dir, config_name, max_train_minutes, arch):
+    """Reproduce the paper's experiment end to end and write a report beside the paper's figures."""
+    import tisim
+    from tisim.experiment import run_seed_experiment
+
+    tisim.init(arch=arch, precision="f64")
+    source = click.get_current_context().get_parameter_source("out_dir")
+    if recordings_dir is None:
+        recordings_dir = "recordings" if source == click.core.ParameterSource.DEFAULT else out_dir
+    report = run_seed_experiment(out_dir, quick=quick, config=config_name, recordings_dir=recordings_dir,
+                                 max_train_minutes=max_train_minutes, log=lambda m: click.echo(m, err=True))
+    click.echo((Path(out_dir) / "report.md").read_text())
+    click.echo(f"total {report['timings']['total_s']:.1f} s; report in {out_dir}/report.md, report.json")
+
+
+@experiment.command("sweep")
+@click.option("--model", "model_dir", type=click.Path(exists=True, file_okay=False), required=True,
+              help="A model trained for N = 101 (tisim experiment seed writes runs/seed/models/light).")
+@click.option("--plants", type=int, default=1000, show_default=True)
+@click.option("--t-end", type=float, default=1.0, show_default=True)
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/sweep", show_default=True)
+@_arch
+def experiment_sweep(model_dir, plants, t_end, out_dir, arch):
+    """Many unseen plants with the fd, neural and frozen kernels: regulated fraction, ||u|| and kernel error."""
+    import tisim
+    from tisim.experiment import run_sweep
+
+    tisim.init(arch=arch, precision="f64")
+    run_sweep(model_dir, out_dir, plants=plants, t_end=t_end, log=lambda m: click.echo(m, err=True))
+    click.echo((Path(out_dir) / "report.md").read_text())
 
 
 @main.command()

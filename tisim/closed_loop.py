@@ -423,6 +423,21 @@ class ClosedLoop:
             raise ValueError("kernel_function returned non-finite kernels")
         return kernels
 
+    def backend_kernels(self, lambda_hat: np.ndarray, plants: np.ndarray) -> np.ndarray:
+        """The kernels (len(plants), N, N) this backend uses when the estimates of ``plants`` are ``lambda_hat``."""
+        plants = np.asarray(plants)
+        if self.backend == "fd":
+            return solve_kernel(lambda_hat, self.scheme)
+        if self.backend == "frozen":
+            return solve_kernel(self.lambda_hat0[plants], self.scheme)
+        if self.backend == "exact":
+            return solve_kernel(self.lam[plants], self.scheme)
+        if self.backend == "open":
+            return np.zeros((len(plants), self.grid.nx, self.grid.nx))
+        full = np.repeat(self.lambda_hat0[:1], self.batch, axis=0)  # the function takes the whole batch
+        full[plants] = lambda_hat
+        return self._neural_kernels(full)[plants]
+
     def _kernel_errors(self, logs: LoopLogs) -> np.ndarray:
         """Relative L2 error on the triangle of the backend's kernel against FD, at the log times (field plants)."""
         from .validation import triangle_rel_l2
@@ -430,21 +445,8 @@ class ClosedLoop:
         errors = np.full((len(logs.time), self.field_plants), np.nan)
         for entry in range(len(logs.time)):
             lam_hat = logs.lambda_hat[entry]
-            ok = np.isfinite(lam_hat).all(axis=1)
-            if not ok.any():
-                continue
-            reference = solve_kernel(lam_hat[ok], self.scheme)
-            if self.backend == "neural":
-                full = np.zeros((self.batch, self.grid.nx), dtype=self._dtype)
-                full[: self.field_plants][ok] = lam_hat[ok]
-                candidate = self._neural_kernels(full)[: self.field_plants][ok]
-            elif self.backend == "frozen":
-                candidate = solve_kernel(self.lambda_hat0[: self.field_plants][ok], self.scheme)
-            elif self.backend == "exact":
-                candidate = solve_kernel(self.lam[: self.field_plants][ok], self.scheme)
-            elif self.backend == "open":
-                candidate = np.zeros_like(reference)
-            else:
-                candidate = reference
-            errors[entry, ok] = triangle_rel_l2(candidate, reference)
+            ok = np.flatnonzero(np.isfinite(lam_hat).all(axis=1))
+            if len(ok):
+                errors[entry, ok] = triangle_rel_l2(self.backend_kernels(lam_hat[ok], ok),
+                                                    solve_kernel(lam_hat[ok], self.scheme))
         return errors

@@ -93,6 +93,7 @@ class SimulationResult:
     lam: np.ndarray
     x: np.ndarray
     summary: dict
+    loop: ClosedLoop | None = None  # what ran (the recorder asks it for the kernels it used)
 
     def save(self, out_dir: str | Path) -> Path:
         """Write ``summary.json`` and ``trajectory.npz`` (time vector, logged arrays) under ``out_dir``."""
@@ -157,4 +158,4 @@ def simulate(scenario="seed", *, plants: int | None = None, overrides: dict | No
     from . import __version__
 
     summary["tisim_version"] = __version__
-    return SimulationResult(config=config, logs=logs, lam=lam, x=loop.grid.x, summary=summary)
+    return SimulationResult(config=config, logs=logs, lam=lam, x=loop.grid.x, summary=summary, loop=loop)

@@ -1,0 +1,68 @@
+"""The paper's kernel timing table, redone: Python loop, numpy, Taichi sweep and DeepONet forward pass.
+
+Used by ``bench/kernel_vs_operator.py`` and by ``tisim experiment seed``.  Times are per
+kernel (a call's time divided by the batch), minimum over repeats, measured in one run.
+The DeepONet times do not depend on the weights, so untrained networks of each
+architecture are timed at each grid.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from . import families, reference
+from .kernel import solve_kernel
+
+__all__ = ["best_time", "kernel_timing_table"]
+
+
+def best_time(fn, *, budget_s: float = 0.3, min_repeats: int = 3, max_repeats: int = 1000) -> float:
+    """Smallest wall time of one call of ``fn`` over repeats filling about ``budget_s`` (after a warm-up)."""
+    fn()
+    best, spent, repeats = float("inf"), 0.0, 0
+    while repeats < min_repeats or (spent < budget_s and repeats < max_repeats):
+        start = time.perf_counter()
+        fn()
+        elapsed = time.perf_counter() - start
+        best, spent, repeats = min(best, elapsed), spent + elapsed, repeats + 1
+    return best
+
+
+def kernel_timing_table(*, spacings=(0.05, 0.01, 0.005), batches=(1, 256), architectures=("seed", "light"),
+                        budget_s: float = 0.3, python_max_nx: int = 201) -> list[dict]:
+    """One row per (dx, batch): seconds per kernel for each method (None where skipped)."""
+    import torch
+
+    from .operator import ARCHITECTURES, DeepONet, default_device
+
+    device = default_device()
+    rows = []
+    for dx in spacings:
+        nx = round(1 / dx) + 1
+        models = {name: DeepONet(nx, ARCHITECTURES[name]).to(device).eval() for name in architectures}
+        for batch in batches:
+            lam = families.chebyshev(nx, np.linspace(8.5, 9.5, batch)) if batch > 1 else families.chebyshev(nx, 9.0)
+            row = {"dx": dx, "nx": nx, "batch": batch, "device": str(device)}
+            if nx <= python_max_nx:
+                single = families.chebyshev(nx, 9.0)
+                row["python_loop_s"] = best_time(lambda: reference.kernel_python_loop(single), budget_s=budget_s,
+                                                 min_repeats=1)
+            else:
+                row["python_loop_s"] = None
+            row["numpy_s"] = best_time(lambda: reference.kernel_numpy(lam, "seed"), budget_s=budget_s,
+                                       min_repeats=1) / batch
+            row["taichi_s"] = best_time(lambda: solve_kernel(lam), budget_s=budget_s) / batch
+            inputs = torch.as_tensor(np.atleast_2d(lam), dtype=torch.float32, device=device)
+            for name, model in models.items():
+                def forward(model=model):
+                    with torch.no_grad():
+                        out = model(inputs)
+                    if device.type == "cuda":
+                        torch.cuda.synchronize()
+                    return out
+
+                row[f"deeponet_{name}_s"] = best_time(forward, budget_s=budget_s) / batch
+            rows.append(row)
+    return rows
