@@ -70,6 +70,7 @@ def init(arch: str = "auto", precision: str = "f64", *, debug: bool = False) -> 
         debug=debug,
         log_level=ti.WARN,
         offline_cache=True,
+        fast_math=False,  # IEEE semantics: a plant gives the same bits alone, in a batch, serial or parallel
     )
     actual = ti.lang.impl.current_cfg().arch
     _generation += 1

@@ -37,6 +37,7 @@ from . import _checks
 from ._launch import Launcher
 from ._spread import spread_factor
 from .backend import ensure_initialized
+from .backend import runtime as _runtime
 from .grid import Grid
 from .kernel import kernel_factors, kernel_first_rows, kernel_next_row, scheme_code, solve_kernel, sweep_full
 from .plant import ftcs_interior
@@ -81,9 +82,11 @@ def _process_row(rows: ti.template(), off, work: ti.template(), u_off, w_off, a_
             scale, diagonal = 0.5 * w_m, 0.0
         else:
             diagonal = 0.5 * w_m
+    # plain stores, not `+=`: Taichi makes `+=` on global memory atomic inside parallel loops,
+    # a CAS loop per element that made this 6x slower (each plant owns its row anyway)
     for j in range(m):
-        work[a_off + j] += rows[off + j] * scale
-    work[a_off + m] += rows[off + m] * diagonal
+        work[a_off + j] = work[a_off + j] + rows[off + j] * scale
+    work[a_off + m] = work[a_off + m] + rows[off + m] * diagonal
 
 
 def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
@@ -157,78 +160,107 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
                 log_u[o + j] = u[b, j]
                 log_lam_hat[o + j] = lam_hat[b, j]
 
-    @ti.kernel
-    def run(u: ti.types.ndarray(ndim=2), lam: ti.types.ndarray(ndim=2), lam_hat: ti.types.ndarray(ndim=2),
-            work: ti.types.ndarray(ndim=1), fparams: ti.types.ndarray(ndim=1),
-            iparams: ti.types.ndarray(ndim=1), status: ti.types.ndarray(ndim=1),
-            log_scalars: ti.types.ndarray(ndim=1), log_u: ti.types.ndarray(ndim=1),
-            log_lam_hat: ti.types.ndarray(ndim=1)):
-        # Parallel over plants (spread outer loop); each thread runs its plant through
-        # every step of the chunk.
-        batch, n = u.shape[0], u.shape[1]
-        dx = 1.0 / (n - 1)
+    @ti.func
+    def advance_plant(b, n, dx, fparams: ti.template(), iparams: ti.template(), u: ti.template(),
+                      lam: ti.template(), lam_hat: ti.template(), work: ti.template(), status: ti.template(),
+                      log_scalars: ti.template(), log_u: ti.template(), log_lam_hat: ti.template(), batch):
+        """Plant b through the steps [n0, n1) of the chunk (and the final evaluation)."""
         dt, gain, bar, bound = fparams[_F_DT], fparams[_F_GAIN], fparams[_F_BAR], fparams[_F_BOUND]
         n0, n1, log_every = iparams[_I_N0], iparams[_I_N1], iparams[_I_LOG_EVERY]
         update_every, final = iparams[_I_UPDATE_EVERY], iparams[_I_FINAL]
         adapt, control = iparams[_I_ADAPT], iparams[_I_CONTROL]
         field_plants, sweeps = iparams[_I_FIELD_PLANTS], iparams[_I_SWEEP]
         ratio = dt / (dx * dx)
+        wb = b * _WORK_ROWS * n
+        u_off, w_off, a_off = wb + 4 * n, wb + 5 * n, wb + 6 * n
+        last_step = n1 + (1 if final != 0 else 0)
+        for step in range(n0, last_step):
+            if status[2 * b] == 0:
+                due = step % log_every == 0
+                advancing = step < n1
+                sweep_now = sweeps != 0 and (step % update_every) == 0
+                last = evaluate(b, n, dx, u, lam_hat, work, batch * _WORK_ROWS * n, sweep_now,
+                                due or (adapt != 0 and advancing))
+                if due:
+                    log_state(b, step // log_every, n, dx, gain, u, lam, lam_hat, work,
+                              log_scalars, log_u, log_lam_hat, field_plants, batch)
+                if advancing:
+                    # 3. update law with projection (uses u^n, w_hat, A)
+                    if adapt != 0:
+                        w2 = 0.0
+                        for j in range(n):
+                            w2 += forward_weight(j, n - 1, quadrature) * work[w_off + j] * work[w_off + j]
+                        if ti.static(quadrature == 0):
+                            w2 += work[w_off + n - 1] * work[w_off + n - 1]  # the seed sums every node
+                        scale = gain / (1.0 + dx * w2)
+                        for j in range(n):
+                            phi = scale * work[u_off + j] * (work[w_off + j] - dx * work[a_off + j])
+                            current = lam_hat[b, j]
+                            if ti.abs(current) >= bar and phi * current > 0:
+                                phi = 0.0
+                            lam_hat[b, j] = ti.min(ti.max(current + dt * phi, -bar), bar)
+                    # 4. plant step, then the control law with the new interior
+                    ftcs_interior(u, lam, b, n, ratio, dt)
+                    u[b, 0] = 0.0
+                    boundary = 0.0
+                    if control != 0:
+                        total = 0.0
+                        for j in range(n - 1):
+                            total += forward_weight(j, n - 1, quadrature) * work[last + j] * u[b, j]
+                        k_end = work[last + n - 1]
+                        boundary = dx * total / (1.0 - dx * forward_weight(n - 1, n - 1, quadrature) * k_end)
+                    u[b, n - 1] = boundary
+                    peak, total = 0.0, 0.0
+                    for j in range(n):
+                        peak = ti.max(peak, ti.abs(u[b, j]))
+                        total += ti.abs(u[b, j]) + ti.abs(lam_hat[b, j])
+                    # NaN fails the equality, inf the size test
+                    if not (total == total and total < 1e300) or peak > bound:
+                        status[2 * b] = 1
+                        status[2 * b + 1] = step + 1
+
+    @ti.kernel
+    def parallel(u: ti.types.ndarray(ndim=2), lam: ti.types.ndarray(ndim=2), lam_hat: ti.types.ndarray(ndim=2),
+                 work: ti.types.ndarray(ndim=1), fparams: ti.types.ndarray(ndim=1),
+                 iparams: ti.types.ndarray(ndim=1), status: ti.types.ndarray(ndim=1),
+                 log_scalars: ti.types.ndarray(ndim=1), log_u: ti.types.ndarray(ndim=1),
+                 log_lam_hat: ti.types.ndarray(ndim=1)):
+        # Parallel over plants (spread outer loop); each thread runs its plant through
+        # every step of the chunk.
+        batch, n = u.shape[0], u.shape[1]
+        dx = 1.0 / (n - 1)
         spread = spread_factor(batch)
         for task in range(batch * spread):
             if task % spread == 0:
-                b = task // spread
-                wb = b * _WORK_ROWS * n
-                u_off, w_off, a_off = wb + 4 * n, wb + 5 * n, wb + 6 * n
-                last_step = n1 + (1 if final != 0 else 0)
-                for step in range(n0, last_step):
-                    if status[2 * b] == 0:
-                        due = step % log_every == 0
-                        advancing = step < n1
-                        sweep_now = sweeps != 0 and (step % update_every) == 0
-                        last = evaluate(b, n, dx, u, lam_hat, work, batch * _WORK_ROWS * n, sweep_now,
-                                        due or (adapt != 0 and advancing))
-                        if due:
-                            log_state(b, step // log_every, n, dx, gain, u, lam, lam_hat, work,
-                                      log_scalars, log_u, log_lam_hat, field_plants, batch)
-                        if advancing:
-                            # 3. update law with projection (uses u^n, w_hat, A)
-                            if adapt != 0:
-                                w2 = 0.0
-                                for j in range(n):
-                                    w2 += forward_weight(j, n - 1, quadrature) * work[w_off + j] * work[w_off + j]
-                                if ti.static(quadrature == 0):
-                                    w2 += work[w_off + n - 1] * work[w_off + n - 1]  # the seed sums every node
-                                scale = gain / (1.0 + dx * w2)
-                                for j in range(n):
-                                    phi = scale * work[u_off + j] * (work[w_off + j] - dx * work[a_off + j])
-                                    current = lam_hat[b, j]
-                                    if ti.abs(current) >= bar and phi * current > 0:
-                                        phi = 0.0
-                                    lam_hat[b, j] = ti.min(ti.max(current + dt * phi, -bar), bar)
-                            # 4. plant step, then the control law with the new interior
-                            ftcs_interior(u, lam, b, n, ratio, dt)
-                            u[b, 0] = 0.0
-                            boundary = 0.0
-                            if control != 0:
-                                total = 0.0
-                                for j in range(n - 1):
-                                    total += forward_weight(j, n - 1, quadrature) * work[last + j] * u[b, j]
-                                k_end = work[last + n - 1]
-                                boundary = dx * total / (1.0 - dx * forward_weight(n - 1, n - 1, quadrature) * k_end)
-                            u[b, n - 1] = boundary
-                            peak, total = 0.0, 0.0
-                            for j in range(n):
-                                peak = ti.max(peak, ti.abs(u[b, j]))
-                                total += ti.abs(u[b, j]) + ti.abs(lam_hat[b, j])
-                            # NaN fails the equality, inf the size test
-                            if not (total == total and total < 1e300) or peak > bound:
-                                status[2 * b] = 1
-                                status[2 * b + 1] = step + 1
+                advance_plant(task // spread, n, dx, fparams, iparams, u, lam, lam_hat, work, status,
+                              log_scalars, log_u, log_lam_hat, batch)
 
-    return Launcher(run)
+    @ti.kernel
+    def serial(u: ti.types.ndarray(ndim=2), lam: ti.types.ndarray(ndim=2), lam_hat: ti.types.ndarray(ndim=2),
+               work: ti.types.ndarray(ndim=1), fparams: ti.types.ndarray(ndim=1),
+               iparams: ti.types.ndarray(ndim=1), status: ti.types.ndarray(ndim=1),
+               log_scalars: ti.types.ndarray(ndim=1), log_u: ti.types.ndarray(ndim=1),
+               log_lam_hat: ti.types.ndarray(ndim=1)):
+        # The same on one thread: for a single plant the serial code runs ~2x faster than
+        # the body of a parallel loop (measured, bench/closed_loop.py).
+        batch, n = u.shape[0], u.shape[1]
+        dx = 1.0 / (n - 1)
+        ti.loop_config(serialize=True)
+        for b in range(batch):
+            advance_plant(b, n, dx, fparams, iparams, u, lam, lam_hat, work, status, log_scalars, log_u,
+                          log_lam_hat, batch)
+
+    return Launcher(serial), Launcher(parallel)
 
 
 _LOOP_KERNELS: dict = {}
+
+#: Below this many plants the CPU backend runs the loop on one thread.
+SERIAL_BELOW = 2
+
+
+def runtime_arch() -> str:
+    return _runtime().arch
 
 
 def _loop_kernel(scheme: int, quadrature: int, stored: bool):
@@ -379,7 +411,8 @@ class ClosedLoop:
         iparams[_I_FIELD_PLANTS] = self.field_plants
         iparams[_I_UPDATE_EVERY] = self.update_every
         iparams[_I_SWEEP] = int(self.backend == "fd")
-        kernel = _loop_kernel(self._scheme_id, self._quadrature_id, self.stored)
+        serial, parallel = _loop_kernel(self._scheme_id, self._quadrature_id, self.stored)
+        kernel = serial if (runtime_arch() == "cpu" and batch < SERIAL_BELOW) else parallel
         kernel_view = work[scratch : scratch + batch * n * n].reshape(batch, n, n) if self.stored else None
         if self.backend in ("frozen", "exact"):
             kernel_view[:] = solve_kernel(self.lambda_hat0 if self.backend == "frozen" else self.lam, self.scheme)
