@@ -68,9 +68,18 @@ def _process_row(rows: ti.template(), off, work: ti.template(), u_off, w_off, a_
     The weights of :func:`tisim.transforms.forward_weight` / ``adjoint_weight``, written as a plain
     inner loop plus end corrections (branch-free inner loops run about twice as fast).
     """
-    total = 0.0
-    for j in range(m):
-        total += rows[off + j] * work[u_off + j]
+    # four partial sums (a fixed order, so IEEE results stay reproducible): one running sum
+    # would wait on the FP-add latency at every element
+    s0, s1, s2, s3 = 0.0, 0.0, 0.0, 0.0
+    for q in range(m // 4):
+        j = 4 * q
+        s0 += rows[off + j] * work[u_off + j]
+        s1 += rows[off + j + 1] * work[u_off + j + 1]
+        s2 += rows[off + j + 2] * work[u_off + j + 2]
+        s3 += rows[off + j + 3] * work[u_off + j + 3]
+    for j in range(m - m % 4, m):
+        s0 += rows[off + j] * work[u_off + j]
+    total = (s0 + s1) + (s2 + s3)
     if ti.static(quadrature == 1):
         if m > 0:
             total += 0.5 * (rows[off + m] * work[u_off + m] - rows[off] * work[u_off])

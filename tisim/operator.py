@@ -2,8 +2,10 @@
 
     G(lambda_hat)(x_i, y_j) = sum_p branch_p(lambda_hat) trunk_p(x_i, y_j) + bias
 
-The trunk is evaluated once on the fixed grid and cached (:meth:`DeepONet.trunk_basis`);
-outputs are kernels (B, N, N), zero above the diagonal.  Inputs and outputs are
+Outputs are restricted to the triangle j <= i: the trunk is evaluated at the N (N+1)/2
+triangle points only (half the work of the full grid), once, and cached outside training
+(:meth:`DeepONet.trunk_basis`); :meth:`DeepONet.forward` scatters the packed output into
+kernels (B, N, N), zero above the diagonal.  Inputs and outputs are
 normalised with statistics stored in the checkpoint.
 
 A checkpoint is a directory with ``model.safetensors`` (weights) and ``model.json``
@@ -88,23 +90,24 @@ class DeepONet(nn.Module):
         self.trunk = _mlp([2, *architecture.trunk_widths, architecture.basis], architecture.activation)
         self.trunk_activation = act()
         self.bias = nn.Parameter(torch.zeros(()))
+        rows, cols = torch.tril_indices(nx, nx)
         x = torch.linspace(0.0, 1.0, nx)
-        grid = torch.stack(torch.meshgrid(x, x, indexing="ij"), dim=-1).reshape(-1, 2)
-        self.register_buffer("grid_points", grid, persistent=False)
-        self.register_buffer("mask", torch.tril(torch.ones(nx, nx)), persistent=False)
+        self.register_buffer("tri_rows", rows, persistent=False)
+        self.register_buffer("tri_cols", cols, persistent=False)
+        self.register_buffer("tri_points", torch.stack([x[rows], x[cols]], dim=-1), persistent=False)
         self.register_buffer("input_mean", torch.zeros(()))
         self.register_buffer("input_std", torch.ones(()))
-        self.register_buffer("output_mean", torch.zeros(nx, nx))
+        self.register_buffer("output_mean", torch.zeros(rows.numel()))
         self.register_buffer("output_std", torch.ones(()))
         self._cached_trunk = None
 
     def trunk_basis(self) -> torch.Tensor:
-        """Trunk outputs on the grid, (N*N, p); cached outside training."""
-        if self.training or self._cached_trunk is None or self._cached_trunk.device != self.grid_points.device:
-            basis = self.trunk_activation(self.trunk(self.grid_points))
+        """Trunk outputs at the triangle points, transposed: (p, N (N+1)/2); cached outside training."""
+        if self.training or self._cached_trunk is None or self._cached_trunk.device != self.tri_points.device:
+            basis = self.trunk_activation(self.trunk(self.tri_points)).T
             if self.training:
                 return basis
-            self._cached_trunk = basis.detach()
+            self._cached_trunk = basis.detach().contiguous()
         return self._cached_trunk
 
     def train(self, mode: bool = True):
@@ -112,20 +115,30 @@ class DeepONet(nn.Module):
         return super().train(mode)
 
     def forward_normalised(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        """The network's own output (normalised kernel), (B, N, N)."""
+        """The network's own output: the normalised, packed triangle (B, N (N+1)/2).
+
+        The Cartesian-product merge ``sum_p branch_p trunk_p`` is one matrix product.
+        """
         coefficients = self.branch((lambda_hat - self.input_mean) / self.input_std)
-        out = torch.einsum("bp,np->bn", coefficients, self.trunk_basis()) + self.bias
-        return out.reshape(-1, self.nx, self.nx)
+        return coefficients @ self.trunk_basis() + self.bias
+
+    def forward_packed(self, lambda_hat: torch.Tensor) -> torch.Tensor:
+        """Packed triangles (B, N (N+1)/2) in physical units (row by row, as in the dataset store)."""
+        return self.forward_normalised(lambda_hat) * self.output_std + self.output_mean
 
     def forward(self, lambda_hat: torch.Tensor) -> torch.Tensor:
         """Kernels (B, N, N) in physical units, zero above the diagonal."""
-        return (self.forward_normalised(lambda_hat) * self.output_std + self.output_mean) * self.mask
+        packed = self.forward_packed(lambda_hat)
+        out = packed.new_zeros(packed.shape[0], self.nx, self.nx)
+        out[:, self.tri_rows, self.tri_cols] = packed
+        return out
 
-    def set_normalisation(self, lambda_hat: torch.Tensor, kernels: torch.Tensor) -> None:
+    def set_normalisation(self, lambda_hat: torch.Tensor, packed_kernels: torch.Tensor) -> None:
+        """Input mean/std (scalars), output mean (per triangle point) and std (scalar) from training data."""
         self.input_mean.copy_(lambda_hat.mean())
         self.input_std.copy_(lambda_hat.std().clamp_min(1e-6))
-        self.output_mean.copy_(kernels.mean(dim=0))
-        self.output_std.copy_((kernels - kernels.mean(dim=0)).std().clamp_min(1e-6))
+        self.output_mean.copy_(packed_kernels.mean(dim=0))
+        self.output_std.copy_((packed_kernels - packed_kernels.mean(dim=0)).std().clamp_min(1e-6))
 
 
 def save_operator(model: DeepONet, directory: str | Path, *, metadata: dict) -> Path:

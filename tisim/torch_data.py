@@ -42,11 +42,11 @@ class KernelTorchDataset(Dataset):
         kernel = unpack_triangle(packed[offset], self.nx)
         return torch.from_numpy(lam[offset].astype(np.float32)), torch.from_numpy(kernel.astype(np.float32))
 
-    def load(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """All pairs at once as tensors (B, N) and (B, N, N)."""
+    def load(self, packed: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """All pairs at once as tensors (B, N) and (B, N, N), or packed triangles (B, N (N+1)/2)."""
         order = np.argsort(self.indices)
         lam = self.store.lambda_hat(self.indices[order])
-        kernels = self.store.kernels(self.indices[order])
+        kernels = (self.store.kernels_packed if packed else self.store.kernels)(self.indices[order])
         inverse = np.empty_like(order)
         inverse[order] = np.arange(len(order))
         return (torch.from_numpy(lam[inverse].astype(np.float32)), torch.from_numpy(kernels[inverse].astype(np.float32)))

@@ -37,10 +37,8 @@ PLANS = {
 
 
 def relative_triangle_error(k_hat: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-    """||k - k_hat||_T / ||k||_T per sample over the triangle j <= i, shape (B,)."""
-    n = k.shape[-1]
-    mask = torch.tril(torch.ones(n, n, device=k.device, dtype=k.dtype))
-    return torch.sqrt((((k_hat - k) * mask) ** 2).sum((-2, -1)) / ((k * mask) ** 2).sum((-2, -1)).clamp_min(1e-30))
+    """||k - k_hat||_T / ||k||_T per sample over the triangle, for packed triangles (B, N (N+1)/2)."""
+    return torch.sqrt(((k_hat - k) ** 2).sum(-1) / (k**2).sum(-1).clamp_min(1e-30))
 
 
 def split_by_plant(plant_ids: np.ndarray, test_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -77,8 +75,8 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
     train_rows, test_rows = split_by_plant(store.plant_ids(), test_fraction, seed)
-    train_lam, train_k = store.torch_dataset(train_rows).load()
-    test_lam, test_k = store.torch_dataset(test_rows).load() if len(test_rows) else (train_lam[:0], train_k[:0])
+    train_lam, train_k = store.torch_dataset(train_rows).load(packed=True)
+    test_lam, test_k = store.torch_dataset(test_rows).load(packed=True) if len(test_rows) else (train_lam[:0], train_k[:0])
     model = DeepONet(store.nx, ARCHITECTURES[config])
     model.set_normalisation(train_lam, train_k)
     model.to(device)
@@ -96,7 +94,6 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
         scheduler.load_state_dict(state["scheduler"])
         start_epoch, history = int(state["epoch"]), json.loads(state["history"])
         torch.set_rng_state(state["rng"])
-    mask = model.mask
     train_lam, train_k = train_lam.to(device), train_k.to(device)
     target = (train_k - model.output_mean) / model.output_std
     started = time.perf_counter()
@@ -108,7 +105,7 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
         for i in range(0, len(order), plan.batch_size):
             index = order[i : i + plan.batch_size]
             prediction = model.forward_normalised(train_lam[index])
-            loss = (((prediction - target[index]) * mask) ** 2).sum() / (mask.sum() * len(index))
+            loss = ((prediction - target[index]) ** 2).mean()  # MSE over the triangle
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -135,13 +132,13 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
 
 
 def evaluate(model: DeepONet, lambda_hat: torch.Tensor, kernels: torch.Tensor, batch: int = 500) -> dict:
-    """Relative L2 errors over the triangle: mean, median, max."""
+    """Relative L2 errors over the triangle (``kernels`` packed): mean, median, max."""
     model.eval()
     device = next(model.parameters()).device
     errors = []
     with torch.no_grad():
         for i in range(0, len(lambda_hat), batch):
-            errors.append(relative_triangle_error(model(lambda_hat[i : i + batch].to(device)),
+            errors.append(relative_triangle_error(model.forward_packed(lambda_hat[i : i + batch].to(device)),
                                                   kernels[i : i + batch].to(device)))
     return _summary(torch.cat(errors)) if errors else {"mean": float("nan"), "median": float("nan"),
                                                         "max": float("nan"), "count": 0}
