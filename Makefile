@@ -19,6 +19,7 @@ run: $(STAMP)
 	$(BIN)/tisim experiment seed
 
 test: $(STAMP)
+	$(BIN)/ruff check tisim tests bench training
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)

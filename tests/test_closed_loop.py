@@ -200,3 +200,13 @@ def test_loop_refusals():
         ClosedLoop(grid, np.full(11, np.nan))
     with pytest.raises(ValueError, match="kernel_function"):
         ClosedLoop(grid, lam, backend="neural")
+
+
+def test_example_scenarios_resolve():
+    from pathlib import Path
+
+    examples = sorted((Path(__file__).resolve().parent.parent / "experiments").glob("*.toml"))
+    assert examples
+    for path in examples:
+        config = resolve(path)
+        assert config["grid"]["nx"] >= 3

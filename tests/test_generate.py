@@ -30,7 +30,7 @@ def _files(path: Path) -> dict:
 
 def test_deterministic_and_batch_independent(tmp_path):
     a = generate(TINY, tmp_path / "a.zarr")
-    b = generate(TINY, tmp_path / "b.zarr")
+    generate(TINY, tmp_path / "b.zarr")
     assert a.rows == 7 * 10 and a.batches == 4
     assert _files(tmp_path / "a.zarr") == _files(tmp_path / "b.zarr")
     other = {**TINY, "dataset": {**TINY["dataset"], "batch_plants": 3}}

@@ -5,9 +5,9 @@ Numerics run in Taichi; :func:`init` picks the backend (nothing starts Taichi at
 
 from . import families, validation
 from .backend import init
+from .closed_loop import BACKENDS, ClosedLoop
 from .grid import Grid, max_stable_dt
 from .kernel import SCHEMES, solve_kernel, solve_kernel_boundary
-from .closed_loop import BACKENDS, ClosedLoop
 from .plant import PlantStepper
 from .simulate import SimulationResult, simulate
 from .transforms import QUADRATURES, adjoint_integral, backstepping_transform

@@ -29,7 +29,7 @@ class Launcher:
         self._fast = True
 
     def __call__(self, *arrays: np.ndarray) -> None:
-        runtime = backend.ensure_initialized()
+        runtime = backend.runtime() or backend.ensure_initialized()
         if not self._fast or runtime.arch != "cpu":
             self._kernel(*arrays)
             return

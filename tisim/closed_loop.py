@@ -41,7 +41,7 @@ from .backend import runtime as _runtime
 from .grid import Grid
 from .kernel import kernel_factors, kernel_first_rows, kernel_next_row, scheme_code, solve_kernel, sweep_full
 from .plant import ftcs_interior
-from .transforms import adjoint_weight, forward_weight, quadrature_code
+from .transforms import forward_weight, quadrature_code
 
 __all__ = ["BACKENDS", "SCALARS", "ClosedLoop", "LoopLogs", "KernelFunction"]
 

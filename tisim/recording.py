@@ -138,7 +138,7 @@ def record_simulation(result, path: str | Path, *, plants: list[int] | None = No
         if result.config["kernel"]["reference"] and logs.kernel_error is not None:
             reference = solve_kernel(lam_hat, result.config["kernel"]["scheme"])
             recording.log(f"{base}/kernel_error", rr.Image.from_fields(format=fmt), static=True)
-            errors = np.stack([_colormap(np.abs(k - r), mask, signed=False) for k, r in zip(kernels, reference)])
+            errors = np.stack([_colormap(np.abs(k - r), mask, signed=False) for k, r in zip(kernels, reference, strict=True)])
             recording.send_columns(f"{base}/kernel_error", indexes=index,
                                    columns=rr.Image.columns(buffer=errors.reshape(len(times), -1)))
             recording.log(f"{base}/series/kernel_rel_l2", rr.SeriesLines(names=[f"kernel rel. L2 ({base})"]),

@@ -43,9 +43,10 @@ from __future__ import annotations
 
 import copy
 import math
-import tomllib
 from pathlib import Path
 from typing import Any
+
+import tomllib
 
 __all__ = ["DEFAULTS", "BUILTIN", "load_scenario", "resolve", "parse_assignment", "ScenarioError"]
 

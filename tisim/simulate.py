@@ -111,7 +111,7 @@ class SimulationResult:
 
 
 def _finite_or_none(values: np.ndarray, diverged: np.ndarray) -> list:
-    return [None if (d or not np.isfinite(v)) else float(v) for v, d in zip(values, diverged)]
+    return [None if (d or not np.isfinite(v)) else float(v) for v, d in zip(values, diverged, strict=True)]
 
 
 def simulate(scenario="seed", *, plants: int | None = None, overrides: dict | None = None,

@@ -47,16 +47,16 @@ def kernel_timing_table(*, spacings=(0.05, 0.01, 0.005), batches=(1, 256), archi
             row = {"dx": dx, "nx": nx, "batch": batch, "device": str(device)}
             if nx <= python_max_nx:
                 single = families.chebyshev(nx, 9.0)
-                row["python_loop_s"] = best_time(lambda: reference.kernel_python_loop(single), budget_s=budget_s,
+                row["python_loop_s"] = best_time(lambda single=single: reference.kernel_python_loop(single), budget_s=budget_s,
                                                  min_repeats=1)
             else:
                 row["python_loop_s"] = None
-            row["numpy_s"] = best_time(lambda: reference.kernel_numpy(lam, "seed"), budget_s=budget_s,
+            row["numpy_s"] = best_time(lambda lam=lam: reference.kernel_numpy(lam, "seed"), budget_s=budget_s,
                                        min_repeats=1) / batch
-            row["taichi_s"] = best_time(lambda: solve_kernel(lam), budget_s=budget_s) / batch
+            row["taichi_s"] = best_time(lambda lam=lam: solve_kernel(lam), budget_s=budget_s) / batch
             inputs = torch.as_tensor(np.atleast_2d(lam), dtype=torch.float32, device=device)
             for name, model in models.items():
-                def forward(model=model):
+                def forward(model=model, inputs=inputs):
                     with torch.no_grad():
                         out = model(inputs)
                     if device.type == "cuda":
