@@ -110,3 +110,17 @@ def test_neural_backend_runs_in_the_loop(tiny_model):
     assert run.summary["kernel_rel_l2_mean"] > 0
     with pytest.raises(OperatorError, match="nx = 21"):
         tisim.simulate("seed", kernel={"backend": "neural", "model": str(root / "model")}, grid={"t_end": 0.001})
+
+
+def test_sweep_experiment_with_the_tiny_model(tiny_model, tmp_path):
+    from tisim.experiment import run_sweep
+
+    root, _ = tiny_model
+    report = run_sweep(root / "model", tmp_path / "sweep", plants=6, t_end=0.005, neural_update_every=5,
+                       log=lambda m: None)
+    assert set(report["results"]) == {f"{f}/{b}" for f in ("chebyshev", "random_smooth") for b in ("fd", "neural", "frozen")}
+    for entry in report["results"].values():
+        assert entry["plants"] == 3 and 0.0 <= entry["regulated_fraction"] <= 1.0
+    assert report["results"]["chebyshev/neural"]["kernel_rel_l2_mean"] > 0
+    assert (tmp_path / "sweep" / "report.md").exists()
+    assert (tmp_path / "sweep" / "sweep-chebyshev-worst.rrd").stat().st_size > 0

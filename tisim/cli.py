@@ -196,15 +196,18 @@ def experiment_seed(quick, out_dir, recordings_dir, config_name, max_train_minut
               help="A model trained for N = 101 (tisim experiment seed writes runs/seed/models/light).")
 @click.option("--plants", type=int, default=1000, show_default=True)
 @click.option("--t-end", type=float, default=1.0, show_default=True)
+@click.option("--neural-update-every", type=int, default=10, show_default=True,
+              help="Steps between the neural kernel's refreshes (one batched forward pass).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/sweep", show_default=True)
 @_arch
-def experiment_sweep(model_dir, plants, t_end, out_dir, arch):
+def experiment_sweep(model_dir, plants, t_end, neural_update_every, out_dir, arch):
     """Many unseen plants with the fd, neural and frozen kernels: regulated fraction, ||u|| and kernel error."""
     import tisim
     from tisim.experiment import run_sweep
 
     tisim.init(arch=arch, precision="f64")
-    run_sweep(model_dir, out_dir, plants=plants, t_end=t_end, log=lambda m: click.echo(m, err=True))
+    run_sweep(model_dir, out_dir, plants=plants, t_end=t_end, neural_update_every=neural_update_every,
+              log=lambda m: click.echo(m, err=True))
     click.echo((Path(out_dir) / "report.md").read_text())
 
 

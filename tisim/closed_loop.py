@@ -37,7 +37,6 @@ from . import _checks
 from ._launch import Launcher
 from ._spread import spread_factor
 from .backend import ensure_initialized
-from .backend import runtime as _runtime
 from .grid import Grid
 from .kernel import kernel_factors, kernel_first_rows, kernel_next_row, scheme_code, solve_kernel, sweep_full
 from .plant import ftcs_interior
@@ -268,9 +267,6 @@ _LOOP_KERNELS: dict = {}
 SERIAL_BELOW = 2
 
 
-def runtime_arch() -> str:
-    return _runtime().arch
-
 
 def _loop_kernel(scheme: int, quadrature: int, stored: bool):
     key = (scheme, quadrature, stored)
@@ -421,7 +417,7 @@ class ClosedLoop:
         iparams[_I_UPDATE_EVERY] = self.update_every
         iparams[_I_SWEEP] = int(self.backend == "fd")
         serial, parallel = _loop_kernel(self._scheme_id, self._quadrature_id, self.stored)
-        kernel = serial if (runtime_arch() == "cpu" and batch < SERIAL_BELOW) else parallel
+        kernel = serial if (ensure_initialized().arch == "cpu" and batch < SERIAL_BELOW) else parallel
         kernel_view = work[scratch : scratch + batch * n * n].reshape(batch, n, n) if self.stored else None
         if self.backend in ("frozen", "exact"):
             kernel_view[:] = solve_kernel(self.lambda_hat0 if self.backend == "frozen" else self.lam, self.scheme)

@@ -174,10 +174,16 @@ def _markdown(report: dict) -> str:
 
 
 def run_sweep(model: str | Path, out_dir: str | Path = "runs/sweep", *, plants: int = 1000, t_end: float = 1.0,
-              recordings_dir: str | Path | None = None, log=print) -> dict:
-    """Unseen plants (half Chebyshev g ~ U(8, 10), half random smooth) with fd, neural and frozen kernels."""
+              neural_update_every: int = 10, recordings_dir: str | Path | None = None, log=print) -> dict:
+    """Unseen plants (half Chebyshev g ~ U(8, 10), half random smooth) with fd, neural and frozen kernels.
+
+    The grid is the model's; the neural kernel is refreshed every ``neural_update_every``
+    steps (one batched forward pass for all plants), fd and frozen as their names say.
+    """
+    from .operator import load_operator
     from .recording import record_simulation
 
+    nx = load_operator(model, device=None).model.nx
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     recordings = Path(recordings_dir) if recordings_dir is not None else out
@@ -188,7 +194,8 @@ def run_sweep(model: str | Path, out_dir: str | Path = "runs/sweep", *, plants: 
         "random_smooth": {"plant": {"lambda": {"family": "random_smooth", "modes": 8, "bound": 50.0, "mean": 25.0},
                                     "seed": 12, "plants": half}},
     }
-    report: dict = {"plants": plants, "t_end": t_end, "model": str(model), "results": {}}
+    report: dict = {"plants": plants, "t_end": t_end, "model": str(model), "nx": nx,
+                    "neural_update_every": neural_update_every, "results": {}}
     for family, overrides in families.items():
         if overrides["plant"]["plants"] == 0:
             continue
@@ -196,14 +203,15 @@ def run_sweep(model: str | Path, out_dir: str | Path = "runs/sweep", *, plants: 
             log(f"sweep: {family} x {overrides['plant']['plants']} plants, {backend} kernel")
             kernel = {"backend": backend, "scheme": "seed", "quadrature": "seed", "reference": backend == "neural"}
             if backend == "neural":
-                kernel["model"] = str(model)
-            run = simulate("seed", grid={"t_end": t_end}, kernel=kernel,
+                kernel.update(model=str(model), update_every=neural_update_every)
+            run = simulate("seed", grid={"t_end": t_end, "nx": nx}, kernel=kernel,
                            output={"log_every": 1000, "field_plants": min(overrides["plant"]["plants"], 64)},
                            **overrides)
             final = np.array([np.inf if v is None else v for v in run.summary["final_u_l2"]])
             initial = run.logs.series("u_l2")[0]
             regulated = final < 1e-2 * initial
             entry = {"plants": run.summary["plants"], "wall_s": run.summary["wall_s"],
+                     "plant_steps_per_s": run.summary["plant_steps_per_s"],
                      "regulated_fraction": float(regulated.mean()),
                      "diverged_fraction": float(np.mean(run.summary["diverged"])),
                      "final_u_l2_quantiles": {q: float(np.quantile(final[np.isfinite(final)], q)) if np.isfinite(final).any() else None
@@ -216,7 +224,8 @@ def run_sweep(model: str | Path, out_dir: str | Path = "runs/sweep", *, plants: 
                 record_simulation(run, recordings / f"sweep-{family}-worst.rrd", plants=[worst])
             report["results"][f"{family}/{backend}"] = entry
     (out / "sweep.json").write_text(json.dumps(report, indent=2))
-    lines = ["# tisim sweep", "", f"{plants} unseen plants to t = {t_end}", "",
+    lines = ["# tisim sweep", "", f"{plants} unseen plants to t = {t_end} on N = {nx}; neural kernel refreshed every"
+             f" {neural_update_every} steps; regulated means final ||u|| < 1% of the initial", "",
              "| family / kernel | plants | regulated | diverged | final ||u|| p10 / p50 / p90 | kernel rel. L2 mean / max | wall s |",
              "|---|---|---|---|---|---|---|"]
     for key, e in report["results"].items():
