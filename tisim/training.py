@@ -123,6 +123,7 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
     model.eval()
     metrics = {"train": evaluate(model, train_lam, train_k),
                "test": evaluate(model, test_lam, test_k) if len(test_rows) else None,
+               "g9_path": g9_path_error(model, store.attrs.get("recipe")),
                "epochs_done": history[-1]["epoch"] if history else 0, "epochs_planned": epochs,
                "train_seconds": time.perf_counter() - started, "history": history}
     save_operator(model, out, metadata={"config": config, "data": str(data), "data_fingerprint": fingerprint,
@@ -142,3 +143,26 @@ def evaluate(model: DeepONet, lambda_hat: torch.Tensor, kernels: torch.Tensor, b
                                                   kernels[i : i + batch].to(device)))
     return _summary(torch.cat(errors)) if errors else {"mean": float("nan"), "median": float("nan"),
                                                         "max": float("nan"), "count": 0}
+
+
+def g9_path_error(model: DeepONet, recipe: dict | None) -> dict | None:
+    """Errors along the lambda_hat path of the seed's unseen g = 9 plant (FD loop of the recipe's settings).
+
+    None when the recipe is not of the Chebyshev family (there is no g = 9 plant then).
+    """
+    if not recipe or recipe["plant"]["lambda"]["family"] != "chebyshev":
+        return None
+    from .kernel import solve_kernel
+    from .simulate import simulate
+
+    spec = recipe["plant"]["lambda"]
+    run = simulate({"grid": recipe["grid"], "kernel": {**recipe["kernel"], "reference": False},
+                    "adaptation": recipe["adaptation"],
+                    "plant": {"lambda": {**spec, "g": 9.0}, "u0": recipe["plant"]["u0"], "plants": 1},
+                    "output": {"log_every": recipe["dataset"]["sample_every"], "field_plants": 1}})
+    path = run.logs.lambda_hat[:, 0]
+    path = path[np.isfinite(path).all(axis=1)]
+    from .dataset import pack_triangle
+
+    reference = torch.as_tensor(pack_triangle(solve_kernel(path, recipe["kernel"]["scheme"])), dtype=torch.float32)
+    return evaluate(model, torch.as_tensor(path, dtype=torch.float32), reference)
