@@ -21,29 +21,30 @@ __all__ = ["Launcher"]
 
 
 class Launcher:
-    """Wrap a ``@ti.kernel`` whose every argument is a C-contiguous numpy array."""
+    """Wrap a ``@ti.kernel`` whose every argument is a C-contiguous numpy array.
+
+    Each call site passes arrays of fixed ndim and of the running precision, so the
+    compiled kernel is keyed on the backend's generation alone (a new ``tisim.init``
+    recompiles).  The launch context is built once and refilled on every call.
+    """
 
     def __init__(self, kernel) -> None:
         self._kernel = kernel
-        self._compiled: dict = {}
+        self._entry = None  # (generation, context, compiled kernel, program)
         self._fast = True
 
     def __call__(self, *arrays: np.ndarray) -> None:
-        runtime = backend.runtime() or backend.ensure_initialized()
-        if not self._fast or runtime.arch != "cpu":
-            self._kernel(*arrays)
+        entry = self._entry
+        if entry is not None and entry[0] == backend._generation:
+            _, context, compiled, prog = entry
+            for index, array in enumerate(arrays):
+                context.set_arg_external_array_with_shape((index,), array.ctypes.data, array.nbytes, array.shape, 0)
+            prog.launch_kernel(compiled, context)
             return
-        signature = (backend.generation(), *[(array.dtype, array.ndim) for array in arrays])
-        entry = self._compiled.get(signature)
-        if entry is None:
-            self._kernel(*arrays)  # compiles, runs, checks the arguments
-            self._compiled[signature] = self._capture(arrays)
-            return
-        t_kernel, compiled, prog = entry
-        context = t_kernel.make_launch_context()
-        for index, array in enumerate(arrays):
-            context.set_arg_external_array_with_shape((index,), array.ctypes.data, array.nbytes, array.shape, 0)
-        prog.launch_kernel(compiled, context)
+        runtime = backend.ensure_initialized()
+        self._kernel(*arrays)  # compiles, runs, checks the arguments
+        if self._fast and runtime.arch == "cpu":
+            self._entry = self._capture(arrays)
 
     def _capture(self, arrays):
         try:
@@ -54,7 +55,8 @@ class Launcher:
             t_kernel = primal.compiled_kernels[key]
             prog = impl.get_runtime().prog
             compiled = prog.compile_kernel(prog.config(), prog.get_device_caps(), t_kernel)
+            context = t_kernel.make_launch_context()
         except (AttributeError, KeyError, TypeError):  # a Taichi without these internals
             self._fast = False
             return None
-        return t_kernel, compiled, prog
+        return backend._generation, context, compiled, prog
