@@ -134,3 +134,15 @@ def test_resume_after_kill_gives_the_same_bytes(tmp_path):
     subprocess.run(command, env=env, check=True, capture_output=True)
     generate(recipe, tmp_path / "whole.zarr")
     assert _files(tmp_path / "killed.zarr") == _files(tmp_path / "whole.zarr")
+
+
+def test_float32_kernels_halve_the_store(tmp_path):
+    wide = generate(TINY, tmp_path / "f8.zarr")
+    narrow = generate({**TINY, "dataset": {**TINY["dataset"], "kernel_dtype": "float32"}}, tmp_path / "f4.zarr")
+    store = KernelStore(tmp_path / "f4.zarr")
+    assert store.kernels_packed().dtype == np.float32
+    np.testing.assert_array_equal(store.kernels_packed(),
+                                  pack_triangle(tisim.solve_kernel(store.lambda_hat())).astype(np.float32))
+    assert narrow.bytes_on_disk < 0.8 * wide.bytes_on_disk
+    with pytest.raises(ScenarioError, match="kernel_dtype"):
+        resolve_recipe({**TINY, "dataset": {"kernel_dtype": "float16"}})

@@ -124,3 +124,11 @@ def test_sweep_experiment_with_the_tiny_model(tiny_model, tmp_path):
     assert report["results"]["chebyshev/neural"]["kernel_rel_l2_mean"] > 0
     assert (tmp_path / "sweep" / "report.md").exists()
     assert (tmp_path / "sweep" / "sweep-chebyshev-worst.rrd").stat().st_size > 0
+
+
+def test_streaming_training_from_the_store(tiny_model, tmp_path):
+    root, _ = tiny_model
+    metrics = train(root / "tiny.zarr", "tiny", tmp_path / "stream", epochs=10, in_memory_limit_bytes=0)
+    history = metrics["history"]
+    assert history[-1]["train_loss"] < 0.5 * history[0]["train_loss"]
+    assert metrics["test"]["count"] > 0

@@ -4,6 +4,7 @@ Layout of a store (a zarr v3 directory)::
 
     lambda_hat   (M, N)            float64   the estimate at the sample time
     kernel_tri   (M, N (N+1) / 2)  float64   the FD kernel of lambda_hat, lower triangle packed row by row
+                                             (float32 with the recipe's dataset.kernel_dtype = "float32")
     lambda_true  (M, N)            float64   the plant's true lambda
     plant_id     (M,)              int64     global plant index (the test split is by plant)
     time         (M,)              float64   sample time
@@ -94,7 +95,8 @@ class KernelStore:
 
     # -- writing -------------------------------------------------------------------------
     @classmethod
-    def create(cls, path: str | Path, *, nx: int, attrs: dict, chunk_rows: int = 500) -> KernelStore:
+    def create(cls, path: str | Path, *, nx: int, attrs: dict, chunk_rows: int = 500,
+               kernel_dtype: str = "float64") -> KernelStore:
         """A new, empty store at ``path`` (which must not exist)."""
         import zarr
         from zarr.codecs import BloscCodec
@@ -105,7 +107,8 @@ class KernelStore:
         group = zarr.open_group(str(path), mode="w")
         compressors = [BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")]
         tri = triangle_size(nx)
-        specs = {"lambda_hat": ((0, nx), "f8"), "kernel_tri": ((0, tri), "f8"), "lambda_true": ((0, nx), "f8"),
+        specs = {"lambda_hat": ((0, nx), "f8"), "kernel_tri": ((0, tri), np.dtype(kernel_dtype).str),
+                 "lambda_true": ((0, nx), "f8"),
                  "plant_id": ((0,), "i8"), "time": ((0,), "f8")}
         for name, (shape, dtype) in specs.items():
             chunks = (chunk_rows,) + shape[1:]
@@ -175,11 +178,14 @@ class KernelStore:
         """Identifies the data: recipe fingerprint and committed rows."""
         return f"{self.attrs.get('fingerprint')}:{self.rows}"
 
-    def torch_dataset(self, indices=None):
-        """A ``torch.utils.data.Dataset`` of (lambda_hat (N,), kernel (N, N)) float32 pairs over ``indices``."""
+    def torch_dataset(self, indices=None, *, packed: bool = False):
+        """A ``torch.utils.data.Dataset`` of (lambda_hat (N,), kernel) float32 pairs over ``indices``.
+
+        The kernel is (N, N), or the packed triangle (N (N+1)/2,) with ``packed=True``.
+        """
         from .torch_data import KernelTorchDataset
 
-        return KernelTorchDataset(self, indices)
+        return KernelTorchDataset(self, indices, packed=packed)
 
     def nbytes_on_disk(self) -> int:
         return sum(f.stat().st_size for f in self.path.rglob("*") if f.is_file())

@@ -8,6 +8,7 @@ A recipe is a scenario (see :mod:`tisim.scenario`) plus a ``[dataset]`` section:
     memory_budget_mb = 512    # sets the plants per batch
     batch_plants = 0          # > 0 fixes the plants per batch instead
     chunk_rows = 500          # zarr chunk length along the sample axis
+    kernel_dtype = "float64"  # or "float32": half the bytes on disk (networks train in f32)
 
 Built-in recipe ``seed`` (SPEC section 5): 10 plants with g ~ U(8.5, 9.5), the FD loop with the
 seed's scheme and sums, a pair every 100 steps over T = 0.5: 5000 pairs on the 101-point grid.
@@ -39,7 +40,7 @@ from .simulate import build_loop
 __all__ = ["RECIPES", "resolve_recipe", "generate", "GenerateReport"]
 
 DATASET_DEFAULTS = {"sample_every": 100, "samples_per_plant": None, "memory_budget_mb": 512, "batch_plants": 0,
-                    "chunk_rows": 500}
+                    "chunk_rows": 500, "kernel_dtype": "float64"}
 
 RECIPES = {
     "seed": {
@@ -80,6 +81,8 @@ def resolve_recipe(source, *, plants: int | None = None, overrides: dict | None 
         dataset["samples_per_plant"] = max(available, 1)
     if not isinstance(dataset["samples_per_plant"], int) or not 1 <= dataset["samples_per_plant"] <= available + 1:
         raise ScenarioError(f"dataset.samples_per_plant must be in [1, {available + 1}], got {dataset['samples_per_plant']!r}")
+    if dataset["kernel_dtype"] not in ("float64", "float32"):
+        raise ScenarioError(f"dataset.kernel_dtype must be 'float64' or 'float32', got {dataset['kernel_dtype']!r}")
     if config["kernel"]["backend"] != "fd":
         raise ScenarioError("datasets are generated with kernel.backend = 'fd'")
     config["dataset"] = dataset
@@ -160,7 +163,8 @@ def generate(recipe="seed", out: str | Path = "data/seed.zarr", *, plants: int |
         store.truncate_to_commit()
     else:
         out.parent.mkdir(parents=True, exist_ok=True)
-        store = KernelStore.create(out, nx=config["grid"]["nx"], chunk_rows=config["dataset"]["chunk_rows"], attrs={
+        store = KernelStore.create(out, nx=config["grid"]["nx"], chunk_rows=config["dataset"]["chunk_rows"],
+                                   kernel_dtype=config["dataset"]["kernel_dtype"], attrs={
             "recipe": config, "fingerprint": fingerprint, "seed": config["plant"]["seed"],
             "scheme": config["kernel"]["scheme"], "tisim_version": __version__,
         })

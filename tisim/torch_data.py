@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, Sampler
 
 from .dataset import unpack_triangle
 
@@ -17,8 +17,9 @@ class KernelTorchDataset(Dataset):
     store that fits in memory.
     """
 
-    def __init__(self, store, indices=None) -> None:
+    def __init__(self, store, indices=None, *, packed: bool = False) -> None:
         self.store = store
+        self.packed = packed
         self.indices = np.arange(store.rows) if indices is None else np.asarray(indices, dtype=np.int64)
         self.nx = store.nx
         self._chunk = store._arrays["lambda_hat"].chunks[0]
@@ -39,7 +40,7 @@ class KernelTorchDataset(Dataset):
 
     def __getitem__(self, item: int):
         (lam, packed), offset = self._chunk_of(int(self.indices[item]))
-        kernel = unpack_triangle(packed[offset], self.nx)
+        kernel = packed[offset] if self.packed else unpack_triangle(packed[offset], self.nx)
         return torch.from_numpy(lam[offset].astype(np.float32)), torch.from_numpy(kernel.astype(np.float32))
 
     def load(self, packed: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
@@ -50,3 +51,21 @@ class KernelTorchDataset(Dataset):
         inverse = np.empty_like(order)
         inverse[order] = np.arange(len(order))
         return (torch.from_numpy(lam[inverse].astype(np.float32)), torch.from_numpy(kernels[inverse].astype(np.float32)))
+
+
+class ChunkShuffleSampler(Sampler):
+    """Shuffles the order of the store's chunks and the rows within each chunk, so that a
+    shuffled epoch over a store larger than memory still reads every chunk once."""
+
+    def __init__(self, dataset: KernelTorchDataset, generator: torch.Generator) -> None:
+        self.dataset, self.generator = dataset, generator
+        chunks = dataset.indices // dataset._chunk
+        self.groups = [np.flatnonzero(chunks == c) for c in np.unique(chunks)]
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __iter__(self):
+        for g in torch.randperm(len(self.groups), generator=self.generator).tolist():
+            group = self.groups[g]
+            yield from group[torch.randperm(len(group), generator=self.generator).numpy()].tolist()

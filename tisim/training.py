@@ -59,11 +59,14 @@ def _summary(errors: torch.Tensor) -> dict:
 
 def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None = None, seed: int = 0,
           test_fraction: float = 0.1, device: torch.device | None = None, max_minutes: float | None = None,
+          in_memory_limit_bytes: float = 2 * 2**30,
           progress: Callable[[int, int, float, float], None] | None = None) -> dict:
     """Train configuration ``config`` on the store ``data``; write the model to ``out``; return its metrics.
 
-    A run that stops (interrupted, or ``max_minutes``) leaves ``out/train_state.pt``; the same
-    call continues from it.  ``progress(epoch, epochs, train_loss, test_error_mean)`` per epoch.
+    A training split that fits in ``in_memory_limit_bytes`` (as float32) is loaded once; a
+    larger one streams from the store through its torch Dataset, a chunk at a time.  A run
+    that stops (interrupted, or ``max_minutes``) leaves ``out/train_state.pt``; the same call
+    continues from it.  ``progress(epoch, epochs, train_loss, test_error_mean)`` per epoch.
     """
     if config not in ARCHITECTURES:
         raise ValueError(f"unknown configuration {config!r}; expected one of {sorted(ARCHITECTURES)}")
@@ -75,7 +78,18 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
     train_rows, test_rows = split_by_plant(store.plant_ids(), test_fraction, seed)
-    train_lam, train_k = store.torch_dataset(train_rows).load(packed=True)
+    from torch.utils.data import DataLoader
+
+    from .dataset import triangle_size
+    from .torch_data import ChunkShuffleSampler
+
+    train_data = store.torch_dataset(train_rows, packed=True)
+    streaming = len(train_rows) * (store.nx + triangle_size(store.nx)) * 4 > in_memory_limit_bytes
+    if streaming:  # normalisation from a sample of the training rows
+        sample = np.sort(np.random.default_rng(seed).choice(train_rows, size=min(len(train_rows), 5000), replace=False))
+        train_lam, train_k = store.torch_dataset(sample, packed=True).load(packed=True)
+    else:
+        train_lam, train_k = train_data.load(packed=True)
     test_lam, test_k = store.torch_dataset(test_rows).load(packed=True) if len(test_rows) else (train_lam[:0], train_k[:0])
     model = DeepONet(store.nx, ARCHITECTURES[config])
     model.set_normalisation(train_lam, train_k)
@@ -98,21 +112,32 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
     target = (train_k - model.output_mean) / model.output_std
     started = time.perf_counter()
     generator = torch.Generator().manual_seed(seed)
+    def batches():
+        if streaming:
+            loader = DataLoader(train_data, batch_size=plan.batch_size,
+                                sampler=ChunkShuffleSampler(train_data, generator))
+            for lam, packed in loader:
+                lam, packed = lam.to(device), packed.to(device)
+                yield lam, (packed - model.output_mean) / model.output_std
+        else:
+            order = torch.randperm(len(train_lam), generator=generator).to(device)
+            for i in range(0, len(order), plan.batch_size):
+                index = order[i : i + plan.batch_size]
+                yield train_lam[index], target[index]
+
     for epoch in range(start_epoch, epochs):
         model.train()
-        order = torch.randperm(len(train_lam), generator=generator).to(device)
-        total, batches = 0.0, 0
-        for i in range(0, len(order), plan.batch_size):
-            index = order[i : i + plan.batch_size]
-            prediction = model.forward_normalised(train_lam[index])
-            loss = ((prediction - target[index]) ** 2).mean()  # MSE over the triangle
+        total, count = 0.0, 0
+        for lam, goal in batches():
+            prediction = model.forward_normalised(lam)
+            loss = ((prediction - goal) ** 2).mean()  # MSE over the triangle
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-            total, batches = total + loss.item(), batches + 1
+            total, count = total + loss.item(), count + 1
         scheduler.step()
         test_error = evaluate(model, test_lam, test_k)["mean"] if len(test_rows) else float("nan")
-        history.append({"epoch": epoch + 1, "train_loss": total / max(batches, 1), "test_rel_l2_mean": test_error})
+        history.append({"epoch": epoch + 1, "train_loss": total / max(count, 1), "test_rel_l2_mean": test_error})
         torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                     "scheduler": scheduler.state_dict(), "epoch": epoch + 1, "history": json.dumps(history),
                     "fingerprint": fingerprint, "config": config, "rng": torch.get_rng_state()}, state_path)
