@@ -34,7 +34,7 @@ import numpy as np
 from .closed_loop import _WORK_ROWS
 from .dataset import DatasetError, KernelStore, pack_triangle, triangle_size
 from .kernel import solve_kernel
-from .scenario import BUILTIN, ScenarioError, load_scenario, resolve
+from .scenario import BUILTIN, ScenarioError, load_scenario, resolve, steps_of
 from .simulate import build_loop
 
 __all__ = ["RECIPES", "resolve_recipe", "generate", "GenerateReport"]
@@ -69,7 +69,7 @@ def resolve_recipe(source, *, plants: int | None = None, overrides: dict | None 
             raise ScenarioError(f"unknown key dataset.{key}; expected one of {sorted(DATASET_DEFAULTS)}")
     dataset.update(extra)
     config = resolve(raw, plants=plants, overrides=overrides)
-    steps = round(config["grid"]["t_end"] / config["grid"]["dt"])
+    steps = steps_of(config)
     for key in ("sample_every", "memory_budget_mb", "chunk_rows"):
         value = dataset[key]
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:

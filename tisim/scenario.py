@@ -48,7 +48,7 @@ from typing import Any
 
 import tomllib
 
-__all__ = ["DEFAULTS", "BUILTIN", "load_scenario", "resolve", "parse_assignment", "ScenarioError"]
+__all__ = ["DEFAULTS", "BUILTIN", "load_scenario", "resolve", "parse_assignment", "steps_of", "ScenarioError"]
 
 
 class ScenarioError(ValueError):
@@ -182,16 +182,13 @@ def resolve(source: str | Path | dict, *, plants: int | None = None, overrides: 
     grid["nx"] = _number(grid["nx"], "grid.nx", integer=True, minimum=3)
     grid["dt"] = _number(grid["dt"], "grid.dt", positive=True)
     grid["t_end"] = _number(grid["t_end"], "grid.t_end", positive=True)
-    steps = round(grid["t_end"] / grid["dt"])
-    if steps < 1 or abs(steps * grid["dt"] - grid["t_end"]) > 1e-9 * grid["t_end"]:
-        raise ScenarioError(f"grid.t_end = {grid['t_end']} is not a whole number of steps of grid.dt = {grid['dt']}")
-    from .grid import max_stable_dt
+    from .grid import Grid
 
-    if grid["dt"] > max_stable_dt(grid["nx"]):
-        raise ScenarioError(
-            f"grid.dt = {grid['dt']:.6g} is above the explicit stability bound for grid.nx = {grid['nx']}:"
-            f" the largest stable dt is {max_stable_dt(grid['nx']):.6g}"
-        )
+    try:  # one place checks stability and whole steps: the Grid
+        Grid(grid["nx"], dt=grid["dt"]).steps_for(grid["t_end"])
+    except ValueError as error:
+        key = "grid.t_end" if "whole number" in str(error) else "grid.dt"
+        raise ScenarioError(f"{key}: {error}") from None
     lam = plant["lambda"]
     if not isinstance(lam, dict) or lam.get("family") not in _FAMILY_KEYS:
         raise ScenarioError(f"plant.lambda.family must be one of {sorted(_FAMILY_KEYS)}, got {lam!r}")
@@ -231,3 +228,10 @@ def resolve(source: str | Path | dict, *, plants: int | None = None, overrides: 
                                      allow_none=True)
     output["divergence_bound"] = _number(output["divergence_bound"], "output.divergence_bound", positive=True)
     return config
+
+
+def steps_of(config: dict) -> int:
+    """The number of time steps of a resolved scenario."""
+    from .grid import Grid
+
+    return Grid(config["grid"]["nx"], dt=config["grid"]["dt"]).steps_for(config["grid"]["t_end"])

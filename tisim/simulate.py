@@ -19,7 +19,7 @@ from . import families
 from .backend import ensure_initialized
 from .closed_loop import SCALARS, ClosedLoop, LoopLogs
 from .grid import Grid
-from .scenario import resolve
+from .scenario import resolve, steps_of
 
 __all__ = ["simulate", "SimulationResult", "build_plants", "build_loop", "l2_norm"]
 
@@ -128,7 +128,7 @@ def simulate(scenario="seed", *, plants: int | None = None, overrides: dict | No
     config = resolve(scenario, plants=plants, overrides=merged)
     runtime = ensure_initialized()
     loop, lam, parameters = build_loop(config, kernel_function)
-    steps = round(config["grid"]["t_end"] / config["grid"]["dt"])
+    steps = steps_of(config)
     callback = (lambda done: progress(done, steps)) if progress else None
     start = time.perf_counter()
     logs = loop.run(steps, progress=callback, reference_kernels=config["kernel"]["reference"])

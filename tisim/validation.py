@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["constant_kernel", "constant_inverse_kernel", "plant_mode_solution", "bessel_ratio"]
+__all__ = ["constant_kernel", "constant_inverse_kernel", "plant_mode_solution", "bessel_ratio", "triangle_rel_l2"]
 
 
 def bessel_ratio(z2: np.ndarray, sign: float) -> np.ndarray:
@@ -57,5 +57,3 @@ def triangle_rel_l2(k: np.ndarray, k_ref: np.ndarray) -> np.ndarray:
     ref = np.where(mask, k_ref, 0.0)
     return np.sqrt((diff**2).sum(axis=(-2, -1)) / (ref**2).sum(axis=(-2, -1)))
 
-
-__all__.append("triangle_rel_l2")
