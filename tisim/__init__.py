@@ -3,14 +3,20 @@
 Numerics run in Taichi; :func:`init` picks the backend (nothing starts Taichi at import).
 """
 
-from . import families, validation
-from .backend import init
-from .closed_loop import BACKENDS, ClosedLoop
-from .grid import Grid, max_stable_dt
-from .kernel import SCHEMES, solve_kernel, solve_kernel_boundary
-from .plant import PlantStepper
-from .simulate import SimulationResult, simulate
-from .transforms import QUADRATURES, adjoint_integral, backstepping_transform
+import os
+
+# Taichi prints a banner line at import; tisim's commands print their own output (set
+# ENABLE_TAICHI_HEADER_PRINT=1 to see it again).
+os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
+
+from . import families, validation  # noqa: E402
+from .backend import init  # noqa: E402
+from .closed_loop import BACKENDS, ClosedLoop  # noqa: E402
+from .grid import Grid, max_stable_dt  # noqa: E402
+from .kernel import SCHEMES, solve_kernel, solve_kernel_boundary  # noqa: E402
+from .plant import PlantStepper  # noqa: E402
+from .simulate import SimulationResult, simulate  # noqa: E402
+from .transforms import QUADRATURES, adjoint_integral, backstepping_transform  # noqa: E402
 
 __version__ = "0.1.0"
 

@@ -9,8 +9,10 @@ Taichi; objects holding Taichi fields from before must be rebuilt.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes.util
 import os
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,15 +65,17 @@ def init(arch: str = "auto", precision: str = "f64", *, debug: bool = False) -> 
         arch = "cuda" if _cuda_driver_present() else "cpu"
     ti_arch = ti.cuda if arch == "cuda" else ti.cpu
     default_fp = ti.f64 if precision == "f64" else ti.f32
-    ti.init(
-        arch=ti_arch,
-        default_fp=default_fp,
-        default_ip=ti.i32,
-        debug=debug,
-        log_level=ti.WARN,
-        offline_cache=True,
-        fast_math=False,  # IEEE semantics: a plant gives the same bits alone, in a batch, serial or parallel
-    )
+    # ti.init prints "[Taichi] Starting on arch=..." unconditionally: keep it off stdout
+    with contextlib.redirect_stdout(sys.stderr):
+        ti.init(
+            arch=ti_arch,
+            default_fp=default_fp,
+            default_ip=ti.i32,
+            debug=debug,
+            log_level=ti.WARN,
+            offline_cache=True,
+            fast_math=False,  # IEEE semantics: a plant gives the same bits alone, in a batch, serial or parallel
+        )
     actual = ti.lang.impl.current_cfg().arch
     _generation += 1
     _runtime = Runtime(arch="cuda" if actual == ti.cuda else "cpu", precision=precision)
