@@ -50,8 +50,8 @@ def test_matches_independent_numpy_loop(scheme, quadrature, lambda_bar, update_e
         u_ref, a_ref = reference.closed_loop_numpy(lam[b], np.full(nx, 25.0), u0, gain=50.0, dt=dt, steps=steps,
                                                    scheme=scheme, quadrature=quadrature, lambda_bar=lambda_bar,
                                                    update_every=update_every)
-        np.testing.assert_allclose(logs.extra["final_u"][b], u_ref, rtol=1e-9, atol=1e-11)
-        np.testing.assert_allclose(logs.extra["final_lambda_hat"][b], a_ref, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(logs.final_u[b], u_ref, rtol=1e-9, atol=1e-11)
+        np.testing.assert_allclose(logs.final_lambda_hat[b], a_ref, rtol=1e-9, atol=1e-9)
 
 
 def test_open_loop_grows_and_exact_kernel_gives_target_decay():
@@ -73,7 +73,7 @@ def test_trapezoid_control_law_solves_for_the_boundary_value():
     lam = tisim.families.chebyshev(nx, 9.0)
     loop = ClosedLoop(tisim.Grid(nx, dt=2e-4), lam, backend="exact", scheme="second_order", quadrature="trapezoid")
     logs = loop.run(37)
-    u = logs.extra["final_u"][0]
+    u = logs.final_u[0]
     k_row = tisim.solve_kernel(lam, "second_order")[-1]
     f = k_row * u
     trapezoid = (f.sum() - 0.5 * (f[0] + f[-1])) / (nx - 1)
@@ -96,7 +96,7 @@ def test_batch_equals_each_plant_alone():
     together = loop.run(2000)
     for b in range(3):
         alone = ClosedLoop(tisim.Grid(101, dt=1e-5), lam[b], scheme="seed", quadrature="seed").run(2000)
-        np.testing.assert_array_equal(together.extra["final_u"][b], alone.extra["final_u"][0])
+        np.testing.assert_array_equal(together.final_u[b], alone.final_u[0])
         np.testing.assert_array_equal(together.scalars[:, b], alone.scalars[:, 0])
 
 
@@ -109,7 +109,7 @@ def test_diverging_plant_is_stopped_without_disturbing_the_others():
     assert logs.diverged.tolist() == [False, True, False]
     assert 0 < logs.diverged_time[1] < 0.03
     alone = ClosedLoop(tisim.Grid(nx, dt=1e-5), good, backend="open", divergence_bound=1e6).run(3000)
-    np.testing.assert_array_equal(logs.extra["final_u"][0], alone.extra["final_u"][0])
+    np.testing.assert_array_equal(logs.final_u[0], alone.final_u[0])
     assert np.isnan(logs.series("u_l2")[-1, 1]) and np.isfinite(logs.series("u_l2")[-1, 0])
 
 
@@ -126,7 +126,7 @@ def test_neural_plug_in_point_equals_fd():
                         update_every=5).run(200)
     fd = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="fd", update_every=5).run(200)
     assert len(calls) == 40 and calls[0] == (2, nx)
-    np.testing.assert_allclose(neural.extra["final_u"], fd.extra["final_u"], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(neural.final_u, fd.final_u, rtol=1e-12, atol=1e-12)
 
     def broken(lambda_hat):
         return np.zeros((2, nx, nx - 1))

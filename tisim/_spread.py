@@ -5,7 +5,7 @@ range(B)`` runs on one thread unless it has about 1024 iterations or more,
 whatever the work per iteration (8 plants x 5 ms each took as long as on one
 thread).  Looping over ``B * spread`` iterations and working on every
 ``spread``-th one gives the pool enough items to split, and the 2x comes back
-(bench/kernel.py shows it).  On CUDA the extra iterations are idle threads of
+(measured: 2 to 256 plants of 5 ms each ran 1.5-2.0x faster than on one thread).  On CUDA the extra iterations are idle threads of
 a launch that is tiny anyway.
 
 Pattern inside a kernel::

@@ -28,7 +28,7 @@ exceeds ``divergence_bound`` is stopped and flagged; its later log entries stay 
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import taichi as ti
@@ -285,8 +285,9 @@ class LoopLogs:
     lambda_hat: np.ndarray
     diverged: np.ndarray
     diverged_time: np.ndarray
-    kernel_error: np.ndarray | None = None  # (L, B) rel. L2 of the backend's kernel vs FD, when asked
-    extra: dict = field(default_factory=dict)
+    final_u: np.ndarray  # (B, N) state at the end of the run
+    final_lambda_hat: np.ndarray  # (B, N)
+    kernel_error: np.ndarray | None = None  # (L, field plants) rel. L2 of the backend's kernel vs FD, when asked
 
     def series(self, name: str) -> np.ndarray:
         """One logged scalar, shape (L, B)."""
@@ -445,9 +446,9 @@ class ClosedLoop:
             lambda_hat=log_lam_hat[: entries * self.field_plants * n].reshape(entries, self.field_plants, n),
             diverged=status[0::2].astype(bool),
             diverged_time=np.where(status[0::2] == 1, status[1::2] * self.grid.dt, np.nan),
+            final_u=u,
+            final_lambda_hat=lam_hat,
         )
-        logs.extra["final_u"] = u
-        logs.extra["final_lambda_hat"] = lam_hat
         if reference_kernels:
             logs.kernel_error = self._kernel_errors(logs)
         return logs

@@ -133,7 +133,7 @@ def simulate(scenario="seed", *, plants: int | None = None, overrides: dict | No
     start = time.perf_counter()
     logs = loop.run(steps, progress=callback, reference_kernels=config["kernel"]["reference"])
     wall = time.perf_counter() - start
-    final_u, final_lambda_hat = logs.extra["final_u"], logs.extra["final_lambda_hat"]
+    final_u, final_lambda_hat = logs.final_u, logs.final_lambda_hat
     diverged = logs.diverged
     summary = {
         "plants": loop.batch,
