@@ -117,17 +117,31 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
             work[a_off + j] = 0.0
         last = 0
         if ti.static(not stored):
+            # One pass per row: the sweep makes row i+1 while the forward integral of row i+1
+            # and the adjoint share of row i are accumulated (kernel_next_row, fused).  The
+            # weights below are those of forward_weight / adjoint_weight, edge by edge.
             kernel_factors(lam_hat, b, work, f_off, n, dx)
             kernel_first_rows(lam_hat, b, work, base, base + n, dx)
-            if transforms:
-                _process_row(work, base, work, u_off, w_off, a_off, 0, n, dx, quadrature)
-                _process_row(work, base + n, work, u_off, w_off, a_off, 1, n, dx, quadrature)
+            diagonal_weight = 1.0 if ti.static(quadrature == 0) else 0.5  # adjoint, node m at x_m
+            last_weight = 0.0 if ti.static(quadrature == 0) else 0.5  # forward, node j = m
+            work[w_off] = work[u_off]  # k(0, 0) = 0: w(0) = u(0), no adjoint share
+            w_cur = work[u_off + 1] - dx * last_weight * work[base + n + 1] * work[u_off + 1]
+            work[w_off + 1] = w_cur
             for i in range(1, n - 1):
-                nxt = base + ((i + 1) % 3) * n
-                kernel_next_row(lam_hat, b, work, f_off, base + ((i - 1) % 3) * n, base + (i % 3) * n, nxt, i, dx,
-                                scheme)
-                if transforms:
-                    _process_row(work, nxt, work, u_off, w_off, a_off, i + 1, n, dx, quadrature)
+                cur, nxt = base + (i % 3) * n, base + ((i + 1) % 3) * n
+                interior = kernel_next_row(lam_hat, b, work, f_off, base + ((i - 1) % 3) * n, cur, nxt, i, dx,
+                                           scheme, True, u_off, a_off, w_cur)
+                work[a_off + i] = work[a_off + i] + diagonal_weight * work[cur + i] * w_cur
+                total = interior + work[nxt + i] * work[u_off + i] + last_weight * work[nxt + i + 1] * work[u_off + i + 1]
+                w_cur = work[u_off + i + 1] - dx * total
+                work[w_off + i + 1] = w_cur
+            # the last row's adjoint share (x_m = 1): seed weight 1 everywhere; trapezoid 1/2, none at x = 1
+            final = base + ((n - 1) % 3) * n
+            scale = w_cur if ti.static(quadrature == 0) else 0.5 * w_cur
+            for j in range(1, n - 1):
+                work[a_off + j] = work[a_off + j] + work[final + j] * scale
+            if ti.static(quadrature == 0):
+                work[a_off + n - 1] = work[a_off + n - 1] + work[final + n - 1] * w_cur
             last = base + ((n - 1) % 3) * n
         else:
             kb = store_base + b * n * n

@@ -60,7 +60,7 @@ def kernel_factors(a: ti.template(), b, rows: ti.template(), f_off, n, dx):
 
 @ti.func
 def kernel_next_row(a: ti.template(), b, rows: ti.template(), f_off, off_prev, off_cur, off_next, i, dx,
-                    scheme: ti.template()):
+                    scheme: ti.template(), fused: ti.template() = False, u_off=0, a_off=0, w_cur=0.0):
     """Row ``i + 1`` (entries 0..i+1) from rows ``i`` (at ``off_cur``) and ``i - 1`` (``off_prev``), i >= 1.
 
     Arrays are flat (1-D) with explicit offsets: indexing a 1-D ndarray runs about
@@ -73,14 +73,24 @@ def kernel_next_row(a: ti.template(), b, rows: ti.template(), f_off, off_prev, o
         k[i+1,i] = k[i,i] - dx/2 a[i];  k[i+1,i+1] = k[i,i] - dx/4 (a[i-1] + a[i])
     second order (scheme 1): the characteristic-rectangle identity with a midpoint diagonal,
         k[i+1,i] = k[i,i-1] - dx/2 a[i] + dx^2/2 a[i] k[i,i];  k[i+1,i+1] = k[i,i] - dx/4 (a[i] + a[i+1])
+
+    ``fused`` (the closed loop): in the same pass over the interior, also return
+    ``sum_j k[i+1,j] rows[u_off + j]`` and add ``k[i,j] w_cur`` to ``rows[a_off + j]``: the
+    forward transform of the new row and the adjoint integral's share of the current row,
+    while both rows are in registers.  Returns 0 when not fused.
     """
     half_dx2 = 0.5 * dx * dx
     rows[off_next] = 0.0
     left = rows[off_cur]  # k[i, j-1], k[i, j] carried in registers along the row
     middle = rows[off_cur + 1]
+    total = 0.0
     for j in range(1, i):
         right = rows[off_cur + j + 1]
-        rows[off_next + j] = -rows[off_prev + j] + (left + right) * rows[f_off + j]
+        value = -rows[off_prev + j] + (left + right) * rows[f_off + j]
+        rows[off_next + j] = value
+        if ti.static(fused):
+            total += value * rows[u_off + j]
+            rows[a_off + j] = rows[a_off + j] + middle * w_cur  # plain store: `+=` would be atomic
         left = middle
         middle = right
     diagonal = rows[off_cur + i]
@@ -91,6 +101,7 @@ def kernel_next_row(a: ti.template(), b, rows: ti.template(), f_off, off_prev, o
     else:
         rows[off_next + i] = rows[off_cur + i - 1] - 0.5 * dx * a_i + half_dx2 * a_i * diagonal
         rows[off_next + i + 1] = diagonal - 0.25 * dx * (a_i + a[b, i + 1])
+    return total
 
 
 @ti.func
