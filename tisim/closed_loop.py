@@ -241,38 +241,33 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
                         status[2 * b] = 1
                         status[2 * b + 1] = step + 1
 
-    @ti.kernel
-    def parallel(u: ti.types.ndarray(ndim=2), lam: ti.types.ndarray(ndim=2), lam_hat: ti.types.ndarray(ndim=2),
-                 work: ti.types.ndarray(ndim=1), fparams: ti.types.ndarray(ndim=1),
-                 iparams: ti.types.ndarray(ndim=1), status: ti.types.ndarray(ndim=1),
-                 log_scalars: ti.types.ndarray(ndim=1), log_u: ti.types.ndarray(ndim=1),
-                 log_lam_hat: ti.types.ndarray(ndim=1)):
-        # Parallel over plants (spread outer loop); each thread runs its plant through
-        # every step of the chunk.
-        batch, n = u.shape[0], u.shape[1]
-        dx = 1.0 / (n - 1)
-        spread = spread_factor(batch)
-        for task in range(batch * spread):
-            if task % spread == 0:
-                advance_plant(task // spread, n, dx, fparams, iparams, u, lam, lam_hat, work, status,
-                              log_scalars, log_u, log_lam_hat, batch)
+    def make(serial: bool):
+        @ti.kernel
+        def run(u: ti.types.ndarray(ndim=2), lam: ti.types.ndarray(ndim=2), lam_hat: ti.types.ndarray(ndim=2),
+                work: ti.types.ndarray(ndim=1), fparams: ti.types.ndarray(ndim=1),
+                iparams: ti.types.ndarray(ndim=1), status: ti.types.ndarray(ndim=1),
+                log_scalars: ti.types.ndarray(ndim=1), log_u: ti.types.ndarray(ndim=1),
+                log_lam_hat: ti.types.ndarray(ndim=1)):
+            # Parallel over plants (spread outer loop), each thread running its plant through
+            # every step of the chunk; or, for one plant, the same on one thread (a serialised
+            # loop body runs faster than a parallel one, measured).
+            batch, n = u.shape[0], u.shape[1]
+            dx = 1.0 / (n - 1)
+            if ti.static(serial):
+                ti.loop_config(serialize=True)
+                for b in range(batch):
+                    advance_plant(b, n, dx, fparams, iparams, u, lam, lam_hat, work, status, log_scalars, log_u,
+                                  log_lam_hat, batch)
+            else:
+                spread = spread_factor(batch)
+                for task in range(batch * spread):
+                    if task % spread == 0:
+                        advance_plant(task // spread, n, dx, fparams, iparams, u, lam, lam_hat, work, status,
+                                      log_scalars, log_u, log_lam_hat, batch)
 
-    @ti.kernel
-    def serial(u: ti.types.ndarray(ndim=2), lam: ti.types.ndarray(ndim=2), lam_hat: ti.types.ndarray(ndim=2),
-               work: ti.types.ndarray(ndim=1), fparams: ti.types.ndarray(ndim=1),
-               iparams: ti.types.ndarray(ndim=1), status: ti.types.ndarray(ndim=1),
-               log_scalars: ti.types.ndarray(ndim=1), log_u: ti.types.ndarray(ndim=1),
-               log_lam_hat: ti.types.ndarray(ndim=1)):
-        # The same on one thread: for a single plant the serial code runs ~2x faster than
-        # the body of a parallel loop (measured, bench/closed_loop.py).
-        batch, n = u.shape[0], u.shape[1]
-        dx = 1.0 / (n - 1)
-        ti.loop_config(serialize=True)
-        for b in range(batch):
-            advance_plant(b, n, dx, fparams, iparams, u, lam, lam_hat, work, status, log_scalars, log_u,
-                          log_lam_hat, batch)
+        return Launcher(run)
 
-    return Launcher(serial), Launcher(parallel)
+    return make(True), make(False)
 
 
 _LOOP_KERNELS: dict = {}

@@ -127,30 +127,29 @@ def _make_solve_kernels(scheme: int):
     about 10 us per argument, several times the N = 101 sweep itself.
     """
 
-    @ti.kernel
-    def parallel(a: ti.types.ndarray(ndim=2), k: ti.types.ndarray(ndim=1)):
-        # Parallel over plants: the outermost loop, spread (see tisim._spread) so that
-        # Taichi's CPU pool really uses every core for small batches; one thread
-        # sweeps one triangle serially.
-        n = a.shape[1]
-        dx = 1.0 / (n - 1)
-        batch = a.shape[0]
-        spread = spread_factor(batch)
-        for task in range(batch * spread):
-            if task % spread == 0:
-                sweep_full(a, k, 0, task // spread, n, dx, scheme)
+    def make(serial: bool):
+        @ti.kernel
+        def solve(a: ti.types.ndarray(ndim=2), k: ti.types.ndarray(ndim=1)):
+            # Parallel over plants: the outermost loop, spread (see tisim._spread) so that
+            # Taichi's CPU pool really uses every core for small batches; one thread sweeps
+            # one triangle serially.  ``serial``: the same loop on one thread, for a handful
+            # of plants, where the pool's wake-up (up to ~100 us here) costs more than the sweeps.
+            n = a.shape[1]
+            dx = 1.0 / (n - 1)
+            batch = a.shape[0]
+            if ti.static(serial):
+                ti.loop_config(serialize=True)
+                for b in range(batch):
+                    sweep_full(a, k, 0, b, n, dx, scheme)
+            else:
+                spread = spread_factor(batch)
+                for task in range(batch * spread):
+                    if task % spread == 0:
+                        sweep_full(a, k, 0, task // spread, n, dx, scheme)
 
-    @ti.kernel
-    def serial(a: ti.types.ndarray(ndim=2), k: ti.types.ndarray(ndim=1)):
-        # The same loop run by one thread: for a handful of plants the thread pool's
-        # wake-up (up to ~100 us here) costs more than the sweeps themselves.
-        n = a.shape[1]
-        dx = 1.0 / (n - 1)
-        ti.loop_config(serialize=True)
-        for b in range(a.shape[0]):
-            sweep_full(a, k, 0, b, n, dx, scheme)
+        return Launcher(solve)
 
-    return Launcher(serial), Launcher(parallel)
+    return make(True), make(False)
 
 
 _SOLVE_KERNELS = {code: _make_solve_kernels(code) for code in SCHEMES.values()}
@@ -161,8 +160,8 @@ def sweep_rolling(a: ti.template(), b, rows: ti.template(), row_base, n, dx, sch
     """Sweep plant b's triangle on a rolling buffer ``rows[row_base : row_base + 4 n]``.
 
     The buffer holds the interior factors, then three rows.  Returns the offset of
-    the last row, k(1, y).  Nothing else is kept: 4 N values per plant, what the
-    closed loop needs.
+    the last row, k(1, y).  Nothing else is kept: 4 N values per plant.  The closed
+    loop uses the same layout, with its integrals fused into the row pass.
     """
     f_off = row_base
     base = row_base + n
@@ -181,26 +180,26 @@ def _make_boundary_kernel(scheme: int):
         for j in range(n):
             out[b, j] = rows[last + j]
 
-    @ti.kernel
-    def parallel(a: ti.types.ndarray(ndim=2), rows: ti.types.ndarray(ndim=1), out: ti.types.ndarray(ndim=2)):
-        # Parallel over plants (spread outer loop); each thread sweeps its triangle on
-        # a rolling buffer and copies out the last row.
-        batch, n = a.shape[0], a.shape[1]
-        dx = 1.0 / (n - 1)
-        spread = spread_factor(batch)
-        for task in range(batch * spread):
-            if task % spread == 0:
-                one_plant(a, rows, out, task // spread, n, dx)
+    def make(serial: bool):
+        @ti.kernel
+        def boundary_row(a: ti.types.ndarray(ndim=2), rows: ti.types.ndarray(ndim=1), out: ti.types.ndarray(ndim=2)):
+            # Parallel over plants (spread outer loop) or serial for a handful; each thread
+            # sweeps its triangle on a rolling buffer and copies out the last row.
+            batch, n = a.shape[0], a.shape[1]
+            dx = 1.0 / (n - 1)
+            if ti.static(serial):
+                ti.loop_config(serialize=True)
+                for b in range(batch):
+                    one_plant(a, rows, out, b, n, dx)
+            else:
+                spread = spread_factor(batch)
+                for task in range(batch * spread):
+                    if task % spread == 0:
+                        one_plant(a, rows, out, task // spread, n, dx)
 
-    @ti.kernel
-    def serial(a: ti.types.ndarray(ndim=2), rows: ti.types.ndarray(ndim=1), out: ti.types.ndarray(ndim=2)):
-        batch, n = a.shape[0], a.shape[1]
-        dx = 1.0 / (n - 1)
-        ti.loop_config(serialize=True)
-        for b in range(batch):
-            one_plant(a, rows, out, b, n, dx)
+        return Launcher(boundary_row)
 
-    return Launcher(serial), Launcher(parallel)
+    return make(True), make(False)
 
 
 _BOUNDARY_KERNELS = {code: _make_boundary_kernel(code) for code in SCHEMES.values()}
