@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 _SUFFIX = "sampled on x_j = j/(N-1), j = 0..N-1"
@@ -11,7 +13,7 @@ def as_real_array(value, name: str, dtype) -> np.ndarray:
     """``value`` as a C-contiguous array of ``dtype``; refuses non-real or non-finite data."""
     if type(value) is np.ndarray and value.dtype == dtype and value.flags.c_contiguous:
         # fast path (the common case): a sum is NaN/inf iff an entry is (or it overflows)
-        if np.isfinite(value.sum()):
+        if math.isfinite(value.sum()):
             return value
     array = np.asarray(value)
     if array.dtype == object or not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
