@@ -494,7 +494,9 @@ class ClosedLoop:
         for entry in range(len(logs.time)):
             lam_hat = logs.lambda_hat[entry]
             ok = np.flatnonzero(np.isfinite(lam_hat).all(axis=1))
-            if len(ok):
+            if len(ok) and self.backend == "fd":
+                errors[entry, ok] = 0.0  # the backend is the reference
+            elif len(ok):
                 errors[entry, ok] = triangle_rel_l2(self.backend_kernels(lam_hat[ok], ok),
                                                     solve_kernel(lam_hat[ok], self.scheme))
         return errors

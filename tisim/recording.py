@@ -136,7 +136,8 @@ def record_simulation(result, path: str | Path, *, plants: list[int] | None = No
             recording.send_columns(f"{base}/series/{key}", indexes=index,
                                    columns=rr.Scalars.columns(scalars=scalars[:, SCALARS.index(key)]))
         if result.config["kernel"]["reference"] and logs.kernel_error is not None:
-            reference = solve_kernel(lam_hat, result.config["kernel"]["scheme"])
+            reference = kernels if result.config["kernel"]["backend"] == "fd" else \
+                solve_kernel(lam_hat, result.config["kernel"]["scheme"])
             recording.log(f"{base}/kernel_error", rr.Image.from_fields(format=fmt), static=True)
             errors = np.stack([_colormap(np.abs(k - r), mask, signed=False) for k, r in zip(kernels, reference, strict=True)])
             recording.send_columns(f"{base}/kernel_error", indexes=index,
