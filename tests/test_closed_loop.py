@@ -210,3 +210,15 @@ def test_example_scenarios_resolve():
     for path in examples:
         config = resolve(path)
         assert config["grid"]["nx"] >= 3
+
+
+def test_neural_backend_survives_a_diverging_plant():
+    nx = 21
+    lam = np.stack([tisim.families.chebyshev(nx, 9.0), np.full(nx, 3000.0)])
+    loop = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="neural", divergence_bound=1e6,
+                      kernel_function=lambda a: tisim.solve_kernel(a))
+    logs = loop.run(400)
+    assert logs.diverged.tolist() == [False, True]
+    alone = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam[0], backend="neural",
+                       kernel_function=lambda a: tisim.solve_kernel(a)).run(400)
+    np.testing.assert_array_equal(logs.final_u[0], alone.final_u[0])

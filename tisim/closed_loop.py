@@ -438,8 +438,10 @@ class ClosedLoop:
         done = 0
         while True:
             end = min(steps, done + chunk)
-            if self.backend == "neural":
-                kernel_view[:] = self._neural_kernels(lam_hat)
+            if self.backend == "neural":  # stopped plants get the kernel of their lambda_hat(0)
+                stopped = status[0::2, None] == 1
+                kernel_view[:] = self._neural_kernels(np.where(stopped, self.lambda_hat0, lam_hat) if stopped.any()
+                                                      else lam_hat)
             iparams[_I_N0], iparams[_I_N1], iparams[_I_FINAL] = done, end, int(end == steps)
             kernel(u, self.lam, lam_hat, work, fparams, iparams, status, log_scalars, log_u, log_lam_hat)
             done = end
