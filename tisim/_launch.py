@@ -17,7 +17,7 @@ import numpy as np
 
 from . import backend
 
-__all__ = ["Launcher"]
+__all__ = ["Launcher", "Variants"]
 
 
 class Launcher:
@@ -60,3 +60,16 @@ class Launcher:
             self._fast = False
             return None
         return backend._generation, context, compiled, prog
+
+
+class Variants:
+    """A kernel built twice, serialised and parallel: the CPU runs batches below ``serial_below``
+    on one thread (the pool's wake-up costs more than it gives them); CUDA always runs parallel."""
+
+    def __init__(self, make, serial_below: int) -> None:
+        self.serial, self.parallel = Launcher(make(True)), Launcher(make(False))
+        self.serial_below = serial_below
+
+    def __call__(self, batch: int, *arrays: np.ndarray) -> None:
+        serial = batch < self.serial_below and backend.ensure_initialized().arch == "cpu"
+        (self.serial if serial else self.parallel)(*arrays)

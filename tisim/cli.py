@@ -19,11 +19,31 @@ def _overrides(assignments: tuple[str, ...]) -> dict:
     return merged
 
 
-def _progress_bar(total: int, unit: str, desc: str):
-    """A tqdm bar on a terminal, nothing in scripts and CI (tqdm's disable=None)."""
-    from tqdm import tqdm
+class _Progress:
+    """A tqdm bar on a terminal, nothing in scripts and CI (tqdm's disable=None).
 
-    return tqdm(total=total, unit=unit, desc=desc, disable=None, dynamic_ncols=True, file=sys.stderr)
+    Made on the first report (when the total is known); ``with`` closes it.
+    """
+
+    def __init__(self, unit: str, desc: str) -> None:
+        self.unit, self.desc, self.bar = unit, desc, None
+
+    def __call__(self, done: int, total: int, **postfix) -> None:
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, unit=self.unit, desc=self.desc, disable=None, dynamic_ncols=True,
+                            file=sys.stderr)
+        self.bar.update(done - self.bar.n)
+        if postfix:
+            self.bar.set_postfix(**postfix)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 _arch = click.option("--arch", type=click.Choice(["auto", "cpu", "cuda"]), default="cpu", show_default=True,
@@ -56,18 +76,8 @@ def simulate(scenario, plants, assignments, out_dir, record_path, record_plants,
 
     tisim.init(arch=arch, precision=precision)
     try:
-        overrides = _overrides(assignments)
-        bar = None
-
-        def progress(done, total):
-            nonlocal bar
-            if bar is None:
-                bar = _progress_bar(total, "step", "simulate")
-            bar.update(done - bar.n)
-
-        result = tisim.simulate(scenario, plants=plants, overrides=overrides, progress=progress)
-        if bar is not None:
-            bar.close()
+        with _Progress("step", "simulate") as progress:
+            result = tisim.simulate(scenario, plants=plants, overrides=_overrides(assignments), progress=progress)
     except (ScenarioError, ValueError) as error:
         raise click.ClickException(str(error)) from None
     out = result.save(out_dir)
@@ -104,22 +114,12 @@ def generate(recipe, out_path, plants, assignments, arch, precision):
     from tisim.generate import generate as run_generate
 
     tisim.init(arch=arch, precision=precision)
-    bar = None
-
-    def progress(done, total, rows):
-        nonlocal bar
-        if bar is None:
-            bar = _progress_bar(total, "plant", "generate")
-        bar.update(done - bar.n)
-        bar.set_postfix(pairs=rows)
-
     try:
-        report = run_generate(recipe, out_path, plants=plants, overrides=_overrides(assignments), progress=progress)
+        with _Progress("plant", "generate") as bar:
+            report = run_generate(recipe, out_path, plants=plants, overrides=_overrides(assignments),
+                                  progress=lambda done, total, rows: bar(done, total, pairs=rows))
     except (ScenarioError, DatasetError, ValueError) as error:
         raise click.ClickException(str(error)) from None
-    finally:
-        if bar is not None:
-            bar.close()
     click.echo(f"{report.rows} pairs in {report.path} ({report.batches} batches, {report.new_batches} new) in"
                f" {report.wall_s:.2f} s, {report.pairs_per_s:.0f} pairs/s, {report.bytes_on_disk / 2**20:.1f} MiB on disk")
 
@@ -137,24 +137,13 @@ def train(data_path, config_name, out_dir, epochs, max_minutes, seed):
     """Train a DeepONet on DATA; resumes from OUT/train_state.pt if present. Torch picks CUDA where present."""
     from tisim.training import train as run_train
 
-    bar = None
-
-    def progress(epoch, total, loss, test_error):
-        nonlocal bar
-        if bar is None:
-            bar = _progress_bar(total, "epoch", "train")
-            bar.update(epoch - 1)
-        bar.update(1)
-        bar.set_postfix(loss=f"{loss:.3g}", test_rel_l2=f"{test_error:.3%}")
-
     try:
-        metrics = run_train(data_path, config_name, out_dir, epochs=epochs, seed=seed, max_minutes=max_minutes,
-                            progress=progress)
+        with _Progress("epoch", "train") as bar:
+            metrics = run_train(data_path, config_name, out_dir, epochs=epochs, seed=seed, max_minutes=max_minutes,
+                                progress=lambda epoch, total, loss, test: bar(epoch, total, loss=f"{loss:.3g}",
+                                                                               test_rel_l2=f"{test:.3%}"))
     except ValueError as error:
         raise click.ClickException(str(error)) from None
-    finally:
-        if bar is not None:
-            bar.close()
     test = metrics["test"] or {}
     click.echo(f"{metrics['epochs_done']} epochs in {metrics['train_seconds']:.1f} s; test rel. L2 mean "
                f"{test.get('mean', float('nan')):.3%}, median {test.get('median', float('nan')):.3%}, "

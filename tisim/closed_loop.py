@@ -34,7 +34,7 @@ import numpy as np
 import taichi as ti
 
 from . import _checks
-from ._launch import Launcher
+from ._launch import Variants
 from ._spread import spread_factor
 from .backend import ensure_initialized
 from .grid import Grid
@@ -95,6 +95,10 @@ def _process_row(rows: ti.template(), off, work: ti.template(), u_off, w_off, a_
     for j in range(m):
         work[a_off + j] = work[a_off + j] + rows[off + j] * scale
     work[a_off + m] = work[a_off + m] + rows[off + m] * diagonal
+
+
+#: Below this many plants the CPU backend runs the loop on one thread.
+SERIAL_BELOW = 2
 
 
 def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
@@ -265,15 +269,13 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
                         advance_plant(task // spread, n, dx, fparams, iparams, u, lam, lam_hat, work, status,
                                       log_scalars, log_u, log_lam_hat, batch)
 
-        return Launcher(run)
+        return run
 
-    return make(True), make(False)
+    return Variants(make, SERIAL_BELOW)
 
 
 _LOOP_KERNELS: dict = {}
 
-#: Below this many plants the CPU backend runs the loop on one thread.
-SERIAL_BELOW = 2
 
 
 
@@ -426,8 +428,7 @@ class ClosedLoop:
         iparams[_I_FIELD_PLANTS] = self.field_plants
         iparams[_I_UPDATE_EVERY] = self.update_every
         iparams[_I_SWEEP] = int(self.backend == "fd")
-        serial, parallel = _loop_kernel(self._scheme_id, self._quadrature_id, self.stored)
-        kernel = serial if (ensure_initialized().arch == "cpu" and batch < SERIAL_BELOW) else parallel
+        kernel = _loop_kernel(self._scheme_id, self._quadrature_id, self.stored)
         kernel_view = work[scratch : scratch + batch * n * n].reshape(batch, n, n) if self.stored else None
         if self.backend in ("frozen", "exact"):
             kernel_view[:] = solve_kernel(self.lambda_hat0 if self.backend == "frozen" else self.lam, self.scheme)
@@ -443,7 +444,7 @@ class ClosedLoop:
                 kernel_view[:] = self._neural_kernels(np.where(stopped, self.lambda_hat0, lam_hat) if stopped.any()
                                                       else lam_hat)
             iparams[_I_N0], iparams[_I_N1], iparams[_I_FINAL] = done, end, int(end == steps)
-            kernel(u, self.lam, lam_hat, work, fparams, iparams, status, log_scalars, log_u, log_lam_hat)
+            kernel(batch, u, self.lam, lam_hat, work, fparams, iparams, status, log_scalars, log_u, log_lam_hat)
             done = end
             if progress is not None:
                 progress(done)

@@ -21,7 +21,7 @@ import numpy as np
 import taichi as ti
 
 from . import _checks
-from ._launch import Launcher
+from ._launch import Variants
 from ._spread import spread_factor
 from .backend import ensure_initialized
 
@@ -119,6 +119,10 @@ def sweep_full(a: ti.template(), k: ti.template(), base, b, n, dx, scheme: ti.te
         kernel_next_row(a, b, k, f_off, k_off + (i - 1) * n, k_off + i * n, k_off + (i + 1) * n, i, dx, scheme)
 
 
+#: Below this many plants the CPU backend sweeps on one thread (see tisim._launch.Variants).
+SERIAL_BELOW = 32
+
+
 def _make_solve_kernels(scheme: int):
     """The serial and parallel full-triangle kernels for one scheme.
 
@@ -147,9 +151,9 @@ def _make_solve_kernels(scheme: int):
                     if task % spread == 0:
                         sweep_full(a, k, 0, task // spread, n, dx, scheme)
 
-        return Launcher(solve)
+        return solve
 
-    return make(True), make(False)
+    return Variants(make, SERIAL_BELOW)
 
 
 _SOLVE_KERNELS = {code: _make_solve_kernels(code) for code in SCHEMES.values()}
@@ -197,24 +201,18 @@ def _make_boundary_kernel(scheme: int):
                     if task % spread == 0:
                         one_plant(a, rows, out, task // spread, n, dx)
 
-        return Launcher(boundary_row)
+        return boundary_row
 
-    return make(True), make(False)
+    return Variants(make, SERIAL_BELOW)
 
 
 _BOUNDARY_KERNELS = {code: _make_boundary_kernel(code) for code in SCHEMES.values()}
 
-#: Below this many plants the CPU backend sweeps on one thread (see _make_solve_kernels).
-SERIAL_BELOW = 32
-
-
-def launch_solve(a: np.ndarray, scheme_id: int, arch: str) -> np.ndarray:
+def launch_solve(a: np.ndarray, scheme_id: int) -> np.ndarray:
     """Sweep checked, C-contiguous ``a`` (B, N); returns the zero-initialised, filled (B, N, N) kernels."""
     batch, n = a.shape
     buffer = np.zeros(batch * n * n + batch * n, dtype=a.dtype)  # triangles, then scratch factors
-    serial, parallel = _SOLVE_KERNELS[scheme_id]
-    kernel = serial if (arch == "cpu" and batch < SERIAL_BELOW) else parallel
-    kernel(a, buffer)
+    _SOLVE_KERNELS[scheme_id](batch, a, buffer)
     return buffer[: batch * n * n].reshape(batch, n, n)  # a C-contiguous view
 
 
@@ -235,7 +233,7 @@ def solve_kernel(lambda_hat, scheme: str = "second_order") -> np.ndarray:
     runtime = ensure_initialized()
     code = scheme_code(scheme)
     a, batched = _checks.as_profile_batch(lambda_hat, "lambda_hat", runtime.dtype)
-    k = launch_solve(a, code, runtime.arch)
+    k = launch_solve(a, code)
     return k if batched else k[0]
 
 
@@ -252,6 +250,5 @@ def solve_kernel_boundary(lambda_hat, scheme: str = "second_order") -> np.ndarra
     batch, n = a.shape
     rows = np.empty(batch * 4 * n, dtype=runtime.dtype)
     out = np.empty((batch, n), dtype=runtime.dtype)
-    serial, parallel = _BOUNDARY_KERNELS[code]
-    (serial if (runtime.arch == "cpu" and batch < SERIAL_BELOW) else parallel)(a, rows, out)
+    _BOUNDARY_KERNELS[code](batch, a, rows, out)
     return out if batched else out[0]
