@@ -42,7 +42,7 @@ from .kernel import kernel_factors, kernel_first_rows, kernel_next_row, scheme_c
 from .plant import ftcs_interior
 from .transforms import forward_weight, quadrature_code
 
-__all__ = ["BACKENDS", "SCALARS", "ClosedLoop", "LoopLogs", "KernelFunction"]
+__all__ = ["BACKENDS", "SCALARS", "ClosedLoop", "LoopLogs", "KernelFunction", "loop_memory_per_plant"]
 
 #: Kernel backends: fd (sweep), frozen (k of lambda_hat(0)), exact (k of lambda), open (U = 0),
 #: neural (a Python callable lambda_hat (B, N) -> kernels (B, N, N)).
@@ -60,9 +60,9 @@ _WORK_ROWS = 7  # factor, three kernel rows, u copy, w_hat, A
 
 
 @ti.func
-def _process_row(rows: ti.template(), off, work: ti.template(), u_off, w_off, a_off, m, n, dx,
-                 quadrature: ti.template()):
-    """Row m of the kernel (at ``rows[off:]``): w_hat[m] = u[m] - int_0^{x_m} k u, then A[j] += k[m, j] w_hat[m] dx-weights.
+def _process_row(work: ti.template(), off, u_off, w_off, a_off, m, n, dx, quadrature: ti.template()):
+    """Row m of a stored kernel (at ``work[off:]``): w_hat[m] = u[m] - int_0^{x_m} k u, then the
+    adjoint share A[j] += k[m, j] w_hat[m] (times the quadrature weights).
 
     The weights of :func:`tisim.transforms.forward_weight` / ``adjoint_weight``, written as a plain
     inner loop plus end corrections (branch-free inner loops run about twice as fast).
@@ -72,16 +72,16 @@ def _process_row(rows: ti.template(), off, work: ti.template(), u_off, w_off, a_
     s0, s1, s2, s3 = 0.0, 0.0, 0.0, 0.0
     for q in range(m // 4):
         j = 4 * q
-        s0 += rows[off + j] * work[u_off + j]
-        s1 += rows[off + j + 1] * work[u_off + j + 1]
-        s2 += rows[off + j + 2] * work[u_off + j + 2]
-        s3 += rows[off + j + 3] * work[u_off + j + 3]
+        s0 += work[off + j] * work[u_off + j]
+        s1 += work[off + j + 1] * work[u_off + j + 1]
+        s2 += work[off + j + 2] * work[u_off + j + 2]
+        s3 += work[off + j + 3] * work[u_off + j + 3]
     for j in range(m - m % 4, m):
-        s0 += rows[off + j] * work[u_off + j]
+        s0 += work[off + j] * work[u_off + j]
     total = (s0 + s1) + (s2 + s3)
     if ti.static(quadrature == 1):
         if m > 0:
-            total += 0.5 * (rows[off + m] * work[u_off + m] - rows[off] * work[u_off])
+            total += 0.5 * (work[off + m] * work[u_off + m] - work[off] * work[u_off])
     w_m = work[u_off + m] - dx * total
     work[w_off + m] = w_m
     scale, diagonal = w_m, w_m
@@ -93,8 +93,8 @@ def _process_row(rows: ti.template(), off, work: ti.template(), u_off, w_off, a_
     # plain stores, not `+=`: Taichi makes `+=` on global memory atomic inside parallel loops,
     # a CAS loop per element that made this 6x slower (each plant owns its row anyway)
     for j in range(m):
-        work[a_off + j] = work[a_off + j] + rows[off + j] * scale
-    work[a_off + m] = work[a_off + m] + rows[off + m] * diagonal
+        work[a_off + j] = work[a_off + j] + work[off + j] * scale
+    work[a_off + m] = work[a_off + m] + work[off + m] * diagonal
 
 
 #: Below this many plants the CPU backend runs the loop on one thread.
@@ -153,7 +153,7 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
                 sweep_full(lam_hat, work, store_base, b, n, dx, scheme)  # B kernels, then B factor rows
             if transforms:
                 for m in range(n):
-                    _process_row(work, kb + m * n, work, u_off, w_off, a_off, m, n, dx, quadrature)
+                    _process_row(work, kb + m * n, u_off, w_off, a_off, m, n, dx, quadrature)
             last = kb + (n - 1) * n
         return last
 
@@ -305,6 +305,14 @@ class LoopLogs:
         return self.scalars[:, :, SCALARS.index(name)]
 
 
+def loop_memory_per_plant(nx: int, log_entries: int, *, stored: bool, field_fraction: float = 1.0,
+                          itemsize: int = 8) -> int:
+    """Bytes one plant needs in the loop: state (3N), scratch (7N), a stored kernel (N^2 + N, if
+    any) and its logs (6 scalars per entry, plus u and lambda_hat for the field plants)."""
+    logs = log_entries * (len(SCALARS) + 2 * nx * field_fraction)
+    return int(itemsize * (3 * nx + _WORK_ROWS * nx + (nx * nx + nx if stored else 0) + logs))
+
+
 class ClosedLoop:
     """B adaptive closed loops built once from the physics and the grid, then run.
 
@@ -392,9 +400,9 @@ class ClosedLoop:
 
     def memory_per_plant_bytes(self, steps: int) -> int:
         """State, scratch, stored kernel and logs of one plant for a run of ``steps`` steps."""
-        n, item = self.grid.nx, np.dtype(self._dtype).itemsize
-        logs = (steps // self.log_every + 1) * (len(SCALARS) + 2 * n * self.field_plants / self.batch)
-        return int(item * (3 * n + _WORK_ROWS * n + (n * n if self.stored else 0) + logs))
+        return loop_memory_per_plant(self.grid.nx, steps // self.log_every + 1, stored=self.stored,
+                                     field_fraction=self.field_plants / self.batch,
+                                     itemsize=np.dtype(self._dtype).itemsize)
 
     def run(self, steps: int, *, progress: Callable[[int], None] | None = None,
             reference_kernels: bool = False, chunk_steps: int = 5000) -> LoopLogs:

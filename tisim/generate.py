@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .closed_loop import _WORK_ROWS
+from .closed_loop import loop_memory_per_plant
 from .dataset import DatasetError, KernelStore, pack_triangle, triangle_size
 from .kernel import solve_kernel
 from .scenario import BUILTIN, ScenarioError, load_scenario, resolve, steps_of
@@ -94,13 +94,16 @@ def _fingerprint(config: dict) -> str:
 
 
 def batch_plants_for(config: dict) -> int:
-    """Plants per batch: fixed, or what the memory budget allows (state, logs, kernels of a plant)."""
+    """Plants per batch: fixed, or what the memory budget allows (the loop, then a plant's rows and kernels)."""
     dataset = config["dataset"]
     if dataset["batch_plants"]:
         return dataset["batch_plants"]
     nx, samples = config["grid"]["nx"], dataset["samples_per_plant"]
-    per_plant = 8 * (10 * nx + _WORK_ROWS * nx + samples * (3 * nx + 2 * triangle_size(nx)) + 2 * nx * nx)
-    return max(1, min(config["plant"]["plants"], dataset["memory_budget_mb"] * 2**20 // per_plant))
+    # per plant: the loop and the batch's rows (lambda_hat, lambda_true, packed kernels); once per
+    # batch: one plant's (samples, N, N) kernels while they are solved and packed
+    per_plant = loop_memory_per_plant(nx, samples, stored=False) + 8 * samples * (2 * nx + triangle_size(nx))
+    budget = max(dataset["memory_budget_mb"] * 2**20 - 8 * samples * nx * nx, per_plant)
+    return max(1, min(config["plant"]["plants"], budget // per_plant))
 
 
 @dataclass
