@@ -124,6 +124,14 @@ def test_sweep_experiment_with_the_tiny_model(tiny_model, tmp_path):
     assert report["results"]["chebyshev/neural"]["kernel_rel_l2_mean"] > 0
     assert (tmp_path / "sweep" / "report.md").exists()
     assert (tmp_path / "sweep" / "sweep-chebyshev-worst.rrd").stat().st_size > 0
+    neural = report["results"]["chebyshev/neural"]
+    assert neural["kernel_rel_l2_quantiles"]["0.5"] <= neural["kernel_rel_l2_max"]
+    # started again with the same arguments, the finished runs are kept (nothing is rerun)
+    messages = []
+    again = run_sweep(root / "model", tmp_path / "sweep", plants=6, t_end=0.005, neural_update_every=5,
+                      log=messages.append)
+    assert again["results"] == json.loads(json.dumps(report["results"]))
+    assert all("kept" in m for m in messages) and len(messages) == 6
 
 
 def test_streaming_training_from_the_store(tiny_model, tmp_path):

@@ -179,6 +179,10 @@ def run_sweep(model: str | Path, out_dir: str | Path = "runs/sweep", *, plants: 
 
     The grid is the model's; the neural kernel is refreshed every ``neural_update_every``
     steps (one batched forward pass for all plants), fd and frozen as their names say.
+    Every plant's fields are logged (every 1000 steps), so the kernel error is measured on
+    every plant and the recorded worst case is the worst of all.  ``sweep.json`` is
+    rewritten after each of the six runs; started again with the same arguments, a sweep
+    keeps the runs it had finished.
     """
     from .operator import load_operator
     from .recording import record_simulation
@@ -196,42 +200,69 @@ def run_sweep(model: str | Path, out_dir: str | Path = "runs/sweep", *, plants: 
     }
     report: dict = {"plants": plants, "t_end": t_end, "model": str(model), "nx": nx,
                     "neural_update_every": neural_update_every, "results": {}}
+    state = out / "sweep.json"
+    if state.exists():
+        try:
+            earlier = json.loads(state.read_text())
+        except (OSError, ValueError):
+            earlier = {}
+        if {k: earlier.get(k) for k in report if k != "results"} == {k: v for k, v in report.items() if k != "results"}:
+            report["results"] = earlier.get("results", {})
     for family, overrides in families.items():
         if overrides["plant"]["plants"] == 0:
             continue
         for backend in ("fd", "neural", "frozen"):
+            key = f"{family}/{backend}"
+            if key in report["results"]:
+                log(f"sweep: {key} done in an earlier run, kept")
+                continue
             log(f"sweep: {family} x {overrides['plant']['plants']} plants, {backend} kernel")
             kernel = {"backend": backend, "scheme": "seed", "quadrature": "seed", "reference": backend == "neural"}
             if backend == "neural":
                 kernel.update(model=str(model), update_every=neural_update_every)
             run = simulate("seed", grid={"t_end": t_end, "nx": nx}, kernel=kernel,
-                           output={"log_every": 1000, "field_plants": min(overrides["plant"]["plants"], 64)},
-                           **overrides)
-            final = np.array([np.inf if v is None else v for v in run.summary["final_u_l2"]])
-            initial = run.logs.series("u_l2")[0]
-            regulated = final < 1e-2 * initial
-            entry = {"plants": run.summary["plants"], "wall_s": run.summary["wall_s"],
-                     "plant_steps_per_s": run.summary["plant_steps_per_s"],
-                     "regulated_fraction": float(regulated.mean()),
-                     "diverged_fraction": float(np.mean(run.summary["diverged"])),
-                     "final_u_l2_quantiles": {q: float(np.quantile(final[np.isfinite(final)], q)) if np.isfinite(final).any() else None
-                                              for q in (0.1, 0.5, 0.9)}}
+                           output={"log_every": 1000, "field_plants": overrides["plant"]["plants"]}, **overrides)
+            entry = _sweep_entry(run)
             if backend == "neural":
-                entry["kernel_rel_l2_mean"] = run.summary.get("kernel_rel_l2_mean")
-                entry["kernel_rel_l2_max"] = run.summary.get("kernel_rel_l2_max")
-                worst = int(np.argmax(np.where(np.arange(len(final)) < run.logs.u.shape[1], final, -np.inf)))
-                entry["worst_plant"] = worst
-                record_simulation(run, recordings / f"sweep-{family}-worst.rrd", plants=[worst])
-            report["results"][f"{family}/{backend}"] = entry
-    (out / "sweep.json").write_text(json.dumps(report, indent=2))
+                record_simulation(run, recordings / f"sweep-{family}-worst.rrd", plants=[entry["worst_plant"]])
+            report["results"][key] = entry
+            state.write_text(json.dumps(report, indent=2))
     lines = ["# tisim sweep", "", f"{plants} unseen plants to t = {t_end} on N = {nx}; neural kernel refreshed every"
-             f" {neural_update_every} steps; regulated means final ||u|| < 1% of the initial", "",
-             "| family / kernel | plants | regulated | diverged | final ||u|| p10 / p50 / p90 | kernel rel. L2 mean / max | wall s |",
+             f" {neural_update_every} steps; regulated means final ||u|| < 1% of the initial; the kernel error is"
+             " each plant's mean relative L2 error along its trajectory (every 1000 steps)", "",
+             "| family / kernel | plants | regulated | diverged | final ||u|| p10 / p50 / p90 | kernel rel. L2 p50 / p90 / max | wall s |",
              "|---|---|---|---|---|---|---|"]
     for key, e in report["results"].items():
         q = e["final_u_l2_quantiles"]
-        kernel = (f"{e['kernel_rel_l2_mean']:.2%} / {e['kernel_rel_l2_max']:.2%}" if e.get("kernel_rel_l2_mean") is not None else "-")
+        k = e.get("kernel_rel_l2_quantiles")
+        kernel = f"{k['0.5']:.2%} / {k['0.9']:.2%} / {e['kernel_rel_l2_max']:.2%}" if k else "-"
         lines.append(f"| {key} | {e['plants']} | {e['regulated_fraction']:.1%} | {e['diverged_fraction']:.1%} | "
-                     f"{_fmt(q[0.1], '.3g')} / {_fmt(q[0.5], '.3g')} / {_fmt(q[0.9], '.3g')} | {kernel} | {e['wall_s']:.1f} |")
+                     f"{_fmt(q['0.1'], '.3g')} / {_fmt(q['0.5'], '.3g')} / {_fmt(q['0.9'], '.3g')} | {kernel} | {e['wall_s']:.1f} |")
     (out / "report.md").write_text("\n".join(lines) + "\n")
     return report
+
+
+def _quantiles(values: np.ndarray, qs=(0.1, 0.5, 0.9)) -> dict | None:
+    finite = values[np.isfinite(values)]
+    return {str(q): float(np.quantile(finite, q)) for q in qs} if finite.size else None
+
+
+def _sweep_entry(run) -> dict:
+    """One sweep run's figures: regulated and diverged fractions, final ||u|| and kernel error spread."""
+    final = np.array([np.inf if v is None else v for v in run.summary["final_u_l2"]])
+    regulated = final < 1e-2 * run.logs.series("u_l2")[0]
+    entry = {"plants": run.summary["plants"], "wall_s": run.summary["wall_s"],
+             "plant_steps_per_s": run.summary["plant_steps_per_s"],
+             "regulated_fraction": float(regulated.mean()),
+             "diverged_fraction": float(np.mean(run.summary["diverged"])),
+             "final_u_l2_quantiles": _quantiles(final) or {str(q): None for q in (0.1, 0.5, 0.9)},
+             "worst_plant": int(np.argmax(np.nan_to_num(final, nan=np.inf)))}
+    if run.logs.kernel_error is not None and np.isfinite(run.logs.kernel_error).any():
+        errors = run.logs.kernel_error
+        finite = np.isfinite(errors)
+        counts = finite.sum(axis=0)  # a plant stopped at once has no finite entry: NaN, left out below
+        per_plant = np.where(finite, errors, 0.0).sum(axis=0) / np.where(counts > 0, counts, np.nan)
+        entry["kernel_rel_l2_quantiles"] = _quantiles(per_plant)
+        entry["kernel_rel_l2_mean"] = float(np.nanmean(per_plant))
+        entry["kernel_rel_l2_max"] = float(errors[finite].max())
+    return entry
