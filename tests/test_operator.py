@@ -82,6 +82,13 @@ def test_resume_continues_from_the_saved_epoch(tiny_model, tmp_path):
     again = train(root / "tiny.zarr", "tiny", tmp_path / "m", epochs=4)
     assert first["epochs_done"] == 2 and again["epochs_done"] == 4
     assert [h["epoch"] for h in again["history"]] == [1, 2, 3, 4]
+    assert first["epochs_this_call"] == 2 and again["epochs_this_call"] == 2
+    # stopped after 2 epochs and continued gives the weights of 4 epochs without a stop
+    straight = train(root / "tiny.zarr", "tiny", tmp_path / "straight", epochs=4)
+    assert straight["train"] == again["train"]
+    resumed, whole = load_operator(tmp_path / "m").model, load_operator(tmp_path / "straight").model
+    for (name, a), (_, b) in zip(resumed.state_dict().items(), whole.state_dict().items(), strict=True):
+        assert torch.equal(a, b), name
 
 
 def test_wrong_grid_and_damaged_files_refused(tiny_model, tmp_path):

@@ -88,6 +88,7 @@ def run_seed_experiment(out_dir: str | Path = "runs/seed", *, quick: bool = Fals
     data = generate("seed", out / ("data/seed-quick.zarr" if quick else "data/seed.zarr"), overrides=dataset_overrides)
     step("dataset_s")
     report["dataset"] = {"path": str(data.path), "pairs": data.rows, "wall_s": timings["dataset_s"],
+                         "reused": data.new_batches == 0,  # made by an earlier run of the same recipe
                          "bytes_per_pair": data.bytes_on_disk / max(data.rows, 1)}
 
     log(f"4/6 training the DeepONet ('{'tiny' if quick else config}')")
@@ -99,6 +100,7 @@ def run_seed_experiment(out_dir: str | Path = "runs/seed", *, quick: bool = Fals
     step("train_s")
     report["training"] = {"name": "tiny" if quick else config, "model": str(model_dir), "epochs_done": metrics["epochs_done"],
                           "epochs_planned": metrics["epochs_planned"], "train_s": metrics["train_seconds"],
+                          "epochs_this_run": metrics["epochs_this_call"],
                           "test": metrics["test"], "train": metrics["train"]}
 
     log("5/6 adaptive loop, neural kernel, unseen plant g = 9")
@@ -154,8 +156,11 @@ def _markdown(report: dict) -> str:
         f"| neural loop ||u|| at t = {n['t_end']} | {_fmt(n['final_u_l2'])} | regulated to 0 |",
         f"| neural kernel rel. L2 along the g = 9 path (mean / max) | {n['kernel_rel_l2_mean']:.3%} / {n['kernel_rel_l2_max']:.3%} | under 3% |",
         f"| test split rel. L2 (mean / median / max) | {_fmt(test.get('mean'), '.3%')} / {_fmt(test.get('median'), '.3%')} / {_fmt(test.get('max'), '.3%')} | under 3% |",
-        f"| dataset: {d['pairs']} pairs | {d['wall_s']:.1f} s | over 1 hour (GPU) |",
-        f"| training ({tr['name']}, {tr['epochs_done']}/{tr['epochs_planned']} epochs) | {tr['train_s']:.0f} s | |",
+        f"| dataset: {d['pairs']} pairs | {'reused from an earlier run' if d.get('reused') else format(d['wall_s'], '.1f') + ' s'}"
+        " | over 1 hour (GPU) |",
+        f"| training ({tr['name']}, {tr['epochs_done']}/{tr['epochs_planned']} epochs"
+        f"{'' if tr.get('epochs_this_run', tr['epochs_done']) == tr['epochs_done'] else ', ' + str(tr['epochs_this_run']) + ' in this run'})"
+        f" | {tr['train_s']:.0f} s | |",
         f"| whole adaptive run, FD kernel | {f['wall_s']:.2f} s ({f['t_end']} s simulated) | 297 s |",
         f"| whole adaptive run, neural kernel | {n['wall_s']:.2f} s ({n['t_end']} s simulated) | 73.7 s |",
         "",

@@ -126,6 +126,8 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
                 yield train_lam[index], target[index]
 
     for epoch in range(start_epoch, epochs):
+        epoch_started = time.perf_counter()
+        generator.manual_seed(seed * 1_000_003 + epoch)  # each epoch's order from (seed, epoch): resume == no stop
         model.train()
         total, count = 0.0, 0
         for lam, goal in batches():
@@ -137,7 +139,8 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
             total, count = total + loss.item(), count + 1
         scheduler.step()
         test_error = evaluate(model, test_lam, test_k)["mean"] if len(test_rows) else float("nan")
-        history.append({"epoch": epoch + 1, "train_loss": total / max(count, 1), "test_rel_l2_mean": test_error})
+        history.append({"epoch": epoch + 1, "train_loss": total / max(count, 1), "test_rel_l2_mean": test_error,
+                        "seconds": time.perf_counter() - epoch_started})
         torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                     "scheduler": scheduler.state_dict(), "epoch": epoch + 1, "history": json.dumps(history),
                     "fingerprint": fingerprint, "config": config, "rng": torch.get_rng_state()}, state_path)
@@ -150,7 +153,9 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
                "test": evaluate(model, test_lam, test_k) if len(test_rows) else None,
                "g9_path": g9_path_error(model, store.attrs.get("recipe")),
                "epochs_done": history[-1]["epoch"] if history else 0, "epochs_planned": epochs,
-               "train_seconds": time.perf_counter() - started, "history": history}
+               "epochs_this_call": len(history) - start_epoch,
+               # every epoch's time, over the calls that made them (a resumed run counts the earlier ones too)
+               "train_seconds": sum(h.get("seconds", 0.0) for h in history), "history": history}
     save_operator(model, out, metadata={"config": config, "data": str(data), "data_fingerprint": fingerprint,
                                         "plan": plan.__dict__, "seed": seed, "metrics": metrics,
                                         "test_plants": np.unique(store.plant_ids()[test_rows]).tolist()})
