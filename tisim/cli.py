@@ -163,7 +163,8 @@ def experiment() -> None:
               help="Folder for the .rrd recordings (default recordings/, or OUT when --out is given).")
 @click.option("--config", "config_name", type=click.Choice(["light", "seed"]), default="light", show_default=True,
               help="DeepONet configuration to train.")
-@click.option("--max-train-minutes", type=float, default=8.0, show_default=True)
+@click.option("--max-train-minutes", type=float, default=8.0, show_default=True,
+              help="Stop training after the epoch that passes this; run again to continue it.")
 @_arch
 def experiment_seed(quick, out_dir, recordings_dir, config_name, max_train_minutes, arch):
     """Reproduce the paper's experiment end to end and write a report beside the paper's figures."""
