@@ -75,3 +75,17 @@ def test_experiment_seed_quick(tmp_path):
     for name in ("open", "fd", "neural"):
         assert (out / f"seed-{name}.rrd").stat().st_size > 0
     assert "| FD loop ||u|| at t = 0.5 |" in (out / "report.md").read_text()
+
+
+def test_heatmaps_share_one_colour_scale_across_frames():
+    from tisim.recording import _colormap
+
+    mask = np.tril(np.ones((4, 4), dtype=bool))
+    frames = np.stack([np.full((4, 4), 0.5), np.full((4, 4), 1.0)])
+    rgba = _colormap(frames, mask, signed=False)
+    assert rgba.shape == (2, 4, 4, 4)
+    assert (rgba[1][mask][:, 1] == 0).all()  # the largest error: full red
+    assert (np.abs(rgba[0][mask][:, 1].astype(int) - 127) <= 1).all()  # half of it: half as red
+    assert (rgba[..., 3][:, ~mask] == 0).all() and (rgba[..., 3][:, mask] == 255).all()
+    signed = _colormap(np.stack([-frames[1], frames[0]]), mask, signed=True)
+    assert (signed[0][mask][:, 2] == 255).all() and (signed[0][mask][:, 0] == 0).all()  # -max: full blue

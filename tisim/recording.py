@@ -33,8 +33,10 @@ _SERIES = {"U": "U(t)", "u_l2": "||u||", "lambda_err_l2": "||lambda - lambda_hat
 
 
 def _colormap(values: np.ndarray, mask: np.ndarray, *, signed: bool) -> np.ndarray:
-    """RGBA uint8 image of ``values`` (blue-white-red if signed, else white-to-red); transparent off ``mask``."""
-    finite = values[mask]
+    """RGBA uint8 images of ``values`` (..., N, N): blue-white-red if signed, else white-to-red;
+    transparent off ``mask``.  One colour scale for the whole stack (the largest |value| on the
+    mask over every frame), so that frames compare: a growing kernel or error looks like one."""
+    finite = values[..., mask]
     scale = float(np.abs(finite).max()) if finite.size else 1.0
     scale = scale if scale > 0 else 1.0
     t = np.clip(values / scale, -1.0, 1.0)
@@ -48,7 +50,7 @@ def _colormap(values: np.ndarray, mask: np.ndarray, *, signed: bool) -> np.ndarr
         rgba[..., 0] = 255
         rgba[..., 1] = 255 * (1 - t)
         rgba[..., 2] = 255 * (1 - t)
-    rgba[..., 3] = np.where(mask, 255, 0)
+    rgba[..., 3] = np.where(mask, 255, 0)  # broadcast over the frames
     return rgba
 
 
@@ -127,7 +129,7 @@ def record_simulation(result, path: str | Path, *, plants: list[int] | None = No
         recording.send_columns(f"{base}/kernel_row", indexes=index, columns=rr.LineStrips2D.columns(
             strips=[np.column_stack([x, row]) for row in kernels[:, -1, :]]).partition([1] * len(times)))
         recording.log(f"{base}/kernel", rr.Image.from_fields(format=fmt), static=True)
-        images = np.stack([_colormap(k, mask, signed=True) for k in kernels])
+        images = _colormap(kernels, mask, signed=True)
         recording.send_columns(f"{base}/kernel", indexes=index,
                                columns=rr.Image.columns(buffer=images.reshape(len(times), -1)))
         scalars = logs.scalars[ok, p]
@@ -139,7 +141,7 @@ def record_simulation(result, path: str | Path, *, plants: list[int] | None = No
             reference = kernels if result.config["kernel"]["backend"] == "fd" else \
                 solve_kernel(lam_hat, result.config["kernel"]["scheme"])
             recording.log(f"{base}/kernel_error", rr.Image.from_fields(format=fmt), static=True)
-            errors = np.stack([_colormap(np.abs(k - r), mask, signed=False) for k, r in zip(kernels, reference, strict=True)])
+            errors = _colormap(np.abs(kernels - reference), mask, signed=False)
             recording.send_columns(f"{base}/kernel_error", indexes=index,
                                    columns=rr.Image.columns(buffer=errors.reshape(len(times), -1)))
             recording.log(f"{base}/series/kernel_rel_l2", rr.SeriesLines(names=[f"kernel rel. L2 ({base})"]),
