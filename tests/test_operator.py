@@ -117,6 +117,35 @@ def test_neural_backend_runs_in_the_loop(tiny_model):
     assert run.summary["kernel_rel_l2_mean"] > 0
     with pytest.raises(OperatorError, match="nx = 21"):
         tisim.simulate("seed", kernel={"backend": "neural", "model": str(root / "model")}, grid={"t_end": 0.001})
+    # the in-place path (into the loop's own buffer) runs the same loop as the plain callable
+    function = load_operator(root / "model").kernel_function()
+    scenario = {k: v for k, v in TINY.items() if k != "dataset"}
+    plain = tisim.simulate(scenario, kernel={"backend": "neural", "model": str(root / "model")}, plant={"plants": 2},
+                           kernel_function=lambda a: function(a))
+    fast = tisim.simulate(scenario, kernel={"backend": "neural", "model": str(root / "model")}, plant={"plants": 2}, kernel_function=function)
+    np.testing.assert_array_equal(plain.logs.final_u, fast.logs.final_u)
+    np.testing.assert_array_equal(plain.logs.scalars, fast.logs.scalars)
+
+
+def test_neural_kernels_into_a_buffer(tiny_model):
+    root, _ = tiny_model
+    loaded = load_operator(root / "model")
+    function, model = loaded.kernel_function(), loaded.model
+    lam = np.random.default_rng(3).uniform(0, 50, (3, model.nx))
+    with torch.no_grad():
+        expected = model(torch.as_tensor(lam, dtype=torch.float32)).double().numpy()
+    np.testing.assert_array_equal(function(lam), expected)
+    out = np.full((3, model.nx, model.nx), 7.0)
+    assert function.into(lam, out) is out
+    lower = np.tril(np.ones((model.nx, model.nx), dtype=bool))
+    np.testing.assert_array_equal(out[:, lower], expected[:, lower])
+    assert (out[:, ~lower] == 7.0).all()  # above the diagonal: untouched
+    out32 = np.zeros((3, model.nx, model.nx), dtype=np.float32)
+    np.testing.assert_allclose(function.into(lam, out32), expected, rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="out must be"):
+        function.into(lam, np.zeros((2, model.nx, model.nx)))
+    with pytest.raises(ValueError, match="out must be"):
+        function.into(lam, np.zeros((3, model.nx, model.nx))[:, :, ::-1])
 
 
 def test_sweep_experiment_with_the_tiny_model(tiny_model, tmp_path):

@@ -449,8 +449,8 @@ class ClosedLoop:
             end = min(steps, done + chunk)
             if self.backend == "neural":  # stopped plants get the kernel of their lambda_hat(0)
                 stopped = status[0::2, None] == 1
-                kernel_view[:] = self._neural_kernels(np.where(stopped, self.lambda_hat0, lam_hat) if stopped.any()
-                                                      else lam_hat)
+                self._neural_kernels(np.where(stopped, self.lambda_hat0, lam_hat) if stopped.any() else lam_hat,
+                                     out=kernel_view)
             iparams[_I_N0], iparams[_I_N1], iparams[_I_FINAL] = done, end, int(end == steps)
             kernel(batch, u, self.lam, lam_hat, work, fparams, iparams, status, log_scalars, log_u, log_lam_hat)
             done = end
@@ -473,13 +473,25 @@ class ClosedLoop:
             logs.kernel_error = self._kernel_errors(logs)
         return logs
 
-    def _neural_kernels(self, lam_hat: np.ndarray) -> np.ndarray:
-        kernels = np.asarray(self.kernel_function(lam_hat))
-        expected = (self.batch, self.grid.nx, self.grid.nx)
-        if kernels.shape != expected:
-            raise ValueError(f"kernel_function returned shape {kernels.shape}, expected {expected}")
+    def _neural_kernels(self, lam_hat: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The plug-in's kernels for ``lam_hat``, checked; written into ``out`` when given.
+
+        A plug-in with an ``into(lambda_hat, out)`` method (:class:`tisim.operator.NeuralKernels`)
+        writes straight into ``out``; any other callable's result is checked and copied.
+        """
+        writer = getattr(self.kernel_function, "into", None)
+        if out is not None and writer is not None:
+            writer(lam_hat, out)
+            kernels = out
+        else:
+            kernels = np.asarray(self.kernel_function(lam_hat))
+            expected = (self.batch, self.grid.nx, self.grid.nx)
+            if kernels.shape != expected:
+                raise ValueError(f"kernel_function returned shape {kernels.shape}, expected {expected}")
         if not np.isfinite(kernels).all():
             raise ValueError("kernel_function returned non-finite kernels")
+        if out is not None and kernels is not out:
+            out[:] = kernels
         return kernels
 
     def backend_kernels(self, lambda_hat: np.ndarray, plants: np.ndarray) -> np.ndarray:

@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 __all__ = ["ARCHITECTURES", "Architecture", "DeepONet", "save_operator", "load_operator", "OperatorError",
-           "LoadedOperator", "default_device"]
+           "LoadedOperator", "NeuralKernels", "default_device"]
 
 _ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU, "tanh": nn.Tanh, "silu": nn.SiLU, "sigmoid": nn.Sigmoid}
 
@@ -161,16 +161,44 @@ class LoadedOperator:
     info: dict
     device: torch.device
 
-    def kernel_function(self):
+    def kernel_function(self) -> NeuralKernels:
         """The closed loop's plug-in: numpy lambda_hat (B, N) -> numpy kernels (B, N, N), on the model's device."""
-        dtype = next(self.model.parameters()).dtype
+        return NeuralKernels(self.model, self.device)
 
-        def kernels(lambda_hat: np.ndarray) -> np.ndarray:
-            with torch.no_grad():
-                batch = torch.as_tensor(np.asarray(lambda_hat), dtype=dtype, device=self.device)
-                return self.model(batch).to(torch.float64).cpu().numpy()
 
-        return kernels
+class NeuralKernels:
+    """``lambda_hat (B, N) -> kernels (B, N, N)`` (float64 numpy, zero above the diagonal) through a model.
+
+    :meth:`into` writes the triangle into a caller's array instead (the closed loop's own
+    kernel buffer): no (B, N, N) temporaries, which at B = 500 cost 3x the forward pass.
+    """
+
+    def __init__(self, model: DeepONet, device: torch.device) -> None:
+        self.model, self.device = model, device
+        self.dtype = next(model.parameters()).dtype
+        n = model.nx
+        self._flat_index = (model.tri_rows * n + model.tri_cols).cpu()  # row-major positions of the triangle
+
+    def __call__(self, lambda_hat: np.ndarray) -> np.ndarray:
+        lambda_hat = np.asarray(lambda_hat)
+        out = np.zeros((lambda_hat.shape[0], self.model.nx, self.model.nx))
+        return self.into(lambda_hat, out)
+
+    def into(self, lambda_hat: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """Write the kernels of ``lambda_hat`` (B, N) on and below the diagonal of ``out``
+        ((B, N, N), float64 or float32, C-contiguous, writable); entries above the diagonal are
+        left as they are."""
+        n = self.model.nx
+        if (out.dtype not in (np.float64, np.float32) or not out.flags.c_contiguous or not out.flags.writeable
+                or out.shape != (len(lambda_hat), n, n)):
+            raise ValueError(f"out must be a writable C-contiguous float64/float32 array of shape "
+                             f"({len(lambda_hat)}, {n}, {n}), got {out.dtype} {out.shape}")
+        target = torch.from_numpy(out).view(len(lambda_hat), n * n)  # shares out's memory
+        with torch.inference_mode():
+            batch = torch.as_tensor(np.asarray(lambda_hat), dtype=self.dtype, device=self.device)
+            packed = self.model.forward_packed(batch).to(target.dtype).cpu()
+            target.index_copy_(1, self._flat_index, packed)
+        return out
 
 
 def load_operator(directory: str | Path, *, nx: int | None = None, device: torch.device | None = None) -> LoadedOperator:
