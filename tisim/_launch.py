@@ -36,9 +36,11 @@ class Launcher:
     def __call__(self, *arrays: np.ndarray) -> None:
         entry = self._entry
         if entry is not None and entry[0] == backend._generation:
-            _, context, compiled, prog = entry
+            _, context, compiled, prog, element_dims = entry
             for index, array in enumerate(arrays):
-                context.set_arg_external_array_with_shape((index,), array.ctypes.data, array.nbytes, array.shape, 0)
+                # the array's own shape, without the element dims of a vector/matrix dtype (as Taichi does)
+                shape = array.shape[: array.ndim - element_dims[index]] if element_dims[index] else array.shape
+                context.set_arg_external_array_with_shape((index,), array.ctypes.data, array.nbytes, shape, 0)
             prog.launch_kernel(compiled, context)
             return
         runtime = backend.ensure_initialized()
@@ -49,6 +51,7 @@ class Launcher:
     def _capture(self, arrays):
         try:
             from taichi.lang import impl
+            from taichi.types import primitive_types
 
             primal = self._kernel._primal
             key = primal.ensure_compiled(*arrays)
@@ -56,10 +59,17 @@ class Launcher:
             prog = impl.get_runtime().prog
             compiled = prog.compile_kernel(prog.config(), prog.get_device_caps(), t_kernel)
             context = t_kernel.make_launch_context()
-        except (AttributeError, KeyError, TypeError):  # a Taichi without these internals
+            element_dims = []
+            for argument in primal.arguments:
+                dtype = getattr(argument.annotation, "dtype", None)
+                element_dims.append(0 if dtype is None or id(dtype) in primitive_types.type_ids else dtype.ndim)
+        except (AttributeError, KeyError, TypeError, ImportError):  # a Taichi without these internals
             self._fast = False
             return None
-        return backend._generation, context, compiled, prog
+        if len(element_dims) != len(arrays) or any(a.ndim <= e for a, e in zip(arrays, element_dims, strict=True)):
+            self._fast = False  # not the all-ndarray kernel this launcher is for
+            return None
+        return backend._generation, context, compiled, prog, tuple(element_dims)
 
 
 class Variants:

@@ -38,7 +38,7 @@ from ._launch import Variants
 from ._spread import spread_factor
 from .backend import ensure_initialized
 from .grid import Grid
-from .kernel import kernel_factors, kernel_first_rows, kernel_next_row, scheme_code, solve_kernel, sweep_full
+from .kernel import kernel_row_ends, scheme_code, solve_kernel, sweep_full
 from .plant import ftcs_interior
 from .transforms import forward_weight, quadrature_code
 
@@ -100,53 +100,134 @@ def _process_row(work: ti.template(), off, u_off, w_off, a_off, m, n, dx, quadra
 #: Below this many plants the CPU backend runs the loop on one thread.
 SERIAL_BELOW = 2
 
+#: Components of a plant's lane vector at node j (the ``fd`` path's scratch): the sweep's
+#: factor 1 + lambda_hat dx^2 / 2, three rolling kernel rows, u, w_hat, A, one spare.
+_LANE_FACTOR, _LANE_U, _LANE_W, _LANE_A = 0, 4, 5, 6
+_LANES = 8
 
-def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
-    """The chunk kernel for one (scheme, quadrature, storage) combination."""
+
+@ti.func
+def _fused_row(lanes: ti.template(), lb, lam_hat: ti.template(), b, i, dx, w_cur, diagonal_weight, last_weight,
+               scheme: ti.template(), prev: ti.template(), cur: ti.template(), nxt: ti.template()):
+    """One pass over row i of plant b's kernel (``lanes[lb + j]``, rows in components prev/cur/nxt):
+
+    row i+1 of the sweep (:func:`tisim.kernel.kernel_next_row`'s recursion and
+    :func:`tisim.kernel.kernel_row_ends`), the forward integral of row i+1 and the adjoint
+    share of row i (``A[j] += k[i, j] w_hat[i]``), while both rows are in registers.
+    Returns w_hat[i+1].
+
+    All of a node's values sit in one 8-vector, so an iteration computes one index
+    instead of seven (Taichi indexes in i32 and reloads the base pointer after every
+    store; this layout ran 1.4x faster), and two columns per iteration with two partial
+    sums break the chain of dependent adds (another 1.3x).  Plain stores, not ``+=``:
+    inside a parallel loop Taichi makes ``+=`` on global memory atomic.
+    """
+    left = lanes[lb][cur]  # k[i, j-1], k[i, j] carried in registers along the row
+    middle = lanes[lb + 1][cur]
+    lanes[lb][nxt] = 0.0
+    t0, t1 = 0.0, 0.0
+    for q in range((i - 1) // 2):
+        j = 2 * q + 1
+        e1 = lanes[lb + j]
+        e2 = lanes[lb + j + 1]
+        r1 = e2[cur]
+        r2 = lanes[lb + j + 2][cur]
+        v1 = -e1[prev] + (left + r1) * e1[_LANE_FACTOR]
+        v2 = -e2[prev] + (middle + r2) * e2[_LANE_FACTOR]
+        lanes[lb + j][nxt] = v1
+        lanes[lb + j + 1][nxt] = v2
+        t0 += v1 * e1[_LANE_U]
+        t1 += v2 * e2[_LANE_U]
+        lanes[lb + j][_LANE_A] = e1[_LANE_A] + middle * w_cur
+        lanes[lb + j + 1][_LANE_A] = e2[_LANE_A] + r1 * w_cur
+        left = r1
+        middle = r2
+    if (i - 1) % 2 == 1:
+        j = i - 1
+        e = lanes[lb + j]
+        value = -e[prev] + (left + lanes[lb + j + 1][cur]) * e[_LANE_FACTOR]
+        lanes[lb + j][nxt] = value
+        t0 += value * e[_LANE_U]
+        lanes[lb + j][_LANE_A] = e[_LANE_A] + middle * w_cur
+    on = lanes[lb + i]
+    ends = kernel_row_ends(lam_hat, b, i, on[cur], lanes[lb + i - 1][cur], dx, scheme)
+    lanes[lb + i][nxt] = ends[0]
+    lanes[lb + i + 1][nxt] = ends[1]
+    lanes[lb + i][_LANE_A] = on[_LANE_A] + diagonal_weight * on[cur] * w_cur
+    u_next = lanes[lb + i + 1][_LANE_U]
+    total = (t0 + t1) + ends[0] * on[_LANE_U] + last_weight * ends[1] * u_next
+    w_next = u_next - dx * total
+    lanes[lb + i + 1][_LANE_W] = w_next
+    return w_next
+
+
+def _make_loop_kernel(scheme: int, quadrature: int, stored: bool, precision: str):
+    """The chunk kernel for one (scheme, quadrature, storage, precision) combination."""
+    lane = ti.types.vector(_LANES, ti.f64 if precision == "f64" else ti.f32)
 
     @ti.func
-    def evaluate(b, n, dx, u: ti.template(), lam_hat: ti.template(), work: ti.template(), store_base, sweep_now,
-                 transforms):
+    def evaluate(b, n, dx, u: ti.template(), lam_hat: ti.template(), work: ti.template(), lanes: ti.template(),
+                 store_base, sweep_now, transforms):
         """Kernel rows for plant b (sweep or stored), and w_hat, A if ``transforms``.
 
-        Everything lives in the one flat ``work`` array (per-plant scratch, then the stored
-        kernels from ``store_base``): the inner loops run 3x faster reading one array than two.
-        Returns the offset of k(1, .) in ``work``.
+        The fd path sweeps on the plant's lane vectors; the stored path reads the one flat
+        ``work`` array (per-plant scratch, then the stored kernels from ``store_base``: its inner
+        loops run 3x faster reading one array than two).  Either leaves w_hat, A and k(1, .) in
+        ``work`` and returns the offset of k(1, .) there.
         """
         wb = b * _WORK_ROWS * n
-        f_off, base = wb, wb + n
+        base = wb + n
         u_off, w_off, a_off = wb + 4 * n, wb + 5 * n, wb + 6 * n
         for j in range(n):
             work[u_off + j] = u[b, j]
             work[a_off + j] = 0.0
         last = 0
         if ti.static(not stored):
-            # One pass per row: the sweep makes row i+1 while the forward integral of row i+1
-            # and the adjoint share of row i are accumulated (kernel_next_row, fused).  The
-            # weights below are those of forward_weight / adjoint_weight, edge by edge.
-            kernel_factors(lam_hat, b, work, f_off, n, dx)
-            kernel_first_rows(lam_hat, b, work, base, base + n, dx)
+            # One pass per row (_fused_row) on the plant's lane vectors: the sweep makes row i+1
+            # while the forward integral of row i+1 and the adjoint share of row i accumulate.
+            # The weights are those of forward_weight / adjoint_weight, edge by edge.
+            lb = b * n
+            half_dx2 = 0.5 * dx * dx
+            for j in range(n):
+                lanes[lb + j] = ti.Vector([1.0 + lam_hat[b, j] * half_dx2, 0.0, 0.0, 0.0, u[b, j], 0.0, 0.0, 0.0])
             diagonal_weight = 1.0 if ti.static(quadrature == 0) else 0.5  # adjoint, node m at x_m
             last_weight = 0.0 if ti.static(quadrature == 0) else 0.5  # forward, node j = m
-            work[w_off] = work[u_off]  # k(0, 0) = 0: w(0) = u(0), no adjoint share
-            w_cur = work[u_off + 1] - dx * last_weight * work[base + n + 1] * work[u_off + 1]
-            work[w_off + 1] = w_cur
-            for i in range(1, n - 1):
-                cur, nxt = base + (i % 3) * n, base + ((i + 1) % 3) * n
-                interior = kernel_next_row(lam_hat, b, work, f_off, base + ((i - 1) % 3) * n, cur, nxt, i, dx,
-                                           scheme, True, u_off, a_off, w_cur)
-                work[a_off + i] = work[a_off + i] + diagonal_weight * work[cur + i] * w_cur
-                total = interior + work[nxt + i] * work[u_off + i] + last_weight * work[nxt + i + 1] * work[u_off + i + 1]
-                w_cur = work[u_off + i + 1] - dx * total
-                work[w_off + i + 1] = w_cur
-            # the last row's adjoint share (x_m = 1): seed weight 1 everywhere; trapezoid 1/2, none at x = 1
-            final = base + ((n - 1) % 3) * n
+            k11 = -(lam_hat[b, 1] + lam_hat[b, 0]) * dx * 0.25  # row 0 = 0 (component 1), row 1 (component 2)
+            lanes[lb + 1][2] = k11
+            lanes[lb][_LANE_W] = u[b, 0]  # k(0, 0) = 0: w(0) = u(0), no adjoint share
+            w_cur = u[b, 1] - dx * last_weight * k11 * u[b, 1]
+            lanes[lb + 1][_LANE_W] = w_cur
+            i = 1
+            while i < n - 1:  # row i sits in component i % 3 + 1: three static rotations
+                w_cur = _fused_row(lanes, lb, lam_hat, b, i, dx, w_cur, diagonal_weight, last_weight, scheme, 1, 2, 3)
+                if i + 1 < n - 1:
+                    w_cur = _fused_row(lanes, lb, lam_hat, b, i + 1, dx, w_cur, diagonal_weight, last_weight,
+                                       scheme, 2, 3, 1)
+                if i + 2 < n - 1:
+                    w_cur = _fused_row(lanes, lb, lam_hat, b, i + 2, dx, w_cur, diagonal_weight, last_weight,
+                                       scheme, 3, 1, 2)
+                i += 3
+            # the last row's adjoint share (x_m = 1): seed weight 1 everywhere; trapezoid 1/2, none at
+            # x = 1; then w_hat, A and k(1, .) out to the flat scratch the rest of the step reads
             scale = w_cur if ti.static(quadrature == 0) else 0.5 * w_cur
-            for j in range(1, n - 1):
-                work[a_off + j] = work[a_off + j] + work[final + j] * scale
-            if ti.static(quadrature == 0):
-                work[a_off + n - 1] = work[a_off + n - 1] + work[final + n - 1] * w_cur
-            last = base + ((n - 1) % 3) * n
+            which = (n - 1) % 3
+            last = base
+            for j in range(n):
+                e = lanes[lb + j]
+                k_last = e[1]
+                if which == 1:
+                    k_last = e[2]
+                elif which == 2:
+                    k_last = e[3]
+                adjoint = e[_LANE_A]
+                if 0 < j < n - 1:
+                    adjoint += k_last * scale
+                if ti.static(quadrature == 0):
+                    if j == n - 1:
+                        adjoint += k_last * w_cur
+                work[w_off + j] = e[_LANE_W]
+                work[a_off + j] = adjoint
+                work[last + j] = k_last
         else:
             kb = store_base + b * n * n
             if sweep_now:
@@ -188,8 +269,9 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
 
     @ti.func
     def advance_plant(b, n, dx, fparams: ti.template(), iparams: ti.template(), u: ti.template(),
-                      lam: ti.template(), lam_hat: ti.template(), work: ti.template(), status: ti.template(),
-                      log_scalars: ti.template(), log_u: ti.template(), log_lam_hat: ti.template(), batch):
+                      lam: ti.template(), lam_hat: ti.template(), work: ti.template(), lanes: ti.template(),
+                      status: ti.template(), log_scalars: ti.template(), log_u: ti.template(),
+                      log_lam_hat: ti.template(), batch):
         """Plant b through the steps [n0, n1) of the chunk (and the final evaluation)."""
         dt, gain, bar, bound = fparams[_F_DT], fparams[_F_GAIN], fparams[_F_BAR], fparams[_F_BOUND]
         n0, n1, log_every = iparams[_I_N0], iparams[_I_N1], iparams[_I_LOG_EVERY]
@@ -205,7 +287,7 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
                 due = step % log_every == 0
                 advancing = step < n1
                 sweep_now = sweeps != 0 and (step % update_every) == 0
-                last = evaluate(b, n, dx, u, lam_hat, work, batch * _WORK_ROWS * n, sweep_now,
+                last = evaluate(b, n, dx, u, lam_hat, work, lanes, batch * _WORK_ROWS * n, sweep_now,
                                 due or (adapt != 0 and advancing))
                 if due:
                     log_state(b, step // log_every, n, dx, gain, u, lam, lam_hat, work,
@@ -248,7 +330,8 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
     def make(serial: bool):
         @ti.kernel
         def run(u: ti.types.ndarray(ndim=2), lam: ti.types.ndarray(ndim=2), lam_hat: ti.types.ndarray(ndim=2),
-                work: ti.types.ndarray(ndim=1), fparams: ti.types.ndarray(ndim=1),
+                work: ti.types.ndarray(ndim=1), lanes: ti.types.ndarray(dtype=lane, ndim=1),
+                fparams: ti.types.ndarray(ndim=1),
                 iparams: ti.types.ndarray(ndim=1), status: ti.types.ndarray(ndim=1),
                 log_scalars: ti.types.ndarray(ndim=1), log_u: ti.types.ndarray(ndim=1),
                 log_lam_hat: ti.types.ndarray(ndim=1)):
@@ -260,14 +343,14 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool):
             if ti.static(serial):
                 ti.loop_config(serialize=True)
                 for b in range(batch):
-                    advance_plant(b, n, dx, fparams, iparams, u, lam, lam_hat, work, status, log_scalars, log_u,
-                                  log_lam_hat, batch)
+                    advance_plant(b, n, dx, fparams, iparams, u, lam, lam_hat, work, lanes, status, log_scalars,
+                                  log_u, log_lam_hat, batch)
             else:
                 spread = spread_factor(batch)
                 for task in range(batch * spread):
                     if task % spread == 0:
-                        advance_plant(task // spread, n, dx, fparams, iparams, u, lam, lam_hat, work, status,
-                                      log_scalars, log_u, log_lam_hat, batch)
+                        advance_plant(task // spread, n, dx, fparams, iparams, u, lam, lam_hat, work, lanes,
+                                      status, log_scalars, log_u, log_lam_hat, batch)
 
         return run
 
@@ -279,10 +362,10 @@ _LOOP_KERNELS: dict = {}
 
 
 
-def _loop_kernel(scheme: int, quadrature: int, stored: bool):
-    key = (scheme, quadrature, stored)
+def _loop_kernel(scheme: int, quadrature: int, stored: bool, precision: str):
+    key = (scheme, quadrature, stored, precision)
     if key not in _LOOP_KERNELS:
-        _LOOP_KERNELS[key] = _make_loop_kernel(scheme, quadrature, stored)
+        _LOOP_KERNELS[key] = _make_loop_kernel(scheme, quadrature, stored, precision)
     return _LOOP_KERNELS[key]
 
 
@@ -307,10 +390,11 @@ class LoopLogs:
 
 def loop_memory_per_plant(nx: int, log_entries: int, *, stored: bool, field_fraction: float = 1.0,
                           itemsize: int = 8) -> int:
-    """Bytes one plant needs in the loop: state (3N), scratch (7N), a stored kernel (N^2 + N, if
-    any) and its logs (6 scalars per entry, plus u and lambda_hat for the field plants)."""
+    """Bytes one plant needs in the loop: state (3N), scratch (7N, and 8N lanes for the fd path), a
+    stored kernel (N^2 + N, if any) and its logs (6 scalars per entry, plus u and lambda_hat for
+    the field plants)."""
     logs = log_entries * (len(SCALARS) + 2 * nx * field_fraction)
-    return int(itemsize * (3 * nx + _WORK_ROWS * nx + (nx * nx + nx if stored else 0) + logs))
+    return int(itemsize * (3 * nx + _WORK_ROWS * nx + (nx * nx + nx if stored else _LANES * nx) + logs))
 
 
 class ClosedLoop:
@@ -436,7 +520,8 @@ class ClosedLoop:
         iparams[_I_FIELD_PLANTS] = self.field_plants
         iparams[_I_UPDATE_EVERY] = self.update_every
         iparams[_I_SWEEP] = int(self.backend == "fd")
-        kernel = _loop_kernel(self._scheme_id, self._quadrature_id, self.stored)
+        kernel = _loop_kernel(self._scheme_id, self._quadrature_id, self.stored, ensure_initialized().precision)
+        lanes = np.zeros((1 if self.stored else batch * n, _LANES), dtype=dtype)  # the fd path's scratch
         kernel_view = work[scratch : scratch + batch * n * n].reshape(batch, n, n) if self.stored else None
         if self.backend in ("frozen", "exact"):
             kernel_view[:] = solve_kernel(self.lambda_hat0 if self.backend == "frozen" else self.lam, self.scheme)
@@ -452,7 +537,7 @@ class ClosedLoop:
                 self._neural_kernels(np.where(stopped, self.lambda_hat0, lam_hat) if stopped.any() else lam_hat,
                                      out=kernel_view)
             iparams[_I_N0], iparams[_I_N1], iparams[_I_FINAL] = done, end, int(end == steps)
-            kernel(batch, u, self.lam, lam_hat, work, fparams, iparams, status, log_scalars, log_u, log_lam_hat)
+            kernel(batch, u, self.lam, lam_hat, work, lanes, fparams, iparams, status, log_scalars, log_u, log_lam_hat)
             done = end
             if progress is not None:
                 progress(done)

@@ -25,7 +25,8 @@ from ._launch import Variants
 from ._spread import spread_factor
 from .backend import ensure_initialized
 
-__all__ = ["SCHEMES", "solve_kernel", "solve_kernel_boundary", "sweep_rolling", "sweep_full", "kernel_first_rows", "kernel_next_row", "scheme_code"]
+__all__ = ["SCHEMES", "solve_kernel", "solve_kernel_boundary", "sweep_rolling", "sweep_full", "kernel_first_rows", "kernel_next_row", "kernel_row_ends",
+           "scheme_code"]
 
 #: Kernel schemes: name -> compile-time code used by the Taichi functions.
 SCHEMES = {"seed": 0, "second_order": 1}
@@ -59,8 +60,27 @@ def kernel_factors(a: ti.template(), b, rows: ti.template(), f_off, n, dx):
 
 
 @ti.func
+def kernel_row_ends(a: ti.template(), b, i, diagonal, below_diagonal, dx, scheme: ti.template()):
+    """``(k[i+1, i], k[i+1, i+1])`` from ``diagonal = k[i, i]`` and ``below_diagonal = k[i, i-1]``:
+
+    seed (scheme 0, first order):
+        k[i+1,i] = k[i,i] - dx/2 a[i];  k[i+1,i+1] = k[i,i] - dx/4 (a[i-1] + a[i])
+    second order (scheme 1): the characteristic-rectangle identity with a midpoint diagonal,
+        k[i+1,i] = k[i,i-1] - dx/2 a[i] + dx^2/2 a[i] k[i,i];  k[i+1,i+1] = k[i,i] - dx/4 (a[i] + a[i+1])
+    """
+    a_i = a[b, i]
+    result = ti.Vector([0.0, 0.0])
+    if ti.static(scheme == 0):
+        result = ti.Vector([diagonal - 0.5 * dx * a_i, diagonal - 0.25 * dx * (a[b, i - 1] + a_i)])
+    else:
+        result = ti.Vector([below_diagonal - 0.5 * dx * a_i + 0.5 * dx * dx * a_i * diagonal,
+                            diagonal - 0.25 * dx * (a_i + a[b, i + 1])])
+    return result
+
+
+@ti.func
 def kernel_next_row(a: ti.template(), b, rows: ti.template(), f_off, off_prev, off_cur, off_next, i, dx,
-                    scheme: ti.template(), fused: ti.template() = False, u_off=0, a_off=0, w_cur=0.0):
+                    scheme: ti.template()):
     """Row ``i + 1`` (entries 0..i+1) from rows ``i`` (at ``off_cur``) and ``i - 1`` (``off_prev``), i >= 1.
 
     Arrays are flat (1-D) with explicit offsets: indexing a 1-D ndarray runs about
@@ -69,39 +89,19 @@ def kernel_next_row(a: ti.template(), b, rows: ti.template(), f_off, off_prev, o
 
         k[i+1,j] = -k[i-1,j] + (k[i,j+1] + k[i,j-1]) (1 + a[j] dx^2 / 2)
 
-    seed (scheme 0, first order):
-        k[i+1,i] = k[i,i] - dx/2 a[i];  k[i+1,i+1] = k[i,i] - dx/4 (a[i-1] + a[i])
-    second order (scheme 1): the characteristic-rectangle identity with a midpoint diagonal,
-        k[i+1,i] = k[i,i-1] - dx/2 a[i] + dx^2/2 a[i] k[i,i];  k[i+1,i+1] = k[i,i] - dx/4 (a[i] + a[i+1])
-
-    ``fused`` (the closed loop): in the same pass over the interior, also return
-    ``sum_j k[i+1,j] rows[u_off + j]`` and add ``k[i,j] w_cur`` to ``rows[a_off + j]``: the
-    forward transform of the new row and the adjoint integral's share of the current row,
-    while both rows are in registers.  Returns 0 when not fused.
+    and the two end entries by :func:`kernel_row_ends`.
     """
-    half_dx2 = 0.5 * dx * dx
     rows[off_next] = 0.0
     left = rows[off_cur]  # k[i, j-1], k[i, j] carried in registers along the row
     middle = rows[off_cur + 1]
-    total = 0.0
     for j in range(1, i):
         right = rows[off_cur + j + 1]
-        value = -rows[off_prev + j] + (left + right) * rows[f_off + j]
-        rows[off_next + j] = value
-        if ti.static(fused):
-            total += value * rows[u_off + j]
-            rows[a_off + j] = rows[a_off + j] + middle * w_cur  # plain store: `+=` would be atomic
+        rows[off_next + j] = -rows[off_prev + j] + (left + right) * rows[f_off + j]
         left = middle
         middle = right
-    diagonal = rows[off_cur + i]
-    a_i = a[b, i]
-    if ti.static(scheme == 0):
-        rows[off_next + i] = diagonal - 0.5 * dx * a_i
-        rows[off_next + i + 1] = diagonal - 0.25 * dx * (a[b, i - 1] + a_i)
-    else:
-        rows[off_next + i] = rows[off_cur + i - 1] - 0.5 * dx * a_i + half_dx2 * a_i * diagonal
-        rows[off_next + i + 1] = diagonal - 0.25 * dx * (a_i + a[b, i + 1])
-    return total
+    ends = kernel_row_ends(a, b, i, rows[off_cur + i], rows[off_cur + i - 1], dx, scheme)
+    rows[off_next + i] = ends[0]
+    rows[off_next + i + 1] = ends[1]
 
 
 @ti.func
@@ -164,8 +164,7 @@ def sweep_rolling(a: ti.template(), b, rows: ti.template(), row_base, n, dx, sch
     """Sweep plant b's triangle on a rolling buffer ``rows[row_base : row_base + 4 n]``.
 
     The buffer holds the interior factors, then three rows.  Returns the offset of
-    the last row, k(1, y).  Nothing else is kept: 4 N values per plant.  The closed
-    loop uses the same layout, with its integrals fused into the row pass.
+    the last row, k(1, y).  Nothing else is kept: 4 N values per plant.
     """
     f_off = row_base
     base = row_base + n
