@@ -178,9 +178,6 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool, precision: str
         wb = b * _WORK_ROWS * n
         base = wb + n
         u_off, w_off, a_off = wb + 4 * n, wb + 5 * n, wb + 6 * n
-        for j in range(n):
-            work[u_off + j] = u[b, j]
-            work[a_off + j] = 0.0
         last = 0
         if ti.static(not stored):
             # One pass per row (_fused_row) on the plant's lane vectors: the sweep makes row i+1
@@ -229,6 +226,9 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool, precision: str
                 work[a_off + j] = adjoint
                 work[last + j] = k_last
         else:
+            for j in range(n):
+                work[u_off + j] = u[b, j]
+                work[a_off + j] = 0.0
             kb = store_base + b * n * n
             if sweep_now:
                 sweep_full(lam_hat, work, store_base, b, n, dx, scheme)  # B kernels, then B factor rows
@@ -280,7 +280,7 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool, precision: str
         field_plants, sweeps = iparams[_I_FIELD_PLANTS], iparams[_I_SWEEP]
         ratio = dt / (dx * dx)
         wb = b * _WORK_ROWS * n
-        u_off, w_off, a_off = wb + 4 * n, wb + 5 * n, wb + 6 * n
+        w_off, a_off = wb + 5 * n, wb + 6 * n
         last_step = n1 + (1 if final != 0 else 0)
         for step in range(n0, last_step):
             if status[2 * b] == 0:
@@ -293,6 +293,9 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool, precision: str
                     log_state(b, step // log_every, n, dx, gain, u, lam, lam_hat, work,
                               log_scalars, log_u, log_lam_hat, field_plants, batch)
                 if advancing:
+                    # the divergence test's sums ride along the passes below: |lambda_hat| in the
+                    # update (a non-adapting backend keeps its checked, finite lambda_hat), |u| in the control
+                    peak, size = 0.0, 0.0
                     # 3. update law with projection (uses u^n, w_hat, A)
                     if adapt != 0:
                         w2 = 0.0
@@ -302,28 +305,32 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool, precision: str
                             w2 += work[w_off + n - 1] * work[w_off + n - 1]  # the seed sums every node
                         scale = gain / (1.0 + dx * w2)
                         for j in range(n):
-                            phi = scale * work[u_off + j] * (work[w_off + j] - dx * work[a_off + j])
+                            phi = scale * u[b, j] * (work[w_off + j] - dx * work[a_off + j])
                             current = lam_hat[b, j]
                             if ti.abs(current) >= bar and phi * current > 0:
                                 phi = 0.0
-                            lam_hat[b, j] = ti.min(ti.max(current + dt * phi, -bar), bar)
+                            updated = ti.min(ti.max(current + dt * phi, -bar), bar)
+                            lam_hat[b, j] = updated
+                            size += ti.abs(updated)
                     # 4. plant step, then the control law with the new interior
                     ftcs_interior(u, lam, b, n, ratio, dt)
                     u[b, 0] = 0.0
+                    integral = 0.0
+                    for j in range(n - 1):
+                        value = u[b, j]
+                        peak = ti.max(peak, ti.abs(value))
+                        size += ti.abs(value)
+                        if control != 0:
+                            integral += forward_weight(j, n - 1, quadrature) * work[last + j] * value
                     boundary = 0.0
                     if control != 0:
-                        total = 0.0
-                        for j in range(n - 1):
-                            total += forward_weight(j, n - 1, quadrature) * work[last + j] * u[b, j]
                         k_end = work[last + n - 1]
-                        boundary = dx * total / (1.0 - dx * forward_weight(n - 1, n - 1, quadrature) * k_end)
+                        boundary = dx * integral / (1.0 - dx * forward_weight(n - 1, n - 1, quadrature) * k_end)
                     u[b, n - 1] = boundary
-                    peak, total = 0.0, 0.0
-                    for j in range(n):
-                        peak = ti.max(peak, ti.abs(u[b, j]))
-                        total += ti.abs(u[b, j]) + ti.abs(lam_hat[b, j])
+                    peak = ti.max(peak, ti.abs(boundary))
+                    size += ti.abs(boundary)
                     # NaN fails the equality, inf the size test
-                    if not (total == total and total < 1e300) or peak > bound:
+                    if not (size == size and size < 1e300) or peak > bound:
                         status[2 * b] = 1
                         status[2 * b + 1] = step + 1
 
