@@ -16,9 +16,10 @@ bound holds exactly at every step.
 Parallelism: one thread per plant (spread outer loop), each thread running every
 step of a chunk for its plant: sweep, integrals, update, plant step, control,
 logging.  With the ``fd`` backend and ``update_every = 1`` no (N, N) kernel is
-stored: a plant needs 3N state values (u, lambda, lambda_hat) and 7N scratch values
-(factor row, three kernel rows, u copy, w_hat, A).  Other backends keep one (N, N) kernel
-per plant.
+stored: a plant needs 3N state values (u, lambda, lambda_hat), N lane 8-vectors on which
+the sweep runs (factor, three rolling kernel rows, u, w_hat, A, a spare) and 7N flat
+scratch values (w_hat, A and k(1, .) for the rest of the step).  Other backends keep one
+(N, N) kernel per plant and sweep or read it in the flat scratch.
 
 Logs (every ``log_every`` steps, from t = 0 to the end inclusive) go into
 preallocated arrays: the scalars for every plant, the fields u and lambda_hat
