@@ -45,8 +45,11 @@ def main() -> None:
                  for r in rows])
     whole = {}
     if args.model:
+        neural_kernel = {"backend": "neural", "model": args.model}
+        for kernel in ({}, neural_kernel):  # compile both loops first: time the runs, not the JIT
+            tisim.simulate("seed", kernel=kernel, grid={"t_end": 0.001})
         fd = tisim.simulate("seed")
-        neural = tisim.simulate("seed", kernel={"backend": "neural", "model": args.model})
+        neural = tisim.simulate("seed", kernel=neural_kernel)
         whole = {"fd_wall_s": fd.summary["wall_s"], "neural_wall_s": neural.summary["wall_s"],
                  "fd_final_u_l2": fd.summary["final_u_l2"][0], "neural_final_u_l2": neural.summary["final_u_l2"][0]}
         print(f"seed scenario, 50000 steps: fd {whole['fd_wall_s']:.2f} s, neural {whole['neural_wall_s']:.2f} s"
