@@ -54,6 +54,22 @@ def test_matches_independent_numpy_loop(scheme, quadrature, lambda_bar, update_e
         np.testing.assert_allclose(logs.final_lambda_hat[b], a_ref, rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("nx", [3, 4, 5, 22, 23])
+def test_matches_numpy_loop_for_every_row_rotation(nx):
+    """The fd row pass keeps three rolling rows in lane components i % 3: every N mod 3, and N = 3."""
+    steps, dt = 120, 1e-4
+    lam = tisim.families.chebyshev(nx, np.array([8.7, 9.3]))
+    u0 = 20.0 * np.sin(np.linspace(0, 1, nx) * 2.0) + 5.0
+    for scheme, quadrature in (("seed", "seed"), ("second_order", "trapezoid")):
+        logs = ClosedLoop(tisim.Grid(nx, dt=dt), lam, lambda_hat0=25.0, u0=u0, gain=50.0, scheme=scheme,
+                          quadrature=quadrature, log_every=40).run(steps)
+        for b in range(2):
+            u_ref, a_ref = reference.closed_loop_numpy(lam[b], np.full(nx, 25.0), u0, gain=50.0, dt=dt, steps=steps,
+                                                       scheme=scheme, quadrature=quadrature)
+            np.testing.assert_allclose(logs.final_u[b], u_ref, rtol=1e-9, atol=1e-11)
+            np.testing.assert_allclose(logs.final_lambda_hat[b], a_ref, rtol=1e-9, atol=1e-9)
+
+
 def test_open_loop_grows_and_exact_kernel_gives_target_decay():
     open_run = tisim.simulate("seed", kernel={"backend": "open"}, grid={"t_end": 0.1})
     u_l2 = open_run.logs.series("u_l2")[:, 0]
