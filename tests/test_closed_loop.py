@@ -238,3 +238,19 @@ def test_neural_backend_survives_a_diverging_plant():
     alone = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam[0], backend="neural",
                        kernel_function=lambda a: tisim.solve_kernel(a)).run(400)
     np.testing.assert_array_equal(logs.final_u[0], alone.final_u[0])
+
+
+def test_f32_loop_close_to_f64(reinit):
+    """Both loop paths (fd on lane vectors, stored kernels for frozen) in single precision."""
+    runs = {}
+    for precision in ("f64", "f32"):
+        reinit(arch="cpu", precision=precision)
+        for backend in ("fd", "frozen"):
+            run = tisim.simulate("seed", kernel={"backend": backend}, grid={"t_end": 0.02})
+            runs[precision, backend] = run.logs
+    for backend in ("fd", "frozen"):
+        single, double = runs["f32", backend], runs["f64", backend]
+        assert single.final_u.dtype == np.float32
+        scale = np.abs(double.final_u).max()
+        assert np.abs(single.final_u - double.final_u).max() < 1e-4 * scale, backend
+        np.testing.assert_allclose(single.final_lambda_hat, double.final_lambda_hat, rtol=1e-4)

@@ -519,7 +519,7 @@ class ClosedLoop:
         log_lam_hat = np.full_like(log_u, np.nan)
         status = np.zeros(2 * batch, dtype=np.int32)
         adapt = self.backend in ("fd", "neural")
-        bar = self.lambda_bar if self.lambda_bar is not None else np.finfo(np.float64).max
+        bar = self.lambda_bar if self.lambda_bar is not None else np.finfo(dtype).max  # no projection
         fparams = np.array([self.grid.dt, self.gain, bar, self.divergence_bound], dtype=dtype)
         iparams = np.zeros(9, dtype=np.int32)
         iparams[_I_LOG_EVERY] = self.log_every
