@@ -39,7 +39,7 @@ from ._launch import Variants
 from ._spread import spread_factor
 from .backend import ensure_initialized
 from .grid import Grid
-from .kernel import kernel_row_ends, scheme_code, solve_kernel, sweep_full
+from .kernel import kernel_factor, kernel_first_diagonal, kernel_row_ends, scheme_code, solve_kernel, sweep_full
 from .plant import ftcs_interior
 from .transforms import forward_weight, quadrature_code
 
@@ -104,6 +104,7 @@ SERIAL_BELOW = 2
 #: Components of a plant's lane vector at node j (the ``fd`` path's scratch): the sweep's
 #: factor 1 + lambda_hat dx^2 / 2, three rolling kernel rows, u, w_hat, A, one spare.
 _LANE_FACTOR, _LANE_U, _LANE_W, _LANE_A = 0, 4, 5, 6
+_LANE_ROW = (1, 2, 3)  # row i sits in _LANE_ROW[i % 3]
 _LANES = 8
 
 
@@ -185,25 +186,21 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool, precision: str
             # while the forward integral of row i+1 and the adjoint share of row i accumulate.
             # The weights are those of forward_weight / adjoint_weight, edge by edge.
             lb = b * n
-            half_dx2 = 0.5 * dx * dx
-            for j in range(n):
-                lanes[lb + j] = ti.Vector([1.0 + lam_hat[b, j] * half_dx2, 0.0, 0.0, 0.0, u[b, j], 0.0, 0.0, 0.0])
+            for j in range(n):  # rows 0 and 1 start at zero; A accumulates from zero
+                lanes[lb + j] = ti.Vector([kernel_factor(lam_hat, b, j, dx), 0.0, 0.0, 0.0, u[b, j], 0.0, 0.0, 0.0])
             diagonal_weight = 1.0 if ti.static(quadrature == 0) else 0.5  # adjoint, node m at x_m
             last_weight = 0.0 if ti.static(quadrature == 0) else 0.5  # forward, node j = m
-            k11 = -(lam_hat[b, 1] + lam_hat[b, 0]) * dx * 0.25  # row 0 = 0 (component 1), row 1 (component 2)
-            lanes[lb + 1][2] = k11
+            k11 = kernel_first_diagonal(lam_hat, b, dx)
+            lanes[lb + 1][_LANE_ROW[1]] = k11
             lanes[lb][_LANE_W] = u[b, 0]  # k(0, 0) = 0: w(0) = u(0), no adjoint share
             w_cur = u[b, 1] - dx * last_weight * k11 * u[b, 1]
             lanes[lb + 1][_LANE_W] = w_cur
             i = 1
-            while i < n - 1:  # row i sits in component i % 3 + 1: three static rotations
-                w_cur = _fused_row(lanes, lb, lam_hat, b, i, dx, w_cur, diagonal_weight, last_weight, scheme, 1, 2, 3)
-                if i + 1 < n - 1:
-                    w_cur = _fused_row(lanes, lb, lam_hat, b, i + 1, dx, w_cur, diagonal_weight, last_weight,
-                                       scheme, 2, 3, 1)
-                if i + 2 < n - 1:
-                    w_cur = _fused_row(lanes, lb, lam_hat, b, i + 2, dx, w_cur, diagonal_weight, last_weight,
-                                       scheme, 3, 1, 2)
+            while i < n - 1:  # i = 1 mod 3 here; the three rotations of the rows, unrolled (static components)
+                for r in ti.static(range(3)):
+                    if i + r < n - 1:
+                        w_cur = _fused_row(lanes, lb, lam_hat, b, i + r, dx, w_cur, diagonal_weight, last_weight,
+                                           scheme, _LANE_ROW[r], _LANE_ROW[(r + 1) % 3], _LANE_ROW[(r + 2) % 3])
                 i += 3
             # the last row's adjoint share (x_m = 1): seed weight 1 everywhere; trapezoid 1/2, none at
             # x = 1; then w_hat, A and k(1, .) out to the flat scratch the rest of the step reads
@@ -212,11 +209,11 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool, precision: str
             last = base
             for j in range(n):
                 e = lanes[lb + j]
-                k_last = e[1]
+                k_last = e[_LANE_ROW[0]]
                 if which == 1:
-                    k_last = e[2]
+                    k_last = e[_LANE_ROW[1]]
                 elif which == 2:
-                    k_last = e[3]
+                    k_last = e[_LANE_ROW[2]]
                 adjoint = e[_LANE_A]
                 if 0 < j < n - 1:
                     adjoint += k_last * scale

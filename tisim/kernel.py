@@ -25,7 +25,8 @@ from ._launch import Variants
 from ._spread import spread_factor
 from .backend import ensure_initialized
 
-__all__ = ["SCHEMES", "solve_kernel", "solve_kernel_boundary", "sweep_rolling", "sweep_full", "kernel_first_rows", "kernel_next_row", "kernel_row_ends",
+__all__ = ["SCHEMES", "solve_kernel", "solve_kernel_boundary", "sweep_rolling", "sweep_full", "kernel_first_rows",
+           "kernel_first_diagonal", "kernel_factor", "kernel_factors", "kernel_next_row", "kernel_row_ends",
            "scheme_code"]
 
 #: Kernel schemes: name -> compile-time code used by the Taichi functions.
@@ -38,25 +39,37 @@ def scheme_code(scheme: str) -> int:
 
 
 @ti.func
-def kernel_first_rows(a: ti.template(), b, rows: ti.template(), off0, off1, dx):
-    """Rows 0 and 1: k(0,0) = 0, k(x1,0) = 0, k(x1,x1) = -(a0 + a1) dx / 4.
+def kernel_first_diagonal(a: ti.template(), b, dx):
+    """k(x1, x1) = -(a0 + a1) dx / 4 (``a[b, j]`` is plant b's lambda_hat at x_j)."""
+    return -(a[b, 1] + a[b, 0]) * dx * 0.25
 
-    ``a[b, j]`` is plant b's lambda_hat at x_j; ``rows[off + j]`` is entry j of a row.
+
+@ti.func
+def kernel_factor(a: ti.template(), b, j, dx):
+    """The interior multiplier 1 + a[b, j] dx^2 / 2 of the recursion at column j."""
+    return 1.0 + a[b, j] * (0.5 * dx * dx)
+
+
+@ti.func
+def kernel_first_rows(a: ti.template(), b, rows: ti.template(), off0, off1, dx):
+    """Rows 0 and 1: k(0,0) = 0, k(x1,0) = 0, k(x1,x1) (:func:`kernel_first_diagonal`).
+
+    ``rows[off + j]`` is entry j of a row.
     """
     rows[off0] = 0.0
     rows[off1] = 0.0
-    rows[off1 + 1] = -(a[b, 1] + a[b, 0]) * dx * 0.25
+    rows[off1 + 1] = kernel_first_diagonal(a, b, dx)
 
 
 @ti.func
 def kernel_factors(a: ti.template(), b, rows: ti.template(), f_off, n, dx):
-    """``rows[f_off + j] = 1 + a[b, j] dx^2 / 2``: the interior multiplier, computed once per sweep.
+    """``rows[f_off + j]`` = :func:`kernel_factor` at every j, computed once per sweep.
 
     Reading it from the flat buffer in the inner loop runs ~30% faster than reading
     ``a[b, j]`` from the 2-D array and multiplying there.
     """
     for j in range(n):
-        rows[f_off + j] = 1.0 + a[b, j] * (0.5 * dx * dx)
+        rows[f_off + j] = kernel_factor(a, b, j, dx)
 
 
 @ti.func
