@@ -6,7 +6,7 @@ import json
 import platform
 from pathlib import Path
 
-from tisim.timing import best_time  # noqa: F401  (re-exported for the bench scripts)
+from tisim.experiments.timing import best_time  # noqa: F401  (re-exported for the bench scripts)
 
 
 def machine() -> dict:

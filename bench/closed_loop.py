@@ -22,8 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _timing import machine, print_table, write_json  # noqa: E402
 
 import tisim  # noqa: E402
-from tisim import reference  # noqa: E402
-from tisim.closed_loop import ClosedLoop  # noqa: E402
+from tisim.loop.closed_loop import ClosedLoop  # noqa: E402
+from tisim.testing import reference  # noqa: E402
 
 
 def main() -> None:

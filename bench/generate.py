@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _timing import machine, print_table, write_json  # noqa: E402
 
 import tisim  # noqa: E402
-from tisim.generate import generate  # noqa: E402
+from tisim.data.generate import generate  # noqa: E402
 
 
 def main() -> None:

@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _timing import best_time, machine, print_table, write_json  # noqa: E402
 
 import tisim  # noqa: E402
-from tisim import reference  # noqa: E402
+from tisim.testing import reference  # noqa: E402
 
 MEMORY_LIMIT_BYTES = 2.5e9  # skip (B, N) whose (B, N, N) output (plus numpy's copy) would not fit comfortably
 

@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _timing import machine, print_table, write_json  # noqa: E402
 
 import tisim  # noqa: E402
-from tisim.timing import kernel_timing_table  # noqa: E402
+from tisim.experiments.timing import kernel_timing_table  # noqa: E402
 
 
 def _us(value):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import tisim
-from tisim.validation import bessel_ratio
+from tisim.testing.validation import bessel_ratio
 
 
 def test_import_does_not_start_taichi():

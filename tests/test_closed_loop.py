@@ -7,11 +7,11 @@ import pytest
 from click.testing import CliRunner
 
 import tisim
-from tisim import reference
 from tisim.cli import main
-from tisim.closed_loop import ClosedLoop
-from tisim.scenario import ScenarioError, resolve
-from tisim.simulate import l2_norm
+from tisim.loop.closed_loop import ClosedLoop
+from tisim.loop.scenario import ScenarioError, resolve
+from tisim.loop.simulate import l2_norm
+from tisim.testing import reference
 
 
 @pytest.fixture(scope="module")

@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 
 import tisim
-from tisim.dataset import DatasetError, KernelStore, pack_triangle, unpack_triangle
-from tisim.generate import generate, resolve_recipe
-from tisim.scenario import ScenarioError
+from tisim.data.generate import generate, resolve_recipe
+from tisim.data.store import DatasetError, KernelStore, pack_triangle, unpack_triangle
+from tisim.data.torch_dataset import KernelTorchDataset
+from tisim.loop.scenario import ScenarioError
 
 TINY = {
     "grid": {"nx": 21, "dt": 1e-4, "t_end": 0.02},
@@ -61,7 +62,7 @@ def test_torch_dataset(tmp_path):
     torch = pytest.importorskip("torch")
     generate(TINY, tmp_path / "e.zarr")
     store = KernelStore(tmp_path / "e.zarr")
-    data = store.torch_dataset(indices=np.arange(5, 40))
+    data = KernelTorchDataset(store, np.arange(5, 40))
     assert len(data) == 35
     lam, k = data[3]
     assert lam.shape == (21,) and k.shape == (21, 21) and lam.dtype == torch.float32

@@ -5,8 +5,9 @@ import pytest
 from conftest import observed_orders
 
 import tisim
-from tisim import reference
-from tisim.validation import constant_kernel, triangle_rel_l2
+from tisim.core.metrics import triangle_rel_l2
+from tisim.testing import reference
+from tisim.testing.validation import constant_kernel
 
 
 def _error(c, nx, scheme):

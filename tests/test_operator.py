@@ -7,9 +7,9 @@ import pytest
 import torch
 
 import tisim
-from tisim.generate import generate
-from tisim.operator import ARCHITECTURES, DeepONet, OperatorError, load_operator
-from tisim.training import split_by_plant, train
+from tisim.data.generate import generate
+from tisim.neural.operator import ARCHITECTURES, DeepONet, OperatorError, load_operator
+from tisim.neural.training import split_by_plant, train
 
 TINY = {
     "grid": {"nx": 21, "dt": 1e-4, "t_end": 0.05},
@@ -149,7 +149,7 @@ def test_neural_kernels_into_a_buffer(tiny_model):
 
 
 def test_sweep_experiment_with_the_tiny_model(tiny_model, tmp_path):
-    from tisim.experiment import run_sweep
+    from tisim.experiments.sweep import run_sweep
 
     root, _ = tiny_model
     report = run_sweep(root / "model", tmp_path / "sweep", plants=6, t_end=0.005, neural_update_every=5,

@@ -5,8 +5,8 @@ import pytest
 from conftest import observed_orders
 
 import tisim
-from tisim import reference
-from tisim.validation import plant_mode_solution
+from tisim.testing import reference
+from tisim.testing.validation import plant_mode_solution
 
 
 def test_mode_decay_second_order_in_space():

@@ -12,7 +12,7 @@ from click.testing import CliRunner
 
 import tisim
 from tisim.cli import main
-from tisim.recording import record_simulation
+from tisim.viz.recording import record_simulation
 
 
 def _series(path, entity):
@@ -78,7 +78,7 @@ def test_experiment_seed_quick(tmp_path):
 
 
 def test_heatmaps_share_one_colour_scale_across_frames():
-    from tisim.recording import _colormap
+    from tisim.viz.recording import _colormap
 
     mask = np.tril(np.ones((4, 4), dtype=bool))
     frames = np.stack([np.full((4, 4), 0.5), np.full((4, 4), 1.0)])

@@ -5,8 +5,8 @@ import pytest
 from conftest import observed_orders
 
 import tisim
-from tisim import reference
-from tisim.validation import constant_inverse_kernel, constant_kernel
+from tisim.testing import reference
+from tisim.testing.validation import constant_inverse_kernel, constant_kernel
 
 
 def _product_kernel(x):

@@ -9,16 +9,16 @@ import os
 # ENABLE_TAICHI_HEADER_PRINT=1 to see it again).
 os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
 
-from . import families, validation  # noqa: E402
-from .backend import init  # noqa: E402
-from .closed_loop import BACKENDS, ClosedLoop  # noqa: E402
-from .grid import Grid, max_stable_dt  # noqa: E402
-from .kernel import SCHEMES, solve_kernel, solve_kernel_boundary  # noqa: E402
-from .plant import PlantStepper  # noqa: E402
-from .simulate import SimulationResult, simulate  # noqa: E402
-from .transforms import QUADRATURES, adjoint_integral, backstepping_transform  # noqa: E402
-
-__version__ = "0.1.0"
+from ._version import __version__  # noqa: E402
+from .core import families  # noqa: E402
+from .core.backend import init  # noqa: E402
+from .core.grid import Grid, max_stable_dt  # noqa: E402
+from .core.kernel import SCHEMES, solve_kernel, solve_kernel_boundary  # noqa: E402
+from .core.plant import PlantStepper  # noqa: E402
+from .core.transforms import QUADRATURES, adjoint_integral, backstepping_transform  # noqa: E402
+from .loop.closed_loop import BACKENDS, ClosedLoop  # noqa: E402
+from .loop.simulate import SimulationResult, simulate  # noqa: E402
+from .testing import validation  # noqa: E402
 
 __all__ = [
     "init",

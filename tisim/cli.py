@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from .scenario import ScenarioError, parse_assignment
+from .loop.scenario import ScenarioError, parse_assignment
 
 
 def _overrides(assignments: tuple[str, ...]) -> dict:
@@ -82,7 +82,7 @@ def simulate(scenario, plants, assignments, out_dir, record_path, record_plants,
         raise click.ClickException(str(error)) from None
     out = result.save(out_dir)
     if record_path:
-        from .recording import record_simulation
+        from .viz.recording import record_simulation
 
         indices = [int(i) for i in record_plants.split(",") if i.strip()]
         record_simulation(result, record_path, plants=indices)
@@ -110,8 +110,9 @@ def generate(recipe, out_path, plants, assignments, arch, precision):
     Interrupted runs resume where they stopped when the same command is run again.
     """
     import tisim
-    from tisim.dataset import DatasetError
-    from tisim.generate import generate as run_generate
+
+    from .data.generate import generate as run_generate
+    from .data.store import DatasetError
 
     tisim.init(arch=arch, precision=precision)
     try:
@@ -135,7 +136,7 @@ def generate(recipe, out_path, plants, assignments, arch, precision):
 @click.option("--seed", type=int, default=0, show_default=True)
 def train(data_path, config_name, out_dir, epochs, max_minutes, seed):
     """Train a DeepONet on DATA; resumes from OUT/train_state.pt if present. Torch picks CUDA where present."""
-    from tisim.training import train as run_train
+    from .neural.training import train as run_train
 
     try:
         with _Progress("epoch", "train") as bar:
@@ -169,7 +170,8 @@ def experiment() -> None:
 def experiment_seed(quick, out_dir, recordings_dir, config_name, max_train_minutes, arch):
     """Reproduce the paper's experiment end to end and write a report beside the paper's figures."""
     import tisim
-    from tisim.experiment import run_seed_experiment
+
+    from .experiments.seed import run_seed_experiment
 
     tisim.init(arch=arch, precision="f64")
     source = click.get_current_context().get_parameter_source("out_dir")
@@ -193,7 +195,8 @@ def experiment_seed(quick, out_dir, recordings_dir, config_name, max_train_minut
 def experiment_sweep(model_dir, plants, t_end, neural_update_every, out_dir, arch):
     """Many unseen plants with the fd, neural and frozen kernels: regulated fraction, ||u|| and kernel error."""
     import tisim
-    from tisim.experiment import run_sweep
+
+    from .experiments.sweep import run_sweep
 
     tisim.init(arch=arch, precision="f64")
     run_sweep(model_dir, out_dir, plants=plants, t_end=t_end, neural_update_every=neural_update_every,

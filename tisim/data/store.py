@@ -66,7 +66,7 @@ class KernelStore:
     """Open a dataset store for reading (``mode="r"``) or appending (``mode="a"``).
 
     Reading: :attr:`rows`, :meth:`lambda_hat`, :meth:`kernels` (unpacked), :meth:`plant_ids`,
-    and :meth:`torch_dataset`.  Nothing is loaded until asked for.
+    and :class:`tisim.data.torch_dataset.KernelTorchDataset`.  Nothing is loaded until asked for.
     """
 
     def __init__(self, path: str | Path, mode: str = "r") -> None:
@@ -178,14 +178,10 @@ class KernelStore:
         """Identifies the data: recipe fingerprint and committed rows."""
         return f"{self.attrs.get('fingerprint')}:{self.rows}"
 
-    def torch_dataset(self, indices=None, *, packed: bool = False):
-        """A ``torch.utils.data.Dataset`` of (lambda_hat (N,), kernel) float32 pairs over ``indices``.
-
-        The kernel is (N, N), or the packed triangle (N (N+1)/2,) with ``packed=True``.
-        """
-        from .torch_data import KernelTorchDataset
-
-        return KernelTorchDataset(self, indices, packed=packed)
+    @property
+    def chunk_rows(self) -> int:
+        """Rows per zarr chunk (a read of one row decodes its whole chunk)."""
+        return int(self._arrays["lambda_hat"].chunks[0])
 
     def nbytes_on_disk(self) -> int:
         return sum(f.stat().st_size for f in self.path.rglob("*") if f.is_file())

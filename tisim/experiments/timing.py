@@ -12,8 +12,9 @@ import time
 
 import numpy as np
 
-from . import families, reference
-from .kernel import solve_kernel
+from ..core import families
+from ..core.kernel import solve_kernel
+from ..testing import reference
 
 __all__ = ["best_time", "kernel_timing_table"]
 
@@ -35,7 +36,7 @@ def kernel_timing_table(*, spacings=(0.05, 0.01, 0.005), batches=(1, 256), archi
     """One row per (dx, batch): seconds per kernel for each method (None where skipped)."""
     import torch
 
-    from .operator import ARCHITECTURES, DeepONet, default_device
+    from ..neural.operator import ARCHITECTURES, DeepONet, default_device
 
     device = default_device()
     rows = []

@@ -15,7 +15,7 @@ integrals row by row inside its own sweep, uses exactly the same rule.
 import numpy as np
 import taichi as ti
 
-from . import _checks
+from . import checks
 from .backend import ensure_initialized
 
 __all__ = ["QUADRATURES", "quadrature_code", "backstepping_transform", "adjoint_integral",
@@ -27,7 +27,7 @@ QUADRATURES = {"seed": 0, "trapezoid": 1}
 
 def quadrature_code(quadrature: str) -> int:
     """The integer code of a quadrature name, or a ValueError naming the choices."""
-    return _checks.choose(quadrature, QUADRATURES, "quadrature")
+    return checks.choose(quadrature, QUADRATURES, "quadrature")
 
 
 @ti.func
@@ -88,8 +88,8 @@ _KERNELS = {code: _make_transform_kernels(code) for code in QUADRATURES.values()
 
 def _prepare(kernel, field, field_name: str):
     runtime = ensure_initialized()
-    k, k_batched = _checks.as_kernel_batch(kernel, "kernel", runtime.dtype)
-    f, f_batched = _checks.as_profile_batch(field, field_name, runtime.dtype, nx=k.shape[1])
+    k, k_batched = checks.as_kernel_batch(kernel, "kernel", runtime.dtype)
+    f, f_batched = checks.as_profile_batch(field, field_name, runtime.dtype, nx=k.shape[1])
     if k.shape[0] != f.shape[0]:
         raise ValueError(f"kernel has batch {k.shape[0]} but {field_name} has batch {f.shape[0]}")
     return k, f, k_batched or f_batched

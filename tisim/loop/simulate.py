@@ -15,10 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import families
-from .backend import ensure_initialized
+from .._version import __version__
+from ..core import families
+from ..core.backend import ensure_initialized
+from ..core.grid import Grid
 from .closed_loop import SCALARS, ClosedLoop, LoopLogs
-from .grid import Grid
 from .scenario import resolve, steps_of
 
 __all__ = ["simulate", "SimulationResult", "build_plants", "build_loop", "l2_norm"]
@@ -67,7 +68,7 @@ def build_loop(config: dict, kernel_function: Callable | None = None, *, indices
     lam, parameters = build_plants(config, indices)
     kernel, output, adaptation = config["kernel"], config["output"], config["adaptation"]
     if kernel["backend"] == "neural" and kernel_function is None:
-        from .operator import load_operator  # torch only when asked for
+        from ..neural.operator import load_operator  # torch only when asked for
 
         kernel_function = load_operator(kernel["model"], nx=grid.nx).kernel_function()
     loop = ClosedLoop(
@@ -155,7 +156,5 @@ def simulate(scenario="seed", *, plants: int | None = None, overrides: dict | No
         errors = logs.kernel_error
         summary["kernel_rel_l2_mean"] = float(np.nanmean(errors)) if np.isfinite(errors).any() else None
         summary["kernel_rel_l2_max"] = float(np.nanmax(errors)) if np.isfinite(errors).any() else None
-    from . import __version__
-
     summary["tisim_version"] = __version__
     return SimulationResult(config=config, logs=logs, lam=lam, x=loop.grid.x, summary=summary, loop=loop)

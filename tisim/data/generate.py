@@ -31,11 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .closed_loop import loop_memory_per_plant
-from .dataset import DatasetError, KernelStore, pack_triangle, triangle_size
-from .kernel import solve_kernel
-from .scenario import BUILTIN, ScenarioError, load_scenario, resolve, steps_of
-from .simulate import build_loop
+from .._version import __version__
+from ..core.backend import ensure_initialized
+from ..core.kernel import solve_kernel
+from ..loop.closed_loop import loop_memory_per_plant
+from ..loop.scenario import BUILTIN, ScenarioError, load_scenario, resolve, steps_of
+from ..loop.simulate import build_loop
+from .store import DatasetError, KernelStore, pack_triangle, triangle_size
 
 __all__ = ["RECIPES", "resolve_recipe", "generate", "GenerateReport"]
 
@@ -149,9 +151,6 @@ def generate(recipe="seed", out: str | Path = "data/seed.zarr", *, plants: int |
 
     ``progress(plants_done, plants_total, rows)`` is called after every committed batch.
     """
-    from . import __version__
-    from .backend import ensure_initialized
-
     ensure_initialized()
     config = resolve_recipe(recipe, plants=plants, overrides=overrides)
     fingerprint = _fingerprint(config)

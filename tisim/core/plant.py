@@ -14,10 +14,10 @@ values, so a plant needs no scratch memory.
 import numpy as np
 import taichi as ti
 
-from . import _checks
-from ._spread import spread_factor
+from . import checks
 from .backend import ensure_initialized
 from .grid import Grid
+from .spread import spread_factor
 
 __all__ = ["PlantStepper", "ftcs_interior"]
 
@@ -64,7 +64,7 @@ class PlantStepper:
     def __init__(self, grid: Grid, reaction) -> None:
         runtime = ensure_initialized()
         self.grid = grid
-        self.reaction, _ = _checks.as_profile_batch(reaction, "reaction (lambda)", runtime.dtype, nx=grid.nx)
+        self.reaction, _ = checks.as_profile_batch(reaction, "reaction (lambda)", runtime.dtype, nx=grid.nx)
         grid.check_dt(lambda_min=float(self.reaction.min()))
         self._dtype = runtime.dtype
 
@@ -87,7 +87,7 @@ class PlantStepper:
             raise ValueError(f"u must have shape {(batch, self.grid.nx)}, got {u.shape}")
         if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
             raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
-        values = _checks.as_real_array(boundary, "boundary", self._dtype)
+        values = checks.as_real_array(boundary, "boundary", self._dtype)
         if values.ndim == 0:
             values = np.full((batch, 1), values, dtype=self._dtype)
         elif values.shape == (batch,):
@@ -102,7 +102,7 @@ class PlantStepper:
     def initial_state(self, u0, batch: int | None = None) -> np.ndarray:
         """A fresh state array (B, N) from ``u0``: a number, (N,) or (B, N)."""
         batch = batch or self.batch
-        values = _checks.as_real_array(u0, "u0", self._dtype)
+        values = checks.as_real_array(u0, "u0", self._dtype)
         if values.ndim == 0:
             return np.full((batch, self.grid.nx), values, dtype=self._dtype)
         return np.ascontiguousarray(np.broadcast_to(values, (batch, self.grid.nx)), dtype=self._dtype).copy()

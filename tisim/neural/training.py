@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .dataset import KernelStore
+from ..data.store import KernelStore
 from .operator import ARCHITECTURES, DeepONet, default_device, save_operator
 
 __all__ = ["TrainingPlan", "PLANS", "train", "relative_triangle_error", "split_by_plant"]
@@ -80,17 +80,17 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
     train_rows, test_rows = split_by_plant(store.plant_ids(), test_fraction, seed)
     from torch.utils.data import DataLoader
 
-    from .dataset import triangle_size
-    from .torch_data import ChunkShuffleSampler
+    from ..data.store import triangle_size
+    from ..data.torch_dataset import ChunkShuffleSampler, KernelTorchDataset
 
-    train_data = store.torch_dataset(train_rows, packed=True)
+    train_data = KernelTorchDataset(store, train_rows, packed=True)
     streaming = len(train_rows) * (store.nx + triangle_size(store.nx)) * 4 > in_memory_limit_bytes
     if streaming:  # normalisation from a sample of the training rows
         sample = np.sort(np.random.default_rng(seed).choice(train_rows, size=min(len(train_rows), 5000), replace=False))
-        train_lam, train_k = store.torch_dataset(sample, packed=True).load(packed=True)
+        train_lam, train_k = KernelTorchDataset(store, sample, packed=True).load(packed=True)
     else:
         train_lam, train_k = train_data.load(packed=True)
-    test_lam, test_k = store.torch_dataset(test_rows).load(packed=True) if len(test_rows) else (train_lam[:0], train_k[:0])
+    test_lam, test_k = KernelTorchDataset(store, test_rows).load(packed=True) if len(test_rows) else (train_lam[:0], train_k[:0])
     model = DeepONet(store.nx, ARCHITECTURES[config])
     model.set_normalisation(train_lam, train_k)
     model.to(device)
@@ -182,8 +182,8 @@ def g9_path_error(model: DeepONet, recipe: dict | None) -> dict | None:
     """
     if not recipe or recipe["plant"]["lambda"]["family"] != "chebyshev":
         return None
-    from .kernel import solve_kernel
-    from .simulate import simulate
+    from ..core.kernel import solve_kernel
+    from ..loop.simulate import simulate
 
     spec = recipe["plant"]["lambda"]
     run = simulate({"grid": recipe["grid"], "kernel": {**recipe["kernel"], "reference": False},
@@ -192,7 +192,7 @@ def g9_path_error(model: DeepONet, recipe: dict | None) -> dict | None:
                     "output": {"log_every": recipe["dataset"]["sample_every"], "field_plants": 1}})
     path = run.logs.lambda_hat[:, 0]
     path = path[np.isfinite(path).all(axis=1)]
-    from .dataset import pack_triangle
+    from ..data.store import pack_triangle
 
     reference = torch.as_tensor(pack_triangle(solve_kernel(path, recipe["kernel"]["scheme"])), dtype=torch.float32)
     return evaluate(model, torch.as_tensor(path, dtype=torch.float32), reference)

@@ -48,6 +48,11 @@ from typing import Any
 
 import tomllib
 
+from ..core.grid import Grid
+from ..core.kernel import SCHEMES
+from ..core.transforms import QUADRATURES
+from .closed_loop import BACKENDS
+
 __all__ = ["DEFAULTS", "BUILTIN", "load_scenario", "resolve", "parse_assignment", "steps_of", "ScenarioError"]
 
 
@@ -182,8 +187,6 @@ def resolve(source: str | Path | dict, *, plants: int | None = None, overrides: 
     grid["nx"] = _number(grid["nx"], "grid.nx", integer=True, minimum=3)
     grid["dt"] = _number(grid["dt"], "grid.dt", positive=True)
     grid["t_end"] = _number(grid["t_end"], "grid.t_end", positive=True)
-    from .grid import Grid
-
     try:  # one place checks stability and whole steps: the Grid
         Grid(grid["nx"], dt=grid["dt"]).steps_for(grid["t_end"])
     except ValueError as error:
@@ -211,10 +214,6 @@ def resolve(source: str | Path | dict, *, plants: int | None = None, overrides: 
     adaptation["lambda_hat0"] = _profile(adaptation["lambda_hat0"], "adaptation.lambda_hat0", grid["nx"])
     adaptation["lambda_bar"] = _number(adaptation["lambda_bar"], "adaptation.lambda_bar", positive=True,
                                        allow_none=True)
-    from .closed_loop import BACKENDS
-    from .kernel import SCHEMES
-    from .transforms import QUADRATURES
-
     for key, options in (("backend", BACKENDS), ("scheme", SCHEMES), ("quadrature", QUADRATURES)):
         if kernel[key] not in options:
             raise ScenarioError(f"kernel.{key} must be one of {sorted(options)}, got {kernel[key]!r}")
@@ -232,6 +231,4 @@ def resolve(source: str | Path | dict, *, plants: int | None = None, overrides: 
 
 def steps_of(config: dict) -> int:
     """The number of time steps of a resolved scenario."""
-    from .grid import Grid
-
     return Grid(config["grid"]["nx"], dt=config["grid"]["dt"]).steps_for(config["grid"]["t_end"])

@@ -16,6 +16,7 @@ import sys
 from dataclasses import dataclass
 
 import numpy as np
+import taichi as ti
 
 __all__ = ["init", "ensure_initialized", "runtime", "generation", "Runtime"]
 
@@ -59,8 +60,6 @@ def init(arch: str = "auto", precision: str = "f64", *, debug: bool = False) -> 
         raise ValueError(f"arch must be one of {_ARCHES}, got {arch!r}")
     if precision not in _PRECISIONS:
         raise ValueError(f"precision must be one of {tuple(_PRECISIONS)}, got {precision!r}")
-    import taichi as ti
-
     if arch == "auto":
         arch = "cuda" if _cuda_driver_present() else "cpu"
     ti_arch = ti.cuda if arch == "cuda" else ti.cpu

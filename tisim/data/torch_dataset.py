@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from .dataset import unpack_triangle
+from .store import KernelStore, unpack_triangle
 
 
 class KernelTorchDataset(Dataset):
@@ -17,12 +17,12 @@ class KernelTorchDataset(Dataset):
     store that fits in memory.
     """
 
-    def __init__(self, store, indices=None, *, packed: bool = False) -> None:
+    def __init__(self, store: KernelStore, indices=None, *, packed: bool = False) -> None:
         self.store = store
         self.packed = packed
         self.indices = np.arange(store.rows) if indices is None else np.asarray(indices, dtype=np.int64)
         self.nx = store.nx
-        self._chunk = store._arrays["lambda_hat"].chunks[0]
+        self.chunk_rows = store.chunk_rows
         self._cache_key = None
         self._cache = None
 
@@ -30,13 +30,13 @@ class KernelTorchDataset(Dataset):
         return len(self.indices)
 
     def _chunk_of(self, row: int):
-        key = row // self._chunk
+        key = row // self.chunk_rows
         if key != self._cache_key:
-            start = key * self._chunk
-            stop = min(start + self._chunk, self.store.rows)
+            start = key * self.chunk_rows
+            stop = min(start + self.chunk_rows, self.store.rows)
             self._cache = (self.store.lambda_hat(slice(start, stop)), self.store.kernels_packed(slice(start, stop)))
             self._cache_key = key
-        return self._cache, row - key * self._chunk
+        return self._cache, row - key * self.chunk_rows
 
     def __getitem__(self, item: int):
         (lam, packed), offset = self._chunk_of(int(self.indices[item]))
@@ -59,7 +59,7 @@ class ChunkShuffleSampler(Sampler):
 
     def __init__(self, dataset: KernelTorchDataset, generator: torch.Generator) -> None:
         self.dataset, self.generator = dataset, generator
-        chunks = dataset.indices // dataset._chunk
+        chunks = dataset.indices // dataset.chunk_rows
         self.groups = [np.flatnonzero(chunks == c) for c in np.unique(chunks)]
 
     def __len__(self) -> int:

@@ -22,8 +22,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from .closed_loop import SCALARS
-from .kernel import solve_kernel
+from ..core.kernel import solve_kernel
+from ..loop.closed_loop import SCALARS
 
 __all__ = ["record_simulation", "blueprint", "RERUN_VERSION"]
 

@@ -20,10 +20,10 @@ their own per-plant loop, on a rolling three-row buffer.
 import numpy as np
 import taichi as ti
 
-from . import _checks
-from ._launch import Variants
-from ._spread import spread_factor
+from . import checks
 from .backend import ensure_initialized
+from .launch import Variants
+from .spread import spread_factor
 
 __all__ = ["SCHEMES", "solve_kernel", "solve_kernel_boundary", "sweep_rolling", "sweep_full", "kernel_first_rows",
            "kernel_first_diagonal", "kernel_factor", "kernel_factors", "kernel_next_row", "kernel_row_ends",
@@ -35,7 +35,7 @@ SCHEMES = {"seed": 0, "second_order": 1}
 
 def scheme_code(scheme: str) -> int:
     """The integer code of a scheme name, or a ValueError naming the choices."""
-    return _checks.choose(scheme, SCHEMES, "kernel scheme")
+    return checks.choose(scheme, SCHEMES, "kernel scheme")
 
 
 @ti.func
@@ -244,7 +244,7 @@ def solve_kernel(lambda_hat, scheme: str = "second_order") -> np.ndarray:
     """
     runtime = ensure_initialized()
     code = scheme_code(scheme)
-    a, batched = _checks.as_profile_batch(lambda_hat, "lambda_hat", runtime.dtype)
+    a, batched = checks.as_profile_batch(lambda_hat, "lambda_hat", runtime.dtype)
     k = launch_solve(a, code)
     return k if batched else k[0]
 
@@ -258,7 +258,7 @@ def solve_kernel_boundary(lambda_hat, scheme: str = "second_order") -> np.ndarra
     """
     runtime = ensure_initialized()
     code = scheme_code(scheme)
-    a, batched = _checks.as_profile_batch(lambda_hat, "lambda_hat", runtime.dtype)
+    a, batched = checks.as_profile_batch(lambda_hat, "lambda_hat", runtime.dtype)
     batch, n = a.shape
     rows = np.empty(batch * 4 * n, dtype=runtime.dtype)
     out = np.empty((batch, n), dtype=runtime.dtype)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["constant_kernel", "constant_inverse_kernel", "plant_mode_solution", "bessel_ratio", "triangle_rel_l2"]
+__all__ = ["constant_kernel", "constant_inverse_kernel", "plant_mode_solution", "bessel_ratio"]
 
 
 def bessel_ratio(z2: np.ndarray, sign: float) -> np.ndarray:
@@ -47,13 +47,3 @@ def constant_inverse_kernel(c: float, x: np.ndarray) -> np.ndarray:
 def plant_mode_solution(c: float, x: np.ndarray, t: float) -> np.ndarray:
     """``exp((c - pi^2) t) sin(pi x)``: the plant with lambda = c, u0 = sin(pi x), U = 0."""
     return np.exp((c - np.pi**2) * t) * np.sin(np.pi * np.asarray(x))
-
-
-def triangle_rel_l2(k: np.ndarray, k_ref: np.ndarray) -> np.ndarray:
-    """Relative L2 error over the triangle j <= i: ``||k - k_ref||_T / ||k_ref||_T`` per batch entry."""
-    n = k_ref.shape[-1]
-    mask = np.tril(np.ones((n, n), dtype=bool))
-    diff = np.where(mask, k - k_ref, 0.0)
-    ref = np.where(mask, k_ref, 0.0)
-    return np.sqrt((diff**2).sum(axis=(-2, -1)) / (ref**2).sum(axis=(-2, -1)))
-

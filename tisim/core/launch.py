@@ -17,6 +17,12 @@ import numpy as np
 
 from . import backend
 
+try:  # Taichi 1.7's internals; without them every call takes Taichi's own path
+    from taichi.lang import impl as _impl
+    from taichi.types import primitive_types as _primitive_types
+except ImportError:  # pragma: no cover - a Taichi without these modules
+    _impl = _primitive_types = None
+
 __all__ = ["Launcher", "Variants"]
 
 
@@ -35,7 +41,7 @@ class Launcher:
 
     def __call__(self, *arrays: np.ndarray) -> None:
         entry = self._entry
-        if entry is not None and entry[0] == backend._generation:
+        if entry is not None and entry[0] == backend.generation():
             _, context, compiled, prog, element_dims = entry
             for index, array in enumerate(arrays):
                 # the array's own shape, without the element dims of a vector/matrix dtype (as Taichi does)
@@ -49,10 +55,11 @@ class Launcher:
             self._entry = self._capture(arrays)
 
     def _capture(self, arrays):
+        if _impl is None:
+            self._fast = False
+            return None
+        impl, primitive_types = _impl, _primitive_types
         try:
-            from taichi.lang import impl
-            from taichi.types import primitive_types
-
             primal = self._kernel._primal
             key = primal.ensure_compiled(*arrays)
             t_kernel = primal.compiled_kernels[key]
@@ -69,7 +76,7 @@ class Launcher:
         if len(element_dims) != len(arrays) or any(a.ndim <= e for a, e in zip(arrays, element_dims, strict=True)):
             self._fast = False  # not the all-ndarray kernel this launcher is for
             return None
-        return backend._generation, context, compiled, prog, tuple(element_dims)
+        return backend.generation(), context, compiled, prog, tuple(element_dims)
 
 
 class Variants:

@@ -34,14 +34,15 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
-from . import _checks
-from ._launch import Variants
-from ._spread import spread_factor
-from .backend import ensure_initialized
-from .grid import Grid
-from .kernel import kernel_factor, kernel_first_diagonal, kernel_row_ends, scheme_code, solve_kernel, sweep_full
-from .plant import ftcs_interior
-from .transforms import forward_weight, quadrature_code
+from ..core import checks
+from ..core.backend import ensure_initialized
+from ..core.grid import Grid
+from ..core.kernel import kernel_factor, kernel_first_diagonal, kernel_row_ends, scheme_code, solve_kernel, sweep_full
+from ..core.launch import Variants
+from ..core.metrics import triangle_rel_l2
+from ..core.plant import ftcs_interior
+from ..core.spread import spread_factor
+from ..core.transforms import forward_weight, quadrature_code
 
 __all__ = ["BACKENDS", "SCALARS", "ClosedLoop", "LoopLogs", "KernelFunction", "loop_memory_per_plant"]
 
@@ -435,7 +436,7 @@ class ClosedLoop:
             raise ValueError("the closed loop needs a Grid with dt")
         self.grid = grid
         n = grid.nx
-        self.lam, _ = _checks.as_profile_batch(lam, "lambda", self._dtype, nx=n)
+        self.lam, _ = checks.as_profile_batch(lam, "lambda", self._dtype, nx=n)
         batch = self.lam.shape[0]
         self.lambda_hat0 = self._broadcast(lambda_hat0, "lambda_hat0", batch)
         self.u0 = self._broadcast(u0, "u0", batch)
@@ -474,10 +475,10 @@ class ClosedLoop:
         self.divergence_bound = float(divergence_bound)
 
     def _broadcast(self, value, name, batch):
-        array = _checks.as_real_array(value, name, self._dtype)
+        array = checks.as_real_array(value, name, self._dtype)
         if array.ndim == 0:
             return np.full((1, self.grid.nx), array, dtype=self._dtype)
-        array, _ = _checks.as_profile_batch(array, name, self._dtype, nx=self.grid.nx)
+        array, _ = checks.as_profile_batch(array, name, self._dtype, nx=self.grid.nx)
         if array.shape[0] not in (1, batch) and batch != 1:
             raise ValueError(f"{name} has batch {array.shape[0]}, expected 1 or {batch}")
         return array
@@ -601,8 +602,6 @@ class ClosedLoop:
 
     def _kernel_errors(self, logs: LoopLogs) -> np.ndarray:
         """Relative L2 error on the triangle of the backend's kernel against FD, at the log times (field plants)."""
-        from .validation import triangle_rel_l2
-
         errors = np.full((len(logs.time), self.field_plants), np.nan)
         for entry in range(len(logs.time)):
             lam_hat = logs.lambda_hat[entry]

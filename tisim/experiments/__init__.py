@@ -1,0 +1,1 @@
+"""End-to-end experiments: the seed experiment, the plant sweep, and the kernel timing table."""

@@ -1,0 +1,16 @@
+"""Small formatting helpers shared by the experiments' reports."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def fmt(value, spec=".4g") -> str:
+    """``value`` formatted with ``spec``, or "-" for a missing figure."""
+    return "-" if value is None else format(value, spec)
+
+
+def quantiles(values: np.ndarray, qs=(0.1, 0.5, 0.9)) -> dict | None:
+    """The ``qs`` quantiles of the finite entries of ``values`` (keys ``str(q)``), or None if there are none."""
+    finite = values[np.isfinite(values)]
+    return {str(q): float(np.quantile(finite, q)) for q in qs} if finite.size else None

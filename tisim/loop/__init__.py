@@ -1,0 +1,1 @@
+"""The adaptive closed loop: its Taichi kernels, the ``ClosedLoop`` class, scenarios and ``simulate``."""

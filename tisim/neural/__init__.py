@@ -1,0 +1,1 @@
+"""Neural operators (torch): the DeepONet, its checkpoints, and the trainer."""

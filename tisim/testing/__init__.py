@@ -1,0 +1,1 @@
+"""Independent references for the tests: numpy implementations of the schemes and closed forms."""

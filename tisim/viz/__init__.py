@@ -1,0 +1,1 @@
+"""Viewing: Rerun recordings (the only subpackage that imports rerun)."""
