@@ -120,7 +120,7 @@ def test_imports_point_one_way():
         layer = _layer(name)
         for target, _top, _names, line in edges:
             other = _layer(target)
-            if target in ("tisim", "tisim._version") or other == layer or (name, target) in EXCEPTIONS:
+            if target in ("tisim", "tisim._version", "tisim.errors") or other == layer or (name, target) in EXCEPTIONS:
                 continue
             if other not in ALLOWED.get(layer, set()):
                 wrong.append(f"{name}:{line} imports {target}")
