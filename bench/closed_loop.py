@@ -12,18 +12,14 @@ seed's code took 297 s).
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _timing import machine, print_table, write_json  # noqa: E402
-
-import tisim  # noqa: E402
-from tisim.loop.closed_loop import ClosedLoop  # noqa: E402
-from tisim.testing import reference  # noqa: E402
+import tisim
+from tisim.experiments.timing import machine, print_table, write_json
+from tisim.loop.closed_loop import ClosedLoop
+from tisim.testing import reference
 
 
 def main() -> None:

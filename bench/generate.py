@@ -11,16 +11,13 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _timing import machine, print_table, write_json  # noqa: E402
-
-import tisim  # noqa: E402
-from tisim.data.generate import generate  # noqa: E402
+import tisim
+from tisim.data.generate import generate
+from tisim.experiments.timing import machine, print_table, write_json
 
 
 def main() -> None:

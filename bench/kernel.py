@@ -13,16 +13,12 @@ Cell updates: N (N - 1) / 2 per solve.
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _timing import best_time, machine, print_table, write_json  # noqa: E402
-
-import tisim  # noqa: E402
-from tisim.testing import reference  # noqa: E402
+import tisim
+from tisim.experiments.timing import best_time, machine, print_table, write_json
+from tisim.testing import reference
 
 MEMORY_LIMIT_BYTES = 2.5e9  # skip (B, N) whose (B, N, N) output (plus numpy's copy) would not fit comfortably
 

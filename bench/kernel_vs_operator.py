@@ -11,14 +11,9 @@ where the operator is slower than the solver.
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _timing import machine, print_table, write_json  # noqa: E402
-
-import tisim  # noqa: E402
-from tisim.experiments.timing import kernel_timing_table  # noqa: E402
+import tisim
+from tisim.experiments.timing import kernel_timing_table, machine, print_table, write_json
 
 
 def _us(value):

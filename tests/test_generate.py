@@ -44,8 +44,8 @@ def test_deterministic_and_batch_independent(tmp_path):
 def test_stored_kernels_and_metadata(tmp_path):
     generate(TINY, tmp_path / "d.zarr")
     store = KernelStore(tmp_path / "d.zarr")
-    lam_hat = store.lambda_hat()
-    np.testing.assert_array_equal(store.kernels(), tisim.solve_kernel(lam_hat, "second_order"))
+    lambda_hat = store.lambda_hat()
+    np.testing.assert_array_equal(store.kernels(), tisim.solve_kernel(lambda_hat, "second_order"))
     assert store.attrs["recipe"] == resolve_recipe(TINY)
     assert store.attrs["seed"] == 3 and store.attrs["scheme"] == "second_order"
     assert store.attrs["tisim_version"] == tisim.__version__
@@ -53,7 +53,7 @@ def test_stored_kernels_and_metadata(tmp_path):
     assert ids.tolist() == [p for p in range(7) for _ in range(10)]
     np.testing.assert_allclose(times[:10], np.arange(10) * 20 * 1e-4)
     # lambda_hat(0) = 25 and the true lambda is the plant's chebyshev profile
-    np.testing.assert_array_equal(lam_hat[0], np.full(21, 25.0))
+    np.testing.assert_array_equal(lambda_hat[0], np.full(21, 25.0))
     g0 = tisim.families.uniform(np.random.default_rng([3, 0]), 8.5, 9.5, 1)[0]
     np.testing.assert_allclose(store.lambda_true([0])[0], tisim.families.chebyshev(21, g0))
 

@@ -39,60 +39,60 @@ def scheme_code(scheme: str) -> int:
 
 
 @ti.func
-def kernel_first_diagonal(a: ti.template(), b, dx):
+def kernel_first_diagonal(lambda_hat: ti.template(), b, dx):
     """k(x1, x1) = -(a0 + a1) dx / 4 (``a[b, j]`` is plant b's lambda_hat at x_j)."""
-    return -(a[b, 1] + a[b, 0]) * dx * 0.25
+    return -(lambda_hat[b, 1] + lambda_hat[b, 0]) * dx * 0.25
 
 
 @ti.func
-def kernel_factor(a: ti.template(), b, j, dx):
-    """The interior multiplier 1 + a[b, j] dx^2 / 2 of the recursion at column j."""
-    return 1.0 + a[b, j] * (0.5 * dx * dx)
+def kernel_factor(lambda_hat: ti.template(), b, j, dx):
+    """The interior multiplier 1 + lambda_hat[b, j] dx^2 / 2 of the recursion at column j."""
+    return 1.0 + lambda_hat[b, j] * (0.5 * dx * dx)
 
 
 @ti.func
-def kernel_first_rows(a: ti.template(), b, rows: ti.template(), off0, off1, dx):
+def kernel_first_rows(lambda_hat: ti.template(), b, rows: ti.template(), off0, off1, dx):
     """Rows 0 and 1: k(0,0) = 0, k(x1,0) = 0, k(x1,x1) (:func:`kernel_first_diagonal`).
 
     ``rows[off + j]`` is entry j of a row.
     """
     rows[off0] = 0.0
     rows[off1] = 0.0
-    rows[off1 + 1] = kernel_first_diagonal(a, b, dx)
+    rows[off1 + 1] = kernel_first_diagonal(lambda_hat, b, dx)
 
 
 @ti.func
-def kernel_factors(a: ti.template(), b, rows: ti.template(), f_off, n, dx):
+def kernel_factors(lambda_hat: ti.template(), b, rows: ti.template(), f_off, n, dx):
     """``rows[f_off + j]`` = :func:`kernel_factor` at every j, computed once per sweep.
 
     Reading it from the flat buffer in the inner loop runs ~30% faster than reading
     ``a[b, j]`` from the 2-D array and multiplying there.
     """
     for j in range(n):
-        rows[f_off + j] = kernel_factor(a, b, j, dx)
+        rows[f_off + j] = kernel_factor(lambda_hat, b, j, dx)
 
 
 @ti.func
-def kernel_row_ends(a: ti.template(), b, i, diagonal, below_diagonal, dx, scheme: ti.template()):
+def kernel_row_ends(lambda_hat: ti.template(), b, i, diagonal, below_diagonal, dx, scheme: ti.template()):
     """``(k[i+1, i], k[i+1, i+1])`` from ``diagonal = k[i, i]`` and ``below_diagonal = k[i, i-1]``:
 
     seed (scheme 0, first order):
-        k[i+1,i] = k[i,i] - dx/2 a[i];  k[i+1,i+1] = k[i,i] - dx/4 (a[i-1] + a[i])
+        k[i+1,i] = k[i,i] - dx/2 lambda_hat[i];  k[i+1,i+1] = k[i,i] - dx/4 (lambda_hat[i-1] + lambda_hat[i])
     second order (scheme 1): the characteristic-rectangle identity with a midpoint diagonal,
-        k[i+1,i] = k[i,i-1] - dx/2 a[i] + dx^2/2 a[i] k[i,i];  k[i+1,i+1] = k[i,i] - dx/4 (a[i] + a[i+1])
+        k[i+1,i] = k[i,i-1] - dx/2 lambda_hat[i] + dx^2/2 lambda_hat[i] k[i,i];  k[i+1,i+1] = k[i,i] - dx/4 (lambda_hat[i] + lambda_hat[i+1])
     """
-    a_i = a[b, i]
+    lambda_hat_i = lambda_hat[b, i]
     result = ti.Vector([0.0, 0.0])
     if ti.static(scheme == 0):
-        result = ti.Vector([diagonal - 0.5 * dx * a_i, diagonal - 0.25 * dx * (a[b, i - 1] + a_i)])
+        result = ti.Vector([diagonal - 0.5 * dx * lambda_hat_i, diagonal - 0.25 * dx * (lambda_hat[b, i - 1] + lambda_hat_i)])
     else:
-        result = ti.Vector([below_diagonal - 0.5 * dx * a_i + 0.5 * dx * dx * a_i * diagonal,
-                            diagonal - 0.25 * dx * (a_i + a[b, i + 1])])
+        result = ti.Vector([below_diagonal - 0.5 * dx * lambda_hat_i + 0.5 * dx * dx * lambda_hat_i * diagonal,
+                            diagonal - 0.25 * dx * (lambda_hat_i + lambda_hat[b, i + 1])])
     return result
 
 
 @ti.func
-def kernel_next_row(a: ti.template(), b, rows: ti.template(), f_off, off_prev, off_cur, off_next, i, dx,
+def kernel_next_row(lambda_hat: ti.template(), b, rows: ti.template(), f_off, off_prev, off_cur, off_next, i, dx,
                     scheme: ti.template()):
     """Row ``i + 1`` (entries 0..i+1) from rows ``i`` (at ``off_cur``) and ``i - 1`` (``off_prev``), i >= 1.
 
@@ -100,7 +100,7 @@ def kernel_next_row(a: ti.template(), b, rows: ti.template(), f_off, off_prev, o
     twice as fast as a 3-D one.  ``off_next`` may be the row of ``i - 2`` (a rolling
     three-row buffer).  Interior (1 <= j <= i-1):
 
-        k[i+1,j] = -k[i-1,j] + (k[i,j+1] + k[i,j-1]) (1 + a[j] dx^2 / 2)
+        k[i+1,j] = -k[i-1,j] + (k[i,j+1] + k[i,j-1]) (1 + lambda_hat[j] dx^2 / 2)
 
     and the two end entries by :func:`kernel_row_ends`.
     """
@@ -112,28 +112,28 @@ def kernel_next_row(a: ti.template(), b, rows: ti.template(), f_off, off_prev, o
         rows[off_next + j] = -rows[off_prev + j] + (left + right) * rows[f_off + j]
         left = middle
         middle = right
-    ends = kernel_row_ends(a, b, i, rows[off_cur + i], rows[off_cur + i - 1], dx, scheme)
+    ends = kernel_row_ends(lambda_hat, b, i, rows[off_cur + i], rows[off_cur + i - 1], dx, scheme)
     rows[off_next + i] = ends[0]
     rows[off_next + i + 1] = ends[1]
 
 
 @ti.func
-def sweep_full(a: ti.template(), k: ti.template(), base, b, n, dx, scheme: ti.template()):
+def sweep_full(lambda_hat: ti.template(), k: ti.template(), base, b, n, dx, scheme: ti.template()):
     """Plant b's whole triangle into its (n, n) block of the flat buffer ``k``.
 
     From offset ``base``, ``k`` holds B triangles and then B factor rows
-    (``base + B n^2 + b n``), B = a.shape[0].
+    (``base + B n^2 + b n``), B = lambda_hat.shape[0].
     """
     k_off = base + b * n * n
-    f_off = base + a.shape[0] * n * n + b * n
-    kernel_factors(a, b, k, f_off, n, dx)
-    kernel_first_rows(a, b, k, k_off, k_off + n, dx)
+    f_off = base + lambda_hat.shape[0] * n * n + b * n
+    kernel_factors(lambda_hat, b, k, f_off, n, dx)
+    kernel_first_rows(lambda_hat, b, k, k_off, k_off + n, dx)
     for i in range(1, n - 1):
-        kernel_next_row(a, b, k, f_off, k_off + (i - 1) * n, k_off + i * n, k_off + (i + 1) * n, i, dx, scheme)
+        kernel_next_row(lambda_hat, b, k, f_off, k_off + (i - 1) * n, k_off + i * n, k_off + (i + 1) * n, i, dx, scheme)
 
 
-#: Below this many plants the CPU backend sweeps on one thread (see tisim._launch.Variants).
-SERIAL_BELOW = 32
+#: Below this many plants the CPU backend sweeps on one thread (see tisim.core.launch.Variants).
+SOLVE_SERIAL_BELOW = 32
 
 
 def _make_solve_kernels(scheme: int):
@@ -146,34 +146,34 @@ def _make_solve_kernels(scheme: int):
 
     def make(serial: bool):
         @ti.kernel
-        def solve(a: ti.types.ndarray(ndim=2), k: ti.types.ndarray(ndim=1)):
-            # Parallel over plants: the outermost loop, spread (see tisim._spread) so that
+        def solve(lambda_hat: ti.types.ndarray(ndim=2), k: ti.types.ndarray(ndim=1)):
+            # Parallel over plants: the outermost loop, spread (see tisim.core.spread) so that
             # Taichi's CPU pool really uses every core for small batches; one thread sweeps
             # one triangle serially.  ``serial``: the same loop on one thread, for a handful
             # of plants, where the pool's wake-up (up to ~100 us here) costs more than the sweeps.
-            n = a.shape[1]
+            n = lambda_hat.shape[1]
             dx = 1.0 / (n - 1)
-            batch = a.shape[0]
+            batch = lambda_hat.shape[0]
             if ti.static(serial):
                 ti.loop_config(serialize=True)
                 for b in range(batch):
-                    sweep_full(a, k, 0, b, n, dx, scheme)
+                    sweep_full(lambda_hat, k, 0, b, n, dx, scheme)
             else:
                 spread = spread_factor(batch)
                 for task in range(batch * spread):
                     if task % spread == 0:
-                        sweep_full(a, k, 0, task // spread, n, dx, scheme)
+                        sweep_full(lambda_hat, k, 0, task // spread, n, dx, scheme)
 
         return solve
 
-    return Variants(make, SERIAL_BELOW)
+    return Variants(make, SOLVE_SERIAL_BELOW)
 
 
 _SOLVE_KERNELS = {code: _make_solve_kernels(code) for code in SCHEMES.values()}
 
 
 @ti.func
-def sweep_rolling(a: ti.template(), b, rows: ti.template(), row_base, n, dx, scheme: ti.template()):
+def sweep_rolling(lambda_hat: ti.template(), b, rows: ti.template(), row_base, n, dx, scheme: ti.template()):
     """Sweep plant b's triangle on a rolling buffer ``rows[row_base : row_base + 4 n]``.
 
     The buffer holds the interior factors, then three rows.  Returns the offset of
@@ -181,50 +181,50 @@ def sweep_rolling(a: ti.template(), b, rows: ti.template(), row_base, n, dx, sch
     """
     f_off = row_base
     base = row_base + n
-    kernel_factors(a, b, rows, f_off, n, dx)
-    kernel_first_rows(a, b, rows, base, base + n, dx)
+    kernel_factors(lambda_hat, b, rows, f_off, n, dx)
+    kernel_first_rows(lambda_hat, b, rows, base, base + n, dx)
     for i in range(1, n - 1):
-        kernel_next_row(a, b, rows, f_off, base + ((i - 1) % 3) * n, base + (i % 3) * n,
+        kernel_next_row(lambda_hat, b, rows, f_off, base + ((i - 1) % 3) * n, base + (i % 3) * n,
                         base + ((i + 1) % 3) * n, i, dx, scheme)
     return base + ((n - 1) % 3) * n
 
 
 def _make_boundary_kernel(scheme: int):
     @ti.func
-    def one_plant(a: ti.template(), rows: ti.template(), out: ti.template(), b, n, dx):
-        last = sweep_rolling(a, b, rows, b * 4 * n, n, dx, scheme)
+    def one_plant(lambda_hat: ti.template(), rows: ti.template(), out: ti.template(), b, n, dx):
+        last = sweep_rolling(lambda_hat, b, rows, b * 4 * n, n, dx, scheme)
         for j in range(n):
             out[b, j] = rows[last + j]
 
     def make(serial: bool):
         @ti.kernel
-        def boundary_row(a: ti.types.ndarray(ndim=2), rows: ti.types.ndarray(ndim=1), out: ti.types.ndarray(ndim=2)):
+        def boundary_row(lambda_hat: ti.types.ndarray(ndim=2), rows: ti.types.ndarray(ndim=1), out: ti.types.ndarray(ndim=2)):
             # Parallel over plants (spread outer loop) or serial for a handful; each thread
             # sweeps its triangle on a rolling buffer and copies out the last row.
-            batch, n = a.shape[0], a.shape[1]
+            batch, n = lambda_hat.shape[0], lambda_hat.shape[1]
             dx = 1.0 / (n - 1)
             if ti.static(serial):
                 ti.loop_config(serialize=True)
                 for b in range(batch):
-                    one_plant(a, rows, out, b, n, dx)
+                    one_plant(lambda_hat, rows, out, b, n, dx)
             else:
                 spread = spread_factor(batch)
                 for task in range(batch * spread):
                     if task % spread == 0:
-                        one_plant(a, rows, out, task // spread, n, dx)
+                        one_plant(lambda_hat, rows, out, task // spread, n, dx)
 
         return boundary_row
 
-    return Variants(make, SERIAL_BELOW)
+    return Variants(make, SOLVE_SERIAL_BELOW)
 
 
 _BOUNDARY_KERNELS = {code: _make_boundary_kernel(code) for code in SCHEMES.values()}
 
-def launch_solve(a: np.ndarray, scheme_id: int) -> np.ndarray:
-    """Sweep checked, C-contiguous ``a`` (B, N); returns the zero-initialised, filled (B, N, N) kernels."""
-    batch, n = a.shape
-    buffer = np.zeros(batch * n * n + batch * n, dtype=a.dtype)  # triangles, then scratch factors
-    _SOLVE_KERNELS[scheme_id](batch, a, buffer)
+def launch_solve(lambda_hat: np.ndarray, scheme_id: int) -> np.ndarray:
+    """Sweep checked, C-contiguous ``lambda_hat`` (B, N); returns the zero-initialised, filled (B, N, N) kernels."""
+    batch, n = lambda_hat.shape
+    buffer = np.zeros(batch * n * n + batch * n, dtype=lambda_hat.dtype)  # triangles, then scratch factors
+    _SOLVE_KERNELS[scheme_id](batch, lambda_hat, buffer)
     return buffer[: batch * n * n].reshape(batch, n, n)  # a C-contiguous view
 
 
@@ -233,7 +233,7 @@ def solve_kernel(lambda_hat, scheme: str = "second_order") -> np.ndarray:
 
     Args:
         lambda_hat: shape (N,) or (B, N), sampled on ``x_j = j / (N - 1)``; N >= 3.
-        scheme: ``"second_order"`` (default, O(dx^2), about 0.3% at N = 101) or ``"seed"``
+        scheme: ``"second_order"`` (default, O(dx^2), 0.08% at N = 101 for lambda = 25, see docs/math.md) or ``"seed"``
             (the paper's first-order recursion, kept to reproduce its numbers).
 
     Returns:
@@ -244,8 +244,8 @@ def solve_kernel(lambda_hat, scheme: str = "second_order") -> np.ndarray:
     """
     runtime = ensure_initialized()
     code = scheme_code(scheme)
-    a, batched = checks.as_profile_batch(lambda_hat, "lambda_hat", runtime.dtype)
-    k = launch_solve(a, code)
+    lambda_hat, batched = checks.as_profile_batch(lambda_hat, "lambda_hat", runtime.dtype)
+    k = launch_solve(lambda_hat, code)
     return k if batched else k[0]
 
 
@@ -258,9 +258,9 @@ def solve_kernel_boundary(lambda_hat, scheme: str = "second_order") -> np.ndarra
     """
     runtime = ensure_initialized()
     code = scheme_code(scheme)
-    a, batched = checks.as_profile_batch(lambda_hat, "lambda_hat", runtime.dtype)
-    batch, n = a.shape
+    lambda_hat, batched = checks.as_profile_batch(lambda_hat, "lambda_hat", runtime.dtype)
+    batch, n = lambda_hat.shape
     rows = np.empty(batch * 4 * n, dtype=runtime.dtype)
     out = np.empty((batch, n), dtype=runtime.dtype)
-    _BOUNDARY_KERNELS[code](batch, a, rows, out)
+    _BOUNDARY_KERNELS[code](batch, lambda_hat, rows, out)
     return out if batched else out[0]

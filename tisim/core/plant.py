@@ -23,19 +23,19 @@ __all__ = ["PlantStepper", "ftcs_interior"]
 
 
 @ti.func
-def ftcs_interior(u: ti.template(), reaction: ti.template(), b, n, ratio, dt):
+def ftcs_interior(u: ti.template(), lam: ti.template(), b, n, ratio, dt):
     """One FTCS step of the interior of plant ``b`` in place (``ratio = dt / dx^2``)."""
     left = u[b, 0]
     middle = u[b, 1]
     for j in range(1, n - 1):
         right = u[b, j + 1]
-        u[b, j] = middle + ratio * (left - 2.0 * middle + right) + dt * reaction[b, j] * middle
+        u[b, j] = middle + ratio * (left - 2.0 * middle + right) + dt * lam[b, j] * middle
         left = middle
         middle = right
 
 
 @ti.kernel
-def _advance(u: ti.types.ndarray(ndim=2), reaction: ti.types.ndarray(ndim=2),
+def _advance(u: ti.types.ndarray(ndim=2), lam: ti.types.ndarray(ndim=2),
              boundary: ti.types.ndarray(ndim=2), steps: ti.i32, ratio: float, dt: float):
     # Parallel over plants (spread outer loop); each thread runs all `steps` of its plant.
     batch, n = u.shape[0], u.shape[1]
@@ -45,7 +45,7 @@ def _advance(u: ti.types.ndarray(ndim=2), reaction: ti.types.ndarray(ndim=2),
         if task % spread == 0:
             b = task // spread
             for s in range(steps):
-                ftcs_interior(u, reaction, b, n, ratio, dt)
+                ftcs_interior(u, lam, b, n, ratio, dt)
                 u[b, 0] = 0.0
                 u[b, n - 1] = boundary[b, s] if per_step else boundary[b, 0]
 
@@ -55,22 +55,22 @@ class PlantStepper:
 
     Args:
         grid: a :class:`~tisim.grid.Grid` with ``dt``; dt is checked against the stability
-            bound for the most negative ``reaction`` value.
-        reaction: lambda(x) on the grid, shape (N,) (shared by all plants) or (B, N).
+            bound for the most negative ``lam`` value.
+        lam: lambda(x) on the grid, shape (N,) (shared by all plants) or (B, N).
 
-    Good values: ``PlantStepper(Grid(101, dt=1e-5), reaction=np.full(101, 25.0))``.
+    Good values: ``PlantStepper(Grid(101, dt=1e-5), lam=np.full(101, 25.0))``.
     """
 
-    def __init__(self, grid: Grid, reaction) -> None:
+    def __init__(self, grid: Grid, lam) -> None:
         runtime = ensure_initialized()
         self.grid = grid
-        self.reaction, _ = checks.as_profile_batch(reaction, "reaction (lambda)", runtime.dtype, nx=grid.nx)
-        grid.check_dt(lambda_min=float(self.reaction.min()))
+        self.lam, _ = checks.as_profile_batch(lam, "lam", runtime.dtype, nx=grid.nx)
+        grid.check_dt(lambda_min=float(self.lam.min()))
         self._dtype = runtime.dtype
 
     @property
     def batch(self) -> int:
-        return self.reaction.shape[0]
+        return self.lam.shape[0]
 
     def advance(self, u: np.ndarray, steps: int, boundary=0.0) -> np.ndarray:
         """Advance ``u`` (B, N), in place, by ``steps`` steps and return it.
@@ -94,9 +94,9 @@ class PlantStepper:
             values = values.reshape(batch, 1).copy()
         elif values.shape != (batch, steps):
             raise ValueError(f"boundary must be a number, shape ({batch},) or ({batch}, {steps}), got {values.shape}")
-        reaction = self.reaction if self.reaction.shape[0] == batch else np.repeat(self.reaction, batch, axis=0)
+        lam = self.lam if self.lam.shape[0] == batch else np.repeat(self.lam, batch, axis=0)
         if steps:
-            _advance(u, reaction, values, int(steps), self.grid.dt / self.grid.dx**2, self.grid.dt)
+            _advance(u, lam, values, int(steps), self.grid.dt / self.grid.dx**2, self.grid.dt)
         return u
 
     def initial_state(self, u0, batch: int | None = None) -> np.ndarray:

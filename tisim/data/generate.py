@@ -1,6 +1,6 @@
 """Batch generation of (lambda_hat, kernel) training pairs from adaptive closed loops.
 
-A recipe is a scenario (see :mod:`tisim.scenario`) plus a ``[dataset]`` section::
+A recipe is a scenario (see :mod:`tisim.loop.scenario`) plus a ``[dataset]`` section::
 
     [dataset]
     sample_every = 100        # steps between samples of lambda_hat
@@ -126,17 +126,17 @@ def _run_batch(config: dict, indices: np.ndarray) -> tuple[dict, int]:
     samples, every = dataset["samples_per_plant"], dataset["sample_every"]
     loop, lam, _ = build_loop(config, indices=indices, log_every=every, field_plants=len(indices))
     logs = loop.run((samples - 1) * every)  # samples at steps 0, every, ..., (samples - 1) every
-    lam_hat = np.ascontiguousarray(np.swapaxes(logs.lambda_hat[:samples], 0, 1))  # (plants, samples, N)
+    lambda_hat = np.ascontiguousarray(np.swapaxes(logs.lambda_hat[:samples], 0, 1))  # (plants, samples, N)
     times = logs.time[:samples]
     nx = config["grid"]["nx"]
-    keep = np.isfinite(lam_hat).all(axis=2)
+    keep = np.isfinite(lambda_hat).all(axis=2)
     packed = np.zeros((len(indices), samples, triangle_size(nx)))
     for b in range(len(indices)):  # one plant at a time keeps the (samples, N, N) kernels small
         if keep[b].any():
-            packed[b, keep[b]] = pack_triangle(solve_kernel(lam_hat[b, keep[b]], config["kernel"]["scheme"]))
+            packed[b, keep[b]] = pack_triangle(solve_kernel(lambda_hat[b, keep[b]], config["kernel"]["scheme"]))
     flat_keep = keep.reshape(-1)
     rows = {
-        "lambda_hat": lam_hat.reshape(-1, nx)[flat_keep],
+        "lambda_hat": lambda_hat.reshape(-1, nx)[flat_keep],
         "kernel_tri": packed.reshape(-1, packed.shape[-1])[flat_keep],
         "lambda_true": np.repeat(lam, samples, axis=0)[flat_keep],
         "plant_id": np.repeat(indices, samples)[flat_keep].astype(np.int64),

@@ -8,15 +8,20 @@ architecture are timed at each grid.
 
 from __future__ import annotations
 
+import json
+import os
+import platform
 import time
+from pathlib import Path
 
 import numpy as np
 
 from ..core import families
+from ..core.files import atomic_write_text
 from ..core.kernel import solve_kernel
 from ..testing import reference
 
-__all__ = ["best_time", "kernel_timing_table"]
+__all__ = ["best_time", "kernel_timing_table", "machine", "print_table", "write_json"]
 
 
 def best_time(fn, *, budget_s: float = 0.3, min_repeats: int = 3, max_repeats: int = 1000) -> float:
@@ -67,3 +72,36 @@ def kernel_timing_table(*, spacings=(0.05, 0.01, 0.005), batches=(1, 256), archi
                 row[f"deeponet_{name}_s"] = best_time(forward, budget_s=budget_s) / batch
             rows.append(row)
     return rows
+
+
+def machine() -> dict:
+    """What the benchmark ran on (for its JSON)."""
+    return {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
+            "processor": platform.processor()}
+
+
+def write_json(path: str | Path, payload: dict) -> Path:
+    """The benchmark's results as indented JSON (atomically replaced)."""
+    return atomic_write_text(path, json.dumps(payload, indent=2))
+
+
+def print_table(headers: list[str], rows: list[list]) -> None:
+    """A markdown table of ``rows`` under ``headers``, numbers to three significant digits."""
+    cells = [[str(h) for h in headers]] + [[_fmt(v) for v in row] for row in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(headers))]
+    for index, row in enumerate(cells):
+        print("| " + " | ".join(c.rjust(w) for c, w in zip(row, widths, strict=True)) + " |")
+        if index == 0:
+            print("|" + "|".join("-" * (w + 2) for w in widths) + "|")
+
+
+def _fmt(value) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        if value == 0:
+            return "0"
+        if abs(value) >= 1000 or abs(value) < 0.01:
+            return f"{value:.3g}"
+        return f"{value:.3g}"
+    return str(value)

@@ -49,13 +49,13 @@ def kernel_numpy(a: np.ndarray, scheme: str = "seed") -> np.ndarray:
     return k[0] if single else k
 
 
-def ftcs_numpy(u: np.ndarray, reaction: np.ndarray, dt: float, steps: int, boundary=0.0) -> np.ndarray:
+def ftcs_numpy(u: np.ndarray, lam: np.ndarray, dt: float, steps: int, boundary=0.0) -> np.ndarray:
     """FTCS steps of (B, N) states with a held boundary value; returns a new array."""
     u = np.array(u, dtype=np.float64)
     n = u.shape[-1]
     ratio = dt * (n - 1) ** 2
     for _ in range(steps):
-        interior = u[..., 1:-1] + ratio * (u[..., :-2] - 2 * u[..., 1:-1] + u[..., 2:]) + dt * reaction[..., 1:-1] * u[..., 1:-1]
+        interior = u[..., 1:-1] + ratio * (u[..., :-2] - 2 * u[..., 1:-1] + u[..., 2:]) + dt * lam[..., 1:-1] * u[..., 1:-1]
         u[..., 1:-1] = interior
         u[..., 0] = 0.0
         u[..., -1] = boundary

@@ -116,16 +116,16 @@ def record_simulation(result, path: str | Path, *, plants: list[int] | None = No
         times = logs.time[ok]
         index = [rr.TimeColumn("sim_time", duration=times)]
         base = f"plant_{p}"
-        u, lam_hat = logs.u[ok, p], logs.lambda_hat[ok, p]
+        u, lambda_hat = logs.u[ok, p], logs.lambda_hat[ok, p]
         recording.send_columns(f"{base}/u", indexes=index, columns=rr.LineStrips2D.columns(
             strips=[np.column_stack([x, row]) for row in u]).partition([1] * len(times)))
         recording.send_columns(f"{base}/lambda_hat", indexes=index, columns=rr.LineStrips2D.columns(
-            strips=[np.column_stack([x, row]) for row in lam_hat]).partition([1] * len(times)))
+            strips=[np.column_stack([x, row]) for row in lambda_hat]).partition([1] * len(times)))
         recording.log(f"{base}/lambda", rr.LineStrips2D([np.column_stack([x, result.lam[p]])],
                                                         colors=[[200, 60, 60]]), static=True)
         recording.log(f"{base}/u_spacetime", rr.Tensor(u, dim_names=["t", "x"]), static=True)
-        kernels = loop.backend_kernels(lam_hat, np.full(len(times), p)) if loop is not None else \
-            solve_kernel(lam_hat, result.config["kernel"]["scheme"])
+        kernels = loop.backend_kernels(lambda_hat, np.full(len(times), p)) if loop is not None else \
+            solve_kernel(lambda_hat, result.config["kernel"]["scheme"])
         recording.send_columns(f"{base}/kernel_row", indexes=index, columns=rr.LineStrips2D.columns(
             strips=[np.column_stack([x, row]) for row in kernels[:, -1, :]]).partition([1] * len(times)))
         recording.log(f"{base}/kernel", rr.Image.from_fields(format=fmt), static=True)
@@ -139,7 +139,7 @@ def record_simulation(result, path: str | Path, *, plants: list[int] | None = No
                                    columns=rr.Scalars.columns(scalars=scalars[:, SCALARS.index(key)]))
         if result.config["kernel"]["reference"] and logs.kernel_error is not None:
             reference = kernels if result.config["kernel"]["backend"] == "fd" else \
-                solve_kernel(lam_hat, result.config["kernel"]["scheme"])
+                solve_kernel(lambda_hat, result.config["kernel"]["scheme"])
             recording.log(f"{base}/kernel_error", rr.Image.from_fields(format=fmt), static=True)
             errors = _colormap(np.abs(kernels - reference), mask, signed=False)
             recording.send_columns(f"{base}/kernel_error", indexes=index,
