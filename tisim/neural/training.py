@@ -1,25 +1,41 @@
-"""Training the DeepONet on a dataset store: split by plant, Adam + StepLR, resumable, honest metrics."""
+"""Training a neural operator on a dataset store: a :class:`Trainer` with explicit collaborators.
+
+``Trainer(model, data, optimizer, scheduler, device=..., checkpoint=...)`` runs epochs, evaluates
+on the held-out plants and checkpoints after every epoch (atomically); :func:`train` is the
+convenience wrapper the CLI uses: it builds the model, optimiser and scheduler of a named
+configuration, trains, and writes the model directory.  Every epoch's shuffle comes from
+(seed, epoch), so a resumed run ends with the weights of one that never stopped.  A non-finite
+loss stops the run at that epoch and keeps the last good checkpoint.
+"""
 
 from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ..data.store import KernelStore
+from ..core.files import WriterLock, atomic_write
+from ..data.store import KernelStore, triangle_size
+from ..data.torch_dataset import ChunkShuffleSampler, KernelTorchDataset
+from ..errors import TisimError
 from .operator import ARCHITECTURES, DeepONet, default_device, save_operator
 
-__all__ = ["TrainingPlan", "PLANS", "train", "relative_triangle_error", "split_by_plant"]
+__all__ = ["TrainingPlan", "PLANS", "TrainingData", "Checkpoint", "Trainer", "TrainingError", "train",
+           "evaluate", "relative_triangle_error", "split_by_plant"]
+
+
+class TrainingError(TisimError):
+    """A training run that cannot go on (a damaged checkpoint, a non-finite loss, bad settings)."""
 
 
 @dataclass(frozen=True)
 class TrainingPlan:
-    """Optimiser settings of a configuration (SPEC section 5 for ``seed``)."""
+    """Optimiser settings of a configuration (docs/math.md, section 5, for ``seed``)."""
 
     epochs: int
     batch_size: int = 100
@@ -34,6 +50,14 @@ PLANS = {
     "light": TrainingPlan(epochs=150, batch_size=50, step_size=40, weight_decay=0.0),
     "tiny": TrainingPlan(epochs=5, batch_size=32, step_size=2),
 }
+
+#: A loss on normalised packed triangles: (prediction, target) -> scalar.
+LossFunction = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def mse_loss(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean squared error over the (normalised) triangle."""
+    return ((prediction - target) ** 2).mean()
 
 
 def relative_triangle_error(k_hat: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
@@ -51,10 +75,176 @@ def split_by_plant(plant_ids: np.ndarray, test_fraction: float, seed: int) -> tu
     return np.flatnonzero(~test), np.flatnonzero(test)
 
 
-def _summary(errors: torch.Tensor) -> dict:
-    values = errors.detach().cpu().numpy()
-    return {"mean": float(values.mean()), "median": float(np.median(values)), "max": float(values.max()),
-            "count": int(values.size)}
+class TrainingData:
+    """A store split by plant: the training rows (in memory, or streamed a chunk at a time when they
+    would not fit in ``in_memory_limit_bytes`` as float32) and the test rows (in memory)."""
+
+    def __init__(self, store: KernelStore, *, test_fraction: float = 0.1, seed: int = 0,
+                 in_memory_limit_bytes: float = 2 * 2**30) -> None:
+        self.store, self.seed = store, seed
+        self._resident = None
+        self.train_rows, self.test_rows = split_by_plant(store.plant_ids(), test_fraction, seed)
+        self._dataset = KernelTorchDataset(store, self.train_rows, packed=True)
+        self.streaming = len(self.train_rows) * (store.nx + triangle_size(store.nx)) * 4 > in_memory_limit_bytes
+        if self.streaming:  # normalisation from a sample of the training rows
+            sample = np.random.default_rng(seed).choice(self.train_rows, size=min(len(self.train_rows), 5000),
+                                                        replace=False)
+            self.train_lambda_hat, self.train_kernels = KernelTorchDataset(store, np.sort(sample)).load(packed=True)
+        else:
+            self.train_lambda_hat, self.train_kernels = self._dataset.load(packed=True)
+        if len(self.test_rows):
+            self.test_lambda_hat, self.test_kernels = KernelTorchDataset(store, self.test_rows).load(packed=True)
+        else:
+            self.test_lambda_hat, self.test_kernels = self.train_lambda_hat[:0], self.train_kernels[:0]
+
+    @property
+    def test_plants(self) -> list[int]:
+        return np.unique(self.store.plant_ids()[self.test_rows]).tolist()
+
+    def batches(self, batch_size: int, generator: torch.Generator, device: torch.device
+                ) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+        """(lambda_hat, packed kernels) training batches in the order ``generator`` draws."""
+        if self.streaming:
+            loader = torch.utils.data.DataLoader(self._dataset, batch_size=batch_size,
+                                                 sampler=ChunkShuffleSampler(self._dataset, generator))
+            for lambda_hat, packed in loader:
+                yield lambda_hat.to(device), packed.to(device)
+            return
+        if self._resident is None or self._resident[0].device != device:  # moved to the device once
+            self._resident = (self.train_lambda_hat.to(device), self.train_kernels.to(device))
+        lambda_hat, kernels = self._resident
+        order = torch.randperm(len(lambda_hat), generator=generator).to(device)
+        for i in range(0, len(order), batch_size):
+            index = order[i : i + batch_size]
+            yield lambda_hat[index], kernels[index]
+
+
+def _finite_state(state: dict) -> bool:
+    return all(torch.isfinite(v).all() for v in state.values() if torch.is_tensor(v) and v.is_floating_point())
+
+
+class Checkpoint:
+    """``train_state.pt``: model, optimiser, scheduler, epoch, history and RNG after an epoch.
+
+    Written atomically (a run killed mid-write leaves the previous checkpoint); read with
+    ``weights_only=True`` (no pickle executed); a checkpoint of another dataset or
+    configuration, a damaged one, or one with non-finite weights is refused with what to do.
+    """
+
+    def __init__(self, path: str | Path, *, fingerprint: str, config: str) -> None:
+        self.path, self.fingerprint, self.config = Path(path), fingerprint, config
+
+    def save(self, trainer: Trainer) -> None:
+        state = {"model": trainer.model.state_dict(), "optimizer": trainer.optimizer.state_dict(),
+                 "scheduler": trainer.scheduler.state_dict(), "epoch": trainer.epoch,
+                 "history": json.dumps(trainer.history), "fingerprint": self.fingerprint, "config": self.config,
+                 "rng": torch.get_rng_state()}
+        atomic_write(self.path, lambda tmp: torch.save(state, tmp))
+
+    def restore(self, trainer: Trainer) -> bool:
+        """Load into ``trainer``; False when there is no checkpoint yet."""
+        if not self.path.exists():
+            return False
+        remedy = f"remove {self.path} to start this training again, or use another --out"
+        try:
+            state = torch.load(self.path, map_location=trainer.device, weights_only=True)
+            fingerprint, config = state["fingerprint"], state["config"]
+        except Exception as error:  # torch raises many kinds for a truncated or foreign file
+            raise TrainingError(f"{self.path} is damaged ({type(error).__name__}); {remedy}") from None
+        if fingerprint != self.fingerprint or config != self.config:
+            raise TrainingError(f"{self.path} belongs to another dataset or configuration; {remedy}")
+        if not _finite_state(state["model"]):
+            raise TrainingError(f"{self.path} holds non-finite weights; {remedy}")
+        try:
+            trainer.model.load_state_dict(state["model"])
+            trainer.optimizer.load_state_dict(state["optimizer"])
+            trainer.scheduler.load_state_dict(state["scheduler"])
+            trainer.epoch, trainer.history = int(state["epoch"]), json.loads(state["history"])
+            torch.set_rng_state(state["rng"])
+        except (KeyError, RuntimeError, ValueError, TypeError) as error:
+            raise TrainingError(f"{self.path} does not fit this model ({type(error).__name__}); {remedy}") from None
+        return True
+
+
+class Trainer:
+    """Epochs of ``optimizer`` steps on ``data`` for ``model``, with ``scheduler`` stepped per epoch.
+
+    ``loss`` works on normalised packed triangles (default MSE).  ``checkpoint`` (optional) is
+    restored at construction and saved after every epoch.
+    """
+
+    def __init__(self, model: DeepONet, data: TrainingData, optimizer: torch.optim.Optimizer,
+                 scheduler: torch.optim.lr_scheduler.LRScheduler, *, batch_size: int, seed: int = 0,
+                 device: torch.device | None = None, checkpoint: Checkpoint | None = None,
+                 loss: LossFunction = mse_loss) -> None:
+        self.model, self.data, self.optimizer, self.scheduler = model, data, optimizer, scheduler
+        self.batch_size, self.seed, self.loss, self.checkpoint = batch_size, seed, loss, checkpoint
+        self.device = device or next(model.parameters()).device
+        self.epoch, self.history = 0, []
+        if checkpoint is not None:
+            checkpoint.restore(self)
+
+    def run_epoch(self) -> dict:
+        """One pass over the training rows; returns its history entry (and checkpoints it)."""
+        started = time.perf_counter()
+        generator = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)  # resume == no stop
+        self.model.train()
+        total, count = 0.0, 0
+        mean, std = self.model.output_mean, self.model.output_std
+        for lambda_hat, packed in self.data.batches(self.batch_size, generator, self.device):
+            loss = self.loss(self.model.forward_normalised(lambda_hat), (packed - mean) / std)
+            if not torch.isfinite(loss):
+                raise TrainingError(f"the loss became non-finite in epoch {self.epoch + 1}; the last good checkpoint"
+                                    f" (epoch {self.epoch}) is kept; lower the learning rate or check the data")
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.optimizer.step()
+            total, count = total + loss.item(), count + 1
+        self.scheduler.step()
+        test = evaluate(self.model, self.data.test_lambda_hat, self.data.test_kernels)["mean"]
+        self.epoch += 1
+        entry = {"epoch": self.epoch, "train_loss": total / max(count, 1), "test_rel_l2_mean": test,
+                 "seconds": time.perf_counter() - started}
+        self.history.append(entry)
+        if self.checkpoint is not None:
+            self.checkpoint.save(self)
+        return entry
+
+    def fit(self, epochs: int, *, max_minutes: float | None = None,
+            progress: Callable[[int, int, float, float], None] | None = None) -> list[dict]:
+        """Epochs up to ``epochs`` in total (a resumed run continues); stops early after ``max_minutes``."""
+        started = time.perf_counter()
+        while self.epoch < epochs:
+            entry = self.run_epoch()
+            if progress is not None:
+                test = entry["test_rel_l2_mean"]
+                progress(self.epoch, epochs, entry["train_loss"], float("nan") if test is None else test)
+            if max_minutes is not None and time.perf_counter() - started > 60 * max_minutes:
+                break
+        return self.history
+
+
+def evaluate(model: DeepONet, lambda_hat: torch.Tensor, kernels: torch.Tensor, batch: int = 500) -> dict:
+    """Per-sample errors on the triangle (``kernels`` packed): the relative L2 error's mean, median,
+    p90 and max, and the sup-norm error max |k - k_hat| (its max and its max relative to max |k|)."""
+    model.eval()
+    device = next(model.parameters()).device
+    relative, sup, scale = [], [], []
+    with torch.no_grad():
+        for i in range(0, len(lambda_hat), batch):
+            k = kernels[i : i + batch].to(device)
+            k_hat = model.forward_packed(lambda_hat[i : i + batch].to(device))
+            relative.append(relative_triangle_error(k_hat, k))
+            sup.append((k_hat - k).abs().amax(-1))
+            scale.append(k.abs().amax(-1))
+    if not relative:  # no rows (a store of one plant has no test split): no figures, and valid JSON
+        return {"mean": None, "median": None, "p90": None, "max": None, "sup": None, "sup_relative": None,
+                "count": 0}
+    values = torch.cat(relative).cpu().numpy().astype(np.float64)
+    sup_values, scales = torch.cat(sup).cpu().numpy(), torch.cat(scale).cpu().numpy()
+    return {"mean": float(values.mean()), "median": float(np.median(values)), "p90": float(np.quantile(values, 0.9)),
+            "max": float(values.max()), "sup": float(sup_values.max()),
+            "sup_relative": float((sup_values / np.maximum(scales, 1e-30)).max()), "count": int(values.size)}
 
 
 def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None = None, seed: int = 0,
@@ -63,136 +253,39 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
           progress: Callable[[int, int, float, float], None] | None = None) -> dict:
     """Train configuration ``config`` on the store ``data``; write the model to ``out``; return its metrics.
 
-    A training split that fits in ``in_memory_limit_bytes`` (as float32) is loaded once; a
-    larger one streams from the store through its torch Dataset, a chunk at a time.  A run
-    that stops (interrupted, or ``max_minutes``) leaves ``out/train_state.pt``; the same call
-    continues from it.  ``progress(epoch, epochs, train_loss, test_error_mean)`` per epoch.
+    The model, Adam and StepLR come from the configuration's :data:`PLANS` entry; a run that stops
+    (interrupted, or ``max_minutes``) leaves ``out/train_state.pt`` and the same call continues
+    from it.  ``progress(epoch, epochs, train_loss, test_error_mean)`` per epoch.
     """
     if config not in ARCHITECTURES:
-        raise ValueError(f"unknown configuration {config!r}; expected one of {sorted(ARCHITECTURES)}")
+        raise TrainingError(f"unknown configuration {config!r}; expected one of {sorted(ARCHITECTURES)}")
     plan = PLANS[config]
-    epochs = plan.epochs if epochs is None else int(epochs)
+    epochs = plan.epochs if epochs is None else epochs
+    if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 1:
+        raise TrainingError(f"epochs must be an integer >= 1, got {epochs!r}")
     device = device or default_device()
     store = KernelStore(data)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(seed)
-    train_rows, test_rows = split_by_plant(store.plant_ids(), test_fraction, seed)
-    from torch.utils.data import DataLoader
-
-    from ..data.store import triangle_size
-    from ..data.torch_dataset import ChunkShuffleSampler, KernelTorchDataset
-
-    train_data = KernelTorchDataset(store, train_rows, packed=True)
-    streaming = len(train_rows) * (store.nx + triangle_size(store.nx)) * 4 > in_memory_limit_bytes
-    if streaming:  # normalisation from a sample of the training rows
-        sample = np.sort(np.random.default_rng(seed).choice(train_rows, size=min(len(train_rows), 5000), replace=False))
-        train_lam, train_k = KernelTorchDataset(store, sample, packed=True).load(packed=True)
-    else:
-        train_lam, train_k = train_data.load(packed=True)
-    test_lam, test_k = KernelTorchDataset(store, test_rows).load(packed=True) if len(test_rows) else (train_lam[:0], train_k[:0])
-    model = DeepONet(store.nx, ARCHITECTURES[config])
-    model.set_normalisation(train_lam, train_k)
-    model.to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=plan.learning_rate, weight_decay=plan.weight_decay)
-    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=plan.step_size, gamma=plan.gamma)
-    fingerprint = store.fingerprint()
-    state_path = out / "train_state.pt"
-    start_epoch, history = 0, []
-    if state_path.exists():
-        state = torch.load(state_path, map_location=device, weights_only=True)
-        if state["fingerprint"] != fingerprint or state["config"] != config:
-            raise ValueError(f"{state_path} belongs to another dataset or configuration; remove it or use another --out")
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        start_epoch, history = int(state["epoch"]), json.loads(state["history"])
-        torch.set_rng_state(state["rng"])
-    train_lam, train_k = train_lam.to(device), train_k.to(device)
-    target = (train_k - model.output_mean) / model.output_std
-    started = time.perf_counter()
-    generator = torch.Generator().manual_seed(seed)
-    def batches():
-        if streaming:
-            loader = DataLoader(train_data, batch_size=plan.batch_size,
-                                sampler=ChunkShuffleSampler(train_data, generator))
-            for lam, packed in loader:
-                lam, packed = lam.to(device), packed.to(device)
-                yield lam, (packed - model.output_mean) / model.output_std
-        else:
-            order = torch.randperm(len(train_lam), generator=generator).to(device)
-            for i in range(0, len(order), plan.batch_size):
-                index = order[i : i + plan.batch_size]
-                yield train_lam[index], target[index]
-
-    for epoch in range(start_epoch, epochs):
-        epoch_started = time.perf_counter()
-        generator.manual_seed(seed * 1_000_003 + epoch)  # each epoch's order from (seed, epoch): resume == no stop
-        model.train()
-        total, count = 0.0, 0
-        for lam, goal in batches():
-            prediction = model.forward_normalised(lam)
-            loss = ((prediction - goal) ** 2).mean()  # MSE over the triangle
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            total, count = total + loss.item(), count + 1
-        scheduler.step()
-        test_error = evaluate(model, test_lam, test_k)["mean"] if len(test_rows) else float("nan")
-        history.append({"epoch": epoch + 1, "train_loss": total / max(count, 1), "test_rel_l2_mean": test_error,
-                        "seconds": time.perf_counter() - epoch_started})
-        torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                    "scheduler": scheduler.state_dict(), "epoch": epoch + 1, "history": json.dumps(history),
-                    "fingerprint": fingerprint, "config": config, "rng": torch.get_rng_state()}, state_path)
-        if progress is not None:
-            progress(epoch + 1, epochs, history[-1]["train_loss"], test_error)
-        if max_minutes is not None and time.perf_counter() - started > 60 * max_minutes:
-            break
-    model.eval()
-    metrics = {"train": evaluate(model, train_lam, train_k),
-               "test": evaluate(model, test_lam, test_k) if len(test_rows) else None,
-               "g9_path": g9_path_error(model, store.attrs.get("recipe")),
-               "epochs_done": history[-1]["epoch"] if history else 0, "epochs_planned": epochs,
-               "epochs_this_call": len(history) - start_epoch,
-               # every epoch's time, over the calls that made them (a resumed run counts the earlier ones too)
-               "train_seconds": sum(h.get("seconds", 0.0) for h in history), "history": history}
-    save_operator(model, out, metadata={"config": config, "data": str(data), "data_fingerprint": fingerprint,
-                                        "plan": plan.__dict__, "seed": seed, "metrics": metrics,
-                                        "test_plants": np.unique(store.plant_ids()[test_rows]).tolist()})
+    with WriterLock(out / "writer.lock", f"model directory {out}"):
+        torch.manual_seed(seed)
+        split = TrainingData(store, test_fraction=test_fraction, seed=seed, in_memory_limit_bytes=in_memory_limit_bytes)
+        model = DeepONet(store.nx, ARCHITECTURES[config])
+        model.set_normalisation(split.train_lambda_hat, split.train_kernels)
+        model.to(device)
+        optimizer = torch.optim.Adam(model.parameters(), lr=plan.learning_rate, weight_decay=plan.weight_decay)
+        scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=plan.step_size, gamma=plan.gamma)
+        checkpoint = Checkpoint(out / "train_state.pt", fingerprint=store.fingerprint(), config=config)
+        trainer = Trainer(model, split, optimizer, scheduler, batch_size=plan.batch_size, seed=seed, device=device,
+                          checkpoint=checkpoint)
+        start = trainer.epoch
+        history = trainer.fit(epochs, max_minutes=max_minutes, progress=progress)
+        metrics = {"train": evaluate(model, split.train_lambda_hat, split.train_kernels),
+                   "test": evaluate(model, split.test_lambda_hat, split.test_kernels) if len(split.test_rows) else None,
+                   "epochs_done": trainer.epoch, "epochs_planned": epochs, "epochs_this_call": trainer.epoch - start,
+                   # every epoch's time, over the calls that made them (a resumed run counts the earlier ones too)
+                   "train_seconds": sum(h.get("seconds", 0.0) for h in history), "history": history}
+        save_operator(model, out, metadata={"config": config, "data": str(data), "data_fingerprint": store.fingerprint(),
+                                            "plan": asdict(plan), "seed": seed, "metrics": metrics,
+                                            "test_plants": split.test_plants})
     return metrics
-
-
-def evaluate(model: DeepONet, lambda_hat: torch.Tensor, kernels: torch.Tensor, batch: int = 500) -> dict:
-    """Relative L2 errors over the triangle (``kernels`` packed): mean, median, max."""
-    model.eval()
-    device = next(model.parameters()).device
-    errors = []
-    with torch.no_grad():
-        for i in range(0, len(lambda_hat), batch):
-            errors.append(relative_triangle_error(model.forward_packed(lambda_hat[i : i + batch].to(device)),
-                                                  kernels[i : i + batch].to(device)))
-    return _summary(torch.cat(errors)) if errors else {"mean": float("nan"), "median": float("nan"),
-                                                        "max": float("nan"), "count": 0}
-
-
-def g9_path_error(model: DeepONet, recipe: dict | None) -> dict | None:
-    """Errors along the lambda_hat path of the seed's unseen g = 9 plant (FD loop of the recipe's settings).
-
-    None when the recipe is not of the Chebyshev family (there is no g = 9 plant then).
-    """
-    if not recipe or recipe["plant"]["lambda"]["family"] != "chebyshev":
-        return None
-    from ..core.kernel import solve_kernel
-    from ..loop.simulate import simulate
-
-    spec = recipe["plant"]["lambda"]
-    run = simulate({"grid": recipe["grid"], "kernel": {**recipe["kernel"], "reference": False},
-                    "adaptation": recipe["adaptation"],
-                    "plant": {"lambda": {**spec, "g": 9.0}, "u0": recipe["plant"]["u0"], "plants": 1},
-                    "output": {"log_every": recipe["dataset"]["sample_every"], "field_plants": 1}})
-    path = run.logs.lambda_hat[:, 0]
-    path = path[np.isfinite(path).all(axis=1)]
-    from ..data.store import pack_triangle
-
-    reference = torch.as_tensor(pack_triangle(solve_kernel(path, recipe["kernel"]["scheme"])), dtype=torch.float32)
-    return evaluate(model, torch.as_tensor(path, dtype=torch.float32), reference)
