@@ -15,8 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.files import atomic_write_text, check_writable
 from ..data.generate import generate
 from ..loop.simulate import simulate
+from ..neural.training import train
+from ..viz.recording import record_simulation
 from ._report import fmt
 from .timing import kernel_timing_table
 
@@ -36,95 +39,106 @@ def _at(logs, name, t):
 
 
 def _write(out: Path, report: dict) -> None:
-    (out / "report.json").write_text(json.dumps(report, indent=2, default=float))
-    (out / "report.md").write_text(_markdown(report))
+    atomic_write_text(out / "report.json", json.dumps(report, indent=2, default=float))
+    atomic_write_text(out / "report.md", _markdown(report))
+
+
+class _Clock:
+    """Seconds per named stage of the experiment."""
+
+    def __init__(self) -> None:
+        self.started = self.last = time.perf_counter()
+        self.timings: dict[str, float] = {}
+
+    def lap(self, name: str) -> float:
+        now = time.perf_counter()
+        self.timings[name], self.last = now - self.last, now
+        return self.timings[name]
+
+
+def _open_loop(quick: bool):
+    run = simulate("seed", kernel={"backend": "open"}, grid={"t_end": 0.1 if quick else 0.5}, output={"field_plants": 1})
+    u = run.logs.series("u_l2")[:, 0]
+    return run, {"t_end": run.summary["t_end"], "u_l2_t0": float(u[0]), "final_u_l2": run.summary["final_u_l2"][0],
+                 "growth_factor": float(u[-1] / u[0])}
+
+
+def _fd_loop(quick: bool):
+    run = simulate("seed" if quick else "seed-T1", output={"field_plants": 1})
+    return run, {"t_end": run.summary["t_end"], "final_u_l2": run.summary["final_u_l2"][0],
+                 "final_lambda_err_l2": run.summary["final_lambda_err_l2"][0],
+                 "u_l2_t05": _at(run.logs, "u_l2", 0.5)[0], "u_max_t05": _at(run.logs, "u_max", 0.5)[0],
+                 "lambda_err_t05": _at(run.logs, "lambda_err_l2", 0.5)[0], "wall_s": run.summary["wall_s"],
+                 "max_lambda_hat": float(np.nanmax(run.logs.lambda_hat))}
+
+
+def _dataset(out: Path, quick: bool):
+    overrides = {"plant": {"plants": 4}, "grid": {"t_end": 0.05}, "dataset": {"sample_every": 10}} if quick else {}
+    data = generate("seed", out / ("data/seed-quick.zarr" if quick else "data/seed.zarr"), overrides=overrides)
+    return data, {"path": str(data.path), "pairs": data.rows, "wall_s": data.wall_s,
+                  "reused": data.new_batches == 0,  # made by an earlier run of the same recipe
+                  "bytes_per_pair": data.bytes_on_disk / max(data.rows, 1)}
+
+
+def _training(data_path: Path, model_dir: Path, name: str, quick: bool, max_minutes: float) -> dict:
+    metrics = train(data_path, name, model_dir, epochs=3 if quick else None, max_minutes=None if quick else max_minutes)
+    return {"name": name, "model": str(model_dir), "epochs_done": metrics["epochs_done"],
+            "epochs_planned": metrics["epochs_planned"], "train_s": metrics["train_seconds"],
+            "epochs_this_run": metrics["epochs_this_call"], "test": metrics["test"], "train": metrics["train"]}
+
+
+def _neural_loop(model_dir: Path, quick: bool, u_l2_t0: float):
+    """The adaptive loop with the neural kernel on the unseen g = 9 plant, its kernel compared with FD
+    along its own lambda_hat path at every log time."""
+    run = simulate("seed" if quick else "seed-T1", kernel={"backend": "neural", "model": str(model_dir), "reference": True},
+                   grid={"t_end": 0.05} if quick else {}, output={"field_plants": 1})
+    errors = run.logs.kernel_error[:, 0]
+    final = run.summary["final_u_l2"][0]
+    return run, {"t_end": run.summary["t_end"], "final_u_l2": final,
+                 "final_lambda_err_l2": run.summary["final_lambda_err_l2"][0],
+                 "kernel_rel_l2_mean": float(np.nanmean(errors)), "kernel_rel_l2_max": float(np.nanmax(errors)),
+                 "wall_s": run.summary["wall_s"], "diverged": bool(run.summary["diverged"][0]),
+                 "regulated": bool(final is not None and final < 1e-2 * u_l2_t0)}
 
 
 def run_seed_experiment(out_dir: str | Path = "runs/seed", *, quick: bool = False, config: str = "light",
                         recordings_dir: str | Path | None = None, max_train_minutes: float = 8.0,
                         log=print) -> dict:
     """Run the seed experiment end to end; returns the report (also written to out_dir)."""
-    from ..viz.recording import record_simulation
-
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     recordings = Path(recordings_dir) if recordings_dir is not None else Path("recordings")
-    timings: dict[str, float] = {}
-    started = time.perf_counter()
+    for folder, what in ((out, "--out"), (recordings, "--recordings")):
+        check_writable(folder, what)
+    clock, record_s = _Clock(), 0.0
     report: dict = {"quick": quick, "config": config}
-
-    def step(name):
-        timings[name] = time.perf_counter() - step.last
-        step.last = time.perf_counter()
-
-    step.last = started
-    record_s = 0.0
+    name = "tiny" if quick else config
 
     log("1/6 open loop (U = 0)")
-    open_run = simulate("seed", kernel={"backend": "open"}, grid={"t_end": 0.1 if quick else 0.5},
-                        output={"field_plants": 1})
-    step("open_loop_s")
-    record_s += record_simulation(open_run, recordings / "seed-open.rrd")["record_s"]
-    u = open_run.logs.series("u_l2")[:, 0]
-    report["open_loop"] = {"t_end": open_run.summary["t_end"], "u_l2_t0": float(u[0]),
-                           "final_u_l2": open_run.summary["final_u_l2"][0],
-                           "growth_factor": float(u[-1] / u[0])}
-
+    run, report["open_loop"] = _open_loop(quick)
+    clock.lap("open_loop_s")
+    record_s += record_simulation(run, recordings / "seed-open.rrd")["record_s"]
     log("2/6 adaptive loop, FD kernel (the seed's scheme and sums)")
-    fd = simulate("seed" if quick else "seed-T1", output={"field_plants": 1})
-    step("fd_s")
-    record_s += record_simulation(fd, recordings / "seed-fd.rrd")["record_s"]
-    u05, _ = _at(fd.logs, "u_l2", 0.5)
-    umax05, _ = _at(fd.logs, "u_max", 0.5)
-    err05, _ = _at(fd.logs, "lambda_err_l2", 0.5)
-    report["fd"] = {"t_end": fd.summary["t_end"], "final_u_l2": fd.summary["final_u_l2"][0],
-                    "final_lambda_err_l2": fd.summary["final_lambda_err_l2"][0], "u_l2_t05": u05,
-                    "u_max_t05": umax05, "lambda_err_t05": err05, "wall_s": fd.summary["wall_s"],
-                    "max_lambda_hat": float(np.nanmax(fd.logs.lambda_hat))}
-
+    run, report["fd"] = _fd_loop(quick)
+    clock.lap("fd_s")
+    record_s += record_simulation(run, recordings / "seed-fd.rrd")["record_s"]
     log("3/6 dataset (recipe 'seed': 10 plants, g ~ U(8.5, 9.5), a pair every 100 steps)")
-    dataset_overrides = {"plant": {"plants": 4}, "grid": {"t_end": 0.05}, "dataset": {"sample_every": 10}} if quick else {}
-    data = generate("seed", out / ("data/seed-quick.zarr" if quick else "data/seed.zarr"), overrides=dataset_overrides)
-    step("dataset_s")
-    report["dataset"] = {"path": str(data.path), "pairs": data.rows, "wall_s": timings["dataset_s"],
-                         "reused": data.new_batches == 0,  # made by an earlier run of the same recipe
-                         "bytes_per_pair": data.bytes_on_disk / max(data.rows, 1)}
-
-    log(f"4/6 training the DeepONet ('{'tiny' if quick else config}')")
-    from ..neural.training import train
-
+    data, report["dataset"] = _dataset(out, quick)
+    clock.lap("dataset_s")
+    log(f"4/6 training the DeepONet ('{name}')")
     model_dir = out / "models" / ("tiny-quick" if quick else config)
-    metrics = train(data.path, "tiny" if quick else config, model_dir, epochs=3 if quick else None,
-                    max_minutes=None if quick else max_train_minutes)
-    step("train_s")
-    report["training"] = {"name": "tiny" if quick else config, "model": str(model_dir), "epochs_done": metrics["epochs_done"],
-                          "epochs_planned": metrics["epochs_planned"], "train_s": metrics["train_seconds"],
-                          "epochs_this_run": metrics["epochs_this_call"],
-                          "test": metrics["test"], "train": metrics["train"]}
-
+    report["training"] = _training(data.path, model_dir, name, quick, max_train_minutes)
+    clock.lap("train_s")
     log("5/6 adaptive loop, neural kernel, unseen plant g = 9")
-    neural_scenario = "seed" if quick else "seed-T1"
-    neural = simulate(neural_scenario, kernel={"backend": "neural", "model": str(model_dir), "reference": True},
-                      grid={"t_end": 0.05} if quick else {}, output={"field_plants": 1})
-    step("neural_s")
-    record_s += record_simulation(neural, recordings / "seed-neural.rrd")["record_s"]
-    errors = neural.logs.kernel_error[:, 0]
-    report["neural"] = {"t_end": neural.summary["t_end"], "final_u_l2": neural.summary["final_u_l2"][0],
-                        "final_lambda_err_l2": neural.summary["final_lambda_err_l2"][0],
-                        "kernel_rel_l2_mean": float(np.nanmean(errors)), "kernel_rel_l2_max": float(np.nanmax(errors)),
-                        "wall_s": neural.summary["wall_s"], "diverged": bool(neural.summary["diverged"][0]),
-                        "regulated": bool(neural.summary["final_u_l2"][0] is not None
-                                          and neural.summary["final_u_l2"][0] < 1e-2 * report["open_loop"]["u_l2_t0"])}
-
+    run, report["neural"] = _neural_loop(model_dir, quick, report["open_loop"]["u_l2_t0"])
+    clock.lap("neural_s")
+    record_s += record_simulation(run, recordings / "seed-neural.rrd")["record_s"]
     log("6/6 kernel timing table")
     report["kernel_timing"] = kernel_timing_table(spacings=(0.05, 0.01) if quick else (0.05, 0.01, 0.005),
                                                   batches=(1,) if quick else (1, 256),
                                                   budget_s=0.05 if quick else 0.3,
                                                   python_max_nx=101 if quick else 201)
-    step("timing_table_s")
-    timings["recording_s"] = record_s
-    timings["total_s"] = time.perf_counter() - started
-    report["timings"] = timings
+    clock.lap("timing_table_s")
+    report["timings"] = {**clock.timings, "recording_s": record_s, "total_s": time.perf_counter() - clock.started}
     report["recordings"] = [str(recordings / f"seed-{name}.rrd") for name in ("open", "fd", "neural")]
     report["paper"] = PAPER
     _write(out, report)

@@ -7,7 +7,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -18,15 +17,18 @@ import numpy as np
 from .._version import __version__
 from ..core import families
 from ..core.backend import ensure_initialized
+from ..core.files import atomic_write, atomic_write_json
 from ..core.grid import Grid
+from ..core.resources import require_memory
 from .closed_loop import SCALARS, ClosedLoop, LoopLogs
+from .kernels import loop_memory_per_plant
 from .scenario import resolve, steps_of
 
-__all__ = ["simulate", "SimulationResult", "build_plants", "build_loop", "l2_norm"]
+__all__ = ["simulate", "SimulationResult", "build_plants", "build_loop", "l2_norm", "memory_estimate", "check_memory"]
 
 
 def l2_norm(f: np.ndarray) -> np.ndarray:
-    """``||f|| = sqrt(dx sum_j f_j^2)`` along the last axis (SPEC's norm)."""
+    """``||f|| = sqrt(dx sum_j f_j^2)`` along the last axis (the norm of docs/math.md)."""
     n = f.shape[-1]
     return np.sqrt(np.sum(np.asarray(f, dtype=np.float64) ** 2, axis=-1) / (n - 1))
 
@@ -85,6 +87,27 @@ def build_loop(config: dict, kernel_function: Callable | None = None, *, indices
     return loop, lam, parameters
 
 
+def memory_estimate(config: dict, *, plants: int | None = None) -> int:
+    """Bytes a run of the resolved scenario allocates (state, scratch, stored kernels, logs, the
+    reference kernels at a log time), from the configuration alone."""
+    plants = config["plant"]["plants"] if plants is None else plants
+    nx, kernel, output = config["grid"]["nx"], config["kernel"], config["output"]
+    field = min(plants, 64) if output["field_plants"] is None else min(output["field_plants"], plants)
+    entries = steps_of(config) // output["log_every"] + 1
+    stored = not (kernel["backend"] == "fd" and kernel["update_every"] == 1)
+    per_plant = loop_memory_per_plant(nx, entries, stored=stored, field_fraction=field / plants)
+    transient = 3 * field * nx * nx * 8 if kernel["reference"] else 0  # FD and backend kernels at one log time
+    return plants * (per_plant + 4 * nx * 8) + transient  # plus lambda, lambda_hat0, u0 and the final copies
+
+
+def check_memory(config: dict) -> int:
+    """Refuse a scenario whose run would not fit in memory, before anything is allocated."""
+    estimate = memory_estimate(config)
+    require_memory(estimate, f"a run of {config['plant']['plants']} plant(s) x {steps_of(config)} steps",
+                   "lower --plants, raise output.log_every or lower output.field_plants")
+    return estimate
+
+
 @dataclass
 class SimulationResult:
     """A finished run: the resolved ``config``, the :class:`LoopLogs`, the true ``lam`` and the summary."""
@@ -106,8 +129,14 @@ class SimulationResult:
             arrays[name] = self.logs.scalars[:, :, index]
         if self.logs.kernel_error is not None:
             arrays["kernel_rel_l2"] = self.logs.kernel_error
-        np.savez_compressed(out / "trajectory.npz", **arrays)
-        (out / "summary.json").write_text(json.dumps(self.summary, indent=2))
+        if self.logs.kernel_failed is not None:
+            arrays["kernel_failed"] = self.logs.kernel_failed
+        def write(tmp: Path) -> None:
+            with open(tmp, "wb") as handle:  # a file object: savez would add ".npz" to a temporary name
+                np.savez_compressed(handle, **arrays)
+
+        atomic_write(out / "trajectory.npz", write)
+        atomic_write_json(out / "summary.json", self.summary, indent=2)
         return out
 
 
@@ -127,6 +156,7 @@ def simulate(scenario="seed", *, plants: int | None = None, overrides: dict | No
     for section, values in sections.items():
         merged.setdefault(section, {}).update(values)
     config = resolve(scenario, plants=plants, overrides=merged)
+    check_memory(config)
     runtime = ensure_initialized()
     loop, lam, parameters = build_loop(config, kernel_function)
     steps = steps_of(config)
@@ -136,17 +166,20 @@ def simulate(scenario="seed", *, plants: int | None = None, overrides: dict | No
     wall = time.perf_counter() - start
     final_u, final_lambda_hat = logs.final_u, logs.final_lambda_hat
     diverged = logs.diverged
+    stopped = diverged | logs.kernel_failed  # their final state is from when they stopped: no final figures
     summary = {
         "plants": loop.batch,
         "steps": steps,
         "t_end": config["grid"]["t_end"],
         "wall_s": wall,
         "plant_steps_per_s": loop.batch * steps / wall if wall > 0 else None,
-        "final_u_l2": _finite_or_none(l2_norm(final_u), diverged),
-        "final_u_max": _finite_or_none(np.abs(final_u).max(axis=-1), diverged),
-        "final_lambda_err_l2": _finite_or_none(l2_norm(lam - final_lambda_hat), diverged),
+        "final_u_l2": _finite_or_none(l2_norm(final_u), stopped),
+        "final_u_max": _finite_or_none(np.abs(final_u).max(axis=-1), stopped),
+        "final_lambda_err_l2": _finite_or_none(l2_norm(lam - final_lambda_hat), stopped),
         "diverged": diverged.tolist(),
         "diverged_time": [None if np.isnan(t) else float(t) for t in logs.diverged_time],
+        "kernel_failed": logs.kernel_failed.tolist(),
+        "kernel_failed_time": [None if np.isnan(t) else float(t) for t in logs.kernel_failed_time],
         "parameters": parameters,
         "memory_per_plant_bytes": loop.memory_per_plant_bytes(steps),
         "runtime": {"arch": runtime.arch, "precision": runtime.precision},
