@@ -1,14 +1,24 @@
-"""The ``tisim`` command line.  Every command is a thin layer over the Python API."""
+"""The ``tisim`` command line.  Every command is a thin layer over the Python API.
+
+A user's mistake or an environment fault (a bad key, a damaged or unwritable file, a full disk,
+too little memory, Ctrl-C) ends in one line, ``Error: ...``, and a non-zero exit; ``--debug``
+(or ``TISIM_DEBUG=1``) shows the traceback instead, for bug reports.
+"""
 
 from __future__ import annotations
 
+import errno
 import json
+import logging
+import os
 import sys
 from pathlib import Path
 
 import click
 
-from .loop.scenario import ScenarioError, parse_assignment
+from .core.files import check_writable
+from .errors import TisimError
+from .loop.scenario import parse_assignment
 
 
 def _overrides(assignments: tuple[str, ...]) -> dict:
@@ -46,20 +56,88 @@ class _Progress:
             self.bar.close()
 
 
-_arch = click.option("--arch", type=click.Choice(["auto", "cpu", "cuda"]), default="cpu", show_default=True,
-                     help="Taichi backend (auto: CUDA where a GPU is present).")
-_precision = click.option("--precision", type=click.Choice(["f64", "f32"]), default="f64", show_default=True)
+_arch = click.option("--arch", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
+                     envvar="TISIM_ARCH", help="Taichi backend, and torch's device (auto: CUDA where a GPU is present,"
+                     " else the CPU; env TISIM_ARCH).")
+_precision = click.option("--precision", type=click.Choice(["f64", "f32"]), default="f64", show_default=True,
+                          envvar="TISIM_PRECISION")
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+def _one_line(error: BaseException) -> str:
+    """The message of a user error or environment fault, as one line that says what to do."""
+    if isinstance(error, MemoryError):
+        return "out of memory; lower --plants, raise output.log_every or lower output.field_plants"
+    if isinstance(error, OSError):
+        where = f"{error.filename}: " if error.filename else ""
+        text = f"{where}{error.strerror or error}"
+        if error.errno == errno.ENOSPC:
+            text += "; free some space and run the same command again (finished work is kept)"
+        elif error.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+            text += "; choose a path you can write to"
+        return text
+    message = str(error) or type(error).__name__
+    if not isinstance(error, (TisimError, ValueError)):  # a bug: say how to report it
+        message = f"internal error ({type(error).__name__}: {message}); run again with --debug and report the traceback"
+    return " ".join(message.split())
+
+
+class _Group(click.Group):
+    """Turns every exception a command raises into one ``Error:`` line (unless --debug)."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
+            raise
+        except KeyboardInterrupt:
+            if _debug(ctx):
+                raise
+            click.echo("Error: interrupted; run the same command again to continue (finished work is kept)", err=True)
+            ctx.exit(130)
+        except Exception as error:
+            if _debug(ctx):
+                raise
+            click.echo(f"Error: {_one_line(error)}", err=True)
+            ctx.exit(1)
+
+
+def _debug(ctx: click.Context) -> bool:
+    return bool((ctx.obj or {}).get("debug")) or os.environ.get("TISIM_DEBUG", "") not in ("", "0")
+
+
+def _start(arch: str, precision: str = "f64") -> None:
+    """The one entry point that picks the backend: Taichi's arch, and with it torch's device."""
+    import tisim
+
+    tisim.init(arch=arch, precision=precision)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="tisim")
-def main() -> None:
+@click.option("--debug", is_flag=True, help="Show Python tracebacks (for bug reports); env TISIM_DEBUG=1.")
+@click.pass_context
+def main(ctx: click.Context, debug: bool) -> None:
     """tisim: adaptive boundary control of reaction-diffusion PDEs with neural-operator gain kernels."""
+    ctx.obj = {"debug": debug}
+    logging.getLogger("asyncio").setLevel(logging.CRITICAL)  # zarr's pending reads after an error: no noise
+
+
+def _record_plants(text: str, field_plants: int) -> list[int]:
+    try:
+        indices = [int(i) for i in text.split(",") if i.strip()]
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated plant indices, got {text!r}",
+                                 param_hint="--record-plants") from None
+    wrong = [i for i in indices if not 0 <= i < field_plants]
+    if wrong or not indices:
+        raise click.BadParameter(f"{wrong or text!r}: the recorded plants must be among the {field_plants} logged field"
+                                 " plants (raise output.field_plants to log more)", param_hint="--record-plants")
+    return indices
 
 
 @main.command()
 @click.argument("scenario")
-@click.option("--plants", type=int, default=None, help="Number of plants (overrides plant.plants).")
+@click.option("--plants", type=click.IntRange(min=1), default=None, help="Number of plants (overrides plant.plants).")
 @click.option("--set", "assignments", multiple=True, metavar="SECTION.KEY=VALUE",
               help="Override a scenario value (TOML syntax), e.g. --set kernel.backend=frozen. Repeatable.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
@@ -73,23 +151,29 @@ def main() -> None:
 def simulate(scenario, plants, assignments, out_dir, record_path, record_plants, arch, precision):
     """Run SCENARIO (a TOML file or a built-in name: seed, seed-T1) and save its logs."""
     import tisim
+    from tisim.loop.scenario import resolve
+    from tisim.loop.simulate import check_memory
 
-    tisim.init(arch=arch, precision=precision)
-    try:
-        with _Progress("step", "simulate") as progress:
-            result = tisim.simulate(scenario, plants=plants, overrides=_overrides(assignments), progress=progress)
-    except (ScenarioError, ValueError) as error:
-        raise click.ClickException(str(error)) from None
+    config = resolve(scenario, plants=plants, overrides=_overrides(assignments))  # every check before any work
+    check_memory(config)
+    check_writable(out_dir, "--out")
+    indices = None
+    if record_path:
+        check_writable(record_path, "--record")
+        field = config["output"]["field_plants"]
+        indices = _record_plants(record_plants, min(config["plant"]["plants"], 64) if field is None else field)
+    _start(arch, precision)
+    with _Progress("step", "simulate") as progress:
+        result = tisim.simulate(config, progress=progress)
     out = result.save(out_dir)
     if record_path:
         from .viz.recording import record_simulation
 
-        indices = [int(i) for i in record_plants.split(",") if i.strip()]
         record_simulation(result, record_path, plants=indices)
     summary = result.summary
-    diverged = sum(summary["diverged"])
     click.echo(f"{summary['plants']} plant(s), {summary['steps']} steps in {summary['wall_s']:.3f} s "
-               f"({summary['plant_steps_per_s']:.3g} plant-steps/s); diverged: {diverged}")
+               f"({summary['plant_steps_per_s']:.3g} plant-steps/s); diverged: {sum(summary['diverged'])}"
+               + (f"; kernel failed: {sum(summary['kernel_failed'])}" if any(summary["kernel_failed"]) else ""))
     finals = [v for v in summary["final_u_l2"] if v is not None]
     if finals:
         click.echo(f"final ||u||: median {sorted(finals)[len(finals) // 2]:.4g}, max {max(finals):.4g}")
@@ -99,7 +183,7 @@ def simulate(scenario, plants, assignments, out_dir, record_path, record_plants,
 @main.command()
 @click.argument("recipe")
 @click.option("--out", "out_path", type=click.Path(), required=True, help="The zarr store to create or resume.")
-@click.option("--plants", type=int, default=None, help="Number of plants (overrides plant.plants).")
+@click.option("--plants", type=click.IntRange(min=1), default=None, help="Number of plants (overrides plant.plants).")
 @click.option("--set", "assignments", multiple=True, metavar="SECTION.KEY=VALUE",
               help="Override a recipe value, e.g. --set dataset.sample_every=50. Repeatable.")
 @_arch
@@ -109,18 +193,13 @@ def generate(recipe, out_path, plants, assignments, arch, precision):
 
     Interrupted runs resume where they stopped when the same command is run again.
     """
-    import tisim
-
     from .data.generate import generate as run_generate
-    from .data.store import DatasetError
 
-    tisim.init(arch=arch, precision=precision)
-    try:
-        with _Progress("plant", "generate") as bar:
-            report = run_generate(recipe, out_path, plants=plants, overrides=_overrides(assignments),
-                                  progress=lambda done, total, rows: bar(done, total, pairs=rows))
-    except (ScenarioError, DatasetError, ValueError) as error:
-        raise click.ClickException(str(error)) from None
+    check_writable(Path(out_path).parent, "--out")
+    _start(arch, precision)
+    with _Progress("plant", "generate") as bar:
+        report = run_generate(recipe, out_path, plants=plants, overrides=_overrides(assignments),
+                              progress=lambda done, total, rows: bar(done, total, pairs=rows))
     click.echo(f"{report.rows} pairs in {report.path} ({report.batches} batches, {report.new_batches} new) in"
                f" {report.wall_s:.2f} s, {report.pairs_per_s:.0f} pairs/s, {report.bytes_on_disk / 2**20:.1f} MiB on disk")
 
@@ -131,24 +210,28 @@ def generate(recipe, out_path, plants, assignments, arch, precision):
 @click.option("--config", "config_name", type=click.Choice(["seed", "light", "tiny"]), default="light",
               show_default=True, help="Architecture and optimiser plan.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Model directory.")
-@click.option("--epochs", type=int, default=None, help="Override the plan's number of epochs.")
-@click.option("--max-minutes", type=float, default=None, help="Stop (resumably) after this many minutes.")
-@click.option("--seed", type=int, default=0, show_default=True)
-def train(data_path, config_name, out_dir, epochs, max_minutes, seed):
-    """Train a DeepONet on DATA; resumes from OUT/train_state.pt if present. Torch picks CUDA where present."""
+@click.option("--epochs", type=click.IntRange(min=1), default=None, help="Override the plan's number of epochs.")
+@click.option("--max-minutes", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Stop (resumably) after this many minutes.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@_arch
+def train(data_path, config_name, out_dir, epochs, max_minutes, seed, arch):
+    """Train a DeepONet on DATA; resumes from OUT/train_state.pt if present."""
     from .neural.training import train as run_train
 
-    try:
-        with _Progress("epoch", "train") as bar:
-            metrics = run_train(data_path, config_name, out_dir, epochs=epochs, seed=seed, max_minutes=max_minutes,
-                                progress=lambda epoch, total, loss, test: bar(epoch, total, loss=f"{loss:.3g}",
-                                                                               test_rel_l2=f"{test:.3%}"))
-    except ValueError as error:
-        raise click.ClickException(str(error)) from None
+    check_writable(out_dir, "--out")
+    _start(arch)
+    with _Progress("epoch", "train") as bar:
+        metrics = run_train(data_path, config_name, out_dir, epochs=epochs, seed=seed, max_minutes=max_minutes,
+                            progress=lambda epoch, total, loss, test: bar(epoch, total, loss=f"{loss:.3g}",
+                                                                           test_rel_l2=f"{test:.3%}"))
     test = metrics["test"] or {}
-    click.echo(f"{metrics['epochs_done']} epochs in {metrics['train_seconds']:.1f} s; test rel. L2 mean "
-               f"{test.get('mean', float('nan')):.3%}, median {test.get('median', float('nan')):.3%}, "
-               f"max {test.get('max', float('nan')):.3%}; model in {out_dir}")
+
+    def pct(key):
+        return "-" if test.get(key) is None else f"{test[key]:.3%}"
+
+    click.echo(f"{metrics['epochs_done']} epochs in {metrics['train_seconds']:.1f} s; test rel. L2 mean {pct('mean')},"
+               f" median {pct('median')}, p90 {pct('p90')}, max {pct('max')}; model in {out_dir}")
 
 
 @main.group()
@@ -164,19 +247,17 @@ def experiment() -> None:
               help="Folder for the .rrd recordings (default recordings/, or OUT when --out is given).")
 @click.option("--config", "config_name", type=click.Choice(["light", "seed"]), default="light", show_default=True,
               help="DeepONet configuration to train.")
-@click.option("--max-train-minutes", type=float, default=8.0, show_default=True,
+@click.option("--max-train-minutes", type=click.FloatRange(min=0, min_open=True), default=8.0, show_default=True,
               help="Stop training after the epoch that passes this; run again to continue it.")
 @_arch
 def experiment_seed(quick, out_dir, recordings_dir, config_name, max_train_minutes, arch):
     """Reproduce the paper's experiment end to end and write a report beside the paper's figures."""
-    import tisim
-
     from .experiments.seed import run_seed_experiment
 
-    tisim.init(arch=arch, precision="f64")
     source = click.get_current_context().get_parameter_source("out_dir")
     if recordings_dir is None:
         recordings_dir = "recordings" if source == click.core.ParameterSource.DEFAULT else out_dir
+    _start(arch)
     report = run_seed_experiment(out_dir, quick=quick, config=config_name, recordings_dir=recordings_dir,
                                  max_train_minutes=max_train_minutes, log=lambda m: click.echo(m, err=True))
     click.echo((Path(out_dir) / "report.md").read_text())
@@ -186,27 +267,39 @@ def experiment_seed(quick, out_dir, recordings_dir, config_name, max_train_minut
 @experiment.command("sweep")
 @click.option("--model", "model_dir", type=click.Path(exists=True, file_okay=False), required=True,
               help="A model trained for N = 101 (tisim experiment seed writes runs/seed/models/light).")
-@click.option("--plants", type=int, default=1000, show_default=True)
-@click.option("--t-end", type=float, default=1.0, show_default=True)
-@click.option("--neural-update-every", type=int, default=10, show_default=True,
+@click.option("--plants", type=click.IntRange(min=1), default=1000, show_default=True)
+@click.option("--t-end", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True)
+@click.option("--neural-update-every", type=click.IntRange(min=1), default=10, show_default=True,
               help="Steps between the neural kernel's refreshes (one batched forward pass).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/sweep", show_default=True)
 @_arch
 def experiment_sweep(model_dir, plants, t_end, neural_update_every, out_dir, arch):
     """Many unseen plants with the fd, neural and frozen kernels: regulated fraction, ||u|| and kernel error."""
-    import tisim
-
     from .experiments.sweep import run_sweep
 
-    tisim.init(arch=arch, precision="f64")
+    check_writable(out_dir, "--out")
+    _start(arch)
     run_sweep(model_dir, out_dir, plants=plants, t_end=t_end, neural_update_every=neural_update_every,
               log=lambda m: click.echo(m, err=True))
     click.echo((Path(out_dir) / "report.md").read_text())
 
 
+def _lambda_of(spec: str, nx: int):
+    import tisim
+
+    if spec == "seed":
+        return tisim.families.chebyshev(nx, 9.0)
+    try:
+        value = float(spec)
+    except ValueError:
+        raise click.BadParameter(f"expected 'seed' or a number c (constant lambda = c), got {spec!r}",
+                                 param_hint="LAMBDA_SPEC") from None
+    return tisim.families.constant(nx, value)
+
+
 @main.command()
 @click.argument("lambda_spec", default="seed")
-@click.option("--nx", type=int, default=101, show_default=True)
+@click.option("--nx", type=click.IntRange(min=3, max=20001), default=101, show_default=True)
 @click.option("--scheme", type=click.Choice(["second_order", "seed"]), default="second_order", show_default=True)
 @_arch
 @_precision
@@ -216,14 +309,14 @@ def kernel(lambda_spec, nx, scheme, arch, precision):
 
     import tisim
 
-    tisim.init(arch=arch, precision=precision)
-    lam = tisim.families.chebyshev(nx, 9.0) if lambda_spec == "seed" else tisim.families.constant(nx, float(lambda_spec))
-    k = tisim.solve_kernel(lam, scheme=scheme)
+    _start(arch, precision)
+    k = tisim.solve_kernel(_lambda_of(lambda_spec, nx), scheme=scheme)
     row = k[-1]
     click.echo(json.dumps({"nx": nx, "scheme": scheme, "k_1_1": float(k[-1, -1]),
                            "max_abs_k": float(np.abs(k).max()),
                            "argmax_y_on_x1": float(np.argmax(np.abs(row)) / (nx - 1)),
-                           "k_1_y_every_10": [round(float(v), 4) for v in row[:: max(1, (nx - 1) // 10)]]}, indent=2))
+                           "k_1_y_every_10": [round(float(v), 4) for v in row[:: max(1, (nx - 1) // 10)]]},
+                          indent=2, allow_nan=False))
 
 
 if __name__ == "__main__":  # pragma: no cover

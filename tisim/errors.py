@@ -9,7 +9,7 @@ names the key or file and says what to do.
 
 from __future__ import annotations
 
-__all__ = ["TisimError", "SizeError"]
+__all__ = ["TisimError", "InputError", "SizeError", "NonFiniteError"]
 
 
 class TisimError(ValueError):
@@ -18,3 +18,11 @@ class TisimError(ValueError):
 
 class SizeError(TisimError):
     """A request that would not fit in memory or on disk, refused before anything is allocated."""
+
+
+class InputError(TisimError):
+    """An argument of the wrong shape, type or range (the message names it and what was expected)."""
+
+
+class NonFiniteError(TisimError):
+    """A computation whose result would be NaN or inf (an overflow), refused instead of returned."""

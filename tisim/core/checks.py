@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 
+from ..errors import InputError
+
 _SUFFIX = "sampled on x_j = j/(N-1), j = 0..N-1"
 
 
@@ -17,15 +19,15 @@ def as_real_array(value, name: str, dtype) -> np.ndarray:
             return value
     array = np.asarray(value)
     if array.dtype == object or not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
-        raise ValueError(f"{name} must be a real (float or integer) array, got dtype {array.dtype}")
+        raise InputError(f"{name} must be a real (float or integer) array, got dtype {array.dtype}")
     if np.issubdtype(array.dtype, np.bool_):
-        raise ValueError(f"{name} must be a real (float or integer) array, got dtype bool")
+        raise InputError(f"{name} must be a real (float or integer) array, got dtype bool")
     array = np.asarray(array, dtype=dtype, order="C")  # (ascontiguousarray would make 0-d arrays 1-d)
     if not np.isfinite(array).all():
         bad = np.argwhere(~np.isfinite(array))[0]
-        raise ValueError(f"{name} must be finite; found {array[tuple(bad)]} at index {tuple(int(i) for i in bad)}")
+        raise InputError(f"{name} must be finite; found {array[tuple(bad)]} at index {tuple(int(i) for i in bad)}")
     if not np.isfinite(array.sum()):
-        raise ValueError(f"{name} is too large: its entries overflow when summed (max |value| {np.abs(array).max():.3g})")
+        raise InputError(f"{name} is too large: its entries overflow when summed (max |value| {np.abs(array).max():.3g})")
     return array
 
 
@@ -38,14 +40,14 @@ def as_profile_batch(value, name: str, dtype, nx: int | None = None) -> tuple[np
     elif array.ndim == 2:
         batched = True
     else:
-        raise ValueError(f"{name} must have shape (N,) or (B, N) ({_SUFFIX}), got shape {array.shape}")
+        raise InputError(f"{name} must have shape (N,) or (B, N) ({_SUFFIX}), got shape {array.shape}")
     if array.shape[0] < 1:
-        raise ValueError(f"{name} has an empty batch axis: shape {array.shape}")
+        raise InputError(f"{name} has an empty batch axis: shape {array.shape}")
     n = array.shape[1]
     if n < 3:
-        raise ValueError(f"{name} needs N >= 3 grid points ({_SUFFIX}), got N = {n}")
+        raise InputError(f"{name} needs N >= 3 grid points ({_SUFFIX}), got N = {n}")
     if nx is not None and n != nx:
-        raise ValueError(f"{name} has N = {n} grid points, expected N = {nx}")
+        raise InputError(f"{name} has N = {n} grid points, expected N = {nx}")
     return array, batched
 
 
@@ -57,11 +59,11 @@ def as_kernel_batch(value, name: str, dtype, nx: int | None = None) -> tuple[np.
     elif array.ndim == 3:
         batched = True
     else:
-        raise ValueError(f"{name} must have shape (N, N) or (B, N, N), got shape {array.shape}")
+        raise InputError(f"{name} must have shape (N, N) or (B, N, N), got shape {array.shape}")
     if array.shape[1] != array.shape[2] or array.shape[1] < 3:
-        raise ValueError(f"{name} must be square with N >= 3 on its last two axes, got shape {array.shape}")
+        raise InputError(f"{name} must be square with N >= 3 on its last two axes, got shape {array.shape}")
     if nx is not None and array.shape[1] != nx:
-        raise ValueError(f"{name} has N = {array.shape[1]} grid points, expected N = {nx}")
+        raise InputError(f"{name} has N = {array.shape[1]} grid points, expected N = {nx}")
     return array, batched
 
 
@@ -70,4 +72,4 @@ def choose(value: str, options: dict, what: str):
     try:
         return options[value]
     except (KeyError, TypeError):
-        raise ValueError(f"unknown {what} {value!r}; expected one of {sorted(options)}") from None
+        raise InputError(f"unknown {what} {value!r}; expected one of {sorted(options)}") from None

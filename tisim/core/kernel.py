@@ -17,12 +17,16 @@ their own per-plant loop, on a rolling three-row buffer.
 """
 
 
+import math
+
 import numpy as np
 import taichi as ti
 
+from ..errors import NonFiniteError
 from . import checks
 from .backend import ensure_initialized
 from .launch import Variants
+from .resources import require_memory
 from .spread import spread_factor
 
 __all__ = ["SCHEMES", "solve_kernel", "solve_kernel_boundary", "sweep_rolling", "sweep_full", "kernel_first_rows",
@@ -220,12 +224,32 @@ def _make_boundary_kernel(scheme: int):
 
 _BOUNDARY_KERNELS = {code: _make_boundary_kernel(code) for code in SCHEMES.values()}
 
-def launch_solve(lambda_hat: np.ndarray, scheme_id: int) -> np.ndarray:
-    """Sweep checked, C-contiguous ``lambda_hat`` (B, N); returns the zero-initialised, filled (B, N, N) kernels."""
+def launch_solve(lambda_hat: np.ndarray, scheme_id: int, *, check: bool = True) -> np.ndarray:
+    """Sweep checked, C-contiguous ``lambda_hat`` (B, N); returns the zero-initialised, filled (B, N, N) kernels.
+
+    ``check=False`` leaves an overflowed plant's kernel non-finite for the caller to handle plant by plant.
+    """
     batch, n = lambda_hat.shape
+    require_memory(lambda_hat.itemsize * (batch * n * n + batch * n), f"solving {batch} kernel(s) on N = {n}",
+                   "solve fewer at once, or use solve_kernel_boundary for k(1, y) alone")
     buffer = np.zeros(batch * n * n + batch * n, dtype=lambda_hat.dtype)  # triangles, then scratch factors
     _SOLVE_KERNELS[scheme_id](batch, lambda_hat, buffer)
-    return buffer[: batch * n * n].reshape(batch, n, n)  # a C-contiguous view
+    kernels = buffer[: batch * n * n].reshape(batch, n, n)  # a C-contiguous view
+    if check:
+        _check_finite(lambda_hat, kernels[:, n - 1, :])
+    return kernels
+
+
+def _check_finite(lambda_hat: np.ndarray, last_rows: np.ndarray) -> None:
+    """Refuse an overflowed sweep.  The last row suffices: a non-finite entry at (i, j) reaches
+    row i+1 at j-1 and j+1 (and row i+2 at j), so its cone always reaches row N-1."""
+    if not math.isfinite(float(last_rows.sum())):
+        bad = np.flatnonzero(~np.isfinite(last_rows).all(axis=1))
+        bad = bad if bad.size else np.flatnonzero(~np.isfinite(np.abs(last_rows).max(axis=1)))
+        plant = int(bad[0]) if bad.size else 0
+        raise NonFiniteError(f"the gain kernel overflows for lambda_hat of plant {plant} (max |lambda_hat|"
+                             f" {np.abs(lambda_hat[plant]).max():.3g}): the kernel grows like exp(sqrt(lambda)),"
+                             f" beyond float range here; use a smaller |lambda_hat|")
 
 
 def solve_kernel(lambda_hat, scheme: str = "second_order") -> np.ndarray:
@@ -260,7 +284,10 @@ def solve_kernel_boundary(lambda_hat, scheme: str = "second_order") -> np.ndarra
     code = scheme_code(scheme)
     lambda_hat, batched = checks.as_profile_batch(lambda_hat, "lambda_hat", runtime.dtype)
     batch, n = lambda_hat.shape
+    require_memory(lambda_hat.itemsize * batch * 5 * n, f"solving {batch} kernel row(s) on N = {n}",
+                   "solve fewer at once")
     rows = np.empty(batch * 4 * n, dtype=runtime.dtype)
     out = np.empty((batch, n), dtype=runtime.dtype)
     _BOUNDARY_KERNELS[code](batch, lambda_hat, rows, out)
+    _check_finite(lambda_hat, out)
     return out if batched else out[0]

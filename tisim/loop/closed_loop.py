@@ -20,7 +20,7 @@ import numpy as np
 from ..core import checks
 from ..core.backend import ensure_initialized
 from ..core.grid import Grid
-from ..core.kernel import scheme_code, solve_kernel
+from ..core.kernel import launch_solve, scheme_code, solve_kernel
 from ..core.metrics import triangle_rel_l2
 from ..core.transforms import quadrature_code
 from .kernels import FLOAT_PARAMS, INT_PARAMS, LANES, SCALARS, SCRATCH_ROWS, loop_kernel, loop_memory_per_plant
@@ -159,7 +159,9 @@ class ClosedLoop:
         state = _RunState(self, steps)
         kernel = loop_kernel(self._scheme_id, self._quadrature_id, self.stored, ensure_initialized().precision)
         if self.backend in ("frozen", "exact"):
-            state.kernels[:] = solve_kernel(self.lambda_hat0 if self.backend == "frozen" else self.lam, self.scheme)
+            source = self.lambda_hat0 if self.backend == "frozen" else self.lam
+            state.kernels[:] = launch_solve(source, self._scheme_id, check=False)
+            self._stop_failed(state, state.kernels, ~np.isfinite(state.kernels[:, -1, :]).all(axis=1), 0)
         if self.backend == "exact":
             state.lambda_hat[:] = self.lam
         # chunk boundaries: the neural backend returns to Python every update_every steps
@@ -189,16 +191,21 @@ class ClosedLoop:
         stopped = state.status[0::2, None] == 1
         lambda_hat = np.where(stopped, self.lambda_hat0, state.lambda_hat) if stopped.any() else state.lambda_hat
         kernels = self._neural_kernels(lambda_hat, out=state.kernels)
-        bad = ~np.isfinite(kernels.reshape(self.batch, -1)).all(axis=1) & ~stopped[:, 0]
-        if bad.any():
-            plants = np.flatnonzero(bad)
-            state.status[2 * plants] = 1
-            state.status[2 * plants + 1] = step
-            state.kernel_failed[plants] = True
-            kernels[plants] = 0.0  # finite, unused: the kernel skips stopped plants
-            warnings.warn(f"kernel_function returned non-finite kernels for plant(s) {plants.tolist()[:20]} at step"
-                          f" {step}; those plants are stopped and flagged, the others go on", RuntimeWarning,
-                          stacklevel=3)
+        self._stop_failed(state, kernels, ~np.isfinite(kernels.reshape(self.batch, -1)).all(axis=1) & ~stopped[:, 0],
+                          step)
+
+    def _stop_failed(self, state: _RunState, kernels: np.ndarray, bad: np.ndarray, step: int) -> None:
+        """Stop and flag the plants ``bad`` whose kernel is not finite; the others go on."""
+        if not bad.any():
+            return
+        plants = np.flatnonzero(bad)
+        state.status[2 * plants] = 1
+        state.status[2 * plants + 1] = step
+        state.kernel_failed[plants] = True
+        kernels[plants] = 0.0  # finite, unused: the kernel skips stopped plants
+        warnings.warn(f"the {self.backend} kernel is not finite for plant(s) {plants.tolist()[:20]} at step {step};"
+                      " those plants are stopped and flagged (kernel_failed), the others go on", RuntimeWarning,
+                      stacklevel=3)
 
     def _neural_kernels(self, lambda_hat: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """The plug-in's kernels for ``lambda_hat``, shape-checked; written into ``out`` when given.

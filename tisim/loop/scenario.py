@@ -51,12 +51,13 @@ import tomllib
 from ..core.grid import Grid
 from ..core.kernel import SCHEMES
 from ..core.transforms import QUADRATURES
+from ..errors import TisimError
 from .closed_loop import BACKENDS
 
 __all__ = ["DEFAULTS", "BUILTIN", "load_scenario", "resolve", "parse_assignment", "steps_of", "ScenarioError"]
 
 
-class ScenarioError(ValueError):
+class ScenarioError(TisimError):
     """A scenario that does not fit the schema; the message names the key."""
 
 
@@ -152,10 +153,14 @@ def load_scenario(source: str | Path | dict) -> dict:
     path = Path(name)
     if not path.exists():
         raise ScenarioError(f"no built-in scenario or file named {name!r}; built-ins: {sorted(BUILTIN)}")
+    if not path.is_file():
+        raise ScenarioError(f"{path} is a folder; give a scenario TOML file or a built-in name {sorted(BUILTIN)}")
     try:
         return tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as error:
         raise ScenarioError(f"{path}: not valid TOML ({error})") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise ScenarioError(f"{path}: cannot read it ({getattr(error, 'strerror', None) or error})") from None
 
 
 def parse_assignment(text: str) -> tuple[str, str, Any]:

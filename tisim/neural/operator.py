@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..core import backend
+
 __all__ = ["ARCHITECTURES", "Architecture", "DeepONet", "save_operator", "load_operator", "OperatorError",
            "LoadedOperator", "NeuralKernels", "default_device"]
 
@@ -53,7 +55,11 @@ ARCHITECTURES = {
 
 
 def default_device() -> torch.device:
-    """CUDA where present, else the CPU (the one place the torch device is chosen)."""
+    """The torch device (the one place it is chosen): the CPU when Taichi was started on the CPU
+    (``tisim.init(arch="cpu")``, ``--arch cpu``), else CUDA where present."""
+    runtime = backend.runtime()
+    if runtime is not None and runtime.arch == "cpu":
+        return torch.device("cpu")
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
