@@ -2,7 +2,7 @@
 
     python bench/generate.py [--quick] [--out bench/results/generate.json]
 
-The seed recipe (SPEC section 5: 10 plants, 5000 pairs, N = 101) took the seed's code over
+The seed recipe (docs/math.md, section 5: 10 plants, 5000 pairs, N = 101) took the seed's code over
 an hour on a GPU.  The 1000-plant run uses the same recipe with 1000 plants to T = 0.05
 (a pair every 100 steps: 50 per plant).
 """

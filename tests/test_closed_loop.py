@@ -31,7 +31,7 @@ def test_seed_scenario_reproduces_spec_figures(seed_run):
     assert summary["final_u_max"][0] == pytest.approx(1.24e-3, rel=0.02)
     assert summary["final_lambda_err_l2"][0] == pytest.approx(28.13, rel=0.01)
     assert logs.series("u_l2")[-1, 0] == pytest.approx(summary["final_u_l2"][0], rel=1e-12)
-    assert np.nanmax(logs.lambda_hat) == pytest.approx(92, abs=1.5)  # the overshoot SPEC describes
+    assert np.nanmax(logs.lambda_hat) == pytest.approx(92, abs=1.5)  # the overshoot docs/math.md describes
     assert summary["diverged"] == [False]
 
 
@@ -104,9 +104,12 @@ def test_projection_keeps_the_bound():
 
 def test_batch_equals_each_plant_alone():
     g = [8.5, 9.1, 9.5]
-    batch = tisim.simulate("seed", plants=3, plant={"lambda": {"family": "array", "values": list(tisim.families.chebyshev(101, 9.0))}},
-                           grid={"t_end": 0.02})
-    assert batch.summary["plants"] == 3
+    same = {"lambda": {"family": "array", "values": list(tisim.families.chebyshev(101, 9.0))}}
+    batch = tisim.simulate("seed", plants=3, plant=same, grid={"t_end": 0.02})
+    single = tisim.simulate("seed", plants=1, plant=same, grid={"t_end": 0.02})
+    for b in range(3):  # three copies of one plant in a batch: each is bit for bit the plant alone
+        np.testing.assert_array_equal(batch.logs.final_u[b], single.logs.final_u[0])
+        np.testing.assert_array_equal(batch.logs.scalars[:, b], single.logs.scalars[:, 0])
     lam = tisim.families.chebyshev(101, np.array(g))
     loop = ClosedLoop(tisim.Grid(101, dt=1e-5), lam, scheme="seed", quadrature="seed")
     together = loop.run(2000)
@@ -221,11 +224,22 @@ def test_loop_refusals():
 def test_example_scenarios_resolve():
     from pathlib import Path
 
+    import tomllib
+
     examples = sorted((Path(__file__).resolve().parent.parent / "experiments").glob("*.toml"))
     assert examples
     for path in examples:
+        written = tomllib.loads(path.read_text())
         config = resolve(path)
-        assert config["grid"]["nx"] >= 3
+        for section, values in written.items():  # every value the file sets is the one the run uses
+            for key, value in values.items():
+                resolved = config[section][key]
+                if isinstance(value, dict):
+                    assert {k: resolved[k] for k in value} == pytest.approx(value), f"{path.name}: {section}.{key}"
+                else:
+                    assert resolved == pytest.approx(value), f"{path.name}: {section}.{key}"
+        short = tisim.simulate(path, plants=2, grid={"t_end": 10 * config["grid"]["dt"]}, output={"log_every": 5})
+        assert short.summary["steps"] == 10 and all(v is not None for v in short.summary["final_u_l2"])
 
 
 def test_neural_backend_survives_a_diverging_plant():
@@ -254,3 +268,43 @@ def test_f32_loop_close_to_f64(reinit):
         scale = np.abs(double.final_u).max()
         assert np.abs(single.final_u - double.final_u).max() < 1e-4 * scale, backend
         np.testing.assert_allclose(single.final_lambda_hat, double.final_lambda_hat, rtol=1e-4)
+
+
+@pytest.mark.parametrize("backend", ["frozen", "exact"])
+def test_stored_kernel_backends_match_the_numpy_loop(backend):
+    """frozen: the kernel of lambda_hat(0) throughout, no adaptation; exact: the kernel of the true
+    lambda.  The numpy loop with that fixed kernel (``kernel_of``) and gain 0 is the same loop."""
+    nx, steps, dt = 21, 400, 1e-4
+    lam = tisim.families.chebyshev(nx, np.array([8.6, 9.4]))
+    u0 = 20.0 * np.sin(np.linspace(0, 1, nx) * 2.0) + 5.0
+    for scheme, quadrature in (("seed", "seed"), ("second_order", "trapezoid")):
+        logs = ClosedLoop(tisim.Grid(nx, dt=dt), lam, lambda_hat0=25.0, u0=u0, gain=50.0, backend=backend,
+                          scheme=scheme, quadrature=quadrature, log_every=100).run(steps)
+        for b in range(2):
+            source = np.full(nx, 25.0) if backend == "frozen" else lam[b]
+            fixed = reference.kernel_numpy(source, scheme)
+            u_ref, a_ref = reference.closed_loop_numpy(lam[b], source, u0, gain=0.0, dt=dt, steps=steps, scheme=scheme,
+                                                       quadrature=quadrature, kernel_of=lambda _a, k=fixed: k)
+            np.testing.assert_allclose(logs.final_u[b], u_ref, rtol=1e-9, atol=1e-11)
+            np.testing.assert_array_equal(logs.final_lambda_hat[b], a_ref)  # never adapted
+
+
+def test_a_callable_kernel_failing_for_one_plant_stops_that_plant_alone():
+    nx = 21
+    lam = tisim.families.chebyshev(nx, np.array([8.7, 9.0, 9.3]))
+
+    def kernels(lambda_hat):
+        k = tisim.solve_kernel(lambda_hat)
+        k[1] = np.nan  # plant 1's kernel is not finite
+        return k
+
+    grid = tisim.Grid(nx, dt=1e-4)
+    with pytest.warns(RuntimeWarning, match=r"plant\(s\) \[1\]"):
+        failing = ClosedLoop(grid, lam, backend="neural", kernel_function=kernels, update_every=5).run(200)
+    healthy = ClosedLoop(grid, lam, backend="neural", kernel_function=tisim.solve_kernel, update_every=5).run(200)
+    assert failing.kernel_failed.tolist() == [False, True, False]
+    assert failing.diverged.tolist() == [False, False, False]
+    assert failing.kernel_failed_time[1] == 0.0
+    for b in (0, 2):  # the others run on, bit for bit as without the failing plant
+        np.testing.assert_array_equal(failing.final_u[b], healthy.final_u[b])
+    np.testing.assert_array_equal(failing.final_u[1], ClosedLoop(grid, lam[1]).u0[0])  # stopped where it started

@@ -47,7 +47,7 @@ def test_second_order_equals_numpy_and_seed_scales():
     a = tisim.families.chebyshev(101, 9.0)
     k = tisim.solve_kernel(a)
     assert np.abs(k - reference.kernel_numpy(a, "second_order")).max() <= 1e-13 * np.abs(k).max()
-    # SPEC section 2: k(1,1) = -1/2 int lambda = -13.75, max |k| about 68.5 near y = 0.265
+    # docs/math.md, section 2: k(1,1) = -1/2 int lambda = -13.75, max |k| about 68.5 near y = 0.265
     assert k[-1, -1] == pytest.approx(-13.75, rel=2e-3)
     row = np.abs(k[-1])
     assert row.max() == pytest.approx(68.5, rel=0.01)
@@ -83,11 +83,13 @@ def test_f32_close_to_f64(reinit):
 
 def test_debug_mode_bounds_checked(reinit):
     """Taichi's debug mode checks every index: the sweep must stay inside its arrays."""
-    reinit(arch="cpu", precision="f64", debug=True)
     lam = tisim.families.chebyshev(11, np.array([8.5, 9.5]))
+    plain = {scheme: (tisim.solve_kernel(lam, scheme=scheme), tisim.solve_kernel_boundary(np.repeat(lam, 40, axis=0), scheme))
+             for scheme in tisim.SCHEMES}
+    reinit(arch="cpu", precision="f64", debug=True)  # an index out of bounds now raises
     for scheme in tisim.SCHEMES:
-        tisim.solve_kernel(lam, scheme=scheme)
-        tisim.solve_kernel(np.repeat(lam, 40, axis=0), scheme=scheme)
+        np.testing.assert_array_equal(tisim.solve_kernel(lam, scheme=scheme), plain[scheme][0])
+        np.testing.assert_array_equal(tisim.solve_kernel_boundary(np.repeat(lam, 40, axis=0), scheme), plain[scheme][1])
 
 
 @pytest.mark.parametrize(
@@ -118,3 +120,30 @@ def test_boundary_row_equals_last_row_of_full_solve(scheme):
     lam = tisim.families.chebyshev(101, np.linspace(8.5, 9.5, 40))
     np.testing.assert_array_equal(tisim.solve_kernel_boundary(lam, scheme), tisim.solve_kernel(lam, scheme)[:, -1, :])
     np.testing.assert_array_equal(tisim.solve_kernel_boundary(lam[3], scheme), tisim.solve_kernel(lam[3], scheme)[-1])
+
+
+def test_fast_launcher_gives_taichi_own_results_and_a_fallback_is_reported(monkeypatch):
+    """The captured launch fills Taichi's context itself: it must give what Taichi's own call gives,
+    and when Taichi's internals are missing the launcher must say so and still be right."""
+    from tisim.core import launch
+    from tisim.core.kernel import _SOLVE_KERNELS, SCHEMES
+
+    lam = tisim.families.chebyshev(31, np.linspace(8.5, 9.5, 40))  # parallel variant (B >= 32)
+    variants = _SOLVE_KERNELS[SCHEMES["second_order"]]
+    fast = tisim.solve_kernel(lam)
+    fast_again = tisim.solve_kernel(lam[::-1].copy())
+    assert variants.parallel.fast  # the second call went through the captured path
+    own = np.zeros(40 * 31 * 31 + 40 * 31)
+    variants.parallel._kernel(lam, own)  # Taichi's own call of the same kernel
+    np.testing.assert_array_equal(own[: 40 * 31 * 31].reshape(40, 31, 31), fast)
+    np.testing.assert_array_equal(tisim.solve_kernel(lam[::-1].copy()), fast_again)
+
+    fresh = launch.Launcher(variants.parallel._kernel)
+    monkeypatch.setattr(launch, "_impl", None)  # a Taichi without the internals
+    out = np.zeros_like(own)
+    with pytest.warns(RuntimeWarning, match="fast kernel launcher is off"):
+        fresh(lam, out)
+    assert not fresh.fast
+    out2 = np.zeros_like(own)
+    fresh(lam, out2)  # the normal path from now on, still right
+    np.testing.assert_array_equal(out2[: 40 * 31 * 31].reshape(40, 31, 31), fast)

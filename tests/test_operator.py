@@ -7,7 +7,9 @@ import pytest
 import torch
 
 import tisim
+from tisim.core.metrics import triangle_rel_l2
 from tisim.data.generate import generate
+from tisim.experiments.sweep import run_sweep, sweep_families
 from tisim.neural.operator import ARCHITECTURES, DeepONet, OperatorError, load_operator
 from tisim.neural.training import split_by_plant, train
 
@@ -114,7 +116,13 @@ def test_neural_backend_runs_in_the_loop(tiny_model):
                          kernel={"backend": "neural", "model": str(root / "model"), "reference": True},
                          plant={"plants": 2}, output={"log_every": 50})
     assert run.summary["plants"] == 2 and not any(run.summary["diverged"])
-    assert run.summary["kernel_rel_l2_mean"] > 0
+    # the logged kernel error is the model's error against FD at the logged estimates, recomputed here
+    function = load_operator(root / "model").kernel_function()
+    for entry in (0, len(run.logs.time) // 2, -1):
+        lambda_hat = run.logs.lambda_hat[entry]
+        expected = triangle_rel_l2(function(lambda_hat), tisim.solve_kernel(lambda_hat, "second_order"))
+        np.testing.assert_allclose(run.logs.kernel_error[entry], expected, rtol=1e-5)
+    assert run.summary["kernel_rel_l2_mean"] == pytest.approx(float(np.nanmean(run.logs.kernel_error)))
     with pytest.raises(OperatorError, match="nx = 21"):
         tisim.simulate("seed", kernel={"backend": "neural", "model": str(root / "model")}, grid={"t_end": 0.001})
     # the in-place path (into the loop's own buffer) runs the same loop as the plain callable
@@ -149,19 +157,26 @@ def test_neural_kernels_into_a_buffer(tiny_model):
 
 
 def test_sweep_experiment_with_the_tiny_model(tiny_model, tmp_path):
-    from tisim.experiments.sweep import run_sweep
-
     root, _ = tiny_model
     report = run_sweep(root / "model", tmp_path / "sweep", plants=6, t_end=0.005, neural_update_every=5,
                        log=lambda m: None)
     assert set(report["results"]) == {f"{f}/{b}" for f in ("chebyshev", "random_smooth") for b in ("fd", "neural", "frozen")}
-    for entry in report["results"].values():
-        assert entry["plants"] == 3 and 0.0 <= entry["regulated_fraction"] <= 1.0
-    assert report["results"]["chebyshev/neural"]["kernel_rel_l2_mean"] > 0
-    assert (tmp_path / "sweep" / "report.md").exists()
-    assert (tmp_path / "sweep" / "sweep-chebyshev-worst.rrd").stat().st_size > 0
+    # each entry's figures, recomputed from a run of the same plants outside the sweep
+    overrides = sweep_families(6)["chebyshev"]
+    kernel = {"backend": "neural", "scheme": "seed", "quadrature": "seed", "reference": True,
+              "model": str(root / "model"), "update_every": 5}
+    run = tisim.simulate("seed", grid={"t_end": 0.005, "nx": 21}, kernel=kernel,
+                         output={"log_every": 1000, "field_plants": 3}, **overrides)
+    final = np.array(run.summary["final_u_l2"], dtype=float)
     neural = report["results"]["chebyshev/neural"]
-    assert neural["kernel_rel_l2_quantiles"]["0.5"] <= neural["kernel_rel_l2_max"]
+    assert neural["plants"] == 3
+    assert neural["regulated_fraction"] == pytest.approx(np.mean(final < 1e-2 * run.logs.series("u_l2")[0]))
+    per_plant = np.nanmean(run.logs.kernel_error, axis=0)
+    assert neural["kernel_rel_l2_quantiles"]["0.5"] == pytest.approx(float(np.median(per_plant)), rel=1e-6)
+    assert neural["kernel_rel_l2_max"] == pytest.approx(float(np.nanmax(run.logs.kernel_error)), rel=1e-6)
+    assert neural["final_u_l2_quantiles"]["0.9"] == pytest.approx(float(np.quantile(final, 0.9)), rel=1e-9)
+    assert (tmp_path / "sweep" / "sweep-chebyshev-worst.rrd").stat().st_size > 0
+    assert f"| chebyshev/neural | 3 | {neural['regulated_fraction']:.1%} |" in (tmp_path / "sweep" / "report.md").read_text()
     # started again with the same arguments, the finished runs are kept (nothing is rerun)
     messages = []
     again = run_sweep(root / "model", tmp_path / "sweep", plants=6, t_end=0.005, neural_update_every=5,

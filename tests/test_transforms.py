@@ -46,7 +46,7 @@ def test_matches_numpy(quadrature):
 
 
 def test_inverse_kernel_undoes_the_transform():
-    """u -> w with k, w -> u with the closed-form inverse kernel l (SPEC section 2): O(dx^2)."""
+    """u -> w with k, w -> u with the closed-form inverse kernel l (docs/math.md, section 2): O(dx^2)."""
     c, errors, scale = 20.0, [], 0.0
     for nx in (26, 51, 101):
         x = np.linspace(0, 1, nx)

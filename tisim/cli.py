@@ -161,7 +161,7 @@ def simulate(scenario, plants, assignments, out_dir, record_path, record_plants,
     if record_path:
         check_writable(record_path, "--record")
         field = config["output"]["field_plants"]
-        indices = _record_plants(record_plants, min(config["plant"]["plants"], 64) if field is None else field)
+        indices = _record_plants(record_plants, min(config["plant"]["plants"], 64 if field is None else field))
     _start(arch, precision)
     with _Progress("step", "simulate") as progress:
         result = tisim.simulate(config, progress=progress)

@@ -1,6 +1,6 @@
 """The spatial grid and time step, checked once and never recomputed.
 
-Convention (SPEC section 1): ``nx`` points ``x_j = j / (nx - 1)``, ``j = 0..nx-1``,
+Convention (docs/math.md, section 1): ``nx`` points ``x_j = j / (nx - 1)``, ``j = 0..nx-1``,
 both boundaries included, so ``dx = 1 / (nx - 1)``.  Index 0 is the Dirichlet
 end ``u(0) = 0``; index ``nx - 1`` is the actuated end ``u(1) = U(t)``.
 """

@@ -9,9 +9,13 @@ kernel, and afterwards fills the launch context directly.
 
 It relies on Taichi 1.7's internal ``Kernel.compiled_kernels`` and
 ``prog.compile_kernel``/``launch_kernel``; tisim pins Taichi 1.7.x, and if these
-names are missing the launcher silently uses the normal call.  Only used on the
-CPU backend (on CUDA, host arrays are staged by Taichi's own path).
+names are missing the launcher falls back to the normal call and says so once (a
+``RuntimeWarning``; :attr:`Launcher.fast` tells which path a launcher takes).  Only used on
+the CPU backend: on CUDA, host arrays are staged by Taichi's own path, which this launcher
+does not replicate, so CUDA always takes Taichi's call.
 """
+
+import warnings
 
 import numpy as np
 
@@ -54,9 +58,19 @@ class Launcher:
         if self._fast and runtime.arch == "cpu":
             self._entry = self._capture(arrays)
 
+    @property
+    def fast(self) -> bool:
+        """Whether calls take the captured fast path (False after a fallback, and before the first call)."""
+        return self._entry is not None and self._entry[0] == backend.generation()
+
+    def _fall_back(self, why: str) -> None:
+        self._fast = False
+        warnings.warn(f"tisim's fast kernel launcher is off ({why}): calls take Taichi's own path, about 10 us"
+                      " slower per call; results are the same", RuntimeWarning, stacklevel=4)
+
     def _capture(self, arrays):
         if _impl is None:
-            self._fast = False
+            self._fall_back("this Taichi has no taichi.lang.impl")
             return None
         impl, primitive_types = _impl, _primitive_types
         try:
@@ -70,11 +84,11 @@ class Launcher:
             for argument in primal.arguments:
                 dtype = getattr(argument.annotation, "dtype", None)
                 element_dims.append(0 if dtype is None or id(dtype) in primitive_types.type_ids else dtype.ndim)
-        except (AttributeError, KeyError, TypeError, ImportError):  # a Taichi without these internals
-            self._fast = False
+        except (AttributeError, KeyError, TypeError, ImportError) as error:  # a Taichi without these internals
+            self._fall_back(f"Taichi internals changed: {type(error).__name__}: {error}")
             return None
         if len(element_dims) != len(arrays) or any(a.ndim <= e for a, e in zip(arrays, element_dims, strict=True)):
-            self._fast = False  # not the all-ndarray kernel this launcher is for
+            self._fall_back("a kernel argument that is not a plain ndarray")
             return None
         return backend.generation(), context, compiled, prog, tuple(element_dims)
 

@@ -3,7 +3,7 @@
     w(x)    = u(x) - int_0^x k(x, y) u(y) dy                   (backstepping transform)
     A[w](x) = int_x^1 k(y, x) w(y) dy                          (adjoint integral, in the update law)
 
-Quadratures (SPEC section 3):
+Quadratures (docs/math.md, section 3):
     "seed":      int_0^{x_i} f ~ dx sum_{j < i} f_j             (left sum)
                  int_{x_i}^1 f ~ dx sum_{m >= i} f_m            (the seed's adjoint sum)
     "trapezoid": the composite trapezoid rule on both.

@@ -10,7 +10,7 @@ A recipe is a scenario (see :mod:`tisim.loop.scenario`) plus a ``[dataset]`` sec
     chunk_rows = 500          # zarr chunk length along the sample axis
     kernel_dtype = "float64"  # or "float32": half the bytes on disk (networks train in f32)
 
-Built-in recipe ``seed`` (SPEC section 5): 10 plants with g ~ U(8.5, 9.5), the FD loop with the
+Built-in recipe ``seed`` (docs/math.md, section 5): 10 plants with g ~ U(8.5, 9.5), the FD loop with the
 seed's scheme and sums, a pair every 100 steps over T = 0.5: 5000 pairs on the 101-point grid.
 
 Each batch of plants is an independent unit of work (its plants draw from their own random

@@ -25,7 +25,7 @@ from .timing import kernel_timing_table
 
 __all__ = ["run_seed_experiment", "PAPER"]
 
-#: SPEC section 4/5/6 figures the report compares against.
+#: docs/math.md sections 4, 5, 6 figures the report compares against.
 PAPER = {
     "fd_u_l2_t05": 7.77e-4, "fd_u_max_t05": 1.24e-3, "fd_lambda_err_t05": 28.13, "fd_u_l2_t1": 1e-12,
     "neural_kernel_rel_l2": 0.03, "fd_whole_run_s": 297.0, "neural_whole_run_s": 73.7,
@@ -152,7 +152,7 @@ def _markdown(report: dict) -> str:
     lines = [
         "# tisim seed experiment" + (" (quick)" if report["quick"] else ""),
         "",
-        "| figure | tisim | paper / SPEC |",
+        "| figure | tisim | paper / docs/math.md |",
         "|---|---|---|",
         f"| open loop ||u||, t = 0 -> {o['t_end']} | {fmt(o['u_l2_t0'])} -> {fmt(o['final_u_l2'])} (x{fmt(o['growth_factor'], '.3g')}) | unstable |",
         f"| FD loop ||u|| at t = 0.5 | {fmt(f['u_l2_t05'])} | 7.77e-4 |",

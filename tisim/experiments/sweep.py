@@ -14,7 +14,19 @@ import numpy as np
 from ..loop.simulate import simulate
 from ._report import fmt, quantiles
 
-__all__ = ["run_sweep"]
+__all__ = ["run_sweep", "sweep_families"]
+
+
+def sweep_families(plants: int) -> dict:
+    """The sweep's two families as scenario overrides: half Chebyshev with g ~ U(8, 10) (training
+    saw [8.5, 9.5]), half random smooth with |lambda| <= 50 (a family the seed model never saw)."""
+    half = plants // 2
+    return {
+        "chebyshev": {"plant": {"lambda": {"family": "chebyshev", "amplitude": 25.0, "offset": 25.0},
+                                "g_range": [8.0, 10.0], "seed": 11, "plants": plants - half}},
+        "random_smooth": {"plant": {"lambda": {"family": "random_smooth", "modes": 8, "bound": 50.0, "mean": 25.0},
+                                    "seed": 12, "plants": half}},
+    }
 
 
 def run_sweep(model: str | Path, out_dir: str | Path = "runs/sweep", *, plants: int = 1000, t_end: float = 1.0,
@@ -35,13 +47,7 @@ def run_sweep(model: str | Path, out_dir: str | Path = "runs/sweep", *, plants: 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     recordings = Path(recordings_dir) if recordings_dir is not None else out
-    half = plants // 2
-    families = {
-        "chebyshev": {"plant": {"lambda": {"family": "chebyshev", "amplitude": 25.0, "offset": 25.0},
-                                "g_range": [8.0, 10.0], "seed": 11, "plants": plants - half}},
-        "random_smooth": {"plant": {"lambda": {"family": "random_smooth", "modes": 8, "bound": 50.0, "mean": 25.0},
-                                    "seed": 12, "plants": half}},
-    }
+    families = sweep_families(plants)
     report: dict = {"plants": plants, "t_end": t_end, "model": str(model), "nx": nx,
                     "neural_update_every": neural_update_every, "results": {}}
     state = out / "sweep.json"

@@ -35,7 +35,7 @@ Schema (every key optional; the defaults are the seed's values)::
     field_plants = 64   # plants whose u and lambda_hat fields are logged (default min(plants, 64))
     divergence_bound = 1e8    # max |u| above which a plant is stopped and flagged
 
-Built-in scenarios: ``seed`` (SPEC section 4: seed scheme and sums, T = 0.5) and
+Built-in scenarios: ``seed`` (docs/math.md, section 4: seed scheme and sums, T = 0.5) and
 ``seed-T1`` (the same to T = 1).
 """
 

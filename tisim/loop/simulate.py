@@ -80,7 +80,9 @@ def build_loop(config: dict, kernel_function: Callable | None = None, *, indices
         gain=adaptation["gain"], lambda_bar=adaptation["lambda_bar"],
         backend=kernel["backend"], scheme=kernel["scheme"], quadrature=kernel["quadrature"],
         update_every=kernel["update_every"], log_every=log_every or output["log_every"],
-        field_plants=output["field_plants"] if field_plants is None else field_plants,
+        # output.field_plants is an upper bound: a smaller batch (--plants 2) logs all of its plants
+        field_plants=min(output["field_plants"], len(lam)) if field_plants is None and output["field_plants"] is not None
+        else field_plants,
         divergence_bound=output["divergence_bound"],
         kernel_function=kernel_function,
     )

@@ -46,7 +46,7 @@ class Architecture:
 
 
 ARCHITECTURES = {
-    # SPEC section 5: conv branch, trunk 2 -> 128 -> 256 -> 256, ReLU, about 18.8M parameters at N = 101
+    # docs/math.md, section 5: conv branch, trunk 2 -> 128 -> 256 -> 256, ReLU, about 18.8M parameters at N = 101
     "seed": Architecture(branch="seed", branch_widths=(1028,), trunk_widths=(128, 256), basis=256, activation="relu"),
     "light": Architecture(branch="mlp", branch_widths=(256, 256), trunk_widths=(128, 128), basis=128,
                           activation="gelu"),

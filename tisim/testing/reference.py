@@ -96,9 +96,9 @@ def adjoint_numpy(k: np.ndarray, w: np.ndarray, quadrature: str) -> np.ndarray:
 
 def closed_loop_numpy(lam, lambda_hat0, u0, *, gain, dt, steps, scheme="seed", quadrature="seed",
                       lambda_bar=None, update_every=1, kernel_of=None):
-    """The adaptive loop of SPEC section 3 in plain numpy, one plant at a time; returns (u, lambda_hat).
+    """The adaptive loop of docs/math.md, section 3 in plain numpy, one plant at a time; returns (u, lambda_hat).
 
-    Written from the SPEC's step order, sharing nothing with the Taichi loop but the
+    Written from the step order of docs/math.md, sharing nothing with the Taichi loop but the
     numpy kernel sweep above.  ``kernel_of(lambda_hat)`` replaces the FD kernel if given.
     """
     u = np.array(u0, dtype=np.float64)

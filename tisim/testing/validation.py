@@ -1,4 +1,4 @@
-"""Closed forms that tests and benchmarks check the numerics against (SPEC section 2).
+"""Closed forms that tests and benchmarks check the numerics against (docs/math.md, section 2).
 
 No tuning happens here: each function is the exact solution of a problem the
 solvers also solve.
