@@ -3,7 +3,9 @@
     python training/train.py --data data/seed.zarr --config light --out models/light
 """
 
-from tisim.cli import train
+import sys
+
+from tisim.cli import main
 
 if __name__ == "__main__":
-    train()
+    main(["train", *sys.argv[1:]], prog_name="training/train.py")
