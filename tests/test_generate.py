@@ -86,15 +86,17 @@ def test_recipe_mismatch_and_corruption_refused(tmp_path):
         generate({**TINY, "plant": {**TINY["plant"], "seed": 4}}, path)
     with pytest.raises(DatasetError, match="not a tisim dataset"):
         KernelStore(tmp_path)
+    commit = (path / "commit.json").read_text()
     (path / "commit.json").write_text("{not json")
     with pytest.raises(DatasetError, match="damaged"):
         KernelStore(path)
-    (path / "commit.json").write_text(json.dumps({"rows": 70, "batches": 4}))
+    (path / "commit.json").write_text(commit)
     chunk = next(p for p in (path / "kernel_tri").rglob("*") if p.is_file() and p.name != "zarr.json")
     chunk.write_bytes(b"garbage")
-    with pytest.raises(DatasetError, match="damaged"):
-        KernelStore(path).kernels()
-    (path / "commit.json").write_text(json.dumps({"rows": 999, "batches": 4}))
+    store = KernelStore(path)
+    with pytest.raises(DatasetError, match=r"kernel_tri rows \d+-\d+: chunk missing or damaged"):
+        store.kernels()
+    (path / "commit.json").write_text(json.dumps({**json.loads(commit), "rows": 999}))
     with pytest.raises(DatasetError, match="committed"):
         KernelStore(path)
 

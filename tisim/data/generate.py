@@ -16,6 +16,12 @@ seed's scheme and sums, a pair every 100 steps over T = 0.5: 5000 pairs on the 1
 Each batch of plants is an independent unit of work (its plants draw from their own random
 streams), committed atomically; a killed run started again with the same command continues
 where it stopped and ends with the same bytes an uninterrupted run writes.
+
+Before anything is allocated the run's size is estimated (:func:`estimate_dataset`: pairs,
+bytes on disk, memory per batch) and what does not fit is refused (:class:`tisim.errors.SizeError`).
+One writer at a time: the store is locked (``writer.lock``) for the whole run, and a store
+found on disk is verified (every chunk against its digest) before it is continued or called
+complete.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import copy
 import hashlib
 import json
 import math
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -33,13 +40,20 @@ import numpy as np
 
 from .._version import __version__
 from ..core.backend import ensure_initialized
+from ..core.files import WriterLock, human_bytes, physical_memory
 from ..core.kernel import solve_kernel
 from ..loop.closed_loop import loop_memory_per_plant
 from ..loop.scenario import BUILTIN, ScenarioError, load_scenario, resolve, steps_of
 from ..loop.simulate import build_loop
+from ..errors import SizeError
 from .store import DatasetError, KernelStore, pack_triangle, triangle_size
 
-__all__ = ["RECIPES", "resolve_recipe", "generate", "GenerateReport"]
+__all__ = ["RECIPES", "resolve_recipe", "generate", "GenerateReport", "estimate_dataset", "check_dataset_size"]
+
+#: bytes on disk per raw byte: blosc-zstd on these rows (bench/generate.py: 32 KiB a pair of 42 KiB at N = 101)
+_DISK_RATIO = 0.8
+#: a batch may take at most this share of the machine's physical memory
+_MEMORY_SHARE = 0.5
 
 DATASET_DEFAULTS = {"sample_every": 100, "samples_per_plant": None, "memory_budget_mb": 512, "batch_plants": 0,
                     "chunk_rows": 500, "kernel_dtype": "float64"}
@@ -95,17 +109,70 @@ def _fingerprint(config: dict) -> str:
     return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
 
 
+def _plant_bytes(config: dict) -> tuple[int, int]:
+    """(bytes per plant of a batch, bytes once per batch)."""
+    nx, samples = config["grid"]["nx"], config["dataset"]["samples_per_plant"]
+    # per plant: the loop and the batch's rows (lambda_hat, lambda_true, packed kernels); once per
+    # batch: one plant's (samples, N, N) kernels while they are solved and packed
+    per_plant = loop_memory_per_plant(nx, samples, stored=False) + 8 * samples * (2 * nx + triangle_size(nx))
+    return per_plant, 8 * samples * nx * nx
+
+
 def batch_plants_for(config: dict) -> int:
     """Plants per batch: fixed, or what the memory budget allows (the loop, then a plant's rows and kernels)."""
     dataset = config["dataset"]
     if dataset["batch_plants"]:
         return dataset["batch_plants"]
-    nx, samples = config["grid"]["nx"], dataset["samples_per_plant"]
-    # per plant: the loop and the batch's rows (lambda_hat, lambda_true, packed kernels); once per
-    # batch: one plant's (samples, N, N) kernels while they are solved and packed
-    per_plant = loop_memory_per_plant(nx, samples, stored=False) + 8 * samples * (2 * nx + triangle_size(nx))
-    budget = max(dataset["memory_budget_mb"] * 2**20 - 8 * samples * nx * nx, per_plant)
+    per_plant, once = _plant_bytes(config)
+    budget = max(dataset["memory_budget_mb"] * 2**20 - once, per_plant)
     return max(1, min(config["plant"]["plants"], budget // per_plant))
+
+
+def estimate_dataset(config: dict, rows_done: int = 0) -> dict:
+    """What a resolved recipe will need: pairs, bytes on disk (estimate and uncompressed), batches and
+    memory per batch.  O(1): nothing per plant."""
+    dataset, nx = config["dataset"], config["grid"]["nx"]
+    pairs = config["plant"]["plants"] * dataset["samples_per_plant"]
+    raw_per_pair = 8 * 2 * nx + np.dtype(dataset["kernel_dtype"]).itemsize * triangle_size(nx) + 8 + 8
+    per_batch = batch_plants_for(config)
+    per_plant, once = _plant_bytes(config)
+    remaining = max(pairs - rows_done, 0)
+    return {"pairs": pairs, "bytes_raw": pairs * raw_per_pair, "bytes_on_disk": int(pairs * raw_per_pair * _DISK_RATIO),
+            "bytes_to_write": int(remaining * raw_per_pair * _DISK_RATIO), "batch_plants": per_batch,
+            "batches": math.ceil(config["plant"]["plants"] / per_batch), "batch_memory": per_batch * per_plant + once}
+
+
+def _free_disk(path: Path) -> int | None:
+    for folder in (path, *path.parents):
+        if folder.exists():
+            try:
+                return shutil.disk_usage(folder).free
+            except OSError:
+                return None
+    return None
+
+
+def check_dataset_size(config: dict, out: Path, rows_done: int = 0) -> dict:
+    """Refuse (:class:`SizeError`) a dataset whose rows would not fit on the disk of ``out``, or whose
+    batch would not fit in memory; the estimate of :func:`estimate_dataset` otherwise."""
+    plan = estimate_dataset(config, rows_done)
+    dataset, plants = config["dataset"], config["plant"]["plants"]
+    free = _free_disk(out)
+    if free is not None and plan["bytes_to_write"] > free:
+        raise SizeError(
+            f"dataset {out}: {plants:,} plants x {dataset['samples_per_plant']:,} samples = {plan['pairs']:,} pairs "
+            f"need about {human_bytes(plan['bytes_to_write'])} on disk ({human_bytes(plan['bytes_raw'])} "
+            f"uncompressed) but {human_bytes(free)} are free there; lower --plants, raise dataset.sample_every "
+            "(or lower dataset.samples_per_plant), or choose another --out")
+    memory = physical_memory()
+    if memory is not None and plan["batch_memory"] > _MEMORY_SHARE * memory:
+        what = (f"a batch of {plan['batch_plants']:,} plants" if plan["batch_plants"] > 1
+                else f"one plant ({dataset['samples_per_plant']:,} samples on {config['grid']['nx']} points)")
+        raise SizeError(
+            f"dataset {out}: {what} needs about {human_bytes(plan['batch_memory'])} of memory, more than half of "
+            f"this machine's {human_bytes(memory)}; lower dataset.batch_plants (now {dataset['batch_plants']}) or "
+            f"dataset.memory_budget_mb (now {dataset['memory_budget_mb']}), or raise dataset.sample_every")
+    return plan
 
 
 @dataclass
@@ -118,6 +185,7 @@ class GenerateReport:
     pairs_per_s: float
     bytes_on_disk: int
     skipped_diverged_rows: int
+    planned_pairs: int = 0
 
 
 def _run_batch(config: dict, indices: np.ndarray) -> tuple[dict, int]:
@@ -145,31 +213,59 @@ def _run_batch(config: dict, indices: np.ndarray) -> tuple[dict, int]:
     return rows, int((~flat_keep).sum())
 
 
+def _committed_rows(out: Path) -> int:
+    try:
+        rows = json.loads((out / "commit.json").read_text())["rows"]
+        return rows if isinstance(rows, int) else 0
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0
+
+
+def _open_store(out: Path, config: dict, fingerprint: str) -> KernelStore:
+    """The store at ``out`` (held under its writer lock): created, or found, checked and verified."""
+    if not (out / "commit.json").exists():
+        if not KernelStore.discard_unfinished(out):
+            raise DatasetError(f"{out} exists and is not a tisim dataset store; choose another --out or remove it")
+        return KernelStore.create(out, nx=config["grid"]["nx"], chunk_rows=config["dataset"]["chunk_rows"],
+                                  kernel_dtype=config["dataset"]["kernel_dtype"], attrs={
+            "recipe": config, "fingerprint": fingerprint, "seed": config["plant"]["seed"],
+            "scheme": config["kernel"]["scheme"], "tisim_version": __version__,
+        })
+    store = KernelStore(out, mode="a")
+    if store.attrs.get("fingerprint") != fingerprint:
+        raise DatasetError(
+            f"{out} was made by a different recipe (fingerprint {store.attrs.get('fingerprint')}, this recipe"
+            f" {fingerprint}); choose another --out or remove it"
+        )
+    store.truncate_to_commit()
+    store.verify()  # what was found is checked before it is continued or called complete
+    return store
+
+
 def generate(recipe="seed", out: str | Path = "data/seed.zarr", *, plants: int | None = None,
              overrides: dict | None = None, progress: Callable[[int, int, int], None] | None = None) -> GenerateReport:
     """Generate (or resume) the dataset of ``recipe`` at ``out``; see the module docstring.
 
     ``progress(plants_done, plants_total, rows)`` is called after every committed batch.
+    Raises :class:`SizeError` before any work for a dataset that does not fit, :class:`DatasetError`
+    for a damaged or foreign store, :class:`tisim.core.files.LockError` while another writer runs.
     """
-    ensure_initialized()
     config = resolve_recipe(recipe, plants=plants, overrides=overrides)
     fingerprint = _fingerprint(config)
     out = Path(out)
-    if out.exists():
-        store = KernelStore(out, mode="a")
-        if store.attrs.get("fingerprint") != fingerprint:
-            raise DatasetError(
-                f"{out} was made by a different recipe (fingerprint {store.attrs.get('fingerprint')}, this recipe"
-                f" {fingerprint}); choose another --out or remove it"
-            )
-        store.truncate_to_commit()
-    else:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        store = KernelStore.create(out, nx=config["grid"]["nx"], chunk_rows=config["dataset"]["chunk_rows"],
-                                   kernel_dtype=config["dataset"]["kernel_dtype"], attrs={
-            "recipe": config, "fingerprint": fingerprint, "seed": config["plant"]["seed"],
-            "scheme": config["kernel"]["scheme"], "tisim_version": __version__,
-        })
+    if out.exists() and not out.is_dir():
+        raise DatasetError(f"{out} is a file; --out must name a dataset store (a folder)")
+    plan = check_dataset_size(config, out, _committed_rows(out))
+    ensure_initialized()
+    out.mkdir(parents=True, exist_ok=True)
+    with WriterLock(out / "writer.lock", f"dataset store {out}"):
+        store = _open_store(out, config, fingerprint)
+        report = _fill(store, config, progress)
+    report.planned_pairs = plan["pairs"]
+    return report
+
+
+def _fill(store: KernelStore, config: dict, progress) -> GenerateReport:
     total = config["plant"]["plants"]
     per_batch = batch_plants_for(config)
     batches = math.ceil(total / per_batch)
@@ -184,6 +280,6 @@ def generate(recipe="seed", out: str | Path = "data/seed.zarr", *, plants: int |
             progress(int(indices[-1]) + 1, total, store.rows)
     wall = time.perf_counter() - start
     new_rows = store.rows - rows_before
-    return GenerateReport(path=out, rows=store.rows, batches=store.batches, new_batches=store.batches - first,
+    return GenerateReport(path=store.path, rows=store.rows, batches=store.batches, new_batches=store.batches - first,
                           wall_s=wall, pairs_per_s=new_rows / wall if wall > 0 and new_rows else 0.0,
                           bytes_on_disk=store.nbytes_on_disk(), skipped_diverged_rows=skipped)
