@@ -9,12 +9,18 @@ kernels (B, N, N), zero above the diagonal.  Inputs and outputs are
 normalised with statistics stored in the checkpoint.
 
 A checkpoint is a directory with ``model.safetensors`` (weights) and ``model.json``
-(architecture, grid, normalisation, data fingerprint, metrics).  Loading checks the grid.
+(schema ``format``, architecture, grid, the sha256 of the weights file, data fingerprint,
+metrics), both replaced atomically.  Loading checks, before anything is built: the format,
+every field of ``model.json`` (types, positive integer widths, known activation, integer
+``nx >= 3``), the memory the architecture would take, the weights' digest; then that every
+weight is finite, and the grid.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -23,14 +29,21 @@ import torch
 from torch import nn
 
 from ..core import backend
+from ..core.files import atomic_write_bytes, atomic_write_json, human_bytes, physical_memory
+from ..errors import TisimError
 
 __all__ = ["ARCHITECTURES", "Architecture", "DeepONet", "save_operator", "load_operator", "OperatorError",
-           "LoadedOperator", "NeuralKernels", "default_device"]
+           "LoadedOperator", "NeuralKernels", "default_device", "FORMAT", "parameter_count"]
 
+FORMAT = "tisim-deeponet/2"
+_OLD_FORMATS = ("tisim-deeponet/1",)
 _ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU, "tanh": nn.Tanh, "silu": nn.SiLU, "sigmoid": nn.Sigmoid}
+_BRANCHES = ("mlp", "seed")
+#: a model may take at most this share of the machine's physical memory
+_MEMORY_SHARE = 0.25
 
 
-class OperatorError(ValueError):
+class OperatorError(TisimError):
     """A checkpoint that cannot be used (wrong grid, damaged, unknown architecture)."""
 
 
@@ -82,7 +95,7 @@ class DeepONet(nn.Module):
         self.nx, self.architecture = nx, architecture
         act = _ACTIVATIONS[architecture.activation]
         if architecture.branch == "seed":
-            side = ((nx - 5) // 2 + 1 - 5) // 2 + 1
+            side = _seed_side(nx)
             self.branch = nn.Sequential(
                 nn.Linear(nx, nx * nx), nn.Unflatten(1, (1, nx, nx)),
                 nn.Conv2d(1, 16, 5, stride=2), act(), nn.Conv2d(16, 32, 5, stride=2), act(), nn.Flatten(),
@@ -147,17 +160,34 @@ class DeepONet(nn.Module):
         self.output_std.copy_((packed_kernels - packed_kernels.mean(dim=0)).std().clamp_min(1e-6))
 
 
+def _json_safe(value):
+    """Metadata as JSON: a non-finite float (an empty test split's mean) becomes null."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
 def save_operator(model: DeepONet, directory: str | Path, *, metadata: dict) -> Path:
-    """Write ``model.safetensors`` and ``model.json`` into ``directory``."""
-    from safetensors.torch import save_file
+    """Write ``model.safetensors`` and ``model.json`` (with the weights' sha256) into ``directory``, each
+    atomically; a model with a non-finite weight is refused (nothing is written)."""
+    from safetensors.torch import save
 
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    save_file(state, str(directory / "model.safetensors"))
-    info = {"format": "tisim-deeponet/1", "nx": model.nx, "architecture": asdict(model.architecture),
-            "parameters": sum(p.numel() for p in model.parameters()), **metadata}
-    (directory / "model.json").write_text(json.dumps(info, indent=2))
+    for name, tensor in state.items():
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            raise OperatorError(f"{directory}: weight {name} is not finite (NaN or inf); the model was not saved")
+    weights = save(state)
+    directory.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(directory / "model.safetensors", weights)
+    info = {"format": FORMAT, "nx": model.nx, "architecture": asdict(model.architecture),
+            "parameters": sum(p.numel() for p in model.parameters()),
+            "weights_sha256": hashlib.sha256(weights).hexdigest(), **_json_safe(metadata)}
+    atomic_write_json(directory / "model.json", info, indent=2)
     return directory
 
 
@@ -207,30 +237,152 @@ class NeuralKernels:
         return out
 
 
-def load_operator(directory: str | Path, *, nx: int | None = None, device: torch.device | None = None) -> LoadedOperator:
-    """Load a checkpoint directory; ``nx`` given and different from the model's grid is refused."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
+def _seed_side(nx: int) -> int:
+    """The side of the seed branch's feature map after its two stride-2 5x5 convolutions."""
+    return ((nx - 5) // 2 + 1 - 5) // 2 + 1
 
-    directory = Path(directory)
+
+def parameter_count(nx: int, architecture: Architecture) -> int:
+    """The number of parameters of ``DeepONet(nx, architecture)``, without building it."""
+    def mlp(widths):
+        return sum(a * b + b for a, b in zip(widths[:-1], widths[1:], strict=True))
+
+    basis = architecture.basis
+    if architecture.branch == "seed":
+        width, side = architecture.branch_widths[0], _seed_side(nx)
+        branch = (nx * nx * nx + nx * nx + (16 * 25 + 16) + (32 * 16 * 25 + 32)
+                  + 32 * side * side * width + width + width * basis + basis)
+    else:
+        branch = mlp([nx, *architecture.branch_widths, basis])
+    return branch + mlp([2, *architecture.trunk_widths, basis]) + 1
+
+
+def _positive_int(value, key: str, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise OperatorError(f"{where}: {key} must be a positive integer, got {value!r}; the file is damaged")
+    return value
+
+
+def _checked_info(info, where: str) -> tuple[int, Architecture]:
+    """nx and the architecture of a parsed model.json, every field checked (OperatorError naming the key)."""
+    if not isinstance(info, dict):
+        raise OperatorError(f"{where} is damaged (not a JSON object)")
+    found = info.get("format")
+    if found in _OLD_FORMATS:
+        raise OperatorError(f"{where}: format {found!r} has no weights digest; retrain the model with this "
+                            "tisim (tisim train)")
+    if found != FORMAT:
+        raise OperatorError(f"{where}: unknown format {found!r}, expected {FORMAT!r}")
+    for key in ("nx", "architecture", "weights_sha256"):
+        if key not in info:
+            raise OperatorError(f"{where}: key {key} missing; the file is damaged")
+    nx = info["nx"]
+    if isinstance(nx, bool) or not isinstance(nx, int) or nx < 3:
+        raise OperatorError(f"{where}: nx must be an integer >= 3, got {nx!r}; the file is damaged")
+    digest = info["weights_sha256"]
+    if not isinstance(digest, str) or len(digest) != 64:
+        raise OperatorError(f"{where}: weights_sha256 must be a sha256 hex digest, got {digest!r}")
+    fields = info["architecture"]
+    expected = set(Architecture.__dataclass_fields__)
+    if not isinstance(fields, dict) or set(fields) != expected:
+        missing = sorted(expected - set(fields)) if isinstance(fields, dict) else sorted(expected)
+        extra = sorted(set(fields) - expected) if isinstance(fields, dict) else []
+        raise OperatorError(f"{where}: architecture must have the keys {sorted(expected)} "
+                            f"(missing {missing}, unknown {extra}); the file is damaged")
+    if fields["branch"] not in _BRANCHES:
+        raise OperatorError(f"{where}: architecture.branch must be one of {list(_BRANCHES)}, got {fields['branch']!r}")
+    if fields["activation"] not in _ACTIVATIONS:
+        raise OperatorError(f"{where}: architecture.activation must be one of {sorted(_ACTIVATIONS)}, "
+                            f"got {fields['activation']!r}")
+    widths = {}
+    for key in ("branch_widths", "trunk_widths"):
+        if not isinstance(fields[key], list):
+            raise OperatorError(f"{where}: architecture.{key} must be a list of positive integers, got {fields[key]!r}")
+        widths[key] = tuple(_positive_int(w, f"architecture.{key}", where) for w in fields[key])
+    basis = _positive_int(fields["basis"], "architecture.basis", where)
+    if fields["branch"] == "seed" and (not widths["branch_widths"] or _seed_side(nx) < 1):
+        raise OperatorError(f"{where}: the seed branch needs one branch width and nx >= 13 "
+                            f"(got {list(widths['branch_widths'])}, nx = {nx})")
+    architecture = Architecture(branch=fields["branch"], basis=basis, activation=fields["activation"], **widths)
+    count = parameter_count(nx, architecture)
+    need = 8 * count + 48 * (nx * (nx + 1) // 2)  # the weights twice (file and model) and the triangle buffers
+    memory = physical_memory()
+    if memory is not None and need > _MEMORY_SHARE * memory:
+        raise OperatorError(f"{where}: the architecture (nx = {nx}, basis {basis}, branch {list(widths['branch_widths'])}, "
+                            f"trunk {list(widths['trunk_widths'])}) has {count:,} parameters and needs about "
+                            f"{human_bytes(need)} to load, more than a quarter of this machine's {human_bytes(memory)}; "
+                            "the file is damaged or the model is too large for this machine")
+    if "parameters" in info and info["parameters"] != count:
+        raise OperatorError(f"{where}: parameters is {info['parameters']!r} but the architecture has {count}; "
+                            "the file is damaged")
+    return nx, architecture
+
+
+def _read_info(directory: Path) -> dict:
+    if not directory.exists():
+        raise OperatorError(f"{directory}: no such model directory")
+    if not directory.is_dir():
+        raise OperatorError(f"{directory} is a file; a model is a directory with model.json and model.safetensors")
+    path = directory / "model.json"
+    if not path.is_file():
+        raise OperatorError(f"{directory}: no model.json; not a tisim model directory (tisim train writes one)")
     try:
-        info = json.loads((directory / "model.json").read_text())
-        architecture = Architecture(**{k: tuple(v) if isinstance(v, list) else v
-                                       for k, v in info["architecture"].items()})
-        model_nx = int(info["nx"])
-    except FileNotFoundError:
-        raise OperatorError(f"{directory}: no model.json; not a tisim model directory") from None
-    except (json.JSONDecodeError, KeyError, TypeError) as error:
-        raise OperatorError(f"{directory}/model.json is damaged ({type(error).__name__}: {error})") from None
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as error:
+        raise OperatorError(f"{path} is damaged ({type(error).__name__}: {error})") from None
+
+
+def _read_weights(directory: Path, digest: str) -> dict:
+    """The state dict of ``model.safetensors``, its sha256 checked against model.json and every value finite."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load
+
+    path = directory / "model.safetensors"
+    memory = physical_memory()
+    try:
+        size = path.stat().st_size
+        if memory is not None and size > _MEMORY_SHARE * memory:
+            raise OperatorError(f"{path} is {human_bytes(size)}, more than a quarter of this machine's memory")
+        data = path.read_bytes()
+    except OSError as error:
+        raise OperatorError(f"{path} cannot be loaded ({type(error).__name__}: {error.strerror or error})") from None
+    if hashlib.sha256(data).hexdigest() != digest:
+        raise OperatorError(f"{path} cannot be loaded: its sha256 does not match model.json (the file is damaged or "
+                            "was replaced); retrain or restore the model")
+    try:
+        state = load(data)
+    except (SafetensorError, ValueError, RuntimeError) as error:
+        raise OperatorError(f"{path} cannot be loaded ({type(error).__name__}: {error})") from None
+    for name, tensor in state.items():
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            raise OperatorError(f"{path}: weight {name} is not finite (NaN or inf); the model is damaged or "
+                                "diverged in training; retrain it")
+    for name in ("input_std", "output_std"):
+        if name in state and not bool((state[name] > 0).all()):
+            raise OperatorError(f"{path}: normalisation {name} must be positive; the model is damaged")
+    return state
+
+
+def load_operator(directory: str | Path, *, nx: int | None = None, device: torch.device | None = None) -> LoadedOperator:
+    """Load a checkpoint directory; ``nx`` given and different from the model's grid is refused.
+
+    Everything is checked before the model is built (see the module docstring): an
+    :class:`OperatorError` names the file and the key.
+    """
+    directory = Path(directory)
+    info = _read_info(directory)
+    model_nx, architecture = _checked_info(info, f"{directory / 'model.json'}")
     if nx is not None and nx != model_nx:
         raise OperatorError(f"{directory} is a model for nx = {model_nx}, but the grid has nx = {nx}; "
                             "train one for this grid (tisim train)")
+    state = _read_weights(directory, info["weights_sha256"])
     model = DeepONet(model_nx, architecture)
     try:
-        state = load_file(str(directory / "model.safetensors"))
         model.load_state_dict(state)
-    except (SafetensorError, FileNotFoundError, RuntimeError, OSError) as error:
-        raise OperatorError(f"{directory}/model.safetensors cannot be loaded ({type(error).__name__}: {error})") from None
+    except RuntimeError as error:
+        first = str(error).strip().splitlines()
+        raise OperatorError(f"{directory / 'model.safetensors'} cannot be loaded: its weights do not match "
+                            f"model.json's architecture ({' '.join(line.strip() for line in first[:3])})") from None
     device = device or default_device()
     model.to(device).eval()
     return LoadedOperator(model=model, info=info, device=device)
