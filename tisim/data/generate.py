@@ -42,10 +42,10 @@ from .._version import __version__
 from ..core.backend import ensure_initialized
 from ..core.files import WriterLock, human_bytes, physical_memory
 from ..core.kernel import solve_kernel
+from ..errors import SizeError
 from ..loop.closed_loop import loop_memory_per_plant
 from ..loop.scenario import BUILTIN, ScenarioError, load_scenario, resolve, steps_of
 from ..loop.simulate import build_loop
-from ..errors import SizeError
 from .store import DatasetError, KernelStore, pack_triangle, triangle_size
 
 __all__ = ["RECIPES", "resolve_recipe", "generate", "GenerateReport", "estimate_dataset", "check_dataset_size"]

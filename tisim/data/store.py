@@ -33,6 +33,7 @@ import json
 import logging
 import math
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -94,6 +95,9 @@ def _silence_async_noise() -> None:
     logger = logging.getLogger("asyncio")
     if not any(isinstance(f, _QuietAsync) for f in logger.filters):
         logger.addFilter(_QuietAsync())
+        # the sibling reads that a failing chunk leaves unawaited, reported at exit
+        warnings.filterwarnings("ignore", message=r"coroutine '.*concurrent_map.*' was never awaited",
+                                category=RuntimeWarning)
 
 
 def _commit_record(rows: int, batches: int, digests: dict) -> dict:
@@ -240,7 +244,8 @@ class KernelStore:
         values = {}
         for name in _ARRAYS:
             array = self._arrays[name]
-            value = np.ascontiguousarray(data[name], dtype=array.dtype)
+            with np.errstate(over="ignore", invalid="ignore"):  # an overflow to inf is refused just below
+                value = np.ascontiguousarray(data[name], dtype=array.dtype)
             if value.shape[1:] != array.shape[1:] or value.shape[0] != count:
                 raise DatasetError(f"batch array {name} has shape {value.shape}, expected ({count}, *{array.shape[1:]})")
             values[name] = value
@@ -330,14 +335,16 @@ class KernelStore:
         out = np.empty((len(index),) + array.shape[1:], dtype=array.dtype)
         order = np.argsort(index, kind="stable")
         ordered = index[order]
-        span = self._chunks_per_read(name) * self.chunk_rows
-        at = 0
-        while at < len(ordered):  # the rows of a span of whole chunks at a time
-            lo = ordered[at] // self.chunk_rows * self.chunk_rows
-            to = int(np.searchsorted(ordered, lo + span))
-            block = self._read_range(name, lo, min(int(ordered[to - 1]) + 1, self.rows))
-            out[order[at:to]] = block[ordered[at:to] - lo]
-            at = to
+        chunks, starts = np.unique(ordered // self.chunk_rows, return_index=True)
+        starts, step, i = [*starts.tolist(), len(ordered)], self._chunks_per_read(name), 0
+        while i < len(chunks):  # runs of consecutive chunks holding requested rows, a few at a time
+            j = i
+            while j + 1 < len(chunks) and chunks[j + 1] == chunks[j] + 1 and chunks[j + 1] - chunks[i] < step:
+                j += 1
+            lo = int(chunks[i]) * self.chunk_rows
+            block = self._read_range(name, lo, min((int(chunks[j]) + 1) * self.chunk_rows, self.rows))
+            out[order[starts[i]:starts[j + 1]]] = block[ordered[starts[i]:starts[j + 1]] - lo]
+            i = j + 1
         return out
 
     def verify(self) -> None:

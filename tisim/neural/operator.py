@@ -284,11 +284,13 @@ def _checked_info(info, where: str) -> tuple[int, Architecture]:
         raise OperatorError(f"{where}: weights_sha256 must be a sha256 hex digest, got {digest!r}")
     fields = info["architecture"]
     expected = set(Architecture.__dataclass_fields__)
-    if not isinstance(fields, dict) or set(fields) != expected:
-        missing = sorted(expected - set(fields)) if isinstance(fields, dict) else sorted(expected)
-        extra = sorted(set(fields) - expected) if isinstance(fields, dict) else []
-        raise OperatorError(f"{where}: architecture must have the keys {sorted(expected)} "
-                            f"(missing {missing}, unknown {extra}); the file is damaged")
+    if not isinstance(fields, dict):
+        raise OperatorError(f"{where}: architecture must be an object with the keys {sorted(expected)}, got {fields!r}")
+    missing, unknown = sorted(expected - set(fields)), sorted(set(fields) - expected)
+    if missing:
+        raise OperatorError(f"{where}: key architecture.{missing[0]} missing; the file is damaged")
+    if unknown:
+        raise OperatorError(f"{where}: unknown key architecture.{unknown[0]}; expected {sorted(expected)}")
     if fields["branch"] not in _BRANCHES:
         raise OperatorError(f"{where}: architecture.branch must be one of {list(_BRANCHES)}, got {fields['branch']!r}")
     if fields["activation"] not in _ACTIVATIONS:
