@@ -34,6 +34,7 @@ import logging
 import math
 import shutil
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -224,8 +225,11 @@ class KernelStore:
 
     def _refuse_non_finite(self, values: dict[str, np.ndarray]) -> None:
         for name in _FLOAT_ARRAYS:
-            finite = np.isfinite(values[name])
-            bad = ~(finite.reshape(len(finite), -1).all(axis=1))
+            rows = values[name].reshape(len(values[name]), -1)
+            with np.errstate(over="ignore", invalid="ignore"):  # a row sum is finite iff its values are (or overflow)
+                suspect = np.flatnonzero(~np.isfinite(rows.sum(axis=1)))
+            bad = np.zeros(len(rows), dtype=bool)
+            bad[suspect] = ~np.isfinite(rows[suspect]).all(axis=1)
             if bad.any():
                 plants = np.unique(values["plant_id"][bad]).tolist()
                 shown = ", ".join(map(str, plants[:10])) + (f" and {len(plants) - 10} more" if len(plants) > 10 else "")
@@ -250,19 +254,33 @@ class KernelStore:
                 raise DatasetError(f"batch array {name} has shape {value.shape}, expected ({count}, *{array.shape[1:]})")
             values[name] = value
         self._refuse_non_finite(values)
-        digests = {name: list(d) for name, d in self._digests.items()}
-        for name in _ARRAYS if count else ():
-            array, value = self._arrays[name], values[name]
-            first = start // size
-            head = self._read_range(name, first * size, start)  # the committed rows sharing the first chunk (checked)
-            array.resize((end,) + array.shape[1:])
-            array[start:end] = value
-            del digests[name][first:]
-            for chunk in range(first, (end - 1) // size + 1):
-                lo, hi = max(chunk * size, start) - start, min((chunk + 1) * size, end) - start
-                digests[name].append(_digest(head, value[lo:hi]) if chunk == first else _digest(value[lo:hi]))
+        first = start // size
+        # the committed rows sharing the first chunk (checked), then the new chunk digests, hashed in a
+        # thread (hashlib releases the GIL) while zarr compresses and writes
+        heads = {name: self._read_range(name, first * size, start) for name in _ARRAYS}
+        with ThreadPoolExecutor(1) as pool:
+            hashing = pool.submit(self._new_digests, values, heads, start, end)
+            for name in _ARRAYS if count else ():
+                array = self._arrays[name]
+                array.resize((end,) + array.shape[1:])
+                array[start:end] = values[name]
+            digests = hashing.result()
         atomic_write_json(self.path / "commit.json", _commit_record(end, self.batches + 1, digests))
         self.rows, self.batches, self._digests = end, self.batches + 1, digests
+
+    def _new_digests(self, values: dict, heads: dict, start: int, end: int) -> dict:
+        """The commit record's digests once rows [start, end) (``values``) follow the committed ones."""
+        size = self.chunk_rows
+        first = start // size
+        if end == start:
+            return {name: list(d) for name, d in self._digests.items()}
+        digests = {name: list(d[:first]) for name, d in self._digests.items()}  # the partial chunk is redone
+        for name in _ARRAYS:
+            for chunk in range(first, (end - 1) // size + 1):
+                lo, hi = max(chunk * size, start) - start, min((chunk + 1) * size, end) - start
+                parts = (heads[name], values[name][lo:hi]) if chunk == first else (values[name][lo:hi],)
+                digests[name].append(_digest(*parts))
+        return digests
 
     # -- reading -------------------------------------------------------------------------
     def _damaged(self, name: str, chunk: int, reason: str) -> DatasetError:
