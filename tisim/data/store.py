@@ -182,6 +182,7 @@ class KernelStore:
         if path.exists() and (not path.is_dir() or any(p.name != "writer.lock" for p in path.iterdir())):
             raise DatasetError(f"{path} already exists")
         group = zarr.open_group(str(path), mode="a")
+        group.attrs.update({"format": FORMAT, "nx": nx, **attrs})  # first: marks an unfinished creation as ours
         compressors = [BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")]
         tri = triangle_size(nx)
         specs = {"lambda_hat": ((0, nx), "f8"), "kernel_tri": ((0, tri), np.dtype(kernel_dtype).str),
@@ -190,7 +191,6 @@ class KernelStore:
         for name, (shape, dtype) in specs.items():
             chunks = (chunk_rows,) + shape[1:]
             group.create_array(name, shape=shape, chunks=chunks, dtype=dtype, compressors=compressors)
-        group.attrs.update({"format": FORMAT, "nx": nx, **attrs})
         # commit.json last: a store without it is an unfinished creation (see discard_unfinished)
         atomic_write_json(path / "commit.json", _commit_record(0, 0, {name: [] for name in _ARRAYS}))
         return cls(path, mode="a")
@@ -203,12 +203,18 @@ class KernelStore:
         if not path.is_dir() or (path / "commit.json").exists():
             return False
         entries = [p for p in path.iterdir() if p.name != "writer.lock"]
-        try:
-            ours = not entries or json.loads((path / "zarr.json").read_text())["attributes"]["format"] == FORMAT
-        except (OSError, ValueError, KeyError, TypeError):
-            ours = False
-        if not ours or any(p.name not in (*_ARRAYS, "zarr.json") and not p.name.endswith(".partial")
-                           for p in entries):
+        if any(p.name not in (*_ARRAYS, "zarr.json") and not p.name.endswith(".partial") for p in entries):
+            return False
+        if (path / "zarr.json").exists():  # written first, with the format (see create)
+            try:
+                attributes = json.loads((path / "zarr.json").read_text()).get("attributes", {})
+            except (OSError, ValueError, AttributeError):
+                return False
+            if not isinstance(attributes, dict):
+                return False
+            if attributes.get("format") != FORMAT and (attributes or any(p.name in _ARRAYS for p in entries)):
+                return False
+        elif any(p.name in _ARRAYS for p in entries):
             return False
         for entry in entries:
             shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
@@ -234,7 +240,8 @@ class KernelStore:
                 plants = np.unique(values["plant_id"][bad]).tolist()
                 shown = ", ".join(map(str, plants[:10])) + (f" and {len(plants) - 10} more" if len(plants) > 10 else "")
                 raise DatasetError(f"{self.path}: {name} of plant(s) {shown} is not finite (NaN or inf) in "
-                                   f"{int(bad.sum())} row(s); the batch was not written")
+                                   f"{int(bad.sum())} row(s); the batch was not written (check the recipe's plant.lambda and grid "
+                                   "for these plants)")
 
     def append_batch(self, data: dict[str, np.ndarray]) -> None:
         """Write one batch's rows past the committed end, then commit them (with their digests) atomically.
