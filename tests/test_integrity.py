@@ -185,17 +185,17 @@ def test_unfinished_creation_recreated_and_foreign_folder_refused(tmp_path):
 
 def test_a_billion_plants_refused_at_once_with_an_estimate(tmp_path):
     started = time.perf_counter()
-    with pytest.raises(SizeError, match=r"1,000,000,000 plants x 10 samples = 10,000,000,000 pairs need about .*TiB "
-                                        r"on disk .* lower --plants"):
+    with pytest.raises(SizeError, match=r"1,000,000,000 plants x 10 samples = 10,000,000,000 pairs \(.* TiB "
+                                        r"uncompressed\) needs about .* TiB on disk, but .* free; lower --plants"):
         generate(TINY, tmp_path / "huge.zarr", plants=10**9)
     assert time.perf_counter() - started < 2.0
     assert not (tmp_path / "huge.zarr").exists()
 
 
 def test_a_batch_larger_than_memory_refused(tmp_path, monkeypatch):
-    import tisim.data.generate as module
+    import tisim.core.resources as resources
 
-    monkeypatch.setattr(module, "physical_memory", lambda: 64 * 1024)
+    monkeypatch.setattr(resources, "available_memory_bytes", lambda: 64 * 1024)
     with pytest.raises(SizeError, match=r"a batch of 2 plants needs about .* of memory.*dataset.batch_plants"):
         generate(TINY, tmp_path / "m.zarr")
     assert not (tmp_path / "m.zarr").exists()
@@ -314,8 +314,8 @@ def test_a_model_too_large_for_memory_refused_before_building(model_dir):
     info["architecture"]["basis"] = 10**9
     (model_dir / "model.json").write_text(json.dumps(info))
     started = time.perf_counter()
-    with pytest.raises(OperatorError, match=r"basis 1000000000.*parameters and needs about .* to load, more than a "
-                                            r"quarter of this machine's"):
+    with pytest.raises(OperatorError, match=r"basis 1000000000.*parameters and needs about .* to load, more than "
+                                            r"half of the .* available"):
         load_operator(model_dir)
     assert time.perf_counter() - started < 1.0
 

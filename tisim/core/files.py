@@ -22,7 +22,7 @@ from pathlib import Path
 from ..errors import TisimError
 
 __all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "WriterLock",
-           "LockError", "check_writable", "physical_memory", "human_bytes"]
+           "LockError", "check_writable"]
 
 
 class LockError(TisimError):
@@ -81,23 +81,6 @@ def check_writable(path: str | Path, what: str) -> Path:
     if path.exists() and path.is_dir() and path.suffix:
         raise TisimError(f"{what} {path} is a folder; give a file path")
     return path
-
-
-def physical_memory() -> int | None:
-    """This machine's physical memory in bytes (None where the platform does not say)."""
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (AttributeError, ValueError, OSError):
-        return None
-
-
-def human_bytes(count: float) -> str:
-    """``1536 -> '1.5 KiB'``: sizes in messages (estimates included)."""
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
-        if abs(count) < 1024 or unit == "PiB":
-            return f"{count:.0f} {unit}" if unit == "B" else f"{count:.1f} {unit}"
-        count /= 1024
-    return f"{count:.1f} PiB"  # pragma: no cover
 
 
 def _alive(pid: int) -> bool:

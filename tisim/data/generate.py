@@ -30,7 +30,6 @@ import copy
 import hashlib
 import json
 import math
-import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -40,9 +39,10 @@ import numpy as np
 
 from .._version import __version__
 from ..core.backend import ensure_initialized
-from ..core.files import WriterLock, human_bytes, physical_memory
+from ..core.files import WriterLock
 from ..core.kernel import solve_kernel
-from ..errors import SizeError
+from ..core.resources import format_bytes, require_disk, require_memory
+from ..errors import NonFiniteError
 from ..loop.closed_loop import loop_memory_per_plant
 from ..loop.scenario import BUILTIN, ScenarioError, load_scenario, resolve, steps_of
 from ..loop.simulate import build_loop
@@ -52,8 +52,7 @@ __all__ = ["RECIPES", "resolve_recipe", "generate", "GenerateReport", "estimate_
 
 #: bytes on disk per raw byte: blosc-zstd on these rows (bench/generate.py: 32 KiB a pair of 42 KiB at N = 101)
 _DISK_RATIO = 0.8
-#: a batch may take at most this share of the machine's physical memory
-_MEMORY_SHARE = 0.5
+
 
 DATASET_DEFAULTS = {"sample_every": 100, "samples_per_plant": None, "memory_budget_mb": 512, "batch_plants": 0,
                     "chunk_rows": 500, "kernel_dtype": "float64"}
@@ -142,36 +141,20 @@ def estimate_dataset(config: dict, rows_done: int = 0) -> dict:
             "batches": math.ceil(config["plant"]["plants"] / per_batch), "batch_memory": per_batch * per_plant + once}
 
 
-def _free_disk(path: Path) -> int | None:
-    for folder in (path, *path.parents):
-        if folder.exists():
-            try:
-                return shutil.disk_usage(folder).free
-            except OSError:
-                return None
-    return None
-
-
 def check_dataset_size(config: dict, out: Path, rows_done: int = 0) -> dict:
-    """Refuse (:class:`SizeError`) a dataset whose rows would not fit on the disk of ``out``, or whose
-    batch would not fit in memory; the estimate of :func:`estimate_dataset` otherwise."""
+    """Refuse (:class:`tisim.errors.SizeError`) a dataset whose rows would not fit on the disk of ``out``,
+    or whose batch would not fit in memory; the estimate of :func:`estimate_dataset` otherwise."""
     plan = estimate_dataset(config, rows_done)
     dataset, plants = config["dataset"], config["plant"]["plants"]
-    free = _free_disk(out)
-    if free is not None and plan["bytes_to_write"] > free:
-        raise SizeError(
-            f"dataset {out}: {plants:,} plants x {dataset['samples_per_plant']:,} samples = {plan['pairs']:,} pairs "
-            f"need about {human_bytes(plan['bytes_to_write'])} on disk ({human_bytes(plan['bytes_raw'])} "
-            f"uncompressed) but {human_bytes(free)} are free there; lower --plants, raise dataset.sample_every "
-            "(or lower dataset.samples_per_plant), or choose another --out")
-    memory = physical_memory()
-    if memory is not None and plan["batch_memory"] > _MEMORY_SHARE * memory:
-        what = (f"a batch of {plan['batch_plants']:,} plants" if plan["batch_plants"] > 1
-                else f"one plant ({dataset['samples_per_plant']:,} samples on {config['grid']['nx']} points)")
-        raise SizeError(
-            f"dataset {out}: {what} needs about {human_bytes(plan['batch_memory'])} of memory, more than half of "
-            f"this machine's {human_bytes(memory)}; lower dataset.batch_plants (now {dataset['batch_plants']}) or "
-            f"dataset.memory_budget_mb (now {dataset['memory_budget_mb']}), or raise dataset.sample_every")
+    require_disk(plan["bytes_to_write"], out,
+                 f"dataset {out}: {plants:,} plants x {dataset['samples_per_plant']:,} samples = {plan['pairs']:,} pairs"
+                 f" ({format_bytes(plan['bytes_raw'])} uncompressed)",
+                 "lower --plants, raise dataset.sample_every (or lower dataset.samples_per_plant), or choose another --out")
+    what = (f"a batch of {plan['batch_plants']:,} plants" if plan["batch_plants"] > 1
+            else f"one plant ({dataset['samples_per_plant']:,} samples on {config['grid']['nx']} points)")
+    require_memory(plan["batch_memory"], f"dataset {out}: {what}",
+                   f"lower dataset.batch_plants (now {dataset['batch_plants']}) or dataset.memory_budget_mb (now "
+                   f"{dataset['memory_budget_mb']}), or raise dataset.sample_every")
     return plan
 
 
@@ -201,7 +184,13 @@ def _run_batch(config: dict, indices: np.ndarray) -> tuple[dict, int]:
     packed = np.zeros((len(indices), samples, triangle_size(nx)))
     for b in range(len(indices)):  # one plant at a time keeps the (samples, N, N) kernels small
         if keep[b].any():
-            packed[b, keep[b]] = pack_triangle(solve_kernel(lambda_hat[b, keep[b]], config["kernel"]["scheme"]))
+            try:
+                packed[b, keep[b]] = pack_triangle(solve_kernel(lambda_hat[b, keep[b]], config["kernel"]["scheme"]))
+            except NonFiniteError:
+                raise DatasetError(
+                    f"plant {int(indices[b])}: the FD kernel of its lambda_hat overflows (max |lambda_hat| "
+                    f"{np.abs(lambda_hat[b, keep[b]]).max():.3g}); plants {int(indices[0])}-{int(indices[-1])} were not "
+                    "written; use a smaller plant.lambda") from None
     flat_keep = keep.reshape(-1)
     rows = {
         "lambda_hat": lambda_hat.reshape(-1, nx)[flat_keep],

@@ -29,7 +29,8 @@ import torch
 from torch import nn
 
 from ..core import backend
-from ..core.files import atomic_write_bytes, atomic_write_json, human_bytes, physical_memory
+from ..core.files import atomic_write_bytes, atomic_write_json
+from ..core.resources import available_memory_bytes, format_bytes
 from ..errors import TisimError
 
 __all__ = ["ARCHITECTURES", "Architecture", "DeepONet", "save_operator", "load_operator", "OperatorError",
@@ -39,8 +40,8 @@ FORMAT = "tisim-deeponet/2"
 _OLD_FORMATS = ("tisim-deeponet/1",)
 _ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU, "tanh": nn.Tanh, "silu": nn.SiLU, "sigmoid": nn.Sigmoid}
 _BRANCHES = ("mlp", "seed")
-#: a model may take at most this share of the machine's physical memory
-_MEMORY_SHARE = 0.25
+#: a model may take at most this share of the memory available now
+_MEMORY_SHARE = 0.5
 
 
 class OperatorError(TisimError):
@@ -308,11 +309,11 @@ def _checked_info(info, where: str) -> tuple[int, Architecture]:
     architecture = Architecture(branch=fields["branch"], basis=basis, activation=fields["activation"], **widths)
     count = parameter_count(nx, architecture)
     need = 8 * count + 48 * (nx * (nx + 1) // 2)  # the weights twice (file and model) and the triangle buffers
-    memory = physical_memory()
-    if memory is not None and need > _MEMORY_SHARE * memory:
+    memory = available_memory_bytes()
+    if need > _MEMORY_SHARE * memory:
         raise OperatorError(f"{where}: the architecture (nx = {nx}, basis {basis}, branch {list(widths['branch_widths'])}, "
                             f"trunk {list(widths['trunk_widths'])}) has {count:,} parameters and needs about "
-                            f"{human_bytes(need)} to load, more than a quarter of this machine's {human_bytes(memory)}; "
+                            f"{format_bytes(need)} to load, more than half of the {format_bytes(memory)} available; "
                             "the file is damaged or the model is too large for this machine")
     if "parameters" in info and info["parameters"] != count:
         raise OperatorError(f"{where}: parameters is {info['parameters']!r} but the architecture has {count}; "
@@ -340,11 +341,10 @@ def _read_weights(directory: Path, digest: str) -> dict:
     from safetensors.torch import load
 
     path = directory / "model.safetensors"
-    memory = physical_memory()
     try:
         size = path.stat().st_size
-        if memory is not None and size > _MEMORY_SHARE * memory:
-            raise OperatorError(f"{path} is {human_bytes(size)}, more than a quarter of this machine's memory")
+        if size > _MEMORY_SHARE * available_memory_bytes():
+            raise OperatorError(f"{path} is {format_bytes(size)}, more than half of the memory available")
         data = path.read_bytes()
     except OSError as error:
         raise OperatorError(f"{path} cannot be loaded ({type(error).__name__}: {error.strerror or error})") from None
