@@ -193,9 +193,13 @@ def generate(recipe, out_path, plants, assignments, arch, precision):
 
     Interrupted runs resume where they stopped when the same command is run again.
     """
+    from .data.generate import check_dataset_size, resolve_recipe
     from .data.generate import generate as run_generate
 
     check_writable(Path(out_path).parent, "--out")
+    plan = check_dataset_size(resolve_recipe(recipe, plants=plants, overrides=_overrides(assignments)), Path(out_path))
+    click.echo(f"planned: {plan['pairs']:,} pairs in {plan['batches']} batch(es), about"
+               f" {plan['bytes_on_disk'] / 2**20:,.1f} MiB on disk", err=True)
     _start(arch, precision)
     with _Progress("plant", "generate") as bar:
         report = run_generate(recipe, out_path, plants=plants, overrides=_overrides(assignments),
