@@ -6,6 +6,10 @@ there); :class:`LoopLogs` is what a run returns.  Logs (every ``log_every`` step
 the end inclusive) go into preallocated arrays: the scalars for every plant, the fields u and
 lambda_hat for the first ``field_plants`` plants.  A plant whose state becomes non-finite or
 exceeds ``divergence_bound`` is stopped and flagged; its later log entries stay NaN.
+
+:meth:`ClosedLoop.start` gives a :class:`LoopState` instead: the same plants kept alive between
+calls, advanced k steps at a time and reset plant by plant, with a boundary input per plant added
+to the controller's U and nothing logged (what :mod:`tisim.env` steps).
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from ..core.metrics import triangle_rel_l2
 from ..core.transforms import quadrature_code
 from .kernels import FLOAT_PARAMS, INT_PARAMS, LANES, SCALARS, SCRATCH_ROWS, loop_kernel, loop_memory_per_plant
 
-__all__ = ["BACKENDS", "SCALARS", "ClosedLoop", "LoopLogs", "KernelFunction", "loop_memory_per_plant"]
+__all__ = ["BACKENDS", "SCALARS", "ClosedLoop", "LoopLogs", "LoopState", "KernelFunction", "loop_memory_per_plant"]
 
 #: Kernel backends: fd (sweep), frozen (k of lambda_hat(0)), exact (k of lambda), open (U = 0),
 #: neural (a Python callable lambda_hat (B, N) -> kernels (B, N, N)).
@@ -173,7 +177,7 @@ class ClosedLoop:
                 self._refresh_neural(state, done)
             state.set_chunk(done, end, final=end == steps)
             kernel(self.batch, state.u, self.lam, state.lambda_hat, state.work, state.lanes, state.fparams,
-                   state.iparams, state.status, state.log_scalars, state.log_u, state.log_lambda_hat)
+                   state.iparams, state.status, state.log_scalars, state.log_u, state.log_lambda_hat, state.inputs)
             done = end
             if progress is not None:
                 progress(done)
@@ -183,6 +187,10 @@ class ClosedLoop:
         if reference_kernels:
             logs.kernel_error = self._kernel_errors(logs)
         return logs
+
+    def start(self) -> LoopState:
+        """A persistent :class:`LoopState` of these plants at their initial state (for stepping, not logging)."""
+        return LoopState(self)
 
     def _refresh_neural(self, state: _RunState, step: int) -> None:
         """The plug-in's kernels for the running plants; a plant whose kernel is not finite is stopped
@@ -274,6 +282,7 @@ class _RunState:
         self.log_u = np.full(max(self.entries * loop.field_plants * n, 1), np.nan, dtype=dtype)
         self.log_lambda_hat = np.full_like(self.log_u, np.nan)
         self.status = np.zeros(2 * batch, dtype=np.int32)  # (stopped, step) per plant
+        self.inputs = np.zeros(batch, dtype=dtype)  # boundary input per plant (used when iparams' inputs = 1)
         self.kernel_failed = np.zeros(batch, dtype=bool)
         bar = loop.lambda_bar if loop.lambda_bar is not None else np.finfo(dtype).max  # no projection
         floats = {"dt": loop.grid.dt, "gain": loop.gain, "lambda_bar": bar, "divergence_bound": loop.divergence_bound}
@@ -302,3 +311,83 @@ class _RunState:
             kernel_failed=self.kernel_failed,
             kernel_failed_time=np.where(self.kernel_failed, self.status[1::2] * dt, np.nan),
         )
+
+
+class LoopState:
+    """A persistent run of a :class:`ClosedLoop`: advanced ``k`` steps at a time, reset plant by plant,
+    nothing logged and nothing re-allocated between calls (from :meth:`ClosedLoop.start`).
+
+    ``u``, ``lambda_hat`` and ``lam`` (B, N) are the live arrays (read them; write only through
+    :meth:`reset_plants`).  ``inputs`` (B,) is each plant's boundary input, added to the
+    controller's U at every step (write into it in place; zero = the controller alone, the
+    same bits as :meth:`ClosedLoop.run`).  A plant whose state leaves ``divergence_bound`` (or
+    whose kernel is not finite) stops where it is, ``stopped``, until it is reset.
+
+    Kernel updates (``update_every``) fall on multiples of ``update_every`` of :attr:`step`, the
+    steps advanced since :meth:`ClosedLoop.start`; a reset plant gets its backend's kernel for
+    its initial estimate at once.
+    """
+
+    def __init__(self, loop: ClosedLoop) -> None:
+        self.loop = loop
+        self._run = run = _RunState(loop, 0)
+        for name in ("no_logs", "inputs"):
+            run.iparams[INT_PARAMS.index(name)] = 1
+        self.u, self.lambda_hat, self.inputs = run.u, run.lambda_hat, run.inputs
+        self.lam = loop.lam.copy()
+        self.step = 0
+        self._kernel = loop_kernel(loop._scheme_id, loop._quadrature_id, loop.stored, ensure_initialized().precision)
+        self._refresh = loop.backend == "neural"
+        self.reset_plants(np.arange(loop.batch))
+
+    @property
+    def stopped(self) -> np.ndarray:
+        """(B,) bool: the plants stopped (diverged or kernel failed) since their last reset."""
+        return self._run.status[0::2] == 1
+
+    @property
+    def kernel_failed(self) -> np.ndarray:
+        """(B,) bool: the stopped plants whose backend kernel was not finite."""
+        return self._run.kernel_failed.copy()
+
+    def advance(self, steps: int) -> None:
+        """Advance every running plant by ``steps`` steps (one launch, or one per kernel update for neural)."""
+        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
+            raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
+        loop, run, every = self.loop, self._run, self.loop.update_every
+        end = self.step + int(steps)
+        while self.step < end:
+            chunk_end = end
+            if loop.backend == "neural":
+                if self.step % every == 0 or self._refresh:
+                    loop._refresh_neural(run, self.step)
+                    self._refresh = False
+                chunk_end = min(end, (self.step // every + 1) * every)
+            phase = self.step % every  # the kernel only needs the step modulo update_every (no logs)
+            run.set_chunk(phase, phase + chunk_end - self.step, final=False)
+            self._kernel(loop.batch, run.u, self.lam, run.lambda_hat, run.work, run.lanes, run.fparams, run.iparams,
+                         run.status, run.log_scalars, run.log_u, run.log_lambda_hat, run.inputs)
+            self.step = chunk_end
+
+    def reset_plants(self, plants, lam=None) -> None:
+        """Plants ``plants`` back to the loop's u0 and lambda_hat0 (and, with ``lam`` (len(plants), N)
+        or (N,), a new true lambda), running again; the other plants are untouched."""
+        loop, run = self.loop, self._run
+        plants = np.asarray(plants, dtype=np.int64).reshape(-1)
+        if plants.size and (plants.min() < 0 or plants.max() >= loop.batch):
+            raise ValueError(f"plants must be in [0, {loop.batch}), got {plants.tolist()[:10]}")
+        if lam is not None:
+            values, _ = checks.as_profile_batch(lam, "lam", loop._dtype, nx=loop.grid.nx)
+            loop.grid.check_dt(lambda_min=float(values.min()))
+            self.lam[plants] = values
+        self.u[plants] = loop.u0[plants]
+        self.lambda_hat[plants] = self.lam[plants] if loop.backend == "exact" else loop.lambda_hat0[plants]
+        run.status[2 * plants] = 0
+        run.status[2 * plants + 1] = 0
+        run.kernel_failed[plants] = False
+        if plants.size and loop.stored and loop.backend in ("frozen", "exact", "fd"):
+            run.kernels[plants] = launch_solve(self.lambda_hat[plants], loop._scheme_id, check=False)
+            bad = np.zeros(loop.batch, dtype=bool)
+            bad[plants] = ~np.isfinite(run.kernels[plants, -1, :]).all(axis=1)
+            loop._stop_failed(run, run.kernels, bad, self.step)
+        self._refresh = self._refresh or loop.backend == "neural"

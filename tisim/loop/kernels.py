@@ -9,7 +9,8 @@ One step n -> n+1 (docs/math.md, section 3; the seed's order):
    phi = gain u^n (w_hat - A) / (1 + ||w_hat||^2), lambda_hat^{n+1} = lambda_hat^n + dt Proj(phi);
 4. interior of u^{n+1} by FTCS from u^n, u_0 = 0, then the control law (:func:`control_law`)
    U = int_0^1 k_hat(1, y) u^{n+1}(y) dy at x = 1 (with the trapezoid rule U appears on both
-   sides and is solved for).
+   sides and is solved for), plus the plant's boundary input ``inputs[b]`` when the ``inputs`` flag
+   is set (a residual on top of the controller's U; with the flag clear U is untouched, bit for bit).
 
 Projection (bound ``lambda_bar``): the update is zeroed where |lambda_hat| >= lambda_bar and
 phi lambda_hat > 0, and the discrete step is clipped to [-lambda_bar, lambda_bar].
@@ -41,10 +42,12 @@ _NUM_SCALARS = len(SCALARS)
 
 #: Slots of the float and int parameter arrays handed to the kernel.
 FLOAT_PARAMS = ("dt", "gain", "lambda_bar", "divergence_bound")
-INT_PARAMS = ("n0", "n1", "log_every", "update_every", "final", "adapt", "control", "field_plants", "sweep")
+#: ``no_logs = 1``: nothing is logged (persistent stepping); ``inputs = 1``: inputs[b] is added to U.
+INT_PARAMS = ("n0", "n1", "log_every", "update_every", "final", "adapt", "control", "field_plants", "sweep",
+              "no_logs", "inputs")
 _F_DT, _F_GAIN, _F_BAR, _F_BOUND = range(len(FLOAT_PARAMS))
-_I_N0, _I_N1, _I_LOG_EVERY, _I_UPDATE_EVERY, _I_FINAL, _I_ADAPT, _I_CONTROL, _I_FIELD_PLANTS, _I_SWEEP = range(
-    len(INT_PARAMS))
+(_I_N0, _I_N1, _I_LOG_EVERY, _I_UPDATE_EVERY, _I_FINAL, _I_ADAPT, _I_CONTROL, _I_FIELD_PLANTS, _I_SWEEP,
+ _I_NO_LOGS, _I_INPUTS) = range(len(INT_PARAMS))
 
 #: The per-plant flat scratch: rows of N values (k(1, .), a copy of u, w_hat, A), plant after plant.
 SCRATCH_ROWS = 4
@@ -256,9 +259,11 @@ def update_law(b, n, dx, dt, gain, bar, u: ti.template(), lambda_hat: ti.templat
 
 
 @ti.func
-def control_law(b, n, dx, u: ti.template(), work: ti.template(), last, control, quadrature: ti.template()):
+def control_law(b, n, dx, u: ti.template(), work: ti.template(), last, control, quadrature: ti.template(),
+                with_inputs, inputs: ti.template()):
     """U = int_0^1 k(1, y) u(y) dy from the new interior (k(1, .) at ``work[last:]``), solved for U
     when the rule weights the node x = 1 itself; written to u[b, n-1].  ``control = 0``: U = 0.
+    ``with_inputs``: the plant's residual ``inputs[b]`` is added to that U.
 
     Returns (max |u|, sum |u|) over the new state, the divergence test's sums, gathered in the same pass.
     """
@@ -273,6 +278,8 @@ def control_law(b, n, dx, u: ti.template(), work: ti.template(), last, control, 
     if control != 0:
         k_end = work[last + n - 1]
         boundary = dx * integral / (1.0 - dx * forward_weight(n - 1, n - 1, quadrature) * k_end)
+    if with_inputs:
+        boundary += inputs[b]
     u[b, n - 1] = boundary
     return ti.Vector([ti.max(peak, ti.abs(boundary)), size + ti.abs(boundary)])
 
@@ -315,18 +322,19 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool, precision: str
     def advance_plant(b, n, dx, fparams: ti.template(), iparams: ti.template(), u: ti.template(),
                       lam: ti.template(), lambda_hat: ti.template(), work: ti.template(), lanes: ti.template(),
                       status: ti.template(), log_scalars: ti.template(), log_u: ti.template(),
-                      log_lambda_hat: ti.template(), batch):
+                      log_lambda_hat: ti.template(), inputs: ti.template(), batch):
         """Plant b through the steps [n0, n1) of the chunk (and the final evaluation)."""
         dt, gain, bar, bound = fparams[_F_DT], fparams[_F_GAIN], fparams[_F_BAR], fparams[_F_BOUND]
         n0, n1, log_every = iparams[_I_N0], iparams[_I_N1], iparams[_I_LOG_EVERY]
         update_every, final = iparams[_I_UPDATE_EVERY], iparams[_I_FINAL]
         adapt, control = iparams[_I_ADAPT], iparams[_I_CONTROL]
         field_plants, sweeps = iparams[_I_FIELD_PLANTS], iparams[_I_SWEEP]
+        logging, with_inputs = iparams[_I_NO_LOGS] == 0, iparams[_I_INPUTS] != 0
         ratio = dt / (dx * dx)
         last_step = n1 + (1 if final != 0 else 0)
         for step in range(n0, last_step):
             if status[2 * b] == 0:
-                due = step % log_every == 0
+                due = logging and step % log_every == 0
                 advancing = step < n1
                 last = 0
                 if ti.static(stored):
@@ -346,7 +354,7 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool, precision: str
                         size = update_law(b, n, dx, dt, gain, bar, u, lambda_hat, work, quadrature)
                     ftcs_interior(u, lam, b, n, ratio, dt)
                     u[b, 0] = 0.0
-                    sums = control_law(b, n, dx, u, work, last, control, quadrature)
+                    sums = control_law(b, n, dx, u, work, last, control, quadrature, with_inputs, inputs)
                     size += sums[1]
                     if not (size == size and size < 1e300) or sums[0] > bound:  # NaN fails the equality
                         status[2 * b] = 1
@@ -358,7 +366,8 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool, precision: str
                 work: ti.types.ndarray(ndim=1), lanes: ti.types.ndarray(dtype=lane, ndim=1),
                 fparams: ti.types.ndarray(ndim=1), iparams: ti.types.ndarray(ndim=1),
                 status: ti.types.ndarray(ndim=1), log_scalars: ti.types.ndarray(ndim=1),
-                log_u: ti.types.ndarray(ndim=1), log_lambda_hat: ti.types.ndarray(ndim=1)):
+                log_u: ti.types.ndarray(ndim=1), log_lambda_hat: ti.types.ndarray(ndim=1),
+                inputs: ti.types.ndarray(ndim=1)):
             # Parallel over plants (spread outer loop), each thread running its plant through
             # every step of the chunk; or, for one plant, the same on one thread (a serialised
             # loop body runs faster than a parallel one, measured).
@@ -368,13 +377,13 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool, precision: str
                 ti.loop_config(serialize=True)
                 for b in range(batch):
                     advance_plant(b, n, dx, fparams, iparams, u, lam, lambda_hat, work, lanes, status,
-                                  log_scalars, log_u, log_lambda_hat, batch)
+                                  log_scalars, log_u, log_lambda_hat, inputs, batch)
             else:
                 spread = spread_factor(batch)
                 for task in range(batch * spread):
                     if task % spread == 0:
                         advance_plant(task // spread, n, dx, fparams, iparams, u, lam, lambda_hat, work, lanes,
-                                      status, log_scalars, log_u, log_lambda_hat, batch)
+                                      status, log_scalars, log_u, log_lambda_hat, inputs, batch)
 
         return run
 
