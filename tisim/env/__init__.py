@@ -1,0 +1,36 @@
+"""Reinforcement-learning environments over the batched closed loop (gymnasium; Stable-Baselines3 optional).
+
+    import gymnasium, tisim.env
+    envs = gymnasium.make_vec("tisim/ReactionDiffusion-v0", num_envs=1024, vectorization_mode="vector_entry_point",
+                              scenario="seed", frame_skip=100, controller="adaptive_fd")
+    env = gymnasium.make("tisim/ReactionDiffusion-v0")                     # one plant
+    sb3_envs = tisim.env.Sb3VecEnv(envs)                                   # for stable_baselines3
+
+Importing this package registers ``tisim/ReactionDiffusion-v0`` and needs gymnasium only;
+:class:`Sb3VecEnv` imports stable_baselines3 when first used.
+"""
+
+from __future__ import annotations
+
+import gymnasium
+
+from .episodes import draw_lambda, episode_stream
+from .single import ReactionDiffusionEnv
+from .vector import CONTROLLERS, ReactionDiffusionVectorEnv
+
+__all__ = ["ENV_ID", "CONTROLLERS", "ReactionDiffusionEnv", "ReactionDiffusionVectorEnv", "Sb3VecEnv",
+           "draw_lambda", "episode_stream"]
+
+ENV_ID = "tisim/ReactionDiffusion-v0"
+
+if ENV_ID not in gymnasium.registry:
+    gymnasium.register(id=ENV_ID, entry_point="tisim.env.single:ReactionDiffusionEnv",
+                       vector_entry_point="tisim.env.vector:ReactionDiffusionVectorEnv")
+
+
+def __getattr__(name: str):
+    if name == "Sb3VecEnv":  # stable_baselines3 (and torch) only when asked for
+        from .sb3 import Sb3VecEnv
+
+        return Sb3VecEnv
+    raise AttributeError(f"module 'tisim.env' has no attribute {name!r}")

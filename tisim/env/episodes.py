@@ -1,0 +1,46 @@
+"""Which plant each episode of each environment slot gets: one seeded stream per (slot, episode).
+
+Episode ``e`` of slot ``b`` under seed ``s`` draws its true lambda from
+``numpy.random.default_rng([s, b])`` when ``e = 0`` (the same stream as plant ``b`` of
+``tisim.simulate``, :func:`tisim.loop.simulate.build_plants`, so a first episode *is* that
+plant) and from ``default_rng([s, b, e])`` for ``e >= 1``.  Nothing depends on the batch size or
+on the other slots: a seed gives slot ``b`` the same episodes in any batch with more than ``b``
+slots.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..core import families
+
+__all__ = ["episode_stream", "draw_lambda", "episode_lambdas"]
+
+
+def episode_stream(seed: int, slot: int, episode: int) -> np.random.Generator:
+    """The generator of episode ``episode`` of slot ``slot`` under ``seed`` (the scheme above)."""
+    entropy = [int(seed), int(slot)] + ([int(episode)] if episode else [])
+    return np.random.default_rng(entropy)
+
+
+def draw_lambda(config: dict, rng: np.random.Generator) -> np.ndarray:
+    """One plant's true lambda (N,) from a resolved scenario's family and ranges, drawn from ``rng``
+    (the same draws, in the same order, as :func:`tisim.loop.simulate.build_plants`)."""
+    nx, plant = config["grid"]["nx"], config["plant"]
+    spec, family = plant["lambda"], plant["lambda"]["family"]
+    if family == "chebyshev":
+        g = families.uniform(rng, *plant["g_range"], 1)[0] if plant["g_range"] is not None else spec.get("g", 9.0)
+        return families.chebyshev(nx, g, amplitude=spec.get("amplitude", 25.0), offset=spec.get("offset", 25.0))
+    if family == "constant":
+        c = families.uniform(rng, *plant["c_range"], 1)[0] if plant["c_range"] is not None else spec.get("c", 25.0)
+        return families.constant(nx, c)
+    if family == "random_smooth":
+        options = {k: spec[k] for k in ("modes", "bound", "mean", "decay") if k in spec}
+        return families.random_smooth(rng, nx, 1, **options)[0]
+    return np.asarray(spec["values"], dtype=np.float64)
+
+
+def episode_lambdas(config: dict, seeds: np.ndarray, slots: np.ndarray, episodes: np.ndarray) -> np.ndarray:
+    """True lambda (len(slots), N) of episode ``episodes[i]`` of slot ``slots[i]`` under ``seeds[i]``."""
+    return np.stack([draw_lambda(config, episode_stream(s, b, e)) for s, b, e in zip(seeds, slots, episodes,
+                                                                                     strict=True)])

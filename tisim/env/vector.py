@@ -1,0 +1,278 @@
+"""``ReactionDiffusionVectorEnv``: B boundary-controlled plants of one scenario as a gymnasium ``VectorEnv``.
+
+Each slot b is one plant ``u_t = u_xx + lambda_b(x) u`` on [0, 1], ``u(0) = 0``, ``u(1) = U``,
+stepped by the closed loop's Taichi kernel (:meth:`tisim.ClosedLoop.start`): one launch per
+``step`` advances every plant ``frame_skip`` plant steps (``dt`` of the scenario each), the action
+held for all of them.
+
+- **Action** (per slot, ``Box(low, high, (1,))``, ``action_bounds``): a boundary input added to the
+  controller's U at every plant step.  ``controller``: ``"none"`` (U = action: open loop),
+  ``"exact"`` (backstepping with the kernel of the true lambda), ``"adaptive_fd"`` (the adaptive
+  loop, kernel swept from lambda_hat every ``kernel.update_every`` steps) or ``"adaptive_neural"``
+  (the kernel from a neural operator: ``model`` directory, or ``kernel_function``).  A zero
+  action is the controller alone (``adaptive_fd``: the same bits as ``tisim.simulate``).
+  Actions outside the bounds are clipped; a NaN or infinite action, or one of the wrong shape,
+  raises :class:`tisim.errors.InputError`.
+- **Observation**: u at every node (float32, N values) or at the nodes ``sensors``; the true
+  lambda is not observed (it is in ``info["lam"]`` for the slots reset by that call).
+- **Reward**: ``-(||u||^2 + control_cost * U^2) * dt_control`` with ``||u||^2 = dx sum_j u_j^2``
+  (every node) and U = u(1) of the state at the end of the step, ``dt_control = frame_skip * dt``.
+- **Termination**: the loop's divergence test (a non-finite state, or max |u| above
+  ``output.divergence_bound``; also a non-finite neural kernel); the terminal observation and
+  reward are clipped to +-divergence_bound (NaN counts as the bound), so they stay finite.
+  **Truncation** at ``grid.t_end`` (``frame_skip`` must divide its steps).
+- **Autoreset** (``autoreset_mode``): ``NEXT_STEP`` (default: a done slot is reset by the next
+  ``step``, which ignores its action and returns reward 0), ``SAME_STEP`` (reset in the same call;
+  ``info["final_obs"]`` / ``info["final_info"]``) or ``DISABLED`` (reset with
+  ``reset(options={"reset_mask": mask})``).  Each slot is reset alone, with a fresh lambda from its
+  own stream (:mod:`tisim.env.episodes`): ``reset(seed=s)`` starts episode 0 of every slot under
+  ``s``; every later reset of slot b starts its next episode.  Without a seed the scenario's
+  ``plant.seed`` is used.
+
+One plant: ``gymnasium.make("tisim/ReactionDiffusion-v0")`` (:class:`tisim.env.ReactionDiffusionEnv`).
+"""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from ..core.backend import ensure_initialized
+from ..errors import InputError
+from ..loop.scenario import resolve, steps_of
+from ..loop.simulate import build_loop
+from .episodes import episode_lambdas
+
+__all__ = ["CONTROLLERS", "ReactionDiffusionVectorEnv", "autoreset_mode_of"]
+
+#: Controller name -> the closed loop's kernel backend.
+CONTROLLERS = {"none": "open", "adaptive_fd": "fd", "adaptive_neural": "neural", "exact": "exact"}
+
+
+def autoreset_mode_of(value) -> AutoresetMode:
+    """An :class:`AutoresetMode` from itself, its value ("NextStep") or its name ("next_step")."""
+    if isinstance(value, AutoresetMode):
+        return value
+    for mode in AutoresetMode:
+        if str(value).lower() in (mode.value.lower(), mode.name.lower()):
+            return mode
+    raise InputError(f"autoreset_mode must be one of {[m.name for m in AutoresetMode]}, got {value!r}")
+
+
+class ReactionDiffusionVectorEnv(VectorEnv):
+    """``num_envs`` boundary-controlled reaction-diffusion plants stepped in one Taichi launch (see the module doc).
+
+    Good values: ``ReactionDiffusionVectorEnv(64, scenario="seed", frame_skip=100, controller="adaptive_fd")``.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(self, num_envs: int = 1, *, scenario="seed", frame_skip: int = 100, controller: str = "none",
+                 control_cost: float = 0.1, action_bounds=(-50.0, 50.0), sensors=None,
+                 autoreset_mode=AutoresetMode.NEXT_STEP, overrides: dict | None = None, model=None,
+                 kernel_function=None, render_mode: str | None = None) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise InputError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if controller not in CONTROLLERS:
+            raise InputError(f"unknown controller {controller!r}; expected one of {list(CONTROLLERS)}")
+        if isinstance(frame_skip, bool) or not isinstance(frame_skip, (int, np.integer)) or frame_skip < 1:
+            raise InputError(f"frame_skip must be an integer >= 1, got {frame_skip!r}")
+        if not (isinstance(control_cost, (int, float)) and np.isfinite(control_cost) and control_cost >= 0):
+            raise InputError(f"control_cost must be a finite number >= 0, got {control_cost!r}")
+        if render_mode is not None:
+            raise InputError(f"render_mode {render_mode!r} is not supported (record episodes with tisim.viz)")
+        self.num_envs, self.frame_skip, self.controller = int(num_envs), int(frame_skip), controller
+        self.control_cost = float(control_cost)
+        self.metadata = {**type(self).metadata, "autoreset_mode": autoreset_mode_of(autoreset_mode)}
+        self.autoreset_mode = self.metadata["autoreset_mode"]
+        self.config = config = self._configure(scenario, self.num_envs, overrides, controller, model,
+                                                      kernel_function)
+        steps = steps_of(config)
+        if steps % self.frame_skip:
+            raise InputError(f"frame_skip = {frame_skip} must divide the episode's {steps} plant steps "
+                             f"(grid.t_end / grid.dt)")
+        self.episode_steps = steps // self.frame_skip
+        self.dt_control = self.frame_skip * config["grid"]["dt"]
+        ensure_initialized()
+        loop, _, _ = build_loop(config, kernel_function, log_every=steps or 1, field_plants=0)
+        self.loop, self.state = loop, loop.start()
+        nx = loop.grid.nx
+        self.dx, self.bound = loop.grid.dx, loop.divergence_bound
+        self.sensors = None if sensors is None else self._check_sensors(sensors, nx)
+        low, high = self._check_bounds(action_bounds)
+        self.single_action_space = gymnasium.spaces.Box(low, high, shape=(1,), dtype=np.float32)
+        width = nx if self.sensors is None else len(self.sensors)
+        self.single_observation_space = gymnasium.spaces.Box(-self.bound, self.bound, shape=(width,),
+                                                             dtype=np.float32)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self._low, self._high = float(low), float(high)
+        batch = self.num_envs
+        self._seeds = np.full(batch, config["plant"]["seed"], dtype=np.int64)
+        self._episodes = np.full(batch, -1, dtype=np.int64)  # the episode each slot runs (-1: none yet)
+        self._elapsed = np.zeros(batch, dtype=np.int64)
+        self._pending = np.zeros(batch, dtype=bool)  # NEXT_STEP: done last call, reset by this one
+        self._actions = np.zeros(batch, dtype=loop.lam.dtype)
+        self._started = False
+
+    @staticmethod
+    def _configure(scenario, plants, overrides, controller, model, kernel_function) -> dict:
+        """The resolved scenario with the controller's backend (and the model directory for neural)."""
+        config = resolve(scenario, plants=plants, overrides=overrides)
+        backend = CONTROLLERS[controller]
+        if backend == "neural":
+            config["kernel"]["model"] = model or config["kernel"]["model"]
+            if kernel_function is None and not config["kernel"]["model"]:
+                raise InputError("controller 'adaptive_neural' needs model= (a model directory) or kernel_function=")
+        config["kernel"]["backend"] = backend
+        return config
+
+    @staticmethod
+    def _check_sensors(sensors, nx: int) -> np.ndarray:
+        indices = np.asarray(sensors)
+        if indices.ndim != 1 or indices.size == 0 or not np.issubdtype(indices.dtype, np.integer):
+            raise InputError(f"sensors must be a non-empty list of node indices, got {sensors!r}")
+        if indices.min() < 0 or indices.max() >= nx:
+            raise InputError(f"sensors must be node indices in [0, {nx - 1}], got {indices.tolist()}")
+        return indices.astype(np.int64)
+
+    @staticmethod
+    def _check_bounds(bounds) -> tuple[float, float]:
+        try:
+            low, high = (float(v) for v in bounds)
+        except (TypeError, ValueError):
+            raise InputError(f"action_bounds must be (low, high), got {bounds!r}") from None
+        if not (np.isfinite(low) and np.isfinite(high) and low < high):
+            raise InputError(f"action_bounds must be finite with low < high, got {bounds!r}")
+        return low, high
+
+    # ---- the gymnasium API -------------------------------------------------------------------------
+
+    def reset(self, *, seed=None, options: dict | None = None):
+        """Reset every slot (or those in ``options["reset_mask"]``); returns (observations, info).
+
+        ``seed``: an int (every slot starts episode 0 under it), a list of one per slot, or None
+        (each reset slot starts its next episode; the first reset uses the scenario's ``plant.seed``).
+        ``info["lam"]`` (B, N) holds the true lambda of the reset slots (mask ``info["_lam"]``).
+        """
+        super().reset(seed=seed if isinstance(seed, (int, np.integer)) else None)
+        mask = np.ones(self.num_envs, dtype=bool)
+        if options and "reset_mask" in options:
+            mask = np.asarray(options["reset_mask"], dtype=bool)
+            if mask.shape != (self.num_envs,):
+                raise InputError(f"options['reset_mask'] must have shape ({self.num_envs},), got {mask.shape}")
+        if seed is not None:
+            seeds = np.broadcast_to(np.asarray(seed, dtype=np.int64), (self.num_envs,)) if np.ndim(seed) == 0 \
+                else np.asarray(seed, dtype=np.int64)
+            if seeds.shape != (self.num_envs,) or (seeds < 0).any():
+                raise InputError(f"seed must be a non-negative int or a list of {self.num_envs}, got {seed!r}")
+            self._seeds[mask] = seeds[mask]
+            self._episodes[mask] = -1
+        info = self._reset_slots(np.flatnonzero(mask))
+        self._pending[mask] = False
+        self._started = True
+        return self._observe(), info
+
+    def step(self, actions):
+        """Advance every slot ``frame_skip`` plant steps with its action held; the gymnasium 5-tuple."""
+        if not self._started:
+            raise gymnasium.error.ResetNeeded("call reset() before step()")
+        values = self._check_actions(actions)
+        state, pending = self.state, self._pending
+        np.copyto(state.inputs, values)
+        state.advance(self.frame_skip)
+        u = state.u
+        observations = self._observe()
+        rewards = self._rewards(u)
+        terminated = state.stopped
+        if terminated.any():
+            self._clip_terminal(observations, rewards, terminated)
+        self._elapsed += 1
+        truncated = (self._elapsed >= self.episode_steps) & ~terminated
+        info: dict = {}
+        if pending.any():  # NEXT_STEP: the slots done last call start their next episode instead
+            slots = np.flatnonzero(pending)
+            info = self._reset_slots(slots)
+            observations[slots] = self._observe(slots)
+            rewards[slots], terminated[slots], truncated[slots] = 0.0, False, False
+        done = terminated | truncated
+        if self.autoreset_mode == AutoresetMode.NEXT_STEP:
+            self._pending = done
+        elif self.autoreset_mode == AutoresetMode.SAME_STEP and done.any():
+            slots = np.flatnonzero(done)
+            final = np.full(self.num_envs, None, dtype=object)
+            for b in slots:
+                final[b] = observations[b].copy()
+            info = {**self._reset_slots(slots), "final_obs": final, "_final_obs": done.copy(),
+                    "final_info": {}, "_final_info": done.copy()}
+            observations[slots] = self._observe(slots)
+        return observations, rewards, terminated, truncated, info
+
+    def close_extras(self, **kwargs) -> None:
+        self.state = None
+
+    # ---- internals ---------------------------------------------------------------------------------
+
+    @property
+    def lam(self) -> np.ndarray:
+        """(B, N) the true lambda of each slot's current episode (for analysis; not observed)."""
+        return self.state.lam
+
+    @property
+    def lambda_hat(self) -> np.ndarray:
+        """(B, N) each slot's current estimate (the adaptive controllers'; lambda_hat0 or lambda otherwise)."""
+        return self.state.lambda_hat
+
+    @property
+    def episodes(self) -> np.ndarray:
+        """(B,) the episode number each slot is running (under its seed)."""
+        return self._episodes.copy()
+
+    def _check_actions(self, actions) -> np.ndarray:
+        try:
+            values = np.asarray(actions, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError(f"actions must be numbers, shape ({self.num_envs}, 1), got {type(actions).__name__}") \
+                from None
+        if values.shape not in ((self.num_envs, 1), (self.num_envs,)):
+            raise InputError(f"actions must have shape ({self.num_envs}, 1) (or ({self.num_envs},)), got {values.shape}")
+        values = values.reshape(self.num_envs)
+        if not np.isfinite(values).all():
+            bad = np.flatnonzero(~np.isfinite(values))
+            raise InputError(f"actions must be finite; slot(s) {bad.tolist()[:10]} got {values[bad].tolist()[:10]}")
+        np.clip(values, self._low, self._high, out=self._actions)
+        return self._actions
+
+    def _reset_slots(self, slots: np.ndarray) -> dict:
+        """Start the next episode of ``slots`` (a fresh lambda each); returns the info with their lambda."""
+        if not slots.size:
+            return {}
+        self._episodes[slots] += 1
+        lam = episode_lambdas(self.config, self._seeds[slots], slots, self._episodes[slots])
+        self.state.reset_plants(slots, lam)
+        self._elapsed[slots] = 0
+        full = np.zeros((self.num_envs, lam.shape[1]))
+        full[slots] = lam
+        present = np.zeros(self.num_envs, dtype=bool)
+        present[slots] = True
+        return {"lam": full, "_lam": present}
+
+    def _observe(self, slots=None) -> np.ndarray:
+        u = self.state.u if slots is None else self.state.u[slots]
+        return (u if self.sensors is None else u[:, self.sensors]).astype(np.float32)
+
+    def _rewards(self, u: np.ndarray) -> np.ndarray:
+        energy = np.einsum("ij,ij->i", u, u) * self.dx
+        if self.control_cost:
+            boundary = u[:, -1]
+            energy += self.control_cost * boundary * boundary
+        return -energy * self.dt_control
+
+    def _clip_terminal(self, observations: np.ndarray, rewards: np.ndarray, terminated: np.ndarray) -> None:
+        """The terminal observation and reward of a diverged slot, clipped to the divergence bound (NaN as the bound)."""
+        slots = np.flatnonzero(terminated)
+        u = np.clip(np.nan_to_num(self.state.u[slots], nan=self.bound), -self.bound, self.bound)
+        observations[slots] = (u if self.sensors is None else u[:, self.sensors]).astype(np.float32)
+        rewards[slots] = self._rewards(u)
