@@ -219,9 +219,10 @@ def evaluate_stored(b, n, dx, u: ti.template(), lambda_hat: ti.template(), work:
     row (:func:`stored_row`; its inner loops run 3x faster reading one array than two).  Returns
     the offset of k(1, .)."""
     u_off, w_off, a_off = scratch_row(b, n, _ROW_U), scratch_row(b, n, _ROW_W), scratch_row(b, n, _ROW_A)
-    for j in range(n):
-        work[u_off + j] = u[b, j]
-        work[a_off + j] = 0.0
+    if transforms:  # only the transforms read the copy of u and A (a plain open loop skips both)
+        for j in range(n):
+            work[u_off + j] = u[b, j]
+            work[a_off + j] = 0.0
     kb = store_base + b * n * n
     if sweep_now:
         sweep_full(lambda_hat, work, store_base, b, n, dx, scheme)  # B kernels, then B factor rows
