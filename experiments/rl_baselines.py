@@ -10,7 +10,7 @@ u0 = 20, T = 0.5), one action every frame_skip = 100 plant steps (dt_control = 1
 neural kernel (``adaptive_neural``: ``--model``, else a ``light`` DeepONet trained here for 10 epochs
 on the ``seed`` recipe, a few minutes; its kernel refreshed once a control period, every 100 plant
 steps, where the FD loop sweeps every step), PPO on the open loop (U = the policy's action) and PPO as a residual on
-adaptive_fd, each trained for ``--ppo-steps`` env steps on the training streams (seed 0) and
+adaptive_fd (bounds +-200 and +-5), each trained for ``--ppo-steps`` env steps on the training streams (seed 0) and
 evaluated deterministically.  Every row is evaluated on the same ``--episodes`` episodes (seed
 1000: slot b's episode 0, lambda from ``default_rng([1000, b])``).  Regulated: not terminated and
 final ||u|| <= 5% of ||u0||.  Writes ``table.md``, ``results.json`` and ``episodes.rrd`` (a Rerun
@@ -81,15 +81,21 @@ def evaluate(name: str, key: str, env: ReactionDiffusionVectorEnv, policy) -> di
 
 
 def ppo_policy(controller: str, steps: int, action_bound: float):
-    """PPO (SB3) trained ``steps`` env steps on 16 training plants; actions scaled from [-1, 1] to the bound."""
+    """PPO (SB3) trained ``steps`` env steps on 16 training plants; actions scaled from [-1, 1] to the bound.
+
+    Training plants stop at max |u| > 1e3 (not 1e8): the terminal reward (clipped at the bound) then
+    costs about as much as a whole good episode, so ending an episode early is no escape from the
+    running cost; observations normalised (VecNormalize), rewards not (clipping them would hide it).
+    """
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
 
     torch.set_num_threads(1)
+    training = {**COMMON, "scenario": {**SCENARIO, "output": {"divergence_bound": 1e3}}}
     train_env = ReactionDiffusionVectorEnv(16, controller=controller, action_bounds=(-action_bound, action_bound),
-                                           **COMMON)
-    venv = VecNormalize(Sb3VecEnv(train_env), norm_obs=True, norm_reward=True, clip_obs=10.0)
+                                           **training)
+    venv = VecNormalize(Sb3VecEnv(train_env), norm_obs=True, norm_reward=False, clip_obs=10.0)
     venv.seed(TRAIN_SEED)
     model = PPO("MlpPolicy", venv, n_steps=128, batch_size=256, n_epochs=5, learning_rate=3e-4, seed=TRAIN_SEED,
                 device="cpu", verbose=0)
@@ -145,7 +151,7 @@ def main() -> None:
         label = "adaptive backstepping (neural, kernel every 100 steps)"
         results.append(evaluate(label, "adaptive_neural", env, zero))
     for name, controller, bound in (("PPO, open loop", "none", 200.0),
-                                    ("PPO residual on adaptive fd", "adaptive_fd", 20.0)):
+                                    ("PPO residual on adaptive fd", "adaptive_fd", 5.0)):
         policy = ppo_policy(controller, args.ppo_steps, bound)
         env = ReactionDiffusionVectorEnv(args.episodes, controller=controller, action_bounds=(-bound, bound), **COMMON)
         results.append(evaluate(f"{name} ({args.ppo_steps} steps)", f"ppo_{controller}", env, policy))
