@@ -22,7 +22,8 @@ ALLOWED = {
     "viz": {"core", "loop", "viz"},
     "env": {"core", "loop", "neural", "env"},
     "distributed": {"core", "loop", "data", "distributed"},
-    "experiments": {"core", "loop", "data", "neural", "viz", "testing", "experiments", "distributed"},
+    "theory": {"core", "theory"},
+    "experiments": {"core", "loop", "data", "neural", "viz", "testing", "experiments", "distributed", "theory"},
     "cli": {"core", "loop", "data", "neural", "viz", "experiments", "distributed"},
     "": {"core", "loop", "testing"},  # tisim/__init__.py: the public API
     "_version": set(),
@@ -57,7 +58,12 @@ def _imports(name: str, path: Path):
         if isinstance(node, (ast.Try, ast.If)):
             for child in node.body + node.orelse + [s for h in getattr(node, "handlers", []) for s in h.body]:
                 top.add(id(child))
+    typing_only = {id(child) for node in ast.walk(tree)  # `if TYPE_CHECKING:` imports never run
+                   if isinstance(node, ast.If) and getattr(node.test, "id", None) == "TYPE_CHECKING"
+                   for child in node.body}
     for node in ast.walk(tree):
+        if id(node) in typing_only:
+            continue
         if isinstance(node, ast.ImportFrom):
             if node.level:
                 base = package.split(".")

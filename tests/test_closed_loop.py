@@ -8,7 +8,7 @@ from click.testing import CliRunner
 
 import tisim
 from tisim.cli import main
-from tisim.loop.closed_loop import ClosedLoop
+from tisim.loop.closed_loop import ClosedLoop, Perturbation
 from tisim.loop.scenario import ScenarioError, resolve
 from tisim.loop.simulate import l2_norm
 from tisim.testing import reference
@@ -308,3 +308,57 @@ def test_a_callable_kernel_failing_for_one_plant_stops_that_plant_alone():
     for b in (0, 2):  # the others run on, bit for bit as without the failing plant
         np.testing.assert_array_equal(failing.final_u[b], healthy.final_u[b])
     np.testing.assert_array_equal(failing.final_u[1], ClosedLoop(grid, lam[1]).u0[0])  # stopped where it started
+
+
+def _perturbed(nx=21, eps=0.0, relative=True, fields=None, steps=300, **options):
+    lam = tisim.families.chebyshev(nx, np.array([8.7, 9.3]))
+    grid = tisim.Grid(nx, dt=1e-4)
+    perturbation = Perturbation(eps=np.full(2, eps), relative=np.full(2, relative), fields=fields)
+    return ClosedLoop(grid, lam, perturbation=perturbation, log_every=50, **options).run(steps), lam, grid
+
+
+@pytest.mark.parametrize(("scheme", "quadrature"), [("seed", "seed"), ("second_order", "trapezoid")])
+def test_perturbed_loop_with_eps_zero_is_the_fd_loop_bitwise(scheme, quadrature):
+    logs, lam, grid = _perturbed(eps=0.0, scheme=scheme, quadrature=quadrature)
+    stored = ClosedLoop(grid, lam, store_kernels=True, log_every=50, scheme=scheme, quadrature=quadrature).run(300)
+    np.testing.assert_array_equal(logs.final_u, stored.final_u)
+    np.testing.assert_array_equal(logs.scalars, stored.scalars)
+    lanes = ClosedLoop(grid, lam, log_every=50, scheme=scheme, quadrature=quadrature).run(300)  # the other fd path
+    np.testing.assert_allclose(stored.final_u, lanes.final_u, rtol=1e-12, atol=1e-13)
+
+
+def test_perturbation_is_the_kernel_it_says():
+    """k_hat = (1 + eps) k_fd, and k_fd + eps ||k_fd||_inf phi, against the same kernels from a Python callable."""
+    nx, eps = 21, 0.3
+    x = np.linspace(0, 1, nx)
+    phi = np.tril(np.outer(x, np.cos(0.5 * np.pi * x)))
+    fields = np.repeat(phi[None], 2, axis=0)
+    for relative in (True, False):
+        logs, lam, grid = _perturbed(eps=eps, relative=relative, fields=None if relative else fields)
+
+        def kernels(lambda_hat, relative=relative):
+            k = tisim.solve_kernel(lambda_hat)
+            if relative:
+                return k + eps * k
+            sup = np.abs(k).max(axis=(1, 2), keepdims=True)
+            return k + eps * sup * phi
+
+        ref = ClosedLoop(grid, lam, backend="neural", kernel_function=kernels, log_every=50).run(300)
+        np.testing.assert_allclose(logs.final_u, ref.final_u, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(logs.final_lambda_hat, ref.final_lambda_hat, rtol=1e-10)
+
+
+def test_a_large_uniform_kernel_error_destabilises():
+    grid = tisim.Grid(31, dt=1e-4)
+    lam = tisim.families.chebyshev(31, np.array([9.0, 9.0]))
+    perturbation = Perturbation(eps=np.array([0.0, -1.0, 100.0]), relative=np.ones(3, bool))
+    lam = np.repeat(lam[:1], 3, axis=0)
+    logs = ClosedLoop(grid, lam, perturbation=perturbation, scheme="seed", quadrature="seed", log_every=1000).run(10000)
+    u_l2 = logs.series("u_l2")
+    assert u_l2[-1, 0] < 1e-2 * u_l2[0, 0]  # the exact FD kernel regulates in t = 1
+    for b in (1, 2):  # no kernel at all (the open loop), or a hundred and one times it, does not
+        assert logs.diverged[b] or u_l2[-1, b] > u_l2[0, b]
+    with pytest.raises(ValueError, match="fields"):
+        ClosedLoop(grid, lam, perturbation=Perturbation(eps=np.zeros(3), relative=np.zeros(3, bool)))
+    with pytest.raises(ValueError, match="fd backend"):
+        ClosedLoop(grid, lam, backend="exact", perturbation=perturbation)

@@ -288,6 +288,25 @@ def experiment_sweep(model_dir, plants, t_end, neural_update_every, out_dir, arc
     click.echo((Path(out_dir) / "report.md").read_text())
 
 
+@experiment.command("margin")
+@click.option("--model", "model_dir", type=click.Path(exists=True, file_okay=False), default="runs/seed/models/light",
+              show_default=True, help="A model trained for N = 101 (tisim experiment seed writes this one).")
+@click.option("--plants", type=click.IntRange(min=2), default=64, show_default=True,
+              help="Unseen plants, half Chebyshev (g ~ U(8.5, 9.5)), half random smooth.")
+@click.option("--rounds", type=click.IntRange(min=0, max=8), default=2, show_default=True,
+              help="Geometric bisections after the eps grid round.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/margin", show_default=True)
+@_arch
+def experiment_margin(model_dir, plants, rounds, out_dir, arch):
+    """The measured stability margin: eps_crit per plant for perturbed kernels, beside the model's error and eps*."""
+    from .experiments.margin import run_margin
+
+    check_writable(out_dir, "--out")
+    _start(arch)
+    run_margin(model_dir, out_dir, plants=plants, rounds=rounds, log=lambda m: click.echo(m, err=True))
+    click.echo((Path(out_dir) / "report.md").read_text())
+
+
 def _lambda_of(spec: str, nx: int):
     import tisim
 

@@ -21,6 +21,7 @@ from ..loop.simulate import simulate
 from ..neural.training import train
 from ..viz.recording import record_simulation
 from ._report import fmt
+from .margin import run_margin
 from .timing import kernel_timing_table
 
 __all__ = ["run_seed_experiment", "PAPER"]
@@ -101,6 +102,15 @@ def _neural_loop(model_dir: Path, quick: bool, u_l2_t0: float):
                  "regulated": bool(final is not None and final < 1e-2 * u_l2_t0)}
 
 
+def _margin(model_dir: Path, out: Path, quick: bool) -> dict:
+    """A small margin study in the trained model's own error direction: its safety factor per family."""
+    result = run_margin(model_dir, out, plants=4 if quick else 8, rounds=0 if quick else 1, shapes=("model",),
+                        log=lambda message: None)
+    return {family: {"plants": e["plants"], "safety_factor": e["safety_factor"],
+                     "safety_factor_p50": e["safety_factor_p50"], "model_sup_eps_max": e["model_sup_eps"]["max"]}
+            for family, e in result["families"].items()}
+
+
 def run_seed_experiment(out_dir: str | Path = "runs/seed", *, quick: bool = False, config: str = "light",
                         recordings_dir: str | Path | None = None, max_train_minutes: float = 8.0,
                         log=print) -> dict:
@@ -113,26 +123,29 @@ def run_seed_experiment(out_dir: str | Path = "runs/seed", *, quick: bool = Fals
     report: dict = {"quick": quick, "config": config}
     name = "tiny" if quick else config
 
-    log("1/6 open loop (U = 0)")
+    log("1/7 open loop (U = 0)")
     run, report["open_loop"] = _open_loop(quick)
     clock.lap("open_loop_s")
     record_s += record_simulation(run, recordings / "seed-open.rrd")["record_s"]
-    log("2/6 adaptive loop, FD kernel (the seed's scheme and sums)")
+    log("2/7 adaptive loop, FD kernel (the seed's scheme and sums)")
     run, report["fd"] = _fd_loop(quick)
     clock.lap("fd_s")
     record_s += record_simulation(run, recordings / "seed-fd.rrd")["record_s"]
-    log("3/6 dataset (recipe 'seed': 10 plants, g ~ U(8.5, 9.5), a pair every 100 steps)")
+    log("3/7 dataset (recipe 'seed': 10 plants, g ~ U(8.5, 9.5), a pair every 100 steps)")
     data, report["dataset"] = _dataset(out, quick)
     clock.lap("dataset_s")
-    log(f"4/6 training the DeepONet ('{name}')")
+    log(f"4/7 training the DeepONet ('{name}')")
     model_dir = out / "models" / ("tiny-quick" if quick else config)
     report["training"] = _training(data.path, model_dir, name, quick, max_train_minutes)
     clock.lap("train_s")
-    log("5/6 adaptive loop, neural kernel, unseen plant g = 9")
+    log("5/7 adaptive loop, neural kernel, unseen plant g = 9")
     run, report["neural"] = _neural_loop(model_dir, quick, report["open_loop"]["u_l2_t0"])
     clock.lap("neural_s")
     record_s += record_simulation(run, recordings / "seed-neural.rrd")["record_s"]
-    log("6/6 kernel timing table")
+    log("6/7 the stability margin of the trained model (tisim experiment margin for the full table)")
+    report["margin"] = _margin(model_dir, out / "margin", quick)
+    clock.lap("margin_s")
+    log("7/7 kernel timing table")
     report["kernel_timing"] = kernel_timing_table(spacings=(0.05, 0.01) if quick else (0.05, 0.01, 0.005),
                                                   batches=(1,) if quick else (1, 256),
                                                   budget_s=0.05 if quick else 0.3,
@@ -170,6 +183,9 @@ def _markdown(report: dict) -> str:
         f" | {tr['train_s']:.0f} s | |",
         f"| whole adaptive run, FD kernel | {f['wall_s']:.2f} s ({f['t_end']} s simulated) | 297 s |",
         f"| whole adaptive run, neural kernel | {n['wall_s']:.2f} s ({n['t_end']} s simulated) | 73.7 s |",
+        "| safety factor of the model's error (eps_crit / its sup-norm eps, min over plants; chebyshev, random smooth) | "
+        + " / ".join(f"{m['safety_factor']:.3g} ({m['plants']} plants)" for m in report["margin"].values())
+        + " | Theorem 2: eps* underflows for lambda_bar = 50 |",
         "",
         "## Kernel timing (per kernel, us)",
         "",

@@ -27,9 +27,12 @@ from ..core.grid import Grid
 from ..core.kernel import launch_solve, scheme_code, solve_kernel
 from ..core.metrics import triangle_rel_l2
 from ..core.transforms import quadrature_code
-from .kernels import FLOAT_PARAMS, INT_PARAMS, LANES, SCALARS, SCRATCH_ROWS, loop_kernel, loop_memory_per_plant
+from ..errors import InputError
+from .kernels import SCALARS, loop_kernel, loop_memory_per_plant
+from .state import LoopLogs, LoopState, RunState
 
-__all__ = ["BACKENDS", "SCALARS", "ClosedLoop", "LoopLogs", "LoopState", "KernelFunction", "loop_memory_per_plant"]
+__all__ = ["BACKENDS", "SCALARS", "ClosedLoop", "LoopLogs", "LoopState", "Perturbation", "KernelFunction",
+           "loop_memory_per_plant"]
 
 #: Kernel backends: fd (sweep), frozen (k of lambda_hat(0)), exact (k of lambda), open (U = 0),
 #: neural (a Python callable lambda_hat (B, N) -> kernels (B, N, N)).
@@ -38,25 +41,17 @@ BACKENDS = ("fd", "frozen", "exact", "open", "neural")
 KernelFunction = Callable[[np.ndarray], np.ndarray]
 
 
-@dataclass
-class LoopLogs:
-    """What a run logged.  ``time`` (L,), ``scalars`` (L, B, len(SCALARS)), fields (L, Bf, N)."""
+@dataclass(frozen=True)
+class Perturbation:
+    """A kernel error applied inside the loop after every FD sweep: k_hat = k_fd + eps ||k_fd||_inf phi.
 
-    time: np.ndarray
-    scalars: np.ndarray
-    u: np.ndarray
-    lambda_hat: np.ndarray
-    diverged: np.ndarray
-    diverged_time: np.ndarray
-    final_u: np.ndarray  # (B, N) state at the end of the run
-    final_lambda_hat: np.ndarray  # (B, N)
-    kernel_failed: np.ndarray | None = None  # (B,) stopped because the backend's kernel was not finite
-    kernel_failed_time: np.ndarray | None = None  # (B,) when (NaN where it did not fail)
-    kernel_error: np.ndarray | None = None  # (L, field plants) rel. L2 of the backend's kernel vs FD, when asked
+    ``eps`` (B,): the size relative to ||k_fd||_inf; ``relative`` (B,) bool: phi = k_fd / ||k_fd||_inf
+    (k_hat = (1 + eps) k_fd), else ``fields`` (B, N, N) holds phi (its triangle is used).
+    """
 
-    def series(self, name: str) -> np.ndarray:
-        """One logged scalar, shape (L, B)."""
-        return self.scalars[:, :, SCALARS.index(name)]
+    eps: np.ndarray
+    relative: np.ndarray
+    fields: np.ndarray | None = None
 
 
 class ClosedLoop:
@@ -76,6 +71,9 @@ class ClosedLoop:
         log_every: steps between log entries.
         field_plants: how many plants (the first ones) get u and lambda_hat logged (default min(B, 64)).
         divergence_bound: max |u| above which a plant is stopped and flagged.
+        store_kernels: keep each plant's (N, N) kernel even for fd every step (the stored path; the
+            default fd path sweeps on the fly and keeps no kernel).
+        perturbation: a :class:`Perturbation` of the FD kernel (fd backend; implies ``store_kernels``).
 
     Good values (the seed): ``ClosedLoop(Grid(101, dt=1e-5), chebyshev(101, 9.0), lambda_hat0=25.0,
     u0=20.0, gain=50.0, scheme="seed", quadrature="seed")`` run for 50000 steps.
@@ -85,7 +83,8 @@ class ClosedLoop:
                  lambda_bar: float | None = None, backend: str = "fd", scheme: str = "second_order",
                  quadrature: str = "trapezoid", update_every: int = 1, log_every: int = 100,
                  field_plants: int | None = None, divergence_bound: float = 1e8,
-                 kernel_function: KernelFunction | None = None) -> None:
+                 kernel_function: KernelFunction | None = None, store_kernels: bool = False,
+                 perturbation: Perturbation | None = None) -> None:
         runtime = ensure_initialized()
         self._dtype = runtime.dtype
         if grid.dt is None:
@@ -129,6 +128,8 @@ class ClosedLoop:
         if not divergence_bound > 0:
             raise ValueError("divergence_bound must be positive")
         self.divergence_bound = float(divergence_bound)
+        self.store_kernels = bool(store_kernels)
+        self.perturbation = perturbation
 
     def _broadcast(self, value, name, batch):
         array = checks.as_real_array(value, name, self._dtype)
@@ -141,8 +142,32 @@ class ClosedLoop:
 
     @property
     def stored(self) -> bool:
-        """Whether a full (N, N) kernel is kept per plant (all but fd with update_every = 1)."""
-        return not (self.backend == "fd" and self.update_every == 1)
+        """Whether a full (N, N) kernel is kept per plant (all but plain fd with update_every = 1)."""
+        return self.store_kernels or self._perturbation is not None or not (self.backend == "fd" and self.update_every == 1)
+
+    @property
+    def perturbation(self) -> Perturbation | None:
+        return self._perturbation
+
+    @perturbation.setter
+    def perturbation(self, value: Perturbation | None) -> None:
+        if value is not None:
+            if self.backend != "fd":
+                raise InputError(f"a kernel perturbation needs the fd backend, not {self.backend!r}")
+            n, batch = self.grid.nx, self.batch
+            eps = np.broadcast_to(np.asarray(value.eps, dtype=np.float64), (batch,))
+            relative = np.broadcast_to(np.asarray(value.relative, dtype=bool), (batch,))
+            if not np.isfinite(eps).all():
+                raise InputError("perturbation.eps must be finite")
+            fields = None
+            if value.fields is not None:
+                fields = np.asarray(value.fields, dtype=np.float64)
+                if fields.shape != (batch, n, n) or not np.isfinite(fields).all():
+                    raise InputError(f"perturbation.fields must be finite with shape {(batch, n, n)}, got {fields.shape}")
+            elif not relative.all():
+                raise InputError("perturbation.fields is needed where relative is false")
+            value = Perturbation(eps=eps, relative=relative, fields=fields)
+        self._perturbation = value
 
     def memory_per_plant_bytes(self, steps: int) -> int:
         """State, scratch, stored kernel and logs of one plant for a run of ``steps`` steps."""
@@ -160,7 +185,7 @@ class ClosedLoop:
         """
         if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
             raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
-        state = _RunState(self, steps)
+        state = RunState(self, steps)
         kernel = loop_kernel(self._scheme_id, self._quadrature_id, self.stored, ensure_initialized().precision)
         if self.backend in ("frozen", "exact"):
             source = self.lambda_hat0 if self.backend == "frozen" else self.lam
@@ -192,7 +217,7 @@ class ClosedLoop:
         """A persistent :class:`LoopState` of these plants at their initial state (for stepping, not logging)."""
         return LoopState(self)
 
-    def _refresh_neural(self, state: _RunState, step: int) -> None:
+    def _refresh_neural(self, state: RunState, step: int) -> None:
         """The plug-in's kernels for the running plants; a plant whose kernel is not finite is stopped
         and flagged (``kernel_failed``) at ``step``, the others go on.  Stopped plants get the kernel
         of their lambda_hat(0) (their state no longer changes)."""
@@ -202,7 +227,7 @@ class ClosedLoop:
         self._stop_failed(state, kernels, ~np.isfinite(kernels.reshape(self.batch, -1)).all(axis=1) & ~stopped[:, 0],
                           step)
 
-    def _stop_failed(self, state: _RunState, kernels: np.ndarray, bad: np.ndarray, step: int) -> None:
+    def _stop_failed(self, state: RunState, kernels: np.ndarray, bad: np.ndarray, step: int) -> None:
         """Stop and flag the plants ``bad`` whose kernel is not finite; the others go on."""
         if not bad.any():
             return
@@ -262,132 +287,3 @@ class ClosedLoop:
                 errors[entry, ok] = triangle_rel_l2(self.backend_kernels(lambda_hat[ok], ok),
                                                     solve_kernel(lambda_hat[ok], self.scheme))
         return errors
-
-
-class _RunState:
-    """The arrays of one run: state, scratch, stored kernels, parameters, status and logs."""
-
-    def __init__(self, loop: ClosedLoop, steps: int) -> None:
-        batch, n, dtype = loop.batch, loop.grid.nx, loop._dtype
-        self.batch, self.nx, self.field_plants, self.log_every = batch, n, loop.field_plants, loop.log_every
-        self.entries = steps // loop.log_every + 1
-        self.u = loop.u0.copy()
-        self.lambda_hat = loop.lambda_hat0.copy()
-        scratch = batch * SCRATCH_ROWS * n
-        # per-plant scratch, then (stored backends) the B kernels and the sweep's factor rows
-        self.work = np.zeros(scratch + (batch * (n * n + n) if loop.stored else 0), dtype=dtype)
-        self.kernels = self.work[scratch : scratch + batch * n * n].reshape(batch, n, n) if loop.stored else None
-        self.lanes = np.zeros((1 if loop.stored else batch * n, LANES), dtype=dtype)  # the fd path's scratch
-        self.log_scalars = np.full(self.entries * batch * len(SCALARS), np.nan, dtype=dtype)
-        self.log_u = np.full(max(self.entries * loop.field_plants * n, 1), np.nan, dtype=dtype)
-        self.log_lambda_hat = np.full_like(self.log_u, np.nan)
-        self.status = np.zeros(2 * batch, dtype=np.int32)  # (stopped, step) per plant
-        self.inputs = np.zeros(batch, dtype=dtype)  # boundary input per plant (used when iparams' inputs = 1)
-        self.kernel_failed = np.zeros(batch, dtype=bool)
-        bar = loop.lambda_bar if loop.lambda_bar is not None else np.finfo(dtype).max  # no projection
-        floats = {"dt": loop.grid.dt, "gain": loop.gain, "lambda_bar": bar, "divergence_bound": loop.divergence_bound}
-        self.fparams = np.array([floats[name] for name in FLOAT_PARAMS], dtype=dtype)
-        ints = {"log_every": loop.log_every, "adapt": int(loop.backend in ("fd", "neural")),
-                "control": int(loop.backend != "open"), "field_plants": loop.field_plants,
-                "update_every": loop.update_every, "sweep": int(loop.backend == "fd")}
-        self.iparams = np.array([ints.get(name, 0) for name in INT_PARAMS], dtype=np.int32)
-
-    def set_chunk(self, n0: int, n1: int, *, final: bool) -> None:
-        for name, value in (("n0", n0), ("n1", n1), ("final", int(final))):
-            self.iparams[INT_PARAMS.index(name)] = value
-
-    def logs(self, dt: float) -> LoopLogs:
-        entries, fields = self.entries, self.entries * self.field_plants * self.nx
-        stopped = self.status[0::2] == 1
-        return LoopLogs(
-            time=np.arange(entries) * self.log_every * dt,
-            scalars=self.log_scalars.reshape(entries, self.batch, len(SCALARS)).astype(np.float64),
-            u=self.log_u[:fields].reshape(entries, self.field_plants, self.nx),
-            lambda_hat=self.log_lambda_hat[:fields].reshape(entries, self.field_plants, self.nx),
-            diverged=stopped & ~self.kernel_failed,
-            diverged_time=np.where(stopped & ~self.kernel_failed, self.status[1::2] * dt, np.nan),
-            final_u=self.u,
-            final_lambda_hat=self.lambda_hat,
-            kernel_failed=self.kernel_failed,
-            kernel_failed_time=np.where(self.kernel_failed, self.status[1::2] * dt, np.nan),
-        )
-
-
-class LoopState:
-    """A persistent run of a :class:`ClosedLoop`: advanced ``k`` steps at a time, reset plant by plant,
-    nothing logged and nothing re-allocated between calls (from :meth:`ClosedLoop.start`).
-
-    ``u``, ``lambda_hat`` and ``lam`` (B, N) are the live arrays (read them; write only through
-    :meth:`reset_plants`).  ``inputs`` (B,) is each plant's boundary input, added to the
-    controller's U at every step (write into it in place; zero = the controller alone, the
-    same bits as :meth:`ClosedLoop.run`).  A plant whose state leaves ``divergence_bound`` (or
-    whose kernel is not finite) stops where it is, ``stopped``, until it is reset.
-
-    Kernel updates (``update_every``) fall on multiples of ``update_every`` of :attr:`step`, the
-    steps advanced since :meth:`ClosedLoop.start`; a reset plant gets its backend's kernel for
-    its initial estimate at once.
-    """
-
-    def __init__(self, loop: ClosedLoop) -> None:
-        self.loop = loop
-        self._run = run = _RunState(loop, 0)
-        for name in ("no_logs", "inputs"):
-            run.iparams[INT_PARAMS.index(name)] = 1
-        self.u, self.lambda_hat, self.inputs = run.u, run.lambda_hat, run.inputs
-        self.lam = loop.lam.copy()
-        self.step = 0
-        self._kernel = loop_kernel(loop._scheme_id, loop._quadrature_id, loop.stored, ensure_initialized().precision)
-        self._refresh = loop.backend == "neural"
-        self.reset_plants(np.arange(loop.batch))
-
-    @property
-    def stopped(self) -> np.ndarray:
-        """(B,) bool: the plants stopped (diverged or kernel failed) since their last reset."""
-        return self._run.status[0::2] == 1
-
-    @property
-    def kernel_failed(self) -> np.ndarray:
-        """(B,) bool: the stopped plants whose backend kernel was not finite."""
-        return self._run.kernel_failed.copy()
-
-    def advance(self, steps: int) -> None:
-        """Advance every running plant by ``steps`` steps (one launch, or one per kernel update for neural)."""
-        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
-            raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
-        loop, run, every = self.loop, self._run, self.loop.update_every
-        end = self.step + int(steps)
-        while self.step < end:
-            chunk_end = end
-            if loop.backend == "neural":
-                if self.step % every == 0 or self._refresh:
-                    loop._refresh_neural(run, self.step)
-                    self._refresh = False
-                chunk_end = min(end, (self.step // every + 1) * every)
-            phase = self.step % every  # the kernel only needs the step modulo update_every (no logs)
-            run.set_chunk(phase, phase + chunk_end - self.step, final=False)
-            self._kernel(loop.batch, run.u, self.lam, run.lambda_hat, run.work, run.lanes, run.fparams, run.iparams,
-                         run.status, run.log_scalars, run.log_u, run.log_lambda_hat, run.inputs)
-            self.step = chunk_end
-
-    def reset_plants(self, plants, lam=None) -> None:
-        """Plants ``plants`` back to the loop's u0 and lambda_hat0 (and, with ``lam`` (len(plants), N)
-        or (N,), a new true lambda), running again; the other plants are untouched."""
-        loop, run = self.loop, self._run
-        plants = np.asarray(plants, dtype=np.int64).reshape(-1)
-        if plants.size and (plants.min() < 0 or plants.max() >= loop.batch):
-            raise ValueError(f"plants must be in [0, {loop.batch}), got {plants.tolist()[:10]}")
-        if lam is not None:
-            values, _ = checks.as_profile_batch(lam, "lam", loop._dtype, nx=loop.grid.nx)
-            loop.grid.check_dt(lambda_min=float(values.min()))
-            self.lam[plants] = values
-        self.u[plants] = loop.u0[plants]
-        self.lambda_hat[plants] = self.lam[plants] if loop.backend == "exact" else loop.lambda_hat0[plants]
-        run.status[2 * plants] = 0
-        run.status[2 * plants + 1] = 0
-        run.kernel_failed[plants] = False
-        if plants.size and loop.stored and loop.backend in ("frozen", "exact", "fd"):
-            run.kernels[plants] = launch_solve(self.lambda_hat[plants], loop._scheme_id, check=False)
-            bad = np.zeros(loop.batch, dtype=bool)
-            bad[plants] = ~np.isfinite(run.kernels[plants, -1, :]).all(axis=1)
-            loop._stop_failed(run, run.kernels, bad, self.step)
-        self._refresh = self._refresh or loop.backend == "neural"

@@ -25,11 +25,12 @@ after the scratch and sweep or read it there.
 
 import taichi as ti
 
-from ..core.kernel import kernel_factor, kernel_first_diagonal, kernel_row_ends, sweep_full
+from ..core.kernel import kernel_factor, kernel_first_diagonal, kernel_row_ends
 from ..core.launch import Variants
 from ..core.plant import ftcs_interior
 from ..core.spread import spread_factor
 from ..core.transforms import forward_weight
+from .stored import _ROW_A, _ROW_K_LAST, _ROW_W, SCRATCH_ROWS, evaluate_stored, scratch_row
 
 __all__ = ["SCALARS", "SCRATCH_ROWS", "LANES", "FLOAT_PARAMS", "INT_PARAMS", "LOOP_SERIAL_BELOW", "loop_kernel",
            "loop_memory_per_plant"]
@@ -43,15 +44,12 @@ _NUM_SCALARS = len(SCALARS)
 #: Slots of the float and int parameter arrays handed to the kernel.
 FLOAT_PARAMS = ("dt", "gain", "lambda_bar", "divergence_bound")
 #: ``no_logs = 1``: nothing is logged (persistent stepping); ``inputs = 1``: inputs[b] is added to U.
+#: ``perturb = 1``: the stored kernel is perturbed after every sweep (:func:`tisim.loop.stored.perturb_kernel`).
 INT_PARAMS = ("n0", "n1", "log_every", "update_every", "final", "adapt", "control", "field_plants", "sweep",
-              "no_logs", "inputs")
+              "no_logs", "inputs", "perturb")
 _F_DT, _F_GAIN, _F_BAR, _F_BOUND = range(len(FLOAT_PARAMS))
 (_I_N0, _I_N1, _I_LOG_EVERY, _I_UPDATE_EVERY, _I_FINAL, _I_ADAPT, _I_CONTROL, _I_FIELD_PLANTS, _I_SWEEP,
- _I_NO_LOGS, _I_INPUTS) = range(len(INT_PARAMS))
-
-#: The per-plant flat scratch: rows of N values (k(1, .), a copy of u, w_hat, A), plant after plant.
-SCRATCH_ROWS = 4
-_ROW_K_LAST, _ROW_U, _ROW_W, _ROW_A = range(SCRATCH_ROWS)
+ _I_NO_LOGS, _I_INPUTS, _I_PERTURB) = range(len(INT_PARAMS))
 
 #: Components of a plant's lane vector at node j (the ``fd`` path): the sweep's factor
 #: 1 + lambda_hat dx^2 / 2, three rolling kernel rows, u, w_hat, A, one spare.
@@ -63,50 +61,6 @@ _LANE_ROW = (1, 2, 3)  # row i sits in _LANE_ROW[i % 3]
 #: (thousands of steps), so two plants already fill both cores (the kernel solve's threshold,
 #: tisim.core.kernel.SOLVE_SERIAL_BELOW, is higher: one sweep is only a few microseconds).
 LOOP_SERIAL_BELOW = 2
-
-
-@ti.func
-def scratch_row(b, n, row):
-    """Offset in ``work`` of plant b's scratch row ``row`` (one of the ``_ROW_*``)."""
-    return (b * SCRATCH_ROWS + row) * n
-
-
-@ti.func
-def stored_row(work: ti.template(), off, u_off, w_off, a_off, m, n, dx, quadrature: ti.template()):
-    """Row m of a stored kernel (at ``work[off:]``): w_hat[m] = u[m] - int_0^{x_m} k u, then the
-    adjoint share A[j] += k[m, j] w_hat[m] (times the quadrature weights).
-
-    The weights of :func:`tisim.core.transforms.forward_weight` / ``adjoint_weight``, written as a
-    plain inner loop plus end corrections (branch-free inner loops run about twice as fast).
-    """
-    # four partial sums (a fixed order, so IEEE results stay reproducible): one running sum
-    # would wait on the FP-add latency at every element
-    s0, s1, s2, s3 = 0.0, 0.0, 0.0, 0.0
-    for q in range(m // 4):
-        j = 4 * q
-        s0 += work[off + j] * work[u_off + j]
-        s1 += work[off + j + 1] * work[u_off + j + 1]
-        s2 += work[off + j + 2] * work[u_off + j + 2]
-        s3 += work[off + j + 3] * work[u_off + j + 3]
-    for j in range(m - m % 4, m):
-        s0 += work[off + j] * work[u_off + j]
-    total = (s0 + s1) + (s2 + s3)
-    if ti.static(quadrature == 1):
-        if m > 0:
-            total += 0.5 * (work[off + m] * work[u_off + m] - work[off] * work[u_off])
-    w_m = work[u_off + m] - dx * total
-    work[w_off + m] = w_m
-    scale, diagonal = w_m, w_m
-    if ti.static(quadrature == 1):
-        if m == n - 1:
-            scale, diagonal = 0.5 * w_m, 0.0
-        else:
-            diagonal = 0.5 * w_m
-    # plain stores, not `+=`: Taichi makes `+=` on global memory atomic inside parallel loops,
-    # a CAS loop per element that made this 6x slower (each plant owns its row anyway)
-    for j in range(m):
-        work[a_off + j] = work[a_off + j] + work[off + j] * scale
-    work[a_off + m] = work[a_off + m] + work[off + m] * diagonal
 
 
 @ti.func
@@ -209,27 +163,6 @@ def evaluate_lanes(b, n, dx, u: ti.template(), lambda_hat: ti.template(), work: 
         work[a_off + j] = adjoint
         work[last + j] = k_last
     return last
-
-
-@ti.func
-def evaluate_stored(b, n, dx, u: ti.template(), lambda_hat: ti.template(), work: ti.template(), store_base,
-                    sweep_now, transforms, scheme: ti.template(), quadrature: ti.template()):
-    """The stored-kernel path: plant b's (N, N) kernel sits at ``store_base + b N^2`` in ``work``
-    (swept there first if ``sweep_now``); with ``transforms``, w_hat and A go to the scratch row by
-    row (:func:`stored_row`; its inner loops run 3x faster reading one array than two).  Returns
-    the offset of k(1, .)."""
-    u_off, w_off, a_off = scratch_row(b, n, _ROW_U), scratch_row(b, n, _ROW_W), scratch_row(b, n, _ROW_A)
-    if transforms:  # only the transforms read the copy of u and A (a plain open loop skips both)
-        for j in range(n):
-            work[u_off + j] = u[b, j]
-            work[a_off + j] = 0.0
-    kb = store_base + b * n * n
-    if sweep_now:
-        sweep_full(lambda_hat, work, store_base, b, n, dx, scheme)  # B kernels, then B factor rows
-    if transforms:
-        for m in range(n):
-            stored_row(work, kb + m * n, u_off, w_off, a_off, m, n, dx, quadrature)
-    return kb + (n - 1) * n
 
 
 @ti.func
@@ -341,7 +274,8 @@ def _make_loop_kernel(scheme: int, quadrature: int, stored: bool, precision: str
                 if ti.static(stored):
                     last = evaluate_stored(b, n, dx, u, lambda_hat, work, batch * SCRATCH_ROWS * n,
                                            sweeps != 0 and (step % update_every) == 0,
-                                           due or (adapt != 0 and advancing), scheme, quadrature)
+                                           due or (adapt != 0 and advancing), iparams[_I_PERTURB] != 0, batch,
+                                           scheme, quadrature)
                 else:
                     last = evaluate_lanes(b, n, dx, u, lambda_hat, work, lanes, scheme, quadrature)
                 if due:

@@ -1,0 +1,57 @@
+"""The margin experiment: eps_crit found by bisection is a real boundary, the report has every figure."""
+
+import json
+
+import numpy as np
+import pytest
+
+from tisim.data.generate import generate
+from tisim.experiments import margin
+from tisim.loop.scenario import resolve
+from tisim.neural.training import train
+
+TINY = {
+    "grid": {"nx": 21, "dt": 1e-4, "t_end": 0.05},
+    "plant": {"lambda": {"family": "chebyshev", "amplitude": 25.0, "offset": 25.0}, "plants": 6,
+              "g_range": [8.5, 9.5], "seed": 3},
+    "kernel": {"scheme": "seed", "quadrature": "seed"},
+    "dataset": {"sample_every": 10, "batch_plants": 6, "chunk_rows": 64},
+}
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    root = tmp_path_factory.mktemp("margin")
+    generate(TINY, root / "tiny.zarr")
+    train(root / "tiny.zarr", "tiny", root / "model", epochs=3, seed=0)
+    return root / "model"
+
+
+def test_margin_report_and_bisection_boundary(tiny_model, tmp_path):
+    report = margin.run_margin(tiny_model, tmp_path / "m", plants=2, rounds=1, nx=21, dt=1e-4, log=lambda m: None)
+    saved = json.loads((tmp_path / "m" / "report.json").read_text())
+    assert saved["families"].keys() == {"chebyshev", "random_smooth"}
+    for family, entry in saved["families"].items():
+        assert set(entry["shapes"]) == set(margin.SHAPES)
+        assert entry["model_sup_eps"]["max"] > 0
+        assert entry["eps_star_underflow"] and entry["eps_star_log10"] < -300  # lambda_bar = 50: vacuous
+        eps_crit = entry["shapes"]["uniform"]["eps_crit"]["0.5"]  # one plant: every quantile is its eps_crit
+        assert eps_crit in margin.GRID or np.isclose(eps_crit, np.sqrt(np.array(margin.GRID[:-1]) * margin.GRID[1:])).any()
+        assert (tmp_path / "m" / f"margin-{family}-worst.rrd").stat().st_size > 0
+    assert "| chebyshev | uniform |" in (tmp_path / "m" / "report.md").read_text()
+    # the boundary is real: at eps_crit the plant regulates, at the next grid value above it does not
+    config = resolve(margin.margin_scenario("chebyshev", 1, nx=21, dt=1e-4))
+    crit = report["families"]["chebyshev"]["shapes"]["uniform"]["eps_crit"]["0.5"]
+    above = min(e for e in list(margin.GRID) + [np.inf] if e > crit * 1.0001)
+    shapes, plants = np.zeros(2, dtype=int), np.zeros(2, dtype=int)
+    fields = np.zeros((2, 21, 21))
+    if np.isfinite(above):
+        ok = margin._regulated(config, shapes, np.array([crit, above]), fields, plants)
+        assert ok.tolist() == [True, False] or crit == 0.0
+
+
+def test_margin_refuses_bad_arguments(tiny_model, tmp_path):
+    with pytest.raises(ValueError, match="shapes"):
+        margin.run_margin(tiny_model, tmp_path / "m", plants=2, shapes=("uniform",), nx=21)
+    with pytest.raises(ValueError, match="plants"):
+        margin.run_margin(tiny_model, tmp_path / "m", plants=1, nx=21)
