@@ -15,7 +15,9 @@ seed's scheme and sums, a pair every 100 steps over T = 0.5: 5000 pairs on the 1
 
 Each batch of plants is an independent unit of work (its plants draw from their own random
 streams), committed atomically; a killed run started again with the same command continues
-where it stopped and ends with the same bytes an uninterrupted run writes.
+where it stopped and ends with the same bytes an uninterrupted run writes.  The batches may run
+elsewhere (``executor``: Ray tasks, see :mod:`tisim.distributed.ray_backend`); this process plans
+them, holds the lock and commits their rows in order, so the store's bytes do not change.
 
 Before anything is allocated the run's size is estimated (:func:`estimate_dataset`: pairs,
 bytes on disk, memory per batch) and what does not fit is refused (:class:`tisim.errors.SizeError`).
@@ -31,7 +33,7 @@ import hashlib
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,7 +50,8 @@ from ..loop.scenario import BUILTIN, ScenarioError, load_scenario, resolve, step
 from ..loop.simulate import build_loop
 from .store import DatasetError, KernelStore, pack_triangle, triangle_size
 
-__all__ = ["RECIPES", "resolve_recipe", "generate", "GenerateReport", "estimate_dataset", "check_dataset_size"]
+__all__ = ["RECIPES", "resolve_recipe", "generate", "GenerateReport", "estimate_dataset", "check_dataset_size",
+           "LocalExecutor"]
 
 #: bytes on disk per raw byte: blosc-zstd on these rows (bench/generate.py: 32 KiB a pair of 42 KiB at N = 101)
 _DISK_RATIO = 0.8
@@ -169,6 +172,7 @@ class GenerateReport:
     bytes_on_disk: int
     skipped_diverged_rows: int
     planned_pairs: int = 0
+    commit_s: float = 0.0  # of wall_s, the driver's commits (compress, hash, write): its own limit
 
 
 def _run_batch(config: dict, indices: np.ndarray) -> tuple[dict, int]:
@@ -232,10 +236,15 @@ def _open_store(out: Path, config: dict, fingerprint: str) -> KernelStore:
 
 
 def generate(recipe="seed", out: str | Path = "data/seed.zarr", *, plants: int | None = None,
-             overrides: dict | None = None, progress: Callable[[int, int, int], None] | None = None) -> GenerateReport:
+             overrides: dict | None = None, progress: Callable[[int, int, int], None] | None = None,
+             executor=None) -> GenerateReport:
     """Generate (or resume) the dataset of ``recipe`` at ``out``; see the module docstring.
 
     ``progress(plants_done, plants_total, rows)`` is called after every committed batch.
+    ``executor`` runs the batches (default :class:`LocalExecutor`; a
+    :class:`tisim.distributed.ray_backend.RayExecutor` runs them on Ray): whichever runs them,
+    this process holds the lock, plans the batches and commits them in order, so the store's
+    bytes are the same.
     Raises :class:`SizeError` before any work for a dataset that does not fit, :class:`DatasetError`
     for a damaged or foreign store, :class:`tisim.core.files.LockError` while another writer runs.
     """
@@ -249,21 +258,48 @@ def generate(recipe="seed", out: str | Path = "data/seed.zarr", *, plants: int |
     out.mkdir(parents=True, exist_ok=True)
     with WriterLock(out / "writer.lock", f"dataset store {out}"):
         store = _open_store(out, config, fingerprint)
-        report = _fill(store, config, progress)
+        report = _fill(store, config, progress, executor)
     report.planned_pairs = plan["pairs"]
     return report
 
 
-def _fill(store: KernelStore, config: dict, progress) -> GenerateReport:
+class LocalExecutor:
+    """Runs every batch whole, in this process, one after the other (the default of :func:`generate`).
+
+    An executor's ``map(fn, config, batches)`` yields, for each batch in order, the list of the
+    results of ``fn(config, shard)`` over the shards it split the batch into (here: the batch
+    itself); :class:`tisim.distributed.ray_backend.RayExecutor` runs the shards as Ray tasks.
+    """
+
+    workers = 1
+
+    def map(self, fn: Callable, config: dict, batches) -> Iterator[list]:
+        for batch in batches:
+            yield [fn(config, batch)]
+
+
+def _merge(parts: list[tuple[dict, int]]) -> tuple[dict, int]:
+    """One batch's rows from its shards' (rows, dropped), in plant order."""
+    if len(parts) == 1:
+        return parts[0]
+    rows = {name: np.concatenate([p[0][name] for p in parts]) for name in parts[0][0]}
+    return rows, sum(p[1] for p in parts)
+
+
+def _fill(store: KernelStore, config: dict, progress, executor=None) -> GenerateReport:
+    """Run the batches the store has not committed (on ``executor``) and commit each, in order."""
     total = config["plant"]["plants"]
     per_batch = batch_plants_for(config)
     batches = math.ceil(total / per_batch)
-    start, first, skipped = time.perf_counter(), store.batches, 0
+    start, first, skipped, commit_s = time.perf_counter(), store.batches, 0, 0.0
     rows_before = store.rows
-    for batch in range(store.batches, batches):
-        indices = np.arange(batch * per_batch, min(total, (batch + 1) * per_batch))
-        rows, dropped = _run_batch(config, indices)
+    plan = [np.arange(b * per_batch, min(total, (b + 1) * per_batch)) for b in range(store.batches, batches)]
+    results = (executor or LocalExecutor()).map(_run_batch, config, plan)
+    for indices, parts in zip(plan, results, strict=True):
+        rows, dropped = _merge(parts)
+        committing = time.perf_counter()
         store.append_batch(rows)
+        commit_s += time.perf_counter() - committing
         skipped += dropped
         if progress is not None:
             progress(int(indices[-1]) + 1, total, store.rows)
@@ -271,4 +307,4 @@ def _fill(store: KernelStore, config: dict, progress) -> GenerateReport:
     new_rows = store.rows - rows_before
     return GenerateReport(path=store.path, rows=store.rows, batches=store.batches, new_batches=store.batches - first,
                           wall_s=wall, pairs_per_s=new_rows / wall if wall > 0 and new_rows else 0.0,
-                          bytes_on_disk=store.nbytes_on_disk(), skipped_diverged_rows=skipped)
+                          bytes_on_disk=store.nbytes_on_disk(), skipped_diverged_rows=skipped, commit_s=commit_s)
