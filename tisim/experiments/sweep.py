@@ -2,16 +2,25 @@
 
 Many unseen plants (g across [8, 10] and the random smooth family) at once with the fd,
 neural and frozen kernels; one table of regulated fractions, final norms and kernel errors.
+
+With an ``executor`` (:class:`tisim.distributed.ray_backend.RayExecutor`) each run's plants are
+sharded across Ray tasks and their per-plant figures gathered: the same table, the same per-plant
+files and the same recordings as the local sweep (a plant is the same in any shard of two plants
+or more; the worst plant's shard is run again here, alone, for its recording).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import time
 from pathlib import Path
 
 import numpy as np
 
-from ..loop.simulate import simulate
+from ..core.files import atomic_write
+from ..loop.scenario import resolve, steps_of
+from ..loop.simulate import SimulationResult, build_loop, l2_norm, simulate
 from ._report import fmt, quantiles
 
 __all__ = ["run_sweep", "sweep_families"]
@@ -30,7 +39,8 @@ def sweep_families(plants: int) -> dict:
 
 
 def run_sweep(model: str | Path, out_dir: str | Path = "runs/sweep", *, plants: int = 1000, t_end: float = 1.0,
-              neural_update_every: int = 10, recordings_dir: str | Path | None = None, log=print) -> dict:
+              neural_update_every: int = 10, recordings_dir: str | Path | None = None, log=print,
+              executor=None) -> dict:
     """Unseen plants (half Chebyshev g ~ U(8, 10), half random smooth) with fd, neural and frozen kernels.
 
     The grid is the model's; the neural kernel is refreshed every ``neural_update_every``
@@ -38,10 +48,11 @@ def run_sweep(model: str | Path, out_dir: str | Path = "runs/sweep", *, plants: 
     Every plant's fields are logged (every 1000 steps), so the kernel error is measured on
     every plant and the recorded worst case is the worst of all.  ``sweep.json`` is
     rewritten after each of the six runs; started again with the same arguments, a sweep
-    keeps the runs it had finished.
+    keeps the runs it had finished.  Each run's per-plant figures go to
+    ``plants-<family>-<kernel>.npz`` (final_u_l2, NaN where stopped; diverged; kernel_rel_l2).
+    ``executor`` runs the plants elsewhere (see the module docstring).
     """
     from ..neural.operator import load_operator
-    from ..viz.recording import record_simulation
 
     nx = load_operator(model, device=None).model.nx
     out = Path(out_dir)
@@ -70,11 +81,12 @@ def run_sweep(model: str | Path, out_dir: str | Path = "runs/sweep", *, plants: 
             kernel = {"backend": backend, "scheme": "seed", "quadrature": "seed", "reference": backend == "neural"}
             if backend == "neural":
                 kernel.update(model=str(model), update_every=neural_update_every)
-            run = simulate("seed", grid={"t_end": t_end, "nx": nx}, kernel=kernel,
-                           output={"log_every": 1000, "field_plants": overrides["plant"]["plants"]}, **overrides)
-            entry = _sweep_entry(run)
+            sections = {"grid": {"t_end": t_end, "nx": nx}, "kernel": kernel,
+                        "output": {"log_every": 1000, "field_plants": overrides["plant"]["plants"]}, **overrides}
+            entry, figures, record = _run(sections, executor)
             if backend == "neural":
-                record_simulation(run, recordings / f"sweep-{family}-worst.rrd", plants=[entry["worst_plant"]])
+                record(recordings / f"sweep-{family}-worst.rrd", entry["worst_plant"])
+            _save_plants(out / f"plants-{family}-{backend}.npz", figures)
             report["results"][key] = entry
             state.write_text(json.dumps(report, indent=2))
     lines = ["# tisim sweep", "", f"{plants} unseen plants to t = {t_end} on N = {nx}; neural kernel refreshed every"
@@ -92,18 +104,101 @@ def run_sweep(model: str | Path, out_dir: str | Path = "runs/sweep", *, plants: 
     return report
 
 
-def _sweep_entry(run) -> dict:
+def _run(sections: dict, executor) -> tuple[dict, dict, object]:
+    """One sweep run (here, or sharded on ``executor``): its entry, its per-plant figures, and
+    ``record(path, plant)`` that writes a plant's recording."""
+    if executor is None:
+        run = simulate("seed", **sections)
+        figures = _figures(np.arange(run.summary["plants"]), run.summary["final_u_l2"], run.logs.diverged,
+                           run.logs.series("u_l2")[0], run.logs.kernel_error)
+        return _sweep_entry(figures, run.summary["wall_s"], run.summary["steps"]), figures, \
+            lambda path, plant: _record(run, path, plant)
+    config = resolve("seed", overrides=sections)  # what simulate() resolves
+    start = time.perf_counter()
+    shards = [part for parts in executor.map(shard_figures, config, [np.arange(config["plant"]["plants"])])
+              for part in parts]
+    figures = {key: np.concatenate([s[key] for s in shards], axis=1 if key == "kernel_rel_l2" else 0)
+               for key in shards[0]}
+
+    def record(path, plant):
+        shard = next(s["plant"] for s in shards if plant in s["plant"])
+        _record(_shard_run(config, shard), path, plant, first=int(shard[0]))
+
+    return _sweep_entry(figures, time.perf_counter() - start, steps_of(config)), figures, record
+
+
+def _figures(plants, final_u_l2, diverged, initial_u_l2, kernel_error) -> dict:
+    """Per-plant figures of a run: final ||u|| (NaN where stopped), diverged, initial ||u||, kernel error (L, B)."""
+    return {"plant": np.asarray(plants, dtype=np.int64),
+            "final_u_l2": np.array([np.nan if v is None else v for v in final_u_l2], dtype=np.float64),
+            "diverged": np.asarray(diverged, dtype=bool), "initial_u_l2": np.asarray(initial_u_l2, dtype=np.float64),
+            "kernel_rel_l2": (np.full((0, len(plants)), np.nan) if kernel_error is None
+                              else np.asarray(kernel_error, dtype=np.float64))}
+
+
+def _shard_run(config: dict, plants: np.ndarray) -> SimulationResult:
+    """The plants ``plants`` of a resolved sweep run, run on their own (as simulate() runs all of them)."""
+    loop, lam, _ = build_loop(config, indices=plants)
+    logs = loop.run(steps_of(config), reference_kernels=config["kernel"]["reference"])
+    return SimulationResult(config=config, logs=logs, lam=lam, x=loop.grid.x, summary={}, loop=loop)
+
+
+def shard_figures(config: dict, plants: np.ndarray) -> dict:
+    """A Ray task's work: the per-plant figures of ``plants`` (final norms as simulate() reports them)."""
+    logs = _shard_run(config, plants).logs
+    stopped = logs.diverged | logs.kernel_failed
+    final = [None if s or not np.isfinite(v) else float(v) for v, s in zip(l2_norm(logs.final_u), stopped, strict=True)]
+    return _figures(plants, final, logs.diverged, logs.series("u_l2")[0], logs.kernel_error)
+
+
+class _Shifted:
+    """A shard's loop seen from the whole run: plant ``first + i`` is the shard's plant i."""
+
+    def __init__(self, loop, first: int) -> None:
+        self.loop, self.first = loop, first
+
+    def backend_kernels(self, lambda_hat: np.ndarray, plants: np.ndarray) -> np.ndarray:
+        return self.loop.backend_kernels(lambda_hat, np.asarray(plants) - self.first)
+
+
+def _record(run: SimulationResult, path: Path, plant: int, first: int = 0) -> None:
+    """The recording of ``plant`` (a whole run's index); ``run`` holds plants ``first, first + 1, ...``,
+    shown under the plant's own index (its arrays viewed, read-only, at every index up to it)."""
+    from ..viz.recording import record_simulation
+
+    if first:
+        local, logs = plant - first, run.logs
+
+        def at(array, axis=1):
+            one = np.take(array, [local], axis=axis)
+            return np.broadcast_to(one, one.shape[:axis] + (plant + 1,) + one.shape[axis + 1:])
+
+        logs = dataclasses.replace(logs, u=at(logs.u), lambda_hat=at(logs.lambda_hat), scalars=at(logs.scalars),
+                                   kernel_error=None if logs.kernel_error is None else at(logs.kernel_error))
+        run = dataclasses.replace(run, logs=logs, lam=at(run.lam, 0), loop=_Shifted(run.loop, first))
+    record_simulation(run, path, plants=[plant])
+
+
+def _save_plants(path: Path, figures: dict) -> None:
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as handle:
+            np.savez_compressed(handle, **figures)
+
+    atomic_write(path, write)
+
+
+def _sweep_entry(figures: dict, wall_s: float, steps: int) -> dict:
     """One sweep run's figures: regulated and diverged fractions, final ||u|| and kernel error spread."""
-    final = np.array([np.inf if v is None else v for v in run.summary["final_u_l2"]])
-    regulated = final < 1e-2 * run.logs.series("u_l2")[0]
-    entry = {"plants": run.summary["plants"], "wall_s": run.summary["wall_s"],
-             "plant_steps_per_s": run.summary["plant_steps_per_s"],
+    final = np.where(np.isnan(figures["final_u_l2"]), np.inf, figures["final_u_l2"])
+    plants = len(final)
+    regulated = final < 1e-2 * figures["initial_u_l2"]
+    entry = {"plants": plants, "wall_s": wall_s, "plant_steps_per_s": plants * steps / wall_s if wall_s > 0 else None,
              "regulated_fraction": float(regulated.mean()),
-             "diverged_fraction": float(np.mean(run.summary["diverged"])),
+             "diverged_fraction": float(np.mean(figures["diverged"])),
              "final_u_l2_quantiles": quantiles(final) or {str(q): None for q in (0.1, 0.5, 0.9)},
-             "worst_plant": int(np.argmax(np.nan_to_num(final, nan=np.inf)))}
-    if run.logs.kernel_error is not None and np.isfinite(run.logs.kernel_error).any():
-        errors = run.logs.kernel_error
+             "worst_plant": int(np.argmax(final))}
+    errors = figures["kernel_rel_l2"]
+    if errors.size and np.isfinite(errors).any():
         finite = np.isfinite(errors)
         counts = finite.sum(axis=0)  # a plant stopped at once has no finite entry: NaN, left out below
         per_plant = np.where(finite, errors, 0.0).sum(axis=0) / np.where(counts > 0, counts, np.nan)
