@@ -7,6 +7,7 @@ too little memory, Ctrl-C) ends in one line, ``Error: ...``, and a non-zero exit
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import logging
@@ -59,6 +60,10 @@ class _Progress:
 _arch = click.option("--arch", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
                      envvar="TISIM_ARCH", help="Taichi backend, and torch's device (auto: CUDA where a GPU is present,"
                      " else the CPU; env TISIM_ARCH).")
+_ray = click.option("--ray", "ray_address", is_flag=False, flag_value="local", default=None, metavar="[ADDRESS]",
+                    help="Run the plants as Ray tasks: --ray alone starts a local Ray for the run; --ray auto, HOST:PORT"
+                    " or ray://HOST:PORT joins a running cluster (needs tisim[distributed]; --arch cuda asks for a"
+                    " quarter GPU a task).")
 _precision = click.option("--precision", type=click.Choice(["f64", "f32"]), default="f64", show_default=True,
                           envvar="TISIM_PRECISION")
 
@@ -110,6 +115,20 @@ def _start(arch: str, precision: str = "f64") -> None:
     import tisim
 
     tisim.init(arch=arch, precision=precision)
+
+
+@contextlib.contextmanager
+def _executor(address: str | None, arch: str, precision: str = "f64"):
+    """None without --ray; else a Ray executor, connected (or a local Ray started) for the block."""
+    if address is None:
+        yield None
+        return
+    from .distributed.ray_backend import RayExecutor, connect
+
+    with connect(address):
+        executor = RayExecutor(arch=arch, precision=precision)
+        click.echo(f"ray: {executor.workers} worker(s) at {address}", err=True)
+        yield executor
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
@@ -188,22 +207,28 @@ def simulate(scenario, plants, assignments, out_dir, record_path, record_plants,
               help="Override a recipe value, e.g. --set dataset.sample_every=50. Repeatable.")
 @_arch
 @_precision
-def generate(recipe, out_path, plants, assignments, arch, precision):
+@_ray
+def generate(recipe, out_path, plants, assignments, arch, precision, ray_address):
     """Generate (lambda_hat, kernel) pairs for RECIPE (a TOML file or built-in: seed, smooth) into OUT.
 
-    Interrupted runs resume where they stopped when the same command is run again.
+    Interrupted runs resume where they stopped when the same command is run again.  With --ray the
+    batches run as Ray tasks; this process holds the store's lock and commits them in order (the
+    store is the same, byte for byte), so OUT is a path on this machine (or a shared file system).
     """
     from .data.generate import check_dataset_size, resolve_recipe
     from .data.generate import generate as run_generate
 
     check_writable(Path(out_path).parent, "--out")
-    plan = check_dataset_size(resolve_recipe(recipe, plants=plants, overrides=_overrides(assignments)), Path(out_path))
+    config = resolve_recipe(recipe, plants=plants, overrides=_overrides(assignments))
+    plan = check_dataset_size(config, Path(out_path))
     click.echo(f"planned: {plan['pairs']:,} pairs in {plan['batches']} batch(es), about"
                f" {plan['bytes_on_disk'] / 2**20:,.1f} MiB on disk", err=True)
-    _start(arch, precision)
-    with _Progress("plant", "generate") as bar:
-        report = run_generate(recipe, out_path, plants=plants, overrides=_overrides(assignments),
-                              progress=lambda done, total, rows: bar(done, total, pairs=rows))
+    samples = config["dataset"]["samples_per_plant"]
+    with _executor(ray_address, arch, precision) as executor, _Progress("pair", "generate") as bar:
+        _start(arch, precision)
+        # committed pairs (a diverged plant's missing rows counted as done), with rate and ETA
+        report = run_generate(recipe, out_path, plants=plants, overrides=_overrides(assignments), executor=executor,
+                              progress=lambda done, total, rows: bar(done * samples, plan["pairs"], stored=rows))
     click.echo(f"{report.rows} pairs in {report.path} ({report.batches} batches, {report.new_batches} new) in"
                f" {report.wall_s:.2f} s, {report.pairs_per_s:.0f} pairs/s, {report.bytes_on_disk / 2**20:.1f} MiB on disk")
 
@@ -277,14 +302,20 @@ def experiment_seed(quick, out_dir, recordings_dir, config_name, max_train_minut
               help="Steps between the neural kernel's refreshes (one batched forward pass).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/sweep", show_default=True)
 @_arch
-def experiment_sweep(model_dir, plants, t_end, neural_update_every, out_dir, arch):
-    """Many unseen plants with the fd, neural and frozen kernels: regulated fraction, ||u|| and kernel error."""
+@_ray
+def experiment_sweep(model_dir, plants, t_end, neural_update_every, out_dir, arch, ray_address):
+    """Many unseen plants with the fd, neural and frozen kernels: regulated fraction, ||u|| and kernel error.
+
+    With --ray each run's plants are sharded across Ray tasks (MODEL must be readable at the same
+    path on every node); the table, per-plant files and recordings are those of the local sweep.
+    """
     from .experiments.sweep import run_sweep
 
     check_writable(out_dir, "--out")
-    _start(arch)
-    run_sweep(model_dir, out_dir, plants=plants, t_end=t_end, neural_update_every=neural_update_every,
-              log=lambda m: click.echo(m, err=True))
+    with _executor(ray_address, arch) as executor:
+        _start(arch)
+        run_sweep(model_dir, out_dir, plants=plants, t_end=t_end, neural_update_every=neural_update_every,
+                  log=lambda m: click.echo(m, err=True), executor=executor)
     click.echo((Path(out_dir) / "report.md").read_text())
 
 

@@ -67,8 +67,10 @@ def _check_reachable(address: str) -> None:
     try:
         socket.create_connection((host, int(port)), timeout=5).close()
     except OSError as error:
+        start = "`ray start --head` (ray:// talks to its client server, port 10001)" if address.startswith("ray://") \
+            else f"`ray start --head --port {port}`"
         raise TisimError(f"cannot reach the Ray cluster at {address} ({error.strerror or error}); start one there with "
-                         f"`ray start --head --port {port}` or give its address") from None
+                         f"{start}, or give the address of a running one") from None
 
 
 @contextlib.contextmanager
@@ -83,7 +85,7 @@ def connect(address: str | None = "local", *, num_cpus: int | None = None):
     quiet = {"log_to_driver": False, "logging_level": logging.WARNING}
     try:
         if address in (None, "local"):
-            ray.init(num_cpus=num_cpus, include_dashboard=False, **quiet)
+            ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, **quiet)  # a new one, always
         else:
             if address != "auto":
                 _check_reachable(address)
