@@ -362,3 +362,24 @@ def test_a_large_uniform_kernel_error_destabilises():
         ClosedLoop(grid, lam, perturbation=Perturbation(eps=np.zeros(3), relative=np.zeros(3, bool)))
     with pytest.raises(ValueError, match="fd backend"):
         ClosedLoop(grid, lam, backend="exact", perturbation=perturbation)
+
+
+def test_out_of_range_flag_fires_outside_the_training_range_only():
+    """A plant whose lambda_hat leaves the model's training range is flagged (and when); one inside is not."""
+    nx = 21
+    lam = tisim.families.chebyshev(nx, np.array([9.0, 9.0]))
+    grid = tisim.Grid(nx, dt=1e-4)
+    free = ClosedLoop(grid, lam, log_every=1, field_plants=2).run(400)  # the fd path of lambda_hat, every step
+    path = free.lambda_hat[:, 0]
+    low, high = path.min(axis=0) - 1e-9, path.max(axis=0) + 1e-9  # plant 0's whole path is inside
+    inside = ClosedLoop(grid, lam, backend="neural", kernel_function=tisim.solve_kernel, log_every=10,
+                        lambda_hat_range=(low, high)).run(400)
+    assert inside.out_of_range.tolist() == [False, False]
+    narrow_high = high.copy()
+    narrow_high[5] = path[200, 5] - 1e-9  # the path crosses it by step 200
+    crossing = int(np.argmax(path[:, 5] > narrow_high[5]))
+    flagged = ClosedLoop(grid, lam, backend="neural", kernel_function=tisim.solve_kernel, log_every=10,
+                         lambda_hat_range=(low, narrow_high)).run(400)
+    assert flagged.out_of_range.tolist() == [True, True]
+    assert flagged.out_of_range_time[0] == pytest.approx(crossing * grid.dt)  # refreshed every step
+    np.testing.assert_array_equal(flagged.final_u, inside.final_u)  # a flag, not a change

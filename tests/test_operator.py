@@ -75,6 +75,12 @@ def test_training_lowers_the_loss_and_checkpoint_round_trips(tiny_model):
     model.load_state_dict(state)
     info = json.loads((root / "model" / "model.json").read_text())
     assert info["nx"] == 21 and info["config"] == "tiny" and "data_fingerprint" in info
+    from tisim.data.store import KernelStore
+
+    store = KernelStore(root / "tiny.zarr")  # the range the loop flags against: the training rows' extremes
+    train_rows = ~np.isin(store.plant_ids(), info["test_plants"])
+    np.testing.assert_allclose(info["lambda_hat_range"]["min"], store.lambda_hat()[train_rows].min(axis=0), rtol=1e-6)
+    np.testing.assert_allclose(info["lambda_hat_range"]["max"], store.lambda_hat()[train_rows].max(axis=0), rtol=1e-6)
     assert info["metrics"]["test"]["count"] > 0
 
 

@@ -74,6 +74,8 @@ class ClosedLoop:
         store_kernels: keep each plant's (N, N) kernel even for fd every step (the stored path; the
             default fd path sweeps on the fly and keeps no kernel).
         perturbation: a :class:`Perturbation` of the FD kernel (fd backend; implies ``store_kernels``).
+        lambda_hat_range: (low, high), each (N,), the lambda_hat a neural model was trained on: a plant
+            whose estimate leaves it at a kernel refresh is flagged (``out_of_range``, and when).
 
     Good values (the seed): ``ClosedLoop(Grid(101, dt=1e-5), chebyshev(101, 9.0), lambda_hat0=25.0,
     u0=20.0, gain=50.0, scheme="seed", quadrature="seed")`` run for 50000 steps.
@@ -84,7 +86,7 @@ class ClosedLoop:
                  quadrature: str = "trapezoid", update_every: int = 1, log_every: int = 100,
                  field_plants: int | None = None, divergence_bound: float = 1e8,
                  kernel_function: KernelFunction | None = None, store_kernels: bool = False,
-                 perturbation: Perturbation | None = None) -> None:
+                 perturbation: Perturbation | None = None, lambda_hat_range=None) -> None:
         runtime = ensure_initialized()
         self._dtype = runtime.dtype
         if grid.dt is None:
@@ -129,6 +131,12 @@ class ClosedLoop:
             raise ValueError("divergence_bound must be positive")
         self.divergence_bound = float(divergence_bound)
         self.store_kernels = bool(store_kernels)
+        self.lambda_hat_range = None
+        if lambda_hat_range is not None:
+            low, high = (np.broadcast_to(np.asarray(v, dtype=np.float64), (n,)) for v in lambda_hat_range)
+            if not (np.isfinite(low).all() and np.isfinite(high).all() and (low <= high).all()):
+                raise InputError("lambda_hat_range must be finite (low, high) with low <= high")
+            self.lambda_hat_range = (low, high)
         self.perturbation = perturbation
 
     def _broadcast(self, value, name, batch):
@@ -223,6 +231,11 @@ class ClosedLoop:
         of their lambda_hat(0) (their state no longer changes)."""
         stopped = state.status[0::2, None] == 1
         lambda_hat = np.where(stopped, self.lambda_hat0, state.lambda_hat) if stopped.any() else state.lambda_hat
+        if self.lambda_hat_range is not None:  # the model is asked about an estimate it never saw
+            low, high = self.lambda_hat_range
+            outside = ((state.lambda_hat < low) | (state.lambda_hat > high)).any(axis=1)
+            new = outside & ~stopped[:, 0] & (state.out_of_range_step < 0)
+            state.out_of_range_step[new] = step
         kernels = self._neural_kernels(lambda_hat, out=state.kernels)
         self._stop_failed(state, kernels, ~np.isfinite(kernels.reshape(self.batch, -1)).all(axis=1) & ~stopped[:, 0],
                           step)

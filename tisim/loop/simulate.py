@@ -69,10 +69,14 @@ def build_loop(config: dict, kernel_function: Callable | None = None, *, indices
     grid = Grid(config["grid"]["nx"], dt=config["grid"]["dt"])
     lam, parameters = build_plants(config, indices)
     kernel, output, adaptation = config["kernel"], config["output"], config["adaptation"]
+    training_range = None
     if kernel["backend"] == "neural" and kernel_function is None:
         from ..neural.operator import load_operator  # torch only when asked for
 
-        kernel_function = load_operator(kernel["model"], nx=grid.nx).kernel_function()
+        loaded = load_operator(kernel["model"], nx=grid.nx)
+        kernel_function = loaded.kernel_function()
+        bounds = loaded.info.get("lambda_hat_range")  # recorded by the trainer
+        training_range = (bounds["min"], bounds["max"]) if bounds else None
     loop = ClosedLoop(
         grid, lam,
         lambda_hat0=np.asarray(adaptation["lambda_hat0"], dtype=np.float64),
@@ -85,6 +89,7 @@ def build_loop(config: dict, kernel_function: Callable | None = None, *, indices
         else field_plants,
         divergence_bound=output["divergence_bound"],
         kernel_function=kernel_function,
+        lambda_hat_range=training_range,
     )
     return loop, lam, parameters
 
@@ -133,6 +138,7 @@ class SimulationResult:
             arrays["kernel_rel_l2"] = self.logs.kernel_error
         if self.logs.kernel_failed is not None:
             arrays["kernel_failed"] = self.logs.kernel_failed
+            arrays["out_of_range"] = self.logs.out_of_range
         def write(tmp: Path) -> None:
             with open(tmp, "wb") as handle:  # a file object: savez would add ".npz" to a temporary name
                 np.savez_compressed(handle, **arrays)
@@ -182,6 +188,8 @@ def simulate(scenario="seed", *, plants: int | None = None, overrides: dict | No
         "diverged_time": [None if np.isnan(t) else float(t) for t in logs.diverged_time],
         "kernel_failed": logs.kernel_failed.tolist(),
         "kernel_failed_time": [None if np.isnan(t) else float(t) for t in logs.kernel_failed_time],
+        "out_of_range": logs.out_of_range.tolist(),
+        "out_of_range_time": [None if np.isnan(t) else float(t) for t in logs.out_of_range_time],
         "parameters": parameters,
         "memory_per_plant_bytes": loop.memory_per_plant_bytes(steps),
         "runtime": {"arch": runtime.arch, "precision": runtime.precision},

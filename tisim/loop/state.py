@@ -34,6 +34,8 @@ class LoopLogs:
     final_lambda_hat: np.ndarray  # (B, N)
     kernel_failed: np.ndarray | None = None  # (B,) stopped because the backend's kernel was not finite
     kernel_failed_time: np.ndarray | None = None  # (B,) when (NaN where it did not fail)
+    out_of_range: np.ndarray | None = None  # (B,) lambda_hat left the neural model's training range
+    out_of_range_time: np.ndarray | None = None  # (B,) the first kernel refresh outside it (NaN: never)
     kernel_error: np.ndarray | None = None  # (L, field plants) rel. L2 of the backend's kernel vs FD, when asked
 
     def series(self, name: str) -> np.ndarray:
@@ -68,6 +70,7 @@ class RunState:
         self.status = np.zeros(2 * batch, dtype=np.int32)  # (stopped, step) per plant
         self.inputs = np.zeros(batch, dtype=dtype)  # boundary input per plant (used when iparams' inputs = 1)
         self.kernel_failed = np.zeros(batch, dtype=bool)
+        self.out_of_range_step = np.full(batch, -1, dtype=np.int64)
         bar = loop.lambda_bar if loop.lambda_bar is not None else np.finfo(dtype).max  # no projection
         floats = {"dt": loop.grid.dt, "gain": loop.gain, "lambda_bar": bar, "divergence_bound": loop.divergence_bound}
         self.fparams = np.array([floats[name] for name in FLOAT_PARAMS], dtype=dtype)
@@ -95,6 +98,8 @@ class RunState:
             final_lambda_hat=self.lambda_hat,
             kernel_failed=self.kernel_failed,
             kernel_failed_time=np.where(self.kernel_failed, self.status[1::2] * dt, np.nan),
+            out_of_range=self.out_of_range_step >= 0,
+            out_of_range_time=np.where(self.out_of_range_step >= 0, self.out_of_range_step * dt, np.nan),
         )
 
 

@@ -247,6 +247,13 @@ def evaluate(model: DeepONet, lambda_hat: torch.Tensor, kernels: torch.Tensor, b
             "sup_relative": float((sup_values / np.maximum(scales, 1e-30)).max()), "count": int(values.size)}
 
 
+def training_range(data: TrainingData) -> dict:
+    """Per grid point, the smallest and largest lambda_hat the model was trained on (the loop flags a
+    plant whose estimate leaves it)."""
+    values = data.train_lambda_hat.double()
+    return {"min": values.min(dim=0).values.tolist(), "max": values.max(dim=0).values.tolist()}
+
+
 def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None = None, seed: int = 0,
           test_fraction: float = 0.1, device: torch.device | None = None, max_minutes: float | None = None,
           in_memory_limit_bytes: float = 2 * 2**30,
@@ -287,5 +294,6 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
                    "train_seconds": sum(h.get("seconds", 0.0) for h in history), "history": history}
         save_operator(model, out, metadata={"config": config, "data": str(data), "data_fingerprint": store.fingerprint(),
                                             "plan": asdict(plan), "seed": seed, "metrics": metrics,
-                                            "test_plants": split.test_plants})
+                                            "test_plants": split.test_plants,
+                                            "lambda_hat_range": training_range(split)})
     return metrics
