@@ -373,5 +373,34 @@ def kernel(lambda_spec, nx, scheme, arch, precision):
                           indent=2, allow_nan=False))
 
 
+@main.command()
+@click.argument("recording", type=click.Path())
+@click.option("--web", is_flag=True, help="Serve the web viewer on 127.0.0.1 and print its URL (instead of the native viewer).")
+@click.option("--web-port", type=click.IntRange(0, 65535), default=9090, show_default=True,
+              help="HTTP port of the web viewer (with --web).")
+@click.option("--grpc-port", type=click.IntRange(0, 65535), default=9876, show_default=True,
+              help="Port the recording is served from (with --web).")
+def view(recording, web, web_port, grpc_port):
+    """Open RECORDING (a .rrd file) in the Rerun viewer; Ctrl-C stops a --web server."""
+    import subprocess
+
+    from .viz.viewer import check_recording, viewer_command, web_url
+
+    try:
+        path = check_recording(recording)
+    except ValueError as error:
+        raise click.ClickException(str(error)) from None
+    if web:
+        click.echo(f"serving {path}: open {web_url(web_port, grpc_port)}  (Ctrl-C to stop)")
+    try:
+        code = subprocess.call(viewer_command(path, web=web, web_port=web_port, grpc_port=grpc_port))
+    except KeyboardInterrupt:
+        code = 0
+    except OSError as error:
+        raise click.ClickException(f"cannot start the Rerun viewer: {error}") from None
+    if code:
+        raise click.ClickException(f"the Rerun viewer exited with status {code}")
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()
