@@ -69,7 +69,9 @@ def _plant_layout(base: str, panels: Panels) -> rrb.Horizontal:
 
 
 def blueprint(panels: Panels) -> rrb.Blueprint:
-    """The default layout (a tab per plant when there are several)."""
+    """The default layout (a tab per plant when there are several), opened at the run's last time
+    (the time panel follows the latest data, so that a file opens where the run ended)."""
     layouts = [_plant_layout(f"plant_{p}", panels) for p in panels.plants]
     root = layouts[0] if len(layouts) == 1 else rrb.Tabs(*layouts)
-    return rrb.Blueprint(root, collapse_panels=True)
+    time_panel = rrb.TimePanel(state="collapsed", timeline="sim_time", play_state="following")
+    return rrb.Blueprint(root, time_panel, collapse_panels=True)
