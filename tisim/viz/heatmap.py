@@ -77,7 +77,7 @@ def bounds(height: float, shown_width: float) -> tuple[list[float], list[float]]
     """The view's visual bounds (x range, y range) around an image and what :func:`log_frame` puts
     beside it: the axis labels left and below, the colour scale and its labels right."""
     h = float(height)
-    return [-0.2 * h, shown_width + 0.38 * h], [-0.06 * h, 1.2 * h]
+    return [-0.2 * h, shown_width + 0.55 * h], [-0.06 * h, 1.2 * h]
 
 
 def _labels(recording: rr.RecordingStream, entity: str, points: list[tuple[float, float, str]]) -> None:
@@ -110,7 +110,7 @@ def log_frame(recording: rr.RecordingStream, heat: Heatmap, *, x_name: str, x_en
                                                         depth_range=[heat.lo, heat.hi]), static=True)
     recording.log(f"{heat.entity}/scale", rr.Transform3D(translation=[w + gap, 0.0, 0.0],
                                                          scale=[bar_w / 2, h / _SCALE_STEPS, 1.0]), static=True)
-    text_x = w + gap + bar_w + h / 7
+    text_x = w + gap + bar_w + 0.25 * h  # labels are centred: room for '>= -1.23e+04'
     mid = 0.5 * (heat.lo + heat.hi)
     above, below = ("≥ ", "≤ ") if heat.clipped else ("", "")
     _labels(recording, f"{heat.entity}/scale_labels", [(text_x, 0.0, f"{above}{heat.hi:.3g}"),
