@@ -24,8 +24,8 @@ RERUN = shutil.which("rerun") or str(Path(__file__).resolve().parents[1] / ".ven
 SCALE = 1.1  # the test's "neural" kernel: the FD kernel times SCALE, so |k_hat - k_fd| = 0.1 |k_fd|
 
 
-def _scaled_fd(lam_hat):
-    return SCALE * solve_kernel(lam_hat, "seed")
+def _scaled_fd(lambda_hat):
+    return SCALE * solve_kernel(lambda_hat, "seed")
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -124,8 +124,8 @@ def test_curves_hold_the_logged_fields_at_every_log_time(recordings):
         times, u = _temporal(path, f"{base}/u", "BarChart:values")
         np.testing.assert_allclose(times, logs.time)
         np.testing.assert_array_equal(_bars(u), logs.u[:, p])
-        _, lam_hat = _temporal(path, f"{base}/lambda/estimate", "BarChart:values")
-        np.testing.assert_array_equal(_bars(lam_hat), logs.lambda_hat[:, p])
+        _, lambda_hat = _temporal(path, f"{base}/lambda/estimate", "BarChart:values")
+        np.testing.assert_array_equal(_bars(lambda_hat), logs.lambda_hat[:, p])
         np.testing.assert_array_equal(_static(path, f"{base}/lambda/true", "BarChart:values").as_py()[0]["buffer"],
                                       run.lam[p])
         np.testing.assert_allclose(_static(path, f"{base}/u", "BarChart:abscissa").as_py()[0]["buffer"], run.x)

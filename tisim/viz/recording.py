@@ -52,19 +52,18 @@ def _panels(result, plants: list[int]) -> Panels:
 
 
 def recorded_kernels(result, lambda_hat: np.ndarray, plant: int) -> np.ndarray:
-    """The kernels (len(lambda_hat), N, N) plant ``plant``'s backend used at estimates ``lambda_hat``."""
+    """The kernels (len(lambda_hat), N, N) plant ``plant``'s backend used at estimates ``lambda_hat``.
+
+    Asks the run's loop (anything with ``backend_kernels``).  The neural function maps the loop's
+    whole batch at once, a plant to a row, so each log entry goes in on its own there (the same
+    plant repeated in one call would keep only the last estimate).
+    """
     loop = result.loop
     if loop is None:
         return solve_kernel(lambda_hat, result.config["kernel"]["scheme"])
-    if loop.backend != "neural":
+    if result.config["kernel"]["backend"] != "neural":
         return loop.backend_kernels(lambda_hat, np.full(len(lambda_hat), plant))
-    # the neural function sees one whole batch at a time: pass the log entries as that many plants
-    n = lambda_hat.shape[-1]
-    out = np.empty((len(lambda_hat), n, n))
-    for start in range(0, len(lambda_hat), loop.batch):
-        chunk = lambda_hat[start:start + loop.batch]
-        out[start:start + len(chunk)] = loop.backend_kernels(chunk, np.arange(len(chunk)))
-    return out
+    return np.stack([loop.backend_kernels(row[None], np.array([plant]))[0] for row in lambda_hat])
 
 
 def _bars(recording, entity: str, x: np.ndarray, colour, width: float = 1.0) -> None:
@@ -130,21 +129,21 @@ def _record_plant(recording, result, p: int, panels: Panels, heatmap_frames: int
     ok = np.isfinite(logs.u[:, p]).all(axis=1) & np.isfinite(logs.lambda_hat[:, p]).all(axis=1)
     times = logs.time[ok]
     base = f"plant_{p}"
-    u, lam_hat = logs.u[ok, p], logs.lambda_hat[ok, p]
+    u, lambda_hat = logs.u[ok, p], logs.lambda_hat[ok, p]
     if len(times) == 0:
         return
     _bars(recording, f"{base}/u", x, _COLOURS["u"])
     _bars(recording, f"{base}/lambda/estimate", x, _COLOURS["estimate"])
     _bars(recording, f"{base}/lambda/true", x, _COLOURS["true"], _REFERENCE_WIDTH)
     recording.log(f"{base}/lambda/true", rr.BarChart(result.lam[p]), static=True)
-    curves = {"u": u, "lambda/estimate": lam_hat}
+    curves = {"u": u, "lambda/estimate": lambda_hat}
     frames = _heatmap_frames(len(times), heatmap_frames)
     if panels.kernel:
-        kernels = recorded_kernels(result, lam_hat, p)
+        kernels = recorded_kernels(result, lambda_hat, p)
         _bars(recording, f"{base}/kernel_row/estimate", x, _COLOURS["row"])
         curves["kernel_row/estimate"] = kernels[:, -1, :]
         if panels.error:
-            reference = solve_kernel(lam_hat, result.config["kernel"]["scheme"])
+            reference = solve_kernel(lambda_hat, result.config["kernel"]["scheme"])
             _bars(recording, f"{base}/kernel_row/fd", x, _COLOURS["fd"], _REFERENCE_WIDTH)
             curves["kernel_row/fd"] = reference[:, -1, :]
             _log_kernel_images(recording, f"{base}/kernel_error", times[frames],
