@@ -383,3 +383,24 @@ def test_out_of_range_flag_fires_outside_the_training_range_only():
     assert flagged.out_of_range.tolist() == [True, True]
     assert flagged.out_of_range_time[0] == pytest.approx(crossing * grid.dt)  # refreshed every step
     np.testing.assert_array_equal(flagged.final_u, inside.final_u)  # a flag, not a change
+
+
+def test_out_of_range_is_in_the_recording(tmp_path):
+    import rerun as rr
+
+    from tisim.loop.simulate import SimulationResult
+    from tisim.viz.recording import record_simulation
+
+    nx = 21
+    lam = tisim.families.chebyshev(nx, np.array([9.0]))
+    grid = tisim.Grid(nx, dt=1e-4)
+    loop = ClosedLoop(grid, lam, backend="neural", kernel_function=tisim.solve_kernel, log_every=10,
+                      lambda_hat_range=(np.full(nx, 0.0), np.full(nx, 25.5)))
+    logs = loop.run(200)
+    assert logs.out_of_range[0]
+    config = resolve({"grid": {"nx": nx, "dt": 1e-4, "t_end": 0.02}})
+    result = SimulationResult(config=config, logs=logs, lam=lam, x=grid.x, summary={}, loop=loop)
+    record_simulation(result, tmp_path / "r.rrd")
+    reader = rr.chunk.RrdReader(str(tmp_path / "r.rrd"))
+    texts = [str(c.to_record_batch()) for c in reader.stream().filter(content="/scenario").to_chunks()]
+    assert any(f"training range at t = {logs.out_of_range_time[0]:.4g}" in text for text in texts)

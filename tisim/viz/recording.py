@@ -161,6 +161,20 @@ def _record_plant(recording, result, p: int, panels: Panels, heatmap_frames: int
     _log_series(recording, base, index, series)
 
 
+def _flags(result, plants: list[int]) -> str:
+    """What happened to each recorded plant (diverged, kernel not finite, lambda_hat outside the model's
+    training range), with the times, as the head of the scenario panel."""
+    logs, lines = result.logs, []
+    for p in plants:
+        for name, flag, when in (("diverged", logs.diverged, logs.diverged_time),
+                                 ("kernel not finite", logs.kernel_failed, logs.kernel_failed_time),
+                                 ("lambda_hat left the model's training range", logs.out_of_range,
+                                  logs.out_of_range_time)):
+            if flag is not None and bool(flag[p]):
+                lines.append(f"- plant {p}: {name} at t = {float(when[p]):.4g}")
+    return ("**Flags**\n\n" + "\n".join(lines) + "\n\n") if lines else ""
+
+
 def record_simulation(result, path: str | Path, *, plants: list[int] | None = None, application_id: str = "tisim",
                       heatmap_frames: int = HEATMAP_FRAMES) -> dict:
     """Write ``result`` (a :class:`tisim.loop.simulate.SimulationResult`) to the recording ``path``.
@@ -184,8 +198,8 @@ def record_simulation(result, path: str | Path, *, plants: list[int] | None = No
     path.parent.mkdir(parents=True, exist_ok=True)
     recording = rr.RecordingStream(application_id, recording_id=f"{application_id}-{path.stem}")
     recording.save(str(path), default_blueprint=blueprint(panels))
-    recording.log("scenario", rr.TextDocument("```json\n" + json.dumps(result.config, indent=2) + "\n```",
-                                              media_type="text/markdown"), static=True)
+    recording.log("scenario", rr.TextDocument(_flags(result, plants) + "```json\n" + json.dumps(result.config, indent=2)
+                                              + "\n```", media_type="text/markdown"), static=True)
     for p in plants:
         _record_plant(recording, result, p, panels, heatmap_frames)
     recording.flush()
