@@ -173,8 +173,10 @@ def _record(run: SimulationResult, path: Path, plant: int, first: int = 0) -> No
             one = np.take(array, [local], axis=axis)
             return np.broadcast_to(one, one.shape[:axis] + (plant + 1,) + one.shape[axis + 1:])
 
+        flags = {name: at(getattr(logs, name), 0) for name in ("diverged", "diverged_time", "kernel_failed",
+                 "kernel_failed_time", "out_of_range", "out_of_range_time") if getattr(logs, name) is not None}
         logs = dataclasses.replace(logs, u=at(logs.u), lambda_hat=at(logs.lambda_hat), scalars=at(logs.scalars),
-                                   kernel_error=None if logs.kernel_error is None else at(logs.kernel_error))
+                                   kernel_error=None if logs.kernel_error is None else at(logs.kernel_error), **flags)
         run = dataclasses.replace(run, logs=logs, lam=at(run.lam, 0), loop=_Shifted(run.loop, first))
     record_simulation(run, path, plants=[plant])
 

@@ -170,7 +170,7 @@ def _flags(result, plants: list[int]) -> str:
                                  ("kernel not finite", logs.kernel_failed, logs.kernel_failed_time),
                                  ("lambda_hat left the model's training range", logs.out_of_range,
                                   logs.out_of_range_time)):
-            if flag is not None and bool(flag[p]):
+            if flag is not None and p < len(flag) and bool(flag[p]):
                 lines.append(f"- plant {p}: {name} at t = {float(when[p]):.4g}")
     return ("**Flags**\n\n" + "\n".join(lines) + "\n\n") if lines else ""
 
