@@ -31,7 +31,7 @@ from .spread import spread_factor
 
 __all__ = ["SCHEMES", "solve_kernel", "solve_kernel_boundary", "sweep_rolling", "sweep_full", "kernel_first_rows",
            "kernel_first_diagonal", "kernel_factor", "kernel_factors", "kernel_next_row", "kernel_row_ends",
-           "scheme_code"]
+           "factor_of", "first_diagonal_of", "row_end_below", "row_end_diagonal", "scheme_code"]
 
 #: Kernel schemes: name -> compile-time code used by the Taichi functions.
 SCHEMES = {"seed": 0, "second_order": 1}
@@ -43,15 +43,27 @@ def scheme_code(scheme: str) -> int:
 
 
 @ti.func
+def first_diagonal_of(a0, a1, dx):
+    """k(x1, x1) = -(a0 + a1) dx / 4 from lambda_hat at x_0 and x_1 (numbers, or vectors of plants)."""
+    return -(a1 + a0) * dx * 0.25
+
+
+@ti.func
 def kernel_first_diagonal(lambda_hat: ti.template(), b, dx):
     """k(x1, x1) = -(a0 + a1) dx / 4 (``a[b, j]`` is plant b's lambda_hat at x_j)."""
-    return -(lambda_hat[b, 1] + lambda_hat[b, 0]) * dx * 0.25
+    return first_diagonal_of(lambda_hat[b, 0], lambda_hat[b, 1], dx)
+
+
+@ti.func
+def factor_of(a, dx):
+    """The interior multiplier 1 + a dx^2 / 2 for lambda_hat = a at a column (a number, or a vector of plants)."""
+    return 1.0 + a * (0.5 * dx * dx)
 
 
 @ti.func
 def kernel_factor(lambda_hat: ti.template(), b, j, dx):
     """The interior multiplier 1 + lambda_hat[b, j] dx^2 / 2 of the recursion at column j."""
-    return 1.0 + lambda_hat[b, j] * (0.5 * dx * dx)
+    return factor_of(lambda_hat[b, j], dx)
 
 
 @ti.func
@@ -86,13 +98,25 @@ def kernel_row_ends(lambda_hat: ti.template(), b, i, diagonal, below_diagonal, d
         k[i+1,i] = k[i,i-1] - dx/2 lambda_hat[i] + dx^2/2 lambda_hat[i] k[i,i];  k[i+1,i+1] = k[i,i] - dx/4 (lambda_hat[i] + lambda_hat[i+1])
     """
     lambda_hat_i = lambda_hat[b, i]
-    result = ti.Vector([0.0, 0.0])
-    if ti.static(scheme == 0):
-        result = ti.Vector([diagonal - 0.5 * dx * lambda_hat_i, diagonal - 0.25 * dx * (lambda_hat[b, i - 1] + lambda_hat_i)])
-    else:
-        result = ti.Vector([below_diagonal - 0.5 * dx * lambda_hat_i + 0.5 * dx * dx * lambda_hat_i * diagonal,
-                            diagonal - 0.25 * dx * (lambda_hat_i + lambda_hat[b, i + 1])])
+    # the neighbour the scheme reads: i - 1 (seed) or i + 1 (second order)
+    other = lambda_hat[b, i - 1] if ti.static(scheme == 0) else lambda_hat[b, i + 1]
+    return ti.Vector([row_end_below(lambda_hat_i, diagonal, below_diagonal, dx, scheme),
+                      row_end_diagonal(lambda_hat_i, other, diagonal, dx)])
+
+
+@ti.func
+def row_end_below(lambda_hat_i, diagonal, below_diagonal, dx, scheme: ti.template()):
+    """k[i+1, i] of :func:`kernel_row_ends` from values (numbers, or vectors of plants side by side)."""
+    result = diagonal - 0.5 * dx * lambda_hat_i
+    if ti.static(scheme != 0):
+        result = below_diagonal - 0.5 * dx * lambda_hat_i + 0.5 * dx * dx * lambda_hat_i * diagonal
     return result
+
+
+@ti.func
+def row_end_diagonal(lambda_hat_i, other, diagonal, dx):
+    """k[i+1, i+1] of :func:`kernel_row_ends` from values; ``other`` is lambda_hat at i - 1 (seed) or i + 1."""
+    return diagonal - 0.25 * dx * (lambda_hat_i + other)
 
 
 @ti.func
