@@ -1,0 +1,292 @@
+"""The closed loop with plants across SIMD lanes: the fd backend, kernel swept every step.
+
+The same step as :mod:`tisim.loop.kernels` (its docstring gives the order and the math), on a
+different layout: a thread owns a *group* of plants (:func:`tisim.loop.simd.group_lanes`), and every value of the
+loop at a node (lambda_hat, lambda, the sweep's factor, two rolling kernel rows, u, w_hat, A)
+is a ``ti.Vector`` of the group's plants side by side.  One vector instruction then advances
+every plant of the group (8 f64 or 16 f32 plants fill a 64-byte cache line and an AVX-512
+register), where the one-plant-per-thread kernel runs the sweep as scalar code.
+
+Per plant the arithmetic is the other path's, operation for operation (same partial sums,
+same order; fast_math is off), so a plant gives the same bits on either path, alone or in any
+group: Taichi's vector operations are elementwise.  Plants that are not there (padding up to
+a whole group) and plants that stop (diverged) ride along as zero lanes: their state is copied
+out when they stop, their lanes are zeroed, and zeros stay zeros (finite, never subnormal),
+so the other plants of the group are neither changed nor slowed.
+
+Layout (why a Taichi field and not an ndarray): the lanes live in one 1-D vector field that
+grows on demand (:func:`tisim.loop.simd.lane_field`).  On ndarrays Taichi computes each element's address in
+i32 and reloads the base pointer after every store, so LLVM cannot prove the 8 lanes of a
+vector contiguous and emits gathers (measured: 0.32 vs 0.65 Gcell/s for the same sweep).
+
+* CPU: group-major, ``(group, node, component)`` -- a group's values are one contiguous block
+  (about 50 kB at N = 101, mostly in L1) and its thread streams through it.
+* CUDA: component-major, ``(node, component, group)``, one plant per thread (lanes = 1) -- the
+  threads of a warp read neighbouring addresses (coalesced).  The kernels are the same code;
+  only the index function and the lane count differ.
+
+The state moves into the lanes at the start of each launch and back at its end (O(B N), once
+per chunk of thousands of steps); the logs are written plant by plant as on the other path.
+"""
+
+import taichi as ti
+
+from ..core.kernel import factor_of, first_diagonal_of, row_end_below, row_end_diagonal
+from ..core.transforms import forward_weight
+from .kernels import SCALARS
+
+__all__ = ["COMPONENTS", "Lanes", "ix", "group_row", "evaluate_group", "update_law", "plant_step", "control_law",
+           "log_state", "load_group", "store_plant"]
+
+#: Components of a node's lane vectors, in memory order: the row pass reads the first five.
+COMPONENTS = ("factor", "row0", "row1", "u", "A", "w_hat", "lambda_hat", "lam")
+_F, _R0, _R1, _U, _A, _W, _LH, _LAM = range(len(COMPONENTS))
+_C = len(COMPONENTS)
+_ROW = (_R0, _R1)  # kernel row i sits in _ROW[i % 2]: row i + 1 overwrites row i - 1 in place
+
+_NS = len(SCALARS)
+_COL = {name: SCALARS.index(name) for name in SCALARS}
+
+
+class Lanes:
+    """What the group functions know at compile time: the lane field, plants per group, their
+    vector type and the layout (``gpu``: component-major)."""
+
+    def __init__(self, field, lanes: int, precision: str, gpu: bool) -> None:
+        self.field, self.lanes, self.gpu = field, lanes, gpu
+        self.vec = ti.types.vector(lanes, ti.f64 if precision == "f64" else ti.f32)
+
+
+@ti.func
+def ix(lay: ti.template(), p, j, c):
+    """Index in ``lay.field`` of component c at node j of the group at ``p = (base, groups)``."""
+    index = p[0] + j * _C + c
+    if ti.static(lay.gpu):
+        index = p[0] + (j * _C + c) * p[1]
+    return index
+
+
+@ti.func
+def group_row(lay: ti.template(), p, i, dx, w_cur, diagonal_weight, last_weight, prev: ti.template(),
+              cur: ti.template(), scheme: ti.template()):
+    """Row i -> i+1 of the group's sweep, the forward integral of row i+1 and the adjoint share of
+    row i: :func:`tisim.loop.kernels.lane_row` on vectors of plants (same operations, same
+    order), row i+1 written over row i-1 (``prev``) in place.  Returns w_hat[i+1]."""
+    L = ti.static(lay.field)
+    left = L[ix(lay, p, 0, cur)]  # k[i, j-1], k[i, j] carried in registers along the row
+    middle = L[ix(lay, p, 1, cur)]
+    L[ix(lay, p, 0, prev)] = lay.vec(0.0)
+    t0, t1 = lay.vec(0.0), lay.vec(0.0)
+    for q in range((i - 1) // 2):
+        j = 2 * q + 1
+        r1 = L[ix(lay, p, j + 1, cur)]
+        r2 = L[ix(lay, p, j + 2, cur)]
+        v1 = -L[ix(lay, p, j, prev)] + (left + r1) * L[ix(lay, p, j, _F)]
+        v2 = -L[ix(lay, p, j + 1, prev)] + (middle + r2) * L[ix(lay, p, j + 1, _F)]
+        L[ix(lay, p, j, prev)] = v1
+        L[ix(lay, p, j + 1, prev)] = v2
+        t0 += v1 * L[ix(lay, p, j, _U)]
+        t1 += v2 * L[ix(lay, p, j + 1, _U)]
+        L[ix(lay, p, j, _A)] = L[ix(lay, p, j, _A)] + middle * w_cur
+        L[ix(lay, p, j + 1, _A)] = L[ix(lay, p, j + 1, _A)] + r1 * w_cur
+        left = r1
+        middle = r2
+    if (i - 1) % 2 == 1:
+        j = i - 1
+        value = -L[ix(lay, p, j, prev)] + (left + L[ix(lay, p, j + 1, cur)]) * L[ix(lay, p, j, _F)]
+        L[ix(lay, p, j, prev)] = value
+        t0 += value * L[ix(lay, p, j, _U)]
+        L[ix(lay, p, j, _A)] = L[ix(lay, p, j, _A)] + middle * w_cur
+    diagonal = L[ix(lay, p, i, cur)]
+    lambda_i = L[ix(lay, p, i, _LH)]
+    other = L[ix(lay, p, i - 1 if ti.static(scheme == 0) else i + 1, _LH)]
+    end_below = row_end_below(lambda_i, diagonal, L[ix(lay, p, i - 1, cur)], dx, scheme)
+    end_diagonal = row_end_diagonal(lambda_i, other, diagonal, dx)
+    L[ix(lay, p, i, prev)] = end_below
+    L[ix(lay, p, i + 1, prev)] = end_diagonal
+    L[ix(lay, p, i, _A)] = L[ix(lay, p, i, _A)] + diagonal_weight * diagonal * w_cur
+    u_next = L[ix(lay, p, i + 1, _U)]
+    total = (t0 + t1) + end_below * L[ix(lay, p, i, _U)] + last_weight * end_diagonal * u_next
+    w_next = u_next - dx * total
+    L[ix(lay, p, i + 1, _W)] = w_next
+    return w_next
+
+
+@ti.func
+def evaluate_group(lay: ti.template(), p, n, dx, scheme: ti.template(), quadrature: ti.template()):
+    """The group's sweep with w_hat and A (:func:`tisim.loop.kernels.evaluate_lanes` on vectors);
+    leaves w_hat, A and k(1, .) in the lanes and returns the component that holds k(1, .)."""
+    L = ti.static(lay.field)
+    for j in range(n):  # the rows need no clearing: each entry is written before it is read
+        L[ix(lay, p, j, _F)] = factor_of(L[ix(lay, p, j, _LH)], dx)
+        L[ix(lay, p, j, _A)] = lay.vec(0.0)
+    diagonal_weight = 1.0 if ti.static(quadrature == 0) else 0.5  # adjoint, node m at x_m
+    last_weight = 0.0 if ti.static(quadrature == 0) else 0.5  # forward, node j = m
+    k11 = first_diagonal_of(L[ix(lay, p, 0, _LH)], L[ix(lay, p, 1, _LH)], dx)
+    L[ix(lay, p, 0, _ROW[1])] = lay.vec(0.0)  # row 1 = (0, k11); row 0 is never read
+    L[ix(lay, p, 1, _ROW[1])] = k11
+    L[ix(lay, p, 0, _W)] = L[ix(lay, p, 0, _U)]
+    u1 = L[ix(lay, p, 1, _U)]
+    w_cur = u1 - dx * last_weight * k11 * u1
+    L[ix(lay, p, 1, _W)] = w_cur
+    i = 1
+    while i < n - 1:  # i odd here: row i in _ROW[1], row i + 1 goes over row i - 1 in _ROW[0]
+        for r in ti.static(range(2)):
+            if i + r < n - 1:
+                w_cur = group_row(lay, p, i + r, dx, w_cur, diagonal_weight, last_weight, _ROW[r % 2],
+                                  _ROW[(r + 1) % 2], scheme)
+        i += 2
+    # the last row's adjoint share (x_m = 1): seed weight 1 everywhere; trapezoid 1/2, none at x = 1
+    scale = w_cur if ti.static(quadrature == 0) else 0.5 * w_cur
+    last = _ROW[0] + (n - 1) % 2
+    for j in range(n):
+        k_last = L[ix(lay, p, j, last)]
+        adjoint = L[ix(lay, p, j, _A)]
+        if 0 < j < n - 1:
+            adjoint += k_last * scale
+        if ti.static(quadrature == 0):
+            if j == n - 1:
+                adjoint += k_last * w_cur
+        L[ix(lay, p, j, _A)] = adjoint
+    return last
+
+
+@ti.func
+def update_law(lay: ti.template(), p, n, dx, dt, gain, bar, quadrature: ti.template()):
+    """:func:`tisim.loop.kernels.update_law` on vectors, in place on the lanes' lambda_hat;
+    returns sum |lambda_hat^{n+1}| per plant."""
+    L = ti.static(lay.field)
+    w2 = lay.vec(0.0)
+    for j in range(n):
+        w = L[ix(lay, p, j, _W)]
+        w2 += forward_weight(j, n - 1, quadrature) * w * w
+    if ti.static(quadrature == 0):
+        w2 += L[ix(lay, p, n - 1, _W)] * L[ix(lay, p, n - 1, _W)]  # the seed sums every node
+    scale = gain / (1.0 + dx * w2)
+    size = lay.vec(0.0)
+    for j in range(n):
+        phi = scale * L[ix(lay, p, j, _U)] * (L[ix(lay, p, j, _W)] - dx * L[ix(lay, p, j, _A)])
+        current = L[ix(lay, p, j, _LH)]
+        phi = ti.select((ti.abs(current) >= bar) & (phi * current > 0), 0.0, phi)
+        updated = ti.min(ti.max(current + dt * phi, -bar), bar)
+        L[ix(lay, p, j, _LH)] = updated
+        size += ti.abs(updated)
+    return size
+
+
+@ti.func
+def plant_step(lay: ti.template(), p, n, ratio, dt):
+    """:func:`tisim.core.plant.ftcs_interior` on vectors, then u_0 = 0."""
+    L = ti.static(lay.field)
+    left = L[ix(lay, p, 0, _U)]
+    middle = L[ix(lay, p, 1, _U)]
+    for j in range(1, n - 1):
+        right = L[ix(lay, p, j + 1, _U)]
+        L[ix(lay, p, j, _U)] = middle + ratio * (left - 2.0 * middle + right) + dt * L[ix(lay, p, j, _LAM)] * middle
+        left = middle
+        middle = right
+    L[ix(lay, p, 0, _U)] = lay.vec(0.0)
+
+
+@ti.func
+def control_law(lay: ti.template(), p, n, dx, last, control, quadrature: ti.template()):
+    """:func:`tisim.loop.kernels.control_law` on vectors: U at x = 1 from k(1, .) (component
+    ``last``), written to u_{N-1}; returns (max |u|, sum |u|) per plant."""
+    L = ti.static(lay.field)
+    peak, size, integral = lay.vec(0.0), lay.vec(0.0), lay.vec(0.0)
+    for j in range(n - 1):
+        value = L[ix(lay, p, j, _U)]
+        peak = ti.max(peak, ti.abs(value))
+        size += ti.abs(value)
+        if control != 0:
+            integral += forward_weight(j, n - 1, quadrature) * L[ix(lay, p, j, last)] * value
+    boundary = lay.vec(0.0)
+    if control != 0:
+        k_end = L[ix(lay, p, n - 1, last)]
+        boundary = dx * integral / (1.0 - dx * forward_weight(n - 1, n - 1, quadrature) * k_end)
+    L[ix(lay, p, n - 1, _U)] = boundary
+    return ti.max(peak, ti.abs(boundary)), size + ti.abs(boundary)
+
+
+@ti.func
+def log_state(lay: ti.template(), p, g, entry, n, dx, gain, status: ti.template(), log_scalars: ti.template(),
+              log_u: ti.template(), log_lambda_hat: ti.template(), field_plants, batch):
+    """Log entry ``entry`` of the group's running plants (:func:`tisim.loop.kernels.log_state`:
+    the sums on vectors, then each plant's columns, and its fields if it is a field plant)."""
+    L = ti.static(lay.field)
+    u2, umax, e2, w2 = lay.vec(0.0), lay.vec(0.0), lay.vec(0.0), lay.vec(0.0)
+    for j in range(n):
+        u = L[ix(lay, p, j, _U)]
+        u2 += u * u
+        umax = ti.max(umax, ti.abs(u))
+        e = L[ix(lay, p, j, _LAM)] - L[ix(lay, p, j, _LH)]
+        e2 += e * e
+        w2 += L[ix(lay, p, j, _W)] * L[ix(lay, p, j, _W)]
+    u2 *= dx
+    e2 *= dx
+    w2 *= dx
+    boundary = L[ix(lay, p, n - 1, _U)]
+    fields = 0
+    for k in ti.static(range(lay.lanes)):
+        b = g * lay.lanes + k
+        if b < batch:
+            if status[2 * b] == 0:
+                s = (entry * batch + b) * _NS
+                log_scalars[s + _COL["U"]] = boundary[k]
+                log_scalars[s + _COL["u_l2"]] = ti.sqrt(u2[k])
+                log_scalars[s + _COL["u_max"]] = umax[k]
+                log_scalars[s + _COL["lambda_err_l2"]] = ti.sqrt(e2[k])
+                log_scalars[s + _COL["w_hat_l2"]] = ti.sqrt(w2[k])
+                log_scalars[s + _COL["lyapunov"]] = 0.5 * ti.log(1.0 + w2[k]) + e2[k] / (2.0 * gain)
+                if b < field_plants:
+                    fields += 1
+    if fields > 0:
+        for j in range(n):
+            u, lambda_hat = L[ix(lay, p, j, _U)], L[ix(lay, p, j, _LH)]
+            for k in ti.static(range(lay.lanes)):
+                b = g * lay.lanes + k
+                if b < field_plants:
+                    if status[2 * b] == 0:
+                        o = (entry * field_plants + b) * n
+                        log_u[o + j] = u[k]
+                        log_lambda_hat[o + j] = lambda_hat[k]
+
+
+@ti.func
+def load_group(lay: ti.template(), p, g, n, u: ti.template(), lam: ti.template(), lambda_hat: ti.template(),
+               status: ti.template(), batch):
+    """The group's running plants into the lanes (absent and stopped ones as zeros); returns how many run."""
+    L = ti.static(lay.field)
+    alive = 0
+    for k in ti.static(range(lay.lanes)):
+        b = g * lay.lanes + k
+        if b < batch:
+            if status[2 * b] == 0:
+                alive += 1
+    for j in range(n):
+        vu, vlam, vlh = lay.vec(0.0), lay.vec(0.0), lay.vec(0.0)
+        for k in ti.static(range(lay.lanes)):
+            b = g * lay.lanes + k
+            if b < batch:
+                if status[2 * b] == 0:
+                    vu[k] = u[b, j]
+                    vlam[k] = lam[b, j]
+                    vlh[k] = lambda_hat[b, j]
+        L[ix(lay, p, j, _U)] = vu
+        L[ix(lay, p, j, _LAM)] = vlam
+        L[ix(lay, p, j, _LH)] = vlh
+    return alive
+
+
+@ti.func
+def store_plant(lay: ti.template(), p, k: ti.template(), b, n, u: ti.template(), lambda_hat: ti.template(),
+                clear):
+    """Plant b (lane k) back to ``u`` and ``lambda_hat``; ``clear``: its lanes become zeros (it stopped)."""
+    L = ti.static(lay.field)
+    for j in range(n):
+        u[b, j] = L[ix(lay, p, j, _U)][k]
+        lambda_hat[b, j] = L[ix(lay, p, j, _LH)][k]
+        if clear:
+            L[ix(lay, p, j, _U)][k] = 0.0
+            L[ix(lay, p, j, _LH)][k] = 0.0
+            L[ix(lay, p, j, _LAM)][k] = 0.0
