@@ -28,8 +28,9 @@ from ..core.kernel import launch_solve, scheme_code, solve_kernel
 from ..core.metrics import triangle_rel_l2
 from ..core.transforms import quadrature_code
 from ..errors import InputError
-from .kernels import SCALARS, loop_kernel, loop_memory_per_plant
-from .state import LoopLogs, LoopState, RunState
+from .kernels import SCALARS, loop_memory_per_plant
+from .simd import use_simd
+from .state import LoopLogs, LoopState, RunState, chunk_kernel
 
 __all__ = ["BACKENDS", "SCALARS", "ClosedLoop", "LoopLogs", "LoopState", "Perturbation", "KernelFunction",
            "loop_memory_per_plant"]
@@ -193,8 +194,9 @@ class ClosedLoop:
         """
         if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
             raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
-        state = RunState(self, steps)
-        kernel = loop_kernel(self._scheme_id, self._quadrature_id, self.stored, ensure_initialized().precision)
+        simd = use_simd(self.stored, self.batch)
+        state = RunState(self, steps, simd=simd)
+        kernel = chunk_kernel(self, simd)
         if self.backend in ("frozen", "exact"):
             source = self.lambda_hat0 if self.backend == "frozen" else self.lam
             state.kernels[:] = launch_solve(source, self._scheme_id, check=False)

@@ -41,11 +41,12 @@ _FP = {name: FLOAT_PARAMS.index(name) for name in FLOAT_PARAMS}
 _IP = {name: INT_PARAMS.index(name) for name in INT_PARAMS}
 
 
-def use_simd(backend_name: str, update_every: int, batch: int) -> bool:
-    """Whether a loop takes the SIMD path: the fd backend sweeping every step, from SIMD_MIN_BATCH
-    plants (always on CUDA).  ``TISIM_LOOP=simd`` forces it for every fd loop with update_every = 1,
-    ``TISIM_LOOP=plant`` turns it off (the tests and benchmarks compare the two paths this way)."""
-    if backend_name != "fd" or update_every != 1:
+def use_simd(stored: bool, batch: int) -> bool:
+    """Whether a loop takes the SIMD path: one that stores no kernel (the fd backend sweeping every
+    step, unperturbed), from SIMD_MIN_BATCH plants on (always on CUDA).  ``TISIM_LOOP=simd`` forces
+    it for every such loop, ``TISIM_LOOP=plant`` turns it off (the tests and benchmarks compare the
+    two paths this way)."""
+    if stored:
         return False
     choice = os.environ.get("TISIM_LOOP", "auto")
     if choice not in ("auto", "simd", "plant"):

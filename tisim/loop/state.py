@@ -12,12 +12,21 @@ from ..core import checks
 from ..core.backend import ensure_initialized
 from ..core.kernel import launch_solve
 from .kernels import FLOAT_PARAMS, INT_PARAMS, LANES, SCALARS, SCRATCH_ROWS, loop_kernel
+from .simd import simd_loop_kernel, use_simd
 from .stored import perturb_stride
 
 if TYPE_CHECKING:
     from .closed_loop import ClosedLoop
 
-__all__ = ["LoopLogs", "RunState", "LoopState"]
+__all__ = ["LoopLogs", "RunState", "LoopState", "chunk_kernel"]
+
+
+def chunk_kernel(loop: ClosedLoop, simd: bool):
+    """The chunk kernel a run launches: the SIMD path (:mod:`tisim.loop.simd`, plants across vector
+    lanes) where :func:`tisim.loop.simd.use_simd` says so, else one plant per thread; same arguments."""
+    if simd:
+        return simd_loop_kernel(loop._scheme_id, loop._quadrature_id)
+    return loop_kernel(loop._scheme_id, loop._quadrature_id, loop.stored, ensure_initialized().precision)
 
 
 @dataclass
@@ -46,24 +55,24 @@ class LoopLogs:
 class RunState:
     """The arrays of one run: state, scratch, stored kernels, parameters, status and logs."""
 
-    def __init__(self, loop: ClosedLoop, steps: int) -> None:
+    def __init__(self, loop: ClosedLoop, steps: int, *, simd: bool = False) -> None:
         batch, n, dtype = loop.batch, loop.grid.nx, loop._dtype
         self.batch, self.nx, self.field_plants, self.log_every = batch, n, loop.field_plants, loop.log_every
         self.entries = steps // loop.log_every + 1
         self.u = loop.u0.copy()
         self.lambda_hat = loop.lambda_hat0.copy()
-        scratch = batch * SCRATCH_ROWS * n
+        scratch = 0 if simd else batch * SCRATCH_ROWS * n  # the SIMD path keeps its scratch in its lane field
         # per-plant scratch, then (stored backends) the B kernels and the sweep's factor rows
         perturbation = loop.perturbation
         records = batch * perturb_stride(n) if perturbation is not None else 0
-        self.work = np.zeros(scratch + (batch * (n * n + n) if loop.stored else 0) + records, dtype=dtype)
+        self.work = np.zeros(max(1, scratch + (batch * (n * n + n) if loop.stored else 0) + records), dtype=dtype)
         if perturbation is not None:  # after the kernels and factor rows: eps, relative, phi per plant
             view = self.work[scratch + batch * (n * n + n):].reshape(batch, perturb_stride(n))
             view[:, 0], view[:, 1] = perturbation.eps, perturbation.relative
             if perturbation.fields is not None:
                 view[:, 2:] = perturbation.fields.reshape(batch, n * n)
         self.kernels = self.work[scratch : scratch + batch * n * n].reshape(batch, n, n) if loop.stored else None
-        self.lanes = np.zeros((1 if loop.stored else batch * n, LANES), dtype=dtype)  # the fd path's scratch
+        self.lanes = np.zeros((1 if loop.stored or simd else batch * n, LANES), dtype=dtype)  # the fd path's scratch
         self.log_scalars = np.full(self.entries * batch * len(SCALARS), np.nan, dtype=dtype)
         self.log_u = np.full(max(self.entries * loop.field_plants * n, 1), np.nan, dtype=dtype)
         self.log_lambda_hat = np.full_like(self.log_u, np.nan)
@@ -120,13 +129,14 @@ class LoopState:
 
     def __init__(self, loop: ClosedLoop) -> None:
         self.loop = loop
-        self._run = run = RunState(loop, 0)
+        simd = use_simd(loop.stored, loop.batch)
+        self._run = run = RunState(loop, 0, simd=simd)
         for name in ("no_logs", "inputs"):
             run.iparams[INT_PARAMS.index(name)] = 1
         self.u, self.lambda_hat, self.inputs = run.u, run.lambda_hat, run.inputs
         self.lam = loop.lam.copy()
         self.step = 0
-        self._kernel = loop_kernel(loop._scheme_id, loop._quadrature_id, loop.stored, ensure_initialized().precision)
+        self._kernel = chunk_kernel(loop, simd)
         self._refresh = loop.backend == "neural"
         self.reset_plants(np.arange(loop.batch))
 
