@@ -227,7 +227,7 @@ def log_state(lay: ti.template(), p, g, entry, n, dx, gain, status: ti.template(
     w2 *= dx
     boundary = L[ix(lay, p, n - 1, _U)]
     fields = 0
-    for k in ti.static(range(lay.lanes)):
+    for k in range(lay.lanes):
         b = g * lay.lanes + k
         if b < batch:
             if status[2 * b] == 0:
@@ -243,7 +243,7 @@ def log_state(lay: ti.template(), p, g, entry, n, dx, gain, status: ti.template(
     if fields > 0:
         for j in range(n):
             u, lambda_hat = L[ix(lay, p, j, _U)], L[ix(lay, p, j, _LH)]
-            for k in ti.static(range(lay.lanes)):
+            for k in range(lay.lanes):
                 b = g * lay.lanes + k
                 if b < field_plants:
                     if status[2 * b] == 0:
@@ -258,14 +258,14 @@ def load_group(lay: ti.template(), p, g, n, u: ti.template(), lam: ti.template()
     """The group's running plants into the lanes (absent and stopped ones as zeros); returns how many run."""
     L = ti.static(lay.field)
     alive = 0
-    for k in ti.static(range(lay.lanes)):
+    for k in range(lay.lanes):
         b = g * lay.lanes + k
         if b < batch:
             if status[2 * b] == 0:
                 alive += 1
     for j in range(n):
         vu, vlam, vlh = lay.vec(0.0), lay.vec(0.0), lay.vec(0.0)
-        for k in ti.static(range(lay.lanes)):
+        for k in range(lay.lanes):
             b = g * lay.lanes + k
             if b < batch:
                 if status[2 * b] == 0:
@@ -279,7 +279,7 @@ def load_group(lay: ti.template(), p, g, n, u: ti.template(), lam: ti.template()
 
 
 @ti.func
-def store_plant(lay: ti.template(), p, k: ti.template(), b, n, u: ti.template(), lambda_hat: ti.template(),
+def store_plant(lay: ti.template(), p, k, b, n, u: ti.template(), lambda_hat: ti.template(),
                 clear):
     """Plant b (lane k) back to ``u`` and ``lambda_hat``; ``clear``: its lanes become zeros (it stopped)."""
     L = ti.static(lay.field)

@@ -132,7 +132,7 @@ def advance_group(lay: ti.template(), g, n, dx, fparams: ti.template(), iparams:
                 plant_step(lay, p, n, ratio, dt)
                 peak, u_size = control_law(lay, p, n, dx, last, control, quadrature)
                 size += u_size
-                for k in ti.static(range(lay.lanes)):
+                for k in range(lay.lanes):
                     b = g * lay.lanes + k
                     if b < batch:
                         if status[2 * b] == 0:
@@ -141,7 +141,7 @@ def advance_group(lay: ti.template(), g, n, dx, fparams: ti.template(), iparams:
                                 status[2 * b + 1] = step + 1
                                 store_plant(lay, p, k, b, n, u, lambda_hat, True)
                                 alive -= 1
-    for k in ti.static(range(lay.lanes)):
+    for k in range(lay.lanes):
         b = g * lay.lanes + k
         if b < batch:
             if status[2 * b] == 0:
