@@ -35,7 +35,7 @@ from ..core.kernel import factor_of, first_diagonal_of, row_end_below, row_end_d
 from ..core.transforms import forward_weight
 from .kernels import SCALARS
 
-__all__ = ["COMPONENTS", "Lanes", "ix", "group_row", "evaluate_group", "update_law", "plant_step", "control_law",
+__all__ = ["COMPONENTS", "Lanes", "ix", "group_row", "evaluate_group", "update_law", "clear_adjoint", "control_law",
            "log_state", "load_group", "store_plant"]
 
 #: Components of a node's lane vectors, in memory order: the row pass reads the first five.
@@ -67,11 +67,12 @@ def ix(lay: ti.template(), p, j, c):
 
 
 @ti.func
-def group_row(lay: ti.template(), p, i, dx, w_cur, diagonal_weight, last_weight, prev: ti.template(),
-              cur: ti.template(), scheme: ti.template()):
+def group_row(lay: ti.template(), p, n, i, dx, w_cur, w2, diagonal_weight, last_weight, prev: ti.template(),
+              cur: ti.template(), scheme: ti.template(), quadrature: ti.template()):
     """Row i -> i+1 of the group's sweep, the forward integral of row i+1 and the adjoint share of
     row i: :func:`tisim.loop.kernels.lane_row` on vectors of plants (same operations, same
-    order), row i+1 written over row i-1 (``prev``) in place.  Returns w_hat[i+1]."""
+    order), row i+1 written over row i-1 (``prev``) in place.  Returns w_hat[i+1] and the update
+    law's sum of w_hat^2 carried on to node i+1 (the order of :func:`tisim.loop.kernels.update_law`)."""
     L = ti.static(lay.field)
     left = L[ix(lay, p, 0, cur)]  # k[i, j-1], k[i, j] carried in registers along the row
     middle = L[ix(lay, p, 1, cur)]
@@ -109,93 +110,96 @@ def group_row(lay: ti.template(), p, i, dx, w_cur, diagonal_weight, last_weight,
     total = (t0 + t1) + end_below * L[ix(lay, p, i, _U)] + last_weight * end_diagonal * u_next
     w_next = u_next - dx * total
     L[ix(lay, p, i + 1, _W)] = w_next
-    return w_next
+    return w_next, w2 + forward_weight(i + 1, n - 1, quadrature) * w_next * w_next
 
 
 @ti.func
 def evaluate_group(lay: ti.template(), p, n, dx, scheme: ti.template(), quadrature: ti.template()):
-    """The group's sweep with w_hat and A (:func:`tisim.loop.kernels.evaluate_lanes` on vectors);
-    leaves w_hat, A and k(1, .) in the lanes and returns the component that holds k(1, .)."""
+    """The group's sweep with w_hat and A (:func:`tisim.loop.kernels.evaluate_lanes` on vectors),
+    on the factors and zeroed A that :func:`load_group` or the last :func:`update_law` left.
+
+    Leaves w_hat and k(1, .) in the lanes and A short of the last row's share, which
+    :func:`update_law` adds as it reads A.  Returns the component holding k(1, .), w_hat(1) and
+    the update law's sum of w_hat^2 (one pass fewer each)."""
     L = ti.static(lay.field)
-    for j in range(n):  # the rows need no clearing: each entry is written before it is read
-        L[ix(lay, p, j, _F)] = factor_of(L[ix(lay, p, j, _LH)], dx)
-        L[ix(lay, p, j, _A)] = lay.vec(0.0)
-    diagonal_weight = 1.0 if ti.static(quadrature == 0) else 0.5  # adjoint, node m at x_m
     last_weight = 0.0 if ti.static(quadrature == 0) else 0.5  # forward, node j = m
     k11 = first_diagonal_of(L[ix(lay, p, 0, _LH)], L[ix(lay, p, 1, _LH)], dx)
-    L[ix(lay, p, 0, _ROW[1])] = lay.vec(0.0)  # row 1 = (0, k11); row 0 is never read
+    L[ix(lay, p, 0, _ROW[1])] = lay.vec(0.0)  # row 1 = (0, k11); no other entry is read before it is written
     L[ix(lay, p, 1, _ROW[1])] = k11
-    L[ix(lay, p, 0, _W)] = L[ix(lay, p, 0, _U)]
+    w0 = L[ix(lay, p, 0, _U)]  # k(0, 0) = 0: w(0) = u(0), no adjoint share
+    L[ix(lay, p, 0, _W)] = w0
     u1 = L[ix(lay, p, 1, _U)]
     w_cur = u1 - dx * last_weight * k11 * u1
     L[ix(lay, p, 1, _W)] = w_cur
+    w2 = lay.vec(0.0)
+    w2 += forward_weight(0, n - 1, quadrature) * w0 * w0
+    w2 += forward_weight(1, n - 1, quadrature) * w_cur * w_cur
     i = 1
     while i < n - 1:  # i odd here: row i in _ROW[1], row i + 1 goes over row i - 1 in _ROW[0]
         for r in ti.static(range(2)):
             if i + r < n - 1:
-                w_cur = group_row(lay, p, i + r, dx, w_cur, diagonal_weight, last_weight, _ROW[r % 2],
-                                  _ROW[(r + 1) % 2], scheme)
+                w_cur, w2 = group_row(lay, p, n, i + r, dx, w_cur, w2, 1.0 if ti.static(quadrature == 0) else 0.5,
+                                      last_weight, _ROW[r % 2], _ROW[(r + 1) % 2], scheme, quadrature)
         i += 2
-    # the last row's adjoint share (x_m = 1): seed weight 1 everywhere; trapezoid 1/2, none at x = 1
-    scale = w_cur if ti.static(quadrature == 0) else 0.5 * w_cur
-    last = _ROW[0] + (n - 1) % 2
-    for j in range(n):
-        k_last = L[ix(lay, p, j, last)]
-        adjoint = L[ix(lay, p, j, _A)]
-        if 0 < j < n - 1:
-            adjoint += k_last * scale
-        if ti.static(quadrature == 0):
-            if j == n - 1:
-                adjoint += k_last * w_cur
-        L[ix(lay, p, j, _A)] = adjoint
-    return last
+    return _ROW[0] + (n - 1) % 2, w_cur, w2
 
 
 @ti.func
-def update_law(lay: ti.template(), p, n, dx, dt, gain, bar, quadrature: ti.template()):
-    """:func:`tisim.loop.kernels.update_law` on vectors, in place on the lanes' lambda_hat;
-    returns sum |lambda_hat^{n+1}| per plant."""
+def update_law(lay: ti.template(), p, n, dx, dt, gain, bar, last, w_last, w2, quadrature: ti.template()):
+    """:func:`tisim.loop.kernels.update_law` on vectors, in place on the lanes' lambda_hat, in one pass
+    with the last row's adjoint share (``evaluate_lanes``' closing pass: k(1, .) in component
+    ``last``, w_hat(1) = ``w_last``) and the next sweep's factors and zeroed A.  ``w2``: the sum of
+    w_hat^2 from the sweep.  Returns sum |lambda_hat^{n+1}| per plant."""
     L = ti.static(lay.field)
-    w2 = lay.vec(0.0)
-    for j in range(n):
-        w = L[ix(lay, p, j, _W)]
-        w2 += forward_weight(j, n - 1, quadrature) * w * w
     if ti.static(quadrature == 0):
         w2 += L[ix(lay, p, n - 1, _W)] * L[ix(lay, p, n - 1, _W)]  # the seed sums every node
     scale = gain / (1.0 + dx * w2)
+    share = w_last if ti.static(quadrature == 0) else 0.5 * w_last  # last row: seed 1; trapezoid 1/2, 0 at x = 1
     size = lay.vec(0.0)
     for j in range(n):
-        phi = scale * L[ix(lay, p, j, _U)] * (L[ix(lay, p, j, _W)] - dx * L[ix(lay, p, j, _A)])
+        adjoint = L[ix(lay, p, j, _A)]
+        if 0 < j < n - 1:
+            adjoint += L[ix(lay, p, j, last)] * share
+        if ti.static(quadrature == 0):
+            if j == n - 1:
+                adjoint += L[ix(lay, p, j, last)] * w_last
+        phi = scale * L[ix(lay, p, j, _U)] * (L[ix(lay, p, j, _W)] - dx * adjoint)
         current = L[ix(lay, p, j, _LH)]
         phi = ti.select((ti.abs(current) >= bar) & (phi * current > 0), 0.0, phi)
         updated = ti.min(ti.max(current + dt * phi, -bar), bar)
         L[ix(lay, p, j, _LH)] = updated
+        L[ix(lay, p, j, _F)] = factor_of(updated, dx)
+        L[ix(lay, p, j, _A)] = lay.vec(0.0)
         size += ti.abs(updated)
     return size
 
 
 @ti.func
-def plant_step(lay: ti.template(), p, n, ratio, dt):
-    """:func:`tisim.core.plant.ftcs_interior` on vectors, then u_0 = 0."""
-    L = ti.static(lay.field)
-    left = L[ix(lay, p, 0, _U)]
-    middle = L[ix(lay, p, 1, _U)]
-    for j in range(1, n - 1):
-        right = L[ix(lay, p, j + 1, _U)]
-        L[ix(lay, p, j, _U)] = middle + ratio * (left - 2.0 * middle + right) + dt * L[ix(lay, p, j, _LAM)] * middle
-        left = middle
-        middle = right
-    L[ix(lay, p, 0, _U)] = lay.vec(0.0)
+def clear_adjoint(lay: ti.template(), p, n):
+    """A = 0 for the next sweep, where no update law ran (lambda_hat, so the factors, unchanged)."""
+    for j in range(n):
+        lay.field[ix(lay, p, j, _A)] = lay.vec(0.0)
 
 
 @ti.func
-def control_law(lay: ti.template(), p, n, dx, last, control, quadrature: ti.template()):
-    """:func:`tisim.loop.kernels.control_law` on vectors: U at x = 1 from k(1, .) (component
-    ``last``), written to u_{N-1}; returns (max |u|, sum |u|) per plant."""
+def control_law(lay: ti.template(), p, n, dx, ratio, dt, last, control, quadrature: ti.template()):
+    """The FTCS step of the interior (:func:`tisim.core.plant.ftcs_interior`), u_0 = 0, and the control
+    law (:func:`tisim.loop.kernels.control_law`: U from k(1, .) in component ``last``, written to
+    u_{N-1}) in one pass, on vectors.  Returns (max |u|, sum |u|) per plant."""
     L = ti.static(lay.field)
-    peak, size, integral = lay.vec(0.0), lay.vec(0.0), lay.vec(0.0)
-    for j in range(n - 1):
-        value = L[ix(lay, p, j, _U)]
+    left = L[ix(lay, p, 0, _U)]
+    middle = L[ix(lay, p, 1, _U)]
+    zero = lay.vec(0.0)
+    L[ix(lay, p, 0, _U)] = zero
+    peak, size, integral = ti.max(zero, ti.abs(zero)), zero + ti.abs(zero), zero  # node 0 of the control sums
+    if control != 0:
+        integral += forward_weight(0, n - 1, quadrature) * L[ix(lay, p, 0, last)] * zero
+    for j in range(1, n - 1):
+        right = L[ix(lay, p, j + 1, _U)]
+        value = middle + ratio * (left - 2.0 * middle + right) + dt * L[ix(lay, p, j, _LAM)] * middle
+        L[ix(lay, p, j, _U)] = value
+        left = middle
+        middle = right
         peak = ti.max(peak, ti.abs(value))
         size += ti.abs(value)
         if control != 0:
@@ -253,9 +257,10 @@ def log_state(lay: ti.template(), p, g, entry, n, dx, gain, status: ti.template(
 
 
 @ti.func
-def load_group(lay: ti.template(), p, g, n, u: ti.template(), lam: ti.template(), lambda_hat: ti.template(),
+def load_group(lay: ti.template(), p, g, n, dx, u: ti.template(), lam: ti.template(), lambda_hat: ti.template(),
                status: ti.template(), batch):
-    """The group's running plants into the lanes (absent and stopped ones as zeros); returns how many run."""
+    """The group's running plants into the lanes (absent and stopped ones as zeros), with the first
+    sweep's factors and zeroed A; returns how many run."""
     L = ti.static(lay.field)
     alive = 0
     for k in range(lay.lanes):
@@ -275,6 +280,8 @@ def load_group(lay: ti.template(), p, g, n, u: ti.template(), lam: ti.template()
         L[ix(lay, p, j, _U)] = vu
         L[ix(lay, p, j, _LAM)] = vlam
         L[ix(lay, p, j, _LH)] = vlh
+        L[ix(lay, p, j, _F)] = factor_of(vlh, dx)
+        L[ix(lay, p, j, _A)] = lay.vec(0.0)
     return alive
 
 
@@ -286,7 +293,8 @@ def store_plant(lay: ti.template(), p, k, b, n, u: ti.template(), lambda_hat: ti
     for j in range(n):
         u[b, j] = L[ix(lay, p, j, _U)][k]
         lambda_hat[b, j] = L[ix(lay, p, j, _LH)][k]
-        if clear:
+        if clear:  # a zero plant: lambda_hat = 0, factor 1, so every value it computes is 0
             L[ix(lay, p, j, _U)][k] = 0.0
             L[ix(lay, p, j, _LH)][k] = 0.0
             L[ix(lay, p, j, _LAM)][k] = 0.0
+            L[ix(lay, p, j, _F)][k] = 1.0

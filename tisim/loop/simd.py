@@ -18,11 +18,11 @@ from .kernels import FLOAT_PARAMS, INT_PARAMS
 from .kernels_simd import (
     COMPONENTS,
     Lanes,
+    clear_adjoint,
     control_law,
     evaluate_group,
     load_group,
     log_state,
-    plant_step,
     store_plant,
     update_law,
 )
@@ -115,22 +115,23 @@ def advance_group(lay: ti.template(), g, n, dx, fparams: ti.template(), iparams:
     adapt, control, field_plants = iparams[_IP["adapt"]], iparams[_IP["control"]], iparams[_IP["field_plants"]]
     ratio = dt / (dx * dx)
     p = ti.Vector([g if ti.static(lay.gpu) else g * n * _C, groups])
-    alive = load_group(lay, p, g, n, u, lam, lambda_hat, status, batch)
+    alive = load_group(lay, p, g, n, dx, u, lam, lambda_hat, status, batch)
     last_step = n1 + (1 if final != 0 else 0)
     for step in range(n0, last_step):
         if alive > 0:
             due = step % log_every == 0
             advancing = step < n1
-            last = evaluate_group(lay, p, n, dx, scheme, quadrature)
+            last, w_last, w2 = evaluate_group(lay, p, n, dx, scheme, quadrature)
             if due:
                 log_state(lay, p, g, step // log_every, n, dx, gain, status, log_scalars, log_u, log_lambda_hat,
                           field_plants, batch)
             if advancing:
                 size = lay.vec(0.0)
                 if adapt != 0:
-                    size = update_law(lay, p, n, dx, dt, gain, bar, quadrature)
-                plant_step(lay, p, n, ratio, dt)
-                peak, u_size = control_law(lay, p, n, dx, last, control, quadrature)
+                    size = update_law(lay, p, n, dx, dt, gain, bar, last, w_last, w2, quadrature)
+                else:
+                    clear_adjoint(lay, p, n)
+                peak, u_size = control_law(lay, p, n, dx, ratio, dt, last, control, quadrature)
                 size += u_size
                 for k in range(lay.lanes):
                     b = g * lay.lanes + k
