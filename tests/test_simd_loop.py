@@ -108,10 +108,10 @@ def test_a_diverging_plant_stops_alone_in_its_group(monkeypatch):
 def test_the_lane_field_grows_and_old_loops_still_run(monkeypatch):
     small = _loop(9, 5, "seed", "seed")
     before = _run("simd", monkeypatch, small, 50)
-    vectors = simd.lane_field(runtime().precision, simd.group_lanes("f64", runtime().arch), 1)[1]
-    big = _loop(9, 8 * (vectors // (9 * 8)) + 8, "seed", "seed")  # one group more than the field holds
+    nodes = simd.lane_field(runtime().precision, simd.group_lanes("f64", runtime().arch), 1)[1]
+    big = _loop(9, 8 * (nodes // 9) + 8, "seed", "seed")  # one group more than the field holds
     grown = _run("simd", monkeypatch, big, 20)
-    assert simd.lane_field(runtime().precision, simd.group_lanes("f64", runtime().arch), 1)[1] > vectors
+    assert simd.lane_field(runtime().precision, simd.group_lanes("f64", runtime().arch), 1)[1] > nodes
     np.testing.assert_array_equal(grown.final_u[:5], _run("plant", monkeypatch, big, 20).final_u[:5])
     _assert_same(before, _run("simd", monkeypatch, small, 50))
 

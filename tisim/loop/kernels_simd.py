@@ -14,16 +14,18 @@ a whole group) and plants that stop (diverged) ride along as zero lanes: their s
 out when they stop, their lanes are zeroed, and zeros stay zeros (finite, never subnormal),
 so the other plants of the group are neither changed nor slowed.
 
-Layout (why a Taichi field and not an ndarray): the lanes live in one 1-D vector field that
-grows on demand (:func:`tisim.loop.simd.lane_field`).  On ndarrays Taichi computes each element's address in
-i32 and reloads the base pointer after every store, so LLVM cannot prove the 8 lanes of a
-vector contiguous and emits gathers (measured: 0.32 vs 0.65 Gcell/s for the same sweep).
+Layout (why a Taichi field and not an ndarray): the lanes live in one vector field indexed
+``[node, component]`` that grows on demand (:func:`tisim.loop.simd.lane_field`).  On ndarrays
+Taichi computes each element's address in i32 and reloads the base pointer after every store,
+so LLVM cannot prove the lanes of a vector contiguous and emits gathers (measured: 0.32 vs
+0.65 Gcell/s for the same sweep); the field's two nested dense levels put a node's components
+at constant offsets from one address per node (another 1.2-1.5x against one flat index).
 
-* CPU: group-major, ``(group, node, component)`` -- a group's values are one contiguous block
-  (about 50 kB at N = 101, mostly in L1) and its thread streams through it.
-* CUDA: component-major, ``(node, component, group)``, one plant per thread (lanes = 1) -- the
-  threads of a warp read neighbouring addresses (coalesced).  The kernels are the same code;
-  only the index function and the lane count differ.
+* CPU: node-major, a group's nodes one after another (:func:`nd`) -- a group's values are one
+  contiguous block (about 50 kB at N = 101, mostly in L1) and its thread streams through it.
+* CUDA: component-major, the groups' node j side by side, one plant per thread (lanes = 1) --
+  the threads of a warp read neighbouring addresses (coalesced).  The kernels are the same
+  code; only the node index, the field's level order and the lane count differ.
 
 The state moves into the lanes at the start of each launch and back at its end (O(B N), once
 per chunk of thousands of steps); the logs are written plant by plant as on the other path.
@@ -35,7 +37,7 @@ from ..core.kernel import factor_of, first_diagonal_of, row_end_below, row_end_d
 from ..core.transforms import forward_weight
 from .kernels import SCALARS
 
-__all__ = ["COMPONENTS", "Lanes", "ix", "group_row", "evaluate_group", "update_law", "clear_adjoint", "control_law",
+__all__ = ["COMPONENTS", "Lanes", "nd", "group_row", "evaluate_group", "update_law", "clear_adjoint", "control_law",
            "log_state", "load_group", "store_plant"]
 
 #: Components of a node's lane vectors, in memory order: the row pass reads the first five.
@@ -58,12 +60,13 @@ class Lanes:
 
 
 @ti.func
-def ix(lay: ti.template(), p, j, c):
-    """Index in ``lay.field`` of component c at node j of the group at ``p = (base, groups)``."""
-    index = p[0] + j * _C + c
+def nd(lay: ti.template(), p, j):
+    """Row in ``lay.field`` of node j of the group at ``p``: ``p = (g N, groups)`` on the CPU
+    (a group's nodes one after another), ``(g, groups)`` on CUDA (the groups' node j side by side)."""
+    row = p[0] + j
     if ti.static(lay.gpu):
-        index = p[0] + (j * _C + c) * p[1]
-    return index
+        row = j * p[1] + p[0]
+    return row
 
 
 @ti.func
@@ -74,42 +77,42 @@ def group_row(lay: ti.template(), p, n, i, dx, w_cur, w2, diagonal_weight, last_
     order), row i+1 written over row i-1 (``prev``) in place.  Returns w_hat[i+1] and the update
     law's sum of w_hat^2 carried on to node i+1 (the order of :func:`tisim.loop.kernels.update_law`)."""
     L = ti.static(lay.field)
-    left = L[ix(lay, p, 0, cur)]  # k[i, j-1], k[i, j] carried in registers along the row
-    middle = L[ix(lay, p, 1, cur)]
-    L[ix(lay, p, 0, prev)] = lay.vec(0.0)
+    left = L[nd(lay, p, 0), cur]  # k[i, j-1], k[i, j] carried in registers along the row
+    middle = L[nd(lay, p, 1), cur]
+    L[nd(lay, p, 0), prev] = lay.vec(0.0)
     t0, t1 = lay.vec(0.0), lay.vec(0.0)
     for q in range((i - 1) // 2):
         j = 2 * q + 1
-        r1 = L[ix(lay, p, j + 1, cur)]
-        r2 = L[ix(lay, p, j + 2, cur)]
-        v1 = -L[ix(lay, p, j, prev)] + (left + r1) * L[ix(lay, p, j, _F)]
-        v2 = -L[ix(lay, p, j + 1, prev)] + (middle + r2) * L[ix(lay, p, j + 1, _F)]
-        L[ix(lay, p, j, prev)] = v1
-        L[ix(lay, p, j + 1, prev)] = v2
-        t0 += v1 * L[ix(lay, p, j, _U)]
-        t1 += v2 * L[ix(lay, p, j + 1, _U)]
-        L[ix(lay, p, j, _A)] = L[ix(lay, p, j, _A)] + middle * w_cur
-        L[ix(lay, p, j + 1, _A)] = L[ix(lay, p, j + 1, _A)] + r1 * w_cur
+        r1 = L[nd(lay, p, j + 1), cur]
+        r2 = L[nd(lay, p, j + 2), cur]
+        v1 = -L[nd(lay, p, j), prev] + (left + r1) * L[nd(lay, p, j), _F]
+        v2 = -L[nd(lay, p, j + 1), prev] + (middle + r2) * L[nd(lay, p, j + 1), _F]
+        L[nd(lay, p, j), prev] = v1
+        L[nd(lay, p, j + 1), prev] = v2
+        t0 += v1 * L[nd(lay, p, j), _U]
+        t1 += v2 * L[nd(lay, p, j + 1), _U]
+        L[nd(lay, p, j), _A] = L[nd(lay, p, j), _A] + middle * w_cur
+        L[nd(lay, p, j + 1), _A] = L[nd(lay, p, j + 1), _A] + r1 * w_cur
         left = r1
         middle = r2
     if (i - 1) % 2 == 1:
         j = i - 1
-        value = -L[ix(lay, p, j, prev)] + (left + L[ix(lay, p, j + 1, cur)]) * L[ix(lay, p, j, _F)]
-        L[ix(lay, p, j, prev)] = value
-        t0 += value * L[ix(lay, p, j, _U)]
-        L[ix(lay, p, j, _A)] = L[ix(lay, p, j, _A)] + middle * w_cur
-    diagonal = L[ix(lay, p, i, cur)]
-    lambda_i = L[ix(lay, p, i, _LH)]
-    other = L[ix(lay, p, i - 1 if ti.static(scheme == 0) else i + 1, _LH)]
-    end_below = row_end_below(lambda_i, diagonal, L[ix(lay, p, i - 1, cur)], dx, scheme)
+        value = -L[nd(lay, p, j), prev] + (left + L[nd(lay, p, j + 1), cur]) * L[nd(lay, p, j), _F]
+        L[nd(lay, p, j), prev] = value
+        t0 += value * L[nd(lay, p, j), _U]
+        L[nd(lay, p, j), _A] = L[nd(lay, p, j), _A] + middle * w_cur
+    diagonal = L[nd(lay, p, i), cur]
+    lambda_i = L[nd(lay, p, i), _LH]
+    other = L[nd(lay, p, i - 1 if ti.static(scheme == 0) else i + 1), _LH]
+    end_below = row_end_below(lambda_i, diagonal, L[nd(lay, p, i - 1), cur], dx, scheme)
     end_diagonal = row_end_diagonal(lambda_i, other, diagonal, dx)
-    L[ix(lay, p, i, prev)] = end_below
-    L[ix(lay, p, i + 1, prev)] = end_diagonal
-    L[ix(lay, p, i, _A)] = L[ix(lay, p, i, _A)] + diagonal_weight * diagonal * w_cur
-    u_next = L[ix(lay, p, i + 1, _U)]
-    total = (t0 + t1) + end_below * L[ix(lay, p, i, _U)] + last_weight * end_diagonal * u_next
+    L[nd(lay, p, i), prev] = end_below
+    L[nd(lay, p, i + 1), prev] = end_diagonal
+    L[nd(lay, p, i), _A] = L[nd(lay, p, i), _A] + diagonal_weight * diagonal * w_cur
+    u_next = L[nd(lay, p, i + 1), _U]
+    total = (t0 + t1) + end_below * L[nd(lay, p, i), _U] + last_weight * end_diagonal * u_next
     w_next = u_next - dx * total
-    L[ix(lay, p, i + 1, _W)] = w_next
+    L[nd(lay, p, i + 1), _W] = w_next
     return w_next, w2 + forward_weight(i + 1, n - 1, quadrature) * w_next * w_next
 
 
@@ -123,14 +126,14 @@ def evaluate_group(lay: ti.template(), p, n, dx, scheme: ti.template(), quadratu
     the update law's sum of w_hat^2 (one pass fewer each)."""
     L = ti.static(lay.field)
     last_weight = 0.0 if ti.static(quadrature == 0) else 0.5  # forward, node j = m
-    k11 = first_diagonal_of(L[ix(lay, p, 0, _LH)], L[ix(lay, p, 1, _LH)], dx)
-    L[ix(lay, p, 0, _ROW[1])] = lay.vec(0.0)  # row 1 = (0, k11); no other entry is read before it is written
-    L[ix(lay, p, 1, _ROW[1])] = k11
-    w0 = L[ix(lay, p, 0, _U)]  # k(0, 0) = 0: w(0) = u(0), no adjoint share
-    L[ix(lay, p, 0, _W)] = w0
-    u1 = L[ix(lay, p, 1, _U)]
+    k11 = first_diagonal_of(L[nd(lay, p, 0), _LH], L[nd(lay, p, 1), _LH], dx)
+    L[nd(lay, p, 0), _ROW[1]] = lay.vec(0.0)  # row 1 = (0, k11); no other entry is read before it is written
+    L[nd(lay, p, 1), _ROW[1]] = k11
+    w0 = L[nd(lay, p, 0), _U]  # k(0, 0) = 0: w(0) = u(0), no adjoint share
+    L[nd(lay, p, 0), _W] = w0
+    u1 = L[nd(lay, p, 1), _U]
     w_cur = u1 - dx * last_weight * k11 * u1
-    L[ix(lay, p, 1, _W)] = w_cur
+    L[nd(lay, p, 1), _W] = w_cur
     w2 = lay.vec(0.0)
     w2 += forward_weight(0, n - 1, quadrature) * w0 * w0
     w2 += forward_weight(1, n - 1, quadrature) * w_cur * w_cur
@@ -152,24 +155,24 @@ def update_law(lay: ti.template(), p, n, dx, dt, gain, bar, last, w_last, w2, qu
     w_hat^2 from the sweep.  Returns sum |lambda_hat^{n+1}| per plant."""
     L = ti.static(lay.field)
     if ti.static(quadrature == 0):
-        w2 += L[ix(lay, p, n - 1, _W)] * L[ix(lay, p, n - 1, _W)]  # the seed sums every node
+        w2 += L[nd(lay, p, n - 1), _W] * L[nd(lay, p, n - 1), _W]  # the seed sums every node
     scale = gain / (1.0 + dx * w2)
     share = w_last if ti.static(quadrature == 0) else 0.5 * w_last  # last row: seed 1; trapezoid 1/2, 0 at x = 1
     size = lay.vec(0.0)
     for j in range(n):
-        adjoint = L[ix(lay, p, j, _A)]
+        adjoint = L[nd(lay, p, j), _A]
         if 0 < j < n - 1:
-            adjoint += L[ix(lay, p, j, last)] * share
+            adjoint += L[nd(lay, p, j), last] * share
         if ti.static(quadrature == 0):
             if j == n - 1:
-                adjoint += L[ix(lay, p, j, last)] * w_last
-        phi = scale * L[ix(lay, p, j, _U)] * (L[ix(lay, p, j, _W)] - dx * adjoint)
-        current = L[ix(lay, p, j, _LH)]
+                adjoint += L[nd(lay, p, j), last] * w_last
+        phi = scale * L[nd(lay, p, j), _U] * (L[nd(lay, p, j), _W] - dx * adjoint)
+        current = L[nd(lay, p, j), _LH]
         phi = ti.select((ti.abs(current) >= bar) & (phi * current > 0), 0.0, phi)
         updated = ti.min(ti.max(current + dt * phi, -bar), bar)
-        L[ix(lay, p, j, _LH)] = updated
-        L[ix(lay, p, j, _F)] = factor_of(updated, dx)
-        L[ix(lay, p, j, _A)] = lay.vec(0.0)
+        L[nd(lay, p, j), _LH] = updated
+        L[nd(lay, p, j), _F] = factor_of(updated, dx)
+        L[nd(lay, p, j), _A] = lay.vec(0.0)
         size += ti.abs(updated)
     return size
 
@@ -178,7 +181,7 @@ def update_law(lay: ti.template(), p, n, dx, dt, gain, bar, last, w_last, w2, qu
 def clear_adjoint(lay: ti.template(), p, n):
     """A = 0 for the next sweep, where no update law ran (lambda_hat, so the factors, unchanged)."""
     for j in range(n):
-        lay.field[ix(lay, p, j, _A)] = lay.vec(0.0)
+        lay.field[nd(lay, p, j), _A] = lay.vec(0.0)
 
 
 @ti.func
@@ -187,28 +190,28 @@ def control_law(lay: ti.template(), p, n, dx, ratio, dt, last, control, quadratu
     law (:func:`tisim.loop.kernels.control_law`: U from k(1, .) in component ``last``, written to
     u_{N-1}) in one pass, on vectors.  Returns (max |u|, sum |u|) per plant."""
     L = ti.static(lay.field)
-    left = L[ix(lay, p, 0, _U)]
-    middle = L[ix(lay, p, 1, _U)]
+    left = L[nd(lay, p, 0), _U]
+    middle = L[nd(lay, p, 1), _U]
     zero = lay.vec(0.0)
-    L[ix(lay, p, 0, _U)] = zero
+    L[nd(lay, p, 0), _U] = zero
     peak, size, integral = ti.max(zero, ti.abs(zero)), zero + ti.abs(zero), zero  # node 0 of the control sums
     if control != 0:
-        integral += forward_weight(0, n - 1, quadrature) * L[ix(lay, p, 0, last)] * zero
+        integral += forward_weight(0, n - 1, quadrature) * L[nd(lay, p, 0), last] * zero
     for j in range(1, n - 1):
-        right = L[ix(lay, p, j + 1, _U)]
-        value = middle + ratio * (left - 2.0 * middle + right) + dt * L[ix(lay, p, j, _LAM)] * middle
-        L[ix(lay, p, j, _U)] = value
+        right = L[nd(lay, p, j + 1), _U]
+        value = middle + ratio * (left - 2.0 * middle + right) + dt * L[nd(lay, p, j), _LAM] * middle
+        L[nd(lay, p, j), _U] = value
         left = middle
         middle = right
         peak = ti.max(peak, ti.abs(value))
         size += ti.abs(value)
         if control != 0:
-            integral += forward_weight(j, n - 1, quadrature) * L[ix(lay, p, j, last)] * value
+            integral += forward_weight(j, n - 1, quadrature) * L[nd(lay, p, j), last] * value
     boundary = lay.vec(0.0)
     if control != 0:
-        k_end = L[ix(lay, p, n - 1, last)]
+        k_end = L[nd(lay, p, n - 1), last]
         boundary = dx * integral / (1.0 - dx * forward_weight(n - 1, n - 1, quadrature) * k_end)
-    L[ix(lay, p, n - 1, _U)] = boundary
+    L[nd(lay, p, n - 1), _U] = boundary
     return ti.max(peak, ti.abs(boundary)), size + ti.abs(boundary)
 
 
@@ -220,16 +223,16 @@ def log_state(lay: ti.template(), p, g, entry, n, dx, gain, status: ti.template(
     L = ti.static(lay.field)
     u2, umax, e2, w2 = lay.vec(0.0), lay.vec(0.0), lay.vec(0.0), lay.vec(0.0)
     for j in range(n):
-        u = L[ix(lay, p, j, _U)]
+        u = L[nd(lay, p, j), _U]
         u2 += u * u
         umax = ti.max(umax, ti.abs(u))
-        e = L[ix(lay, p, j, _LAM)] - L[ix(lay, p, j, _LH)]
+        e = L[nd(lay, p, j), _LAM] - L[nd(lay, p, j), _LH]
         e2 += e * e
-        w2 += L[ix(lay, p, j, _W)] * L[ix(lay, p, j, _W)]
+        w2 += L[nd(lay, p, j), _W] * L[nd(lay, p, j), _W]
     u2 *= dx
     e2 *= dx
     w2 *= dx
-    boundary = L[ix(lay, p, n - 1, _U)]
+    boundary = L[nd(lay, p, n - 1), _U]
     fields = 0
     for k in range(lay.lanes):
         b = g * lay.lanes + k
@@ -246,7 +249,7 @@ def log_state(lay: ti.template(), p, g, entry, n, dx, gain, status: ti.template(
                     fields += 1
     if fields > 0:
         for j in range(n):
-            u, lambda_hat = L[ix(lay, p, j, _U)], L[ix(lay, p, j, _LH)]
+            u, lambda_hat = L[nd(lay, p, j), _U], L[nd(lay, p, j), _LH]
             for k in range(lay.lanes):
                 b = g * lay.lanes + k
                 if b < field_plants:
@@ -277,11 +280,11 @@ def load_group(lay: ti.template(), p, g, n, dx, u: ti.template(), lam: ti.templa
                     vu[k] = u[b, j]
                     vlam[k] = lam[b, j]
                     vlh[k] = lambda_hat[b, j]
-        L[ix(lay, p, j, _U)] = vu
-        L[ix(lay, p, j, _LAM)] = vlam
-        L[ix(lay, p, j, _LH)] = vlh
-        L[ix(lay, p, j, _F)] = factor_of(vlh, dx)
-        L[ix(lay, p, j, _A)] = lay.vec(0.0)
+        L[nd(lay, p, j), _U] = vu
+        L[nd(lay, p, j), _LAM] = vlam
+        L[nd(lay, p, j), _LH] = vlh
+        L[nd(lay, p, j), _F] = factor_of(vlh, dx)
+        L[nd(lay, p, j), _A] = lay.vec(0.0)
     return alive
 
 
@@ -291,10 +294,10 @@ def store_plant(lay: ti.template(), p, k, b, n, u: ti.template(), lambda_hat: ti
     """Plant b (lane k) back to ``u`` and ``lambda_hat``; ``clear``: its lanes become zeros (it stopped)."""
     L = ti.static(lay.field)
     for j in range(n):
-        u[b, j] = L[ix(lay, p, j, _U)][k]
-        lambda_hat[b, j] = L[ix(lay, p, j, _LH)][k]
+        u[b, j] = L[nd(lay, p, j), _U][k]
+        lambda_hat[b, j] = L[nd(lay, p, j), _LH][k]
         if clear:  # a zero plant: lambda_hat = 0, factor 1, so every value it computes is 0
-            L[ix(lay, p, j, _U)][k] = 0.0
-            L[ix(lay, p, j, _LH)][k] = 0.0
-            L[ix(lay, p, j, _LAM)][k] = 0.0
-            L[ix(lay, p, j, _F)][k] = 1.0
+            L[nd(lay, p, j), _U][k] = 0.0
+            L[nd(lay, p, j), _LH][k] = 0.0
+            L[nd(lay, p, j), _LAM][k] = 0.0
+            L[nd(lay, p, j), _F][k] = 1.0

@@ -34,8 +34,8 @@ __all__ = ["SIMD_MIN_BATCH", "group_lanes", "lane_field", "simd_loop_kernel", "s
 #: From this many plants on, the CPU takes the SIMD path (below it one plant per thread is as fast).
 SIMD_MIN_BATCH = 2
 
-#: Smallest lane field, in vectors (the test suite's sizes all fit: one compile per precision).
-_MIN_CAPACITY = 1 << 16
+#: Smallest lane field, in nodes (the test suite's sizes all fit: one compile per precision).
+_MIN_CAPACITY = 1 << 13
 
 _FP = {name: FLOAT_PARAMS.index(name) for name in FLOAT_PARAMS}
 _IP = {name: INT_PARAMS.index(name) for name in INT_PARAMS}
@@ -73,23 +73,28 @@ _FIELDS: dict = {}  # (generation, precision, lanes) -> (field, capacity, tree)
 _KERNELS: dict = {}  # (generation, scheme, quadrature, precision, lanes, capacity) -> Variants
 
 
-def lane_field(precision: str, lanes: int, vectors: int):
-    """The lane field of this precision and width, grown (never shrunk) to hold ``vectors`` vectors.
+def lane_field(precision: str, lanes: int, nodes: int, gpu: bool = False):
+    """The lane field of this precision and width, grown (never shrunk) to hold ``nodes`` nodes
+    (groups x N) of the :data:`tisim.loop.kernels_simd.COMPONENTS` vectors.
 
-    Returns ``(field, capacity)``.  Growing frees the old field and the kernels built on it.
-    Capacities go up by powers of two from :data:`_MIN_CAPACITY`, so growing batches compile a
-    handful of times at most.
+    Indexed ``[node, component]``.  Two nested dense levels, so that the address of a node is
+    computed once and its components sit at constant offsets from it (one flat index per value
+    cost the row pass about 1.2x in integer work): on the CPU node-major (a node's components
+    side by side in 512 bytes), on CUDA (``gpu``) component-major (the threads' nodes side by
+    side: coalesced).  Returns ``(field, capacity)``.  Growing frees the old field and the
+    kernels built on it.  Capacities go up by powers of two from :data:`_MIN_CAPACITY`, so
+    growing batches compile a handful of times at most.
     """
     generation = backend.generation()
     for stale in [k for k in _FIELDS if k[0] != generation]:
         del _FIELDS[stale]  # a new ti.init dropped those fields already
     key = (generation, precision, lanes)
     entry = _FIELDS.get(key)
-    if entry is not None and entry[1] >= vectors:
+    if entry is not None and entry[1] >= nodes:
         return entry[0], entry[1]
-    capacity = max(_MIN_CAPACITY, 1 << (int(vectors) - 1).bit_length())
+    capacity = max(_MIN_CAPACITY, 1 << (int(nodes) - 1).bit_length())
     itemsize = 8 if precision == "f64" else 4
-    require_memory(capacity * lanes * itemsize, f"the loop's lane field ({capacity} vectors of {lanes} plants)",
+    require_memory(capacity * _C * lanes * itemsize, f"the loop's lane field ({capacity} nodes of {lanes} plants)",
                    "run fewer plants at once")
     if entry is not None:
         entry[2].destroy()
@@ -97,7 +102,10 @@ def lane_field(precision: str, lanes: int, vectors: int):
             del _KERNELS[stale]
     builder = ti.FieldsBuilder()
     field = ti.types.vector(lanes, ti.f64 if precision == "f64" else ti.f32).field()
-    builder.dense(ti.i, capacity).place(field)
+    if gpu:
+        builder.dense(ti.j, _C).dense(ti.i, capacity).place(field)
+    else:
+        builder.dense(ti.i, capacity).dense(ti.j, _C).place(field)
     _FIELDS[key] = (field, capacity, builder.finalize())
     return field, capacity
 
@@ -114,7 +122,7 @@ def advance_group(lay: ti.template(), g, n, dx, fparams: ti.template(), iparams:
     n0, n1, log_every, final = iparams[_IP["n0"]], iparams[_IP["n1"]], iparams[_IP["log_every"]], iparams[_IP["final"]]
     adapt, control, field_plants = iparams[_IP["adapt"]], iparams[_IP["control"]], iparams[_IP["field_plants"]]
     ratio = dt / (dx * dx)
-    p = ti.Vector([g if ti.static(lay.gpu) else g * n * _C, groups])
+    p = ti.Vector([g if ti.static(lay.gpu) else g * n, groups])
     alive = load_group(lay, p, g, n, dx, u, lam, lambda_hat, status, batch)
     last_step = n1 + (1 if final != 0 else 0)
     for step in range(n0, last_step):
@@ -195,7 +203,7 @@ class SimdLoopKernel:
         runtime = backend.ensure_initialized()
         width = group_lanes(runtime.precision, runtime.arch)
         groups = -(-batch // width)
-        field, capacity = lane_field(runtime.precision, width, groups * u.shape[1] * _C)
+        field, capacity = lane_field(runtime.precision, width, groups * u.shape[1], runtime.arch == "cuda")
         key = (backend.generation(), self.scheme, self.quadrature, runtime.precision, width, capacity)
         kernel = _KERNELS.get(key)
         if kernel is None:
