@@ -4,7 +4,9 @@
 
 The seed recipe (docs/math.md, section 5: 10 plants, 5000 pairs, N = 101) took the seed's code over
 an hour on a GPU.  The 1000-plant run uses the same recipe with 1000 plants to T = 0.05
-(a pair every 100 steps: 50 per plant).
+(a pair every 100 steps: 50 per plant, 50000 pairs).  Each local case runs first on the loop path
+of before the SIMD work (``TISIM_LOOP=plant``: one plant per thread) and then on today's (the SIMD
+path from 2 plants on), in the same process: "plant path s" beside "wall s".
 
 ``--ray`` adds the 1000-plant run as Ray tasks on a local Ray of 1 and of 2 workers (one CPU and one
 Taichi thread each), in the same run as the local path, the stores checked byte-identical; then
@@ -16,6 +18,7 @@ driver is the limit).
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import tempfile
 import time
@@ -76,28 +79,41 @@ def main() -> None:
     workdir = Path(tempfile.mkdtemp(prefix="tisim-bench-"))
     rows, records, projection, facts = [], [], None, None
     many = 100 if args.quick else 1000
+    previous = os.environ.get("TISIM_LOOP")
     try:
         cases = [("seed recipe", "seed", None, {}), ("many plants", "seed", many, {"grid": {"t_end": 0.05}})]
         for label, recipe, plants, overrides in cases:
-            start = time.perf_counter()
-            report = generate(recipe, workdir / f"{label.replace(' ', '_')}.zarr", plants=plants, overrides=overrides)
-            wall = time.perf_counter() - start
+            walls = {}
+            for path in ("plant", "auto"):
+                os.environ["TISIM_LOOP"] = path
+                out = workdir / (f"{label.replace(' ', '_')}.zarr" if path == "auto" else f"{path}.zarr")
+                start = time.perf_counter()
+                report = generate(recipe, out, plants=plants, overrides=overrides)
+                walls[path] = time.perf_counter() - start
+            shutil.rmtree(workdir / "plant.zarr", ignore_errors=True)
+            wall = walls["auto"]
             per_pair = report.bytes_on_disk / report.rows
             records.append({"case": label, "plants": plants or 10, "pairs": report.rows, "wall_s": wall,
-                            "pairs_per_s": report.rows / wall, "bytes_per_pair": per_pair,
-                            "batches": report.batches, "commit_s": report.commit_s})
-            rows.append([label, plants or 10, report.rows, wall, report.rows / wall, per_pair / 1024, report.commit_s,
-                         "-"])
+                            "plant_path_wall_s": walls["plant"], "pairs_per_s": report.rows / wall,
+                            "bytes_per_pair": per_pair, "batches": report.batches, "commit_s": report.commit_s})
+            rows.append([label, plants or 10, report.rows, walls["plant"], wall, walls["plant"] / wall,
+                         report.rows / wall, per_pair / 1024, report.commit_s, "-"])
+        os.environ["TISIM_LOOP"] = previous if previous is not None else "auto"
         if args.ray:
             ray = _ray_rows(workdir, many, cases[1][3], workdir / "many_plants.zarr")
             records += ray
-            rows += [[r["case"], r["plants"], r["pairs"], r["wall_s"], r["pairs_per_s"], r["bytes_per_pair"] / 1024,
-                      r["commit_s"], r["identical_to_local"]] for r in ray]
+            rows += [[r["case"], r["plants"], r["pairs"], "-", r["wall_s"], "-", r["pairs_per_s"],
+                      r["bytes_per_pair"] / 1024, r["commit_s"], r["identical_to_local"]] for r in ray]
             projection, facts = _cluster_projection(records[1], ray)
     finally:
         shutil.rmtree(workdir, ignore_errors=True)
+        if previous is None:
+            os.environ.pop("TISIM_LOOP", None)
+        else:
+            os.environ["TISIM_LOOP"] = previous
     print("Dataset generation (CPU, f64, N = 101, FD loop every step, zarr + blosc-zstd)")
-    print_table(["case", "plants", "pairs", "wall s", "pairs/s", "KiB/pair", "commit s", "same bytes"], rows)
+    print_table(["case", "plants", "pairs", "plant path s", "wall s", "x", "pairs/s", "KiB/pair", "commit s",
+                 "same bytes"], rows)
     payload = {"benchmark": "generate", "machine": machine(), "results": records}
     if projection is not None:
         print(f"\nA cluster of W workers by the measured rates: {facts['per_worker_pairs_per_s']:.0f} pairs/s a worker,"
