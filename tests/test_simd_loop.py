@@ -11,7 +11,8 @@ from conftest import ARCH
 import tisim
 from tisim.core.backend import runtime
 from tisim.loop import simd
-from tisim.loop.closed_loop import ClosedLoop
+from tisim.loop.closed_loop import ClosedLoop, _RunState
+from tisim.loop.kernels import loop_kernel
 from tisim.testing import reference
 
 
@@ -133,3 +134,20 @@ def test_which_path_a_loop_takes(monkeypatch):
     monkeypatch.setenv("TISIM_LOOP", "vector")
     with pytest.raises(ValueError, match="TISIM_LOOP"):
         simd.use_simd("fd", 1, 1000)
+
+
+@pytest.mark.parametrize(("scheme", "quadrature"), [("seed", "seed"), ("second_order", "trapezoid")])
+def test_the_cuda_layout_gives_the_same_bits(scheme, quadrature):
+    """CUDA's layout (one plant per thread, component-major field) run on this arch: the same kernels
+    through the other node index and level order must give the plant path's bits."""
+    loop = _loop(23, 5, scheme, quadrature, field_plants=3)
+    results = []
+    for kernel in (loop_kernel(loop._scheme_id, loop._quadrature_id, False, runtime().precision),
+                   simd.SimdLoopKernel(loop._scheme_id, loop._quadrature_id, layout="gpu")):
+        state = _RunState(loop, 150)
+        state.set_chunk(0, 150, final=True)
+        kernel(loop.batch, state.u, loop.lam, state.lambda_hat, state.work, state.lanes, state.fparams,
+               state.iparams, state.status, state.log_scalars, state.log_u, state.log_lambda_hat)
+        results.append(state)
+    for name in ("u", "lambda_hat", "log_scalars", "log_u", "log_lambda_hat", "status"):
+        np.testing.assert_array_equal(getattr(results[0], name), getattr(results[1], name), err_msg=name)

@@ -69,8 +69,8 @@ def simd_memory_per_plant(nx: int, itemsize: int = 8) -> int:
     return _C * nx * itemsize
 
 
-_FIELDS: dict = {}  # (generation, precision, lanes) -> (field, capacity, tree)
-_KERNELS: dict = {}  # (generation, scheme, quadrature, precision, lanes, capacity) -> Variants
+_FIELDS: dict = {}  # (generation, precision, lanes, gpu) -> (field, capacity, tree)
+_KERNELS: dict = {}  # (generation, scheme, quadrature, precision, lanes, gpu, capacity) -> Variants
 
 
 def lane_field(precision: str, lanes: int, nodes: int, gpu: bool = False):
@@ -88,7 +88,7 @@ def lane_field(precision: str, lanes: int, nodes: int, gpu: bool = False):
     generation = backend.generation()
     for stale in [k for k in _FIELDS if k[0] != generation]:
         del _FIELDS[stale]  # a new ti.init dropped those fields already
-    key = (generation, precision, lanes)
+    key = (generation, precision, lanes, gpu)
     entry = _FIELDS.get(key)
     if entry is not None and entry[1] >= nodes:
         return entry[0], entry[1]
@@ -98,7 +98,7 @@ def lane_field(precision: str, lanes: int, nodes: int, gpu: bool = False):
                    "run fewer plants at once")
     if entry is not None:
         entry[2].destroy()
-        for stale in [k for k in _KERNELS if k[0] == generation and k[3:5] == (precision, lanes)]:
+        for stale in [k for k in _KERNELS if k[0] == generation and k[3:6] == (precision, lanes, gpu)]:
             del _KERNELS[stale]
     builder = ti.FieldsBuilder()
     field = ti.types.vector(lanes, ti.f64 if precision == "f64" else ti.f32).field()
@@ -193,21 +193,25 @@ class SimdLoopKernel:
     ``kernel(batch, u, lam, lambda_hat, work, lanes, fparams, iparams, status, log_scalars, log_u,
     log_lambda_hat)`` (``work`` and ``lanes``, that path's scratch, are not used).  The lane field
     and the compiled kernel are looked up at each call, so a field grown for a larger loop in
-    between is picked up."""
+    between is picked up.  ``layout``: "gpu" or "cpu" forces that layout on any arch (the tests
+    run CUDA's on the CPU); default the arch's own."""
 
-    def __init__(self, scheme: int, quadrature: int) -> None:
-        self.scheme, self.quadrature = scheme, quadrature
+    def __init__(self, scheme: int, quadrature: int, layout: str | None = None) -> None:
+        if layout not in (None, "cpu", "gpu"):
+            raise ValueError(f"layout must be 'cpu', 'gpu' or None, got {layout!r}")
+        self.scheme, self.quadrature, self.layout = scheme, quadrature, layout
 
     def __call__(self, batch, u, lam, lambda_hat, work, lanes, fparams, iparams, status, log_scalars, log_u,
                  log_lambda_hat) -> None:
         runtime = backend.ensure_initialized()
-        width = group_lanes(runtime.precision, runtime.arch)
+        gpu = runtime.arch == "cuda" if self.layout is None else self.layout == "gpu"
+        width = group_lanes(runtime.precision, "cuda" if gpu else "cpu")
         groups = -(-batch // width)
-        field, capacity = lane_field(runtime.precision, width, groups * u.shape[1], runtime.arch == "cuda")
-        key = (backend.generation(), self.scheme, self.quadrature, runtime.precision, width, capacity)
+        field, capacity = lane_field(runtime.precision, width, groups * u.shape[1], gpu)
+        key = (backend.generation(), self.scheme, self.quadrature, runtime.precision, width, gpu, capacity)
         kernel = _KERNELS.get(key)
         if kernel is None:
-            lay = Lanes(field, width, runtime.precision, runtime.arch == "cuda")
+            lay = Lanes(field, width, runtime.precision, gpu)
             kernel = _KERNELS[key] = _make_kernel(self.scheme, self.quadrature, lay)
         kernel(groups, u, lam, lambda_hat, fparams, iparams, status, log_scalars, log_u, log_lambda_hat)
 
