@@ -8,7 +8,8 @@ three): ``plant``, one plant per thread (the path before the SIMD work), and ``s
 of plants across vector lanes (:mod:`tisim.loop.simd`).
 
 Roof: the flop rate of a numpy 2000 x 2000 matrix product in the same precision, measured in
-the same process just before each precision's rows (best of five).  Each plant-step is counted
+the same process right before and right after each row (best of three each; the row uses their
+mean, since the shared machines' load drifts within a run).  Each plant-step is counted
 as 7 flops per triangle cell, N (N - 1) / 2 cells: the sweep's update
 ``k[i+1, j] = -k[i-1, j] + (k[i, j-1] + k[i, j+1]) f_j`` (an add, a multiply, a subtract), the
 forward integral's ``t += k[i+1, j] u_j`` (a multiply and an add) and the adjoint share's
@@ -87,11 +88,13 @@ def main() -> None:
     try:
         for precision in ("f64", "f32"):
             tisim.init(arch="cpu", precision=precision)
-            roof = matmul_rate(np.float64 if precision == "f64" else np.float32)
+            dtype = np.float64 if precision == "f64" else np.float32
             for nx in sizes:
                 flops = FLOPS_PER_CELL * nx * (nx - 1) / 2
                 for batch in batches:
+                    before = matmul_rate(dtype, repeats=3)
                     rate = measure(nx, batch, budget)
+                    roof = (before + matmul_rate(dtype, repeats=3)) / 2
                     old, new = rate["plant"], rate["simd"]
                     records.append({"precision": precision, "nx": nx, "batch": batch, "roof_gflops": roof,
                                     "plant_steps_per_s": {"plant": old, "simd": new},
