@@ -11,8 +11,9 @@ from conftest import ARCH
 import tisim
 from tisim.core.backend import runtime
 from tisim.loop import simd
-from tisim.loop.closed_loop import ClosedLoop, _RunState
+from tisim.loop.closed_loop import ClosedLoop
 from tisim.loop.kernels import loop_kernel
+from tisim.loop.state import RunState
 from tisim.testing import reference
 
 
@@ -126,14 +127,14 @@ def test_debug_mode_bounds_checks_pass_and_change_nothing(monkeypatch, reinit):
 
 def test_which_path_a_loop_takes(monkeypatch):
     monkeypatch.delenv("TISIM_LOOP", raising=False)
-    assert simd.use_simd("fd", 1, 1000)
-    assert not simd.use_simd("fd", 3, 1000) and not simd.use_simd("frozen", 1, 1000)
-    assert simd.use_simd("fd", 1, 1) == (runtime().arch == "cuda")  # one plant: the scalar path on the CPU
+    assert simd.use_simd(False, 1000)
+    assert not simd.use_simd(True, 1000)  # a stored kernel (update_every > 1, other backends, perturbed)
+    assert simd.use_simd(False, 1) == (runtime().arch == "cuda")  # one plant: the scalar path on the CPU
     monkeypatch.setenv("TISIM_LOOP", "plant")
-    assert not simd.use_simd("fd", 1, 1000)
+    assert not simd.use_simd(False, 1000)
     monkeypatch.setenv("TISIM_LOOP", "vector")
     with pytest.raises(ValueError, match="TISIM_LOOP"):
-        simd.use_simd("fd", 1, 1000)
+        simd.use_simd(False, 1000)
 
 
 @pytest.mark.parametrize(("scheme", "quadrature"), [("seed", "seed"), ("second_order", "trapezoid")])
@@ -144,10 +145,35 @@ def test_the_cuda_layout_gives_the_same_bits(scheme, quadrature):
     results = []
     for kernel in (loop_kernel(loop._scheme_id, loop._quadrature_id, False, runtime().precision),
                    simd.SimdLoopKernel(loop._scheme_id, loop._quadrature_id, layout="gpu")):
-        state = _RunState(loop, 150)
+        state = RunState(loop, 150)
         state.set_chunk(0, 150, final=True)
         kernel(loop.batch, state.u, loop.lam, state.lambda_hat, state.work, state.lanes, state.fparams,
-               state.iparams, state.status, state.log_scalars, state.log_u, state.log_lambda_hat)
+               state.iparams, state.status, state.log_scalars, state.log_u, state.log_lambda_hat, state.inputs)
         results.append(state)
     for name in ("u", "lambda_hat", "log_scalars", "log_u", "log_lambda_hat", "status"):
         np.testing.assert_array_equal(getattr(results[0], name), getattr(results[1], name), err_msg=name)
+
+
+def test_persistent_stepping_with_boundary_inputs_is_the_same_on_both_paths(monkeypatch):
+    """LoopState (the RL environment's stepping: no logs, a residual added to each plant's U, resets)
+    on the SIMD path gives the plant path's bits, a diverging plant and a reset included."""
+    nx = 21
+    lam = tisim.families.chebyshev(nx, np.linspace(8.6, 9.4, 11))
+    lam[4] = 3000.0
+    states = {}
+    for path in ("plant", "simd"):
+        monkeypatch.setenv("TISIM_LOOP", path)
+        state = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, divergence_bound=1e6).start()
+        history = []
+        for call in range(6):
+            state.inputs[:] = np.sin(np.arange(11) + call)  # a new residual per call, in place
+            state.advance(37)
+            if call == 3:
+                state.reset_plants([1, 4], lam=tisim.families.chebyshev(nx, np.array([9.0, 9.1])))
+            history.append((state.u.copy(), state.lambda_hat.copy(), state.stopped.copy()))
+        states[path] = history
+    assert states["simd"][2][2][4] and not states["simd"][2][2][3]  # plant 4 stopped before its reset
+    for (u_a, lh_a, s_a), (u_b, lh_b, s_b) in zip(states["plant"], states["simd"], strict=True):
+        np.testing.assert_array_equal(u_a, u_b)
+        np.testing.assert_array_equal(lh_a, lh_b)
+        np.testing.assert_array_equal(s_a, s_b)

@@ -185,10 +185,12 @@ def clear_adjoint(lay: ti.template(), p, n):
 
 
 @ti.func
-def control_law(lay: ti.template(), p, n, dx, ratio, dt, last, control, quadrature: ti.template()):
+def control_law(lay: ti.template(), p, n, dx, ratio, dt, last, control, with_inputs, residual,
+                quadrature: ti.template()):
     """The FTCS step of the interior (:func:`tisim.core.plant.ftcs_interior`), u_0 = 0, and the control
-    law (:func:`tisim.loop.kernels.control_law`: U from k(1, .) in component ``last``, written to
-    u_{N-1}) in one pass, on vectors.  Returns (max |u|, sum |u|) per plant."""
+    law (:func:`tisim.loop.kernels.control_law`: U from k(1, .) in component ``last``, plus each
+    plant's boundary input ``residual`` when ``with_inputs``, written to u_{N-1}) in one pass, on
+    vectors.  Returns (max |u|, sum |u|) per plant."""
     L = ti.static(lay.field)
     left = L[nd(lay, p, 0), _U]
     middle = L[nd(lay, p, 1), _U]
@@ -211,6 +213,8 @@ def control_law(lay: ti.template(), p, n, dx, ratio, dt, last, control, quadratu
     if control != 0:
         k_end = L[nd(lay, p, n - 1), last]
         boundary = dx * integral / (1.0 - dx * forward_weight(n - 1, n - 1, quadrature) * k_end)
+    if with_inputs:
+        boundary += residual
     L[nd(lay, p, n - 1), _U] = boundary
     return ti.max(peak, ti.abs(boundary)), size + ti.abs(boundary)
 

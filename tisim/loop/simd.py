@@ -113,21 +113,29 @@ def lane_field(precision: str, lanes: int, nodes: int, gpu: bool = False):
 @ti.func
 def advance_group(lay: ti.template(), g, n, dx, fparams: ti.template(), iparams: ti.template(), u: ti.template(),
                   lam: ti.template(), lambda_hat: ti.template(), status: ti.template(), log_scalars: ti.template(),
-                  log_u: ti.template(), log_lambda_hat: ti.template(), batch, groups, scheme: ti.template(),
-                  quadrature: ti.template()):
+                  log_u: ti.template(), log_lambda_hat: ti.template(), inputs: ti.template(), batch, groups,
+                  scheme: ti.template(), quadrature: ti.template()):
     """Group g through the steps [n0, n1) of the chunk (and the final evaluation): the plant-per-thread
     kernel's ``advance_plant``, with each plant's stop test and state copied out lane by lane."""
     dt, gain, bar, bound = fparams[_FP["dt"]], fparams[_FP["gain"]], fparams[_FP["lambda_bar"]], \
         fparams[_FP["divergence_bound"]]
     n0, n1, log_every, final = iparams[_IP["n0"]], iparams[_IP["n1"]], iparams[_IP["log_every"]], iparams[_IP["final"]]
     adapt, control, field_plants = iparams[_IP["adapt"]], iparams[_IP["control"]], iparams[_IP["field_plants"]]
+    logging, with_inputs = iparams[_IP["no_logs"]] == 0, iparams[_IP["inputs"]] != 0
     ratio = dt / (dx * dx)
     p = ti.Vector([g if ti.static(lay.gpu) else g * n, groups])
     alive = load_group(lay, p, g, n, dx, u, lam, lambda_hat, status, batch)
+    residual = lay.vec(0.0)  # the running plants' boundary inputs (stopped and absent ones: 0)
+    if with_inputs:
+        for k in range(lay.lanes):
+            b = g * lay.lanes + k
+            if b < batch:
+                if status[2 * b] == 0:
+                    residual[k] = inputs[b]
     last_step = n1 + (1 if final != 0 else 0)
     for step in range(n0, last_step):
         if alive > 0:
-            due = step % log_every == 0
+            due = logging and step % log_every == 0
             advancing = step < n1
             last, w_last, w2 = evaluate_group(lay, p, n, dx, scheme, quadrature)
             if due:
@@ -139,7 +147,7 @@ def advance_group(lay: ti.template(), g, n, dx, fparams: ti.template(), iparams:
                     size = update_law(lay, p, n, dx, dt, gain, bar, last, w_last, w2, quadrature)
                 else:
                     clear_adjoint(lay, p, n)
-                peak, u_size = control_law(lay, p, n, dx, ratio, dt, last, control, quadrature)
+                peak, u_size = control_law(lay, p, n, dx, ratio, dt, last, control, with_inputs, residual, quadrature)
                 size += u_size
                 for k in range(lay.lanes):
                     b = g * lay.lanes + k
@@ -149,6 +157,7 @@ def advance_group(lay: ti.template(), g, n, dx, fparams: ti.template(), iparams:
                                 status[2 * b] = 1
                                 status[2 * b + 1] = step + 1
                                 store_plant(lay, p, k, b, n, u, lambda_hat, True)
+                                residual[k] = 0.0
                                 alive -= 1
     for k in range(lay.lanes):
         b = g * lay.lanes + k
@@ -165,7 +174,8 @@ def _make_kernel(scheme: int, quadrature: int, lay: Lanes) -> Variants:
         def run(u: ti.types.ndarray(ndim=2), lam: ti.types.ndarray(ndim=2), lambda_hat: ti.types.ndarray(ndim=2),
                 fparams: ti.types.ndarray(ndim=1), iparams: ti.types.ndarray(ndim=1),
                 status: ti.types.ndarray(ndim=1), log_scalars: ti.types.ndarray(ndim=1),
-                log_u: ti.types.ndarray(ndim=1), log_lambda_hat: ti.types.ndarray(ndim=1)):
+                log_u: ti.types.ndarray(ndim=1), log_lambda_hat: ti.types.ndarray(ndim=1),
+                inputs: ti.types.ndarray(ndim=1)):
             # Parallel over groups, each thread running its group through every step of the chunk
             # (spread on the CPU: tisim.core.spread); one group runs serialised.
             batch, n = u.shape[0], u.shape[1]
@@ -175,13 +185,13 @@ def _make_kernel(scheme: int, quadrature: int, lay: Lanes) -> Variants:
                 ti.loop_config(serialize=True)
                 for g in range(groups):
                     advance_group(lay, g, n, dx, fparams, iparams, u, lam, lambda_hat, status, log_scalars, log_u,
-                                  log_lambda_hat, batch, groups, scheme, quadrature)
+                                  log_lambda_hat, inputs, batch, groups, scheme, quadrature)
             else:
                 spread = spread_factor(groups)
                 for task in range(groups * spread):
                     if task % spread == 0:
                         advance_group(lay, task // spread, n, dx, fparams, iparams, u, lam, lambda_hat, status,
-                                      log_scalars, log_u, log_lambda_hat, batch, groups, scheme, quadrature)
+                                      log_scalars, log_u, log_lambda_hat, inputs, batch, groups, scheme, quadrature)
 
         return run
 
@@ -191,7 +201,8 @@ def _make_kernel(scheme: int, quadrature: int, lay: Lanes) -> Variants:
 class SimdLoopKernel:
     """The SIMD chunk kernel for one (scheme, quadrature), called like the plant-per-thread one:
     ``kernel(batch, u, lam, lambda_hat, work, lanes, fparams, iparams, status, log_scalars, log_u,
-    log_lambda_hat)`` (``work`` and ``lanes``, that path's scratch, are not used).  The lane field
+    log_lambda_hat, inputs)`` (``work`` and ``lanes``, that path's scratch, are not used).  The
+    ``no_logs`` and ``inputs`` flags of the int parameters act as on that path.  The lane field
     and the compiled kernel are looked up at each call, so a field grown for a larger loop in
     between is picked up.  ``layout``: "gpu" or "cpu" forces that layout on any arch (the tests
     run CUDA's on the CPU); default the arch's own."""
@@ -202,7 +213,7 @@ class SimdLoopKernel:
         self.scheme, self.quadrature, self.layout = scheme, quadrature, layout
 
     def __call__(self, batch, u, lam, lambda_hat, work, lanes, fparams, iparams, status, log_scalars, log_u,
-                 log_lambda_hat) -> None:
+                 log_lambda_hat, inputs) -> None:
         runtime = backend.ensure_initialized()
         gpu = runtime.arch == "cuda" if self.layout is None else self.layout == "gpu"
         width = group_lanes(runtime.precision, "cuda" if gpu else "cpu")
@@ -213,7 +224,7 @@ class SimdLoopKernel:
         if kernel is None:
             lay = Lanes(field, width, runtime.precision, gpu)
             kernel = _KERNELS[key] = _make_kernel(self.scheme, self.quadrature, lay)
-        kernel(groups, u, lam, lambda_hat, fparams, iparams, status, log_scalars, log_u, log_lambda_hat)
+        kernel(groups, u, lam, lambda_hat, fparams, iparams, status, log_scalars, log_u, log_lambda_hat, inputs)
 
 
 def simd_loop_kernel(scheme: int, quadrature: int) -> SimdLoopKernel:
