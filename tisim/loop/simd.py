@@ -82,8 +82,10 @@ def lane_field(precision: str, lanes: int, nodes: int, gpu: bool = False):
     cost the row pass about 1.2x in integer work): on the CPU node-major (a node's components
     side by side in 512 bytes), on CUDA (``gpu``) component-major (the threads' nodes side by
     side: coalesced).  Returns ``(field, capacity)``.  Growing frees the old field and the
-    kernels built on it.  Capacities go up by powers of two from :data:`_MIN_CAPACITY`, so
-    growing batches compile a handful of times at most.
+    kernels built on it.  Capacities are rounded up to a quarter of a power of two (from
+    :data:`_MIN_CAPACITY`), so growing batches compile a handful of times and the field stays
+    within :func:`tisim.loop.kernels.loop_memory_per_plant`'s estimate for the fd path (8 N values
+    a plant here, 1.25 x at most, against its 12 N of scratch).
     """
     generation = backend.generation()
     for stale in [k for k in _FIELDS if k[0] != generation]:
@@ -92,7 +94,8 @@ def lane_field(precision: str, lanes: int, nodes: int, gpu: bool = False):
     entry = _FIELDS.get(key)
     if entry is not None and entry[1] >= nodes:
         return entry[0], entry[1]
-    capacity = max(_MIN_CAPACITY, 1 << (int(nodes) - 1).bit_length())
+    step = 1 << max(0, int(nodes).bit_length() - 3)  # at most 1/4 over: the memory estimate's margin
+    capacity = max(_MIN_CAPACITY, -(-int(nodes) // step) * step)
     itemsize = 8 if precision == "f64" else 4
     require_memory(capacity * _C * lanes * itemsize, f"the loop's lane field ({capacity} nodes of {lanes} plants)",
                    "run fewer plants at once")
