@@ -22,7 +22,8 @@ ALLOWED = {
     "viz": {"core", "loop", "viz"},
     "env": {"core", "loop", "neural", "env"},
     "distributed": {"core", "loop", "data", "distributed"},
-    "experiments": {"core", "loop", "data", "neural", "viz", "testing", "experiments", "distributed"},
+    "theory": {"core", "theory"},
+    "experiments": {"core", "loop", "data", "neural", "viz", "testing", "experiments", "distributed", "theory"},
     "cli": {"core", "loop", "data", "neural", "viz", "experiments", "distributed"},
     "": {"core", "loop", "testing"},  # tisim/__init__.py: the public API
     "_version": set(),

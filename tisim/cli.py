@@ -211,7 +211,8 @@ def generate(recipe, out_path, plants, assignments, arch, precision):
 @main.command()
 @click.option("--data", "data_path", type=click.Path(exists=True, file_okay=False), required=True,
               help="A dataset store written by tisim generate.")
-@click.option("--config", "config_name", type=click.Choice(["seed", "light", "tiny"]), default="light",
+@click.option("--config", "config_name", type=click.Choice(["seed", "light", "tiny", "accurate", "fno", "fno-tiny"]),
+              default="light",
               show_default=True, help="Architecture and optimiser plan.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Model directory.")
 @click.option("--epochs", type=click.IntRange(min=1), default=None, help="Override the plan's number of epochs.")

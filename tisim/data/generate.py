@@ -9,6 +9,8 @@ A recipe is a scenario (see :mod:`tisim.loop.scenario`) plus a ``[dataset]`` sec
     batch_plants = 0          # > 0 fixes the plants per batch instead
     chunk_rows = 500          # zarr chunk length along the sample axis
     kernel_dtype = "float64"  # or "float32": half the bytes on disk (networks train in f32)
+    early_until = 0.02        # also sample every early_every steps for t < early_until (0: off)
+    early_every = 10          # the fast early transient, where lambda_hat moves most
 
 Built-in recipe ``seed`` (docs/math.md, section 5): 10 plants with g ~ U(8.5, 9.5), the FD loop with the
 seed's scheme and sums, a pair every 100 steps over T = 0.5: 5000 pairs on the 101-point grid.
@@ -48,14 +50,17 @@ from ..loop.scenario import BUILTIN, ScenarioError, load_scenario, resolve, step
 from ..loop.simulate import build_loop
 from .store import DatasetError, KernelStore, pack_triangle, triangle_size
 
-__all__ = ["RECIPES", "resolve_recipe", "generate", "GenerateReport", "estimate_dataset", "check_dataset_size"]
+__all__ = ["RECIPES", "resolve_recipe", "generate", "GenerateReport", "estimate_dataset", "check_dataset_size",
+           "early_steps"]
 
 #: bytes on disk per raw byte: blosc-zstd on these rows (bench/generate.py: 32 KiB a pair of 42 KiB at N = 101)
 _DISK_RATIO = 0.8
 
-
 DATASET_DEFAULTS = {"sample_every": 100, "samples_per_plant": None, "memory_budget_mb": 512, "batch_plants": 0,
-                    "chunk_rows": 500, "kernel_dtype": "float64"}
+                    "chunk_rows": 500, "kernel_dtype": "float64", "early_until": 0.0, "early_every": 10}
+#: Keys left out of the resolved recipe (and so of its fingerprint) at their defaults: stores
+#: made before they existed keep their fingerprint and resume.
+_OPTIONAL_DEFAULTS = {"early_until": 0.0, "early_every": 10}
 
 RECIPES = {
     "seed": {
@@ -73,7 +78,52 @@ RECIPES = {
 }
 
 
+def _broad_part(lam: dict, plants: int, seed: int, **plant) -> dict:
+    return {**copy.deepcopy(BUILTIN["seed"]), "plant": {"lambda": lam, "plants": plants, "seed": seed, **plant}}
+
+
+#: ``broad`` (issue 12): the seed's loop and kernels on plants well beyond its family, so that a model
+#: trained on it meets unseen plants of every family; about 20000 pairs (a pair every 1000 steps over
+#: T = 0.5, and every 50 steps through the early transient t < 0.01)
+RECIPES["broad"] = {
+    "parts": [
+        _broad_part({"family": "chebyshev", "amplitude": 25.0, "offset": 25.0}, 80, 100, g_range=[2.0, 14.0]),
+        _broad_part({"family": "random_smooth", "modes": 8, "bound": 50.0, "mean": 25.0}, 140, 101),
+        _broad_part({"family": "random_smooth", "modes": 8, "bound": 50.0, "mean": 0.0}, 40, 102),
+        _broad_part({"family": "constant", "c": 25.0}, 40, 103, c_range=[-20.0, 50.0]),
+    ],
+    "dataset": {"sample_every": 1000, "early_until": 0.01, "early_every": 50},
+}
+
+
 def resolve_recipe(source, *, plants: int | None = None, overrides: dict | None = None) -> dict:
+    """A recipe with every default filled in (see :func:`_resolve_single`); a recipe with ``parts``
+    (several plant families in one store, e.g. ``broad``) resolves each part with the shared
+    ``dataset`` section and ``overrides``; ``plants`` then scales every part's count."""
+    raw = copy.deepcopy(RECIPES[source]) if isinstance(source, str) and source in RECIPES else source
+    if not (isinstance(raw, dict) and "parts" in raw):
+        return _resolve_single(source, plants=plants, overrides=overrides)
+    parts = []
+    total = sum(part["plant"]["plants"] for part in raw["parts"])
+    for part in raw["parts"]:
+        count = part["plant"]["plants"] if plants is None else max(1, round(plants * part["plant"]["plants"] / total))
+        parts.append(_resolve_single({**part, "dataset": raw.get("dataset", {})}, plants=count, overrides=overrides))
+    return {"parts": parts, "dataset": parts[0]["dataset"], "grid": parts[0]["grid"], "kernel": parts[0]["kernel"],
+            "plant": {"plants": sum(p["plant"]["plants"] for p in parts), "seed": [p["plant"]["seed"] for p in parts]}}
+
+
+def _units(config: dict) -> list[tuple[dict, np.ndarray, int]]:
+    """The batches of a (possibly multi-part) recipe: (part config, plant indices in the part, plant id offset)."""
+    units, offset = [], 0
+    for part in config.get("parts", [config]):
+        total, per_batch = part["plant"]["plants"], batch_plants_for(part)
+        units += [(part, np.arange(b * per_batch, min(total, (b + 1) * per_batch)), offset)
+                  for b in range(math.ceil(total / per_batch))]
+        offset += total
+    return units
+
+
+def _resolve_single(source, *, plants: int | None = None, overrides: dict | None = None) -> dict:
     """A recipe with every default filled in; the scenario part checked by :func:`tisim.scenario.resolve`."""
     raw = copy.deepcopy(RECIPES[source]) if isinstance(source, str) and source in RECIPES else load_scenario(source)
     overrides = copy.deepcopy(overrides or {})
@@ -100,8 +150,29 @@ def resolve_recipe(source, *, plants: int | None = None, overrides: dict | None 
         raise ScenarioError(f"dataset.kernel_dtype must be 'float64' or 'float32', got {dataset['kernel_dtype']!r}")
     if config["kernel"]["backend"] != "fd":
         raise ScenarioError("datasets are generated with kernel.backend = 'fd'")
+    _check_early(dataset, config)
+    for key, default in _OPTIONAL_DEFAULTS.items():
+        if dataset[key] == default:
+            del dataset[key]
     config["dataset"] = dataset
     return config
+
+
+def _check_early(dataset: dict, config: dict) -> None:
+    until, every = dataset["early_until"], dataset["early_every"]
+    if isinstance(until, bool) or not isinstance(until, (int, float)) or not 0 <= until <= config["grid"]["t_end"]:
+        raise ScenarioError(f"dataset.early_until must be a time in [0, grid.t_end = {config['grid']['t_end']}], got {until!r}")
+    if isinstance(every, bool) or not isinstance(every, int) or not 1 <= every <= dataset["sample_every"]:
+        raise ScenarioError(f"dataset.early_every must be an integer in [1, dataset.sample_every], got {every!r}")
+
+
+def early_steps(config: dict) -> list[int]:
+    """The extra sample steps of the early transient: multiples of ``early_every`` below
+    ``early_until`` that are not already regular samples (multiples of ``sample_every``)."""
+    dataset = config["dataset"]
+    until, every = (dataset.get(k, v) for k, v in _OPTIONAL_DEFAULTS.items())
+    end = min(round(until / config["grid"]["dt"]), (dataset["samples_per_plant"] - 1) * dataset["sample_every"])
+    return [s for s in range(every, end, every) if s % dataset["sample_every"]]
 
 
 def _fingerprint(config: dict) -> str:
@@ -110,7 +181,7 @@ def _fingerprint(config: dict) -> str:
 
 def _plant_bytes(config: dict) -> tuple[int, int]:
     """(bytes per plant of a batch, bytes once per batch)."""
-    nx, samples = config["grid"]["nx"], config["dataset"]["samples_per_plant"]
+    nx, samples = config["grid"]["nx"], config["dataset"]["samples_per_plant"] + len(early_steps(config))
     # per plant: the loop and the batch's rows (lambda_hat, lambda_true, packed kernels); once per
     # batch: one plant's (samples, N, N) kernels while they are solved and packed
     per_plant = loop_memory_per_plant(nx, samples, stored=False) + 8 * samples * (2 * nx + triangle_size(nx))
@@ -129,9 +200,16 @@ def batch_plants_for(config: dict) -> int:
 
 def estimate_dataset(config: dict, rows_done: int = 0) -> dict:
     """What a resolved recipe will need: pairs, bytes on disk (estimate and uncompressed), batches and
-    memory per batch.  O(1): nothing per plant."""
+    memory per batch.  O(1): nothing per plant.  A recipe of parts sums its parts."""
+    if "parts" in config:
+        plans = [estimate_dataset(part) for part in config["parts"]]
+        total = {key: sum(p[key] for p in plans) for key in ("pairs", "bytes_raw", "bytes_on_disk", "batches")}
+        share = max(total["pairs"] - rows_done, 0) / max(total["pairs"], 1)
+        return {**total, "bytes_to_write": int(total["bytes_on_disk"] * share),
+                "batch_plants": max(p["batch_plants"] for p in plans),
+                "batch_memory": max(p["batch_memory"] for p in plans)}
     dataset, nx = config["dataset"], config["grid"]["nx"]
-    pairs = config["plant"]["plants"] * dataset["samples_per_plant"]
+    pairs = config["plant"]["plants"] * (dataset["samples_per_plant"] + len(early_steps(config)))
     raw_per_pair = 8 * 2 * nx + np.dtype(dataset["kernel_dtype"]).itemsize * triangle_size(nx) + 8 + 8
     per_batch = batch_plants_for(config)
     per_plant, once = _plant_bytes(config)
@@ -177,8 +255,18 @@ def _run_batch(config: dict, indices: np.ndarray) -> tuple[dict, int]:
     samples, every = dataset["samples_per_plant"], dataset["sample_every"]
     loop, lam, _ = build_loop(config, indices=indices, log_every=every, field_plants=len(indices))
     logs = loop.run((samples - 1) * every)  # samples at steps 0, every, ..., (samples - 1) every
-    lambda_hat = np.ascontiguousarray(np.swapaxes(logs.lambda_hat[:samples], 0, 1))  # (plants, samples, N)
-    times = logs.time[:samples]
+    lambda_hat, times = logs.lambda_hat[:samples], logs.time[:samples]
+    extra = early_steps(config)
+    if extra:  # the early transient again from the same initial state (deterministic), logged densely
+        early_every = dataset.get("early_every", _OPTIONAL_DEFAULTS["early_every"])
+        early, _, _ = build_loop(config, indices=indices, log_every=early_every, field_plants=len(indices))
+        early_logs = early.run(extra[-1])
+        pick = np.array(extra) // early_every
+        order = np.argsort(np.concatenate([np.arange(samples) * every, extra]), kind="stable")
+        lambda_hat = np.concatenate([lambda_hat, early_logs.lambda_hat[pick]])[order]
+        times = np.concatenate([times, early_logs.time[pick]])[order]
+        samples = len(times)
+    lambda_hat = np.ascontiguousarray(np.swapaxes(lambda_hat, 0, 1))  # (plants, samples, N)
     nx = config["grid"]["nx"]
     keep = np.isfinite(lambda_hat).all(axis=2)
     packed = np.zeros((len(indices), samples, triangle_size(nx)))
@@ -256,17 +344,16 @@ def generate(recipe="seed", out: str | Path = "data/seed.zarr", *, plants: int |
 
 def _fill(store: KernelStore, config: dict, progress) -> GenerateReport:
     total = config["plant"]["plants"]
-    per_batch = batch_plants_for(config)
-    batches = math.ceil(total / per_batch)
+    units = _units(config)
     start, first, skipped = time.perf_counter(), store.batches, 0
     rows_before = store.rows
-    for batch in range(store.batches, batches):
-        indices = np.arange(batch * per_batch, min(total, (batch + 1) * per_batch))
-        rows, dropped = _run_batch(config, indices)
+    for part, indices, offset in units[store.batches:]:
+        rows, dropped = _run_batch(part, indices)
+        rows["plant_id"] = rows["plant_id"] + offset  # ids unique across the parts
         store.append_batch(rows)
         skipped += dropped
         if progress is not None:
-            progress(int(indices[-1]) + 1, total, store.rows)
+            progress(offset + int(indices[-1]) + 1, total, store.rows)
     wall = time.perf_counter() - start
     new_rows = store.rows - rows_before
     return GenerateReport(path=store.path, rows=store.rows, batches=store.batches, new_batches=store.batches - first,

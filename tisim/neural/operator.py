@@ -32,9 +32,11 @@ from ..core import backend
 from ..core.files import atomic_write_bytes, atomic_write_json
 from ..core.resources import available_memory_bytes, format_bytes
 from ..errors import TisimError
+from .fno import FNO, FNOArchitecture, resample_line, resample_packed
 
 __all__ = ["ARCHITECTURES", "Architecture", "DeepONet", "save_operator", "load_operator", "OperatorError",
-           "LoadedOperator", "NeuralKernels", "default_device", "FORMAT", "parameter_count"]
+           "LoadedOperator", "NeuralKernels", "default_device", "FORMAT", "parameter_count", "MODEL_KINDS",
+           "build_model", "architecture_from_dict"]
 
 FORMAT = "tisim-deeponet/2"
 _OLD_FORMATS = ("tisim-deeponet/1",)
@@ -57,6 +59,10 @@ class Architecture:
     trunk_widths: tuple = (128, 128)
     basis: int = 128
     activation: str = "gelu"
+    #: "scalar": one mean/std for the input and the output std (and a mean per output point);
+    #: "pointwise": a mean and std per sensor and per triangle point (each output point O(1))
+    normalisation: str = "scalar"
+    kind: str = "deeponet"
 
 
 ARCHITECTURES = {
@@ -65,8 +71,12 @@ ARCHITECTURES = {
     "light": Architecture(branch="mlp", branch_widths=(256, 256), trunk_widths=(128, 128), basis=128,
                           activation="gelu"),
     "tiny": Architecture(branch="mlp", branch_widths=(32,), trunk_widths=(32,), basis=16, activation="tanh"),
+    # light's size, per-point normalisation, a smooth activation (issue 12: 1% on the seed recipe)
+    "accurate": Architecture(branch="mlp", branch_widths=(256, 256), trunk_widths=(128, 128), basis=128,
+                             activation="gelu", normalisation="pointwise"),
+    "fno": FNOArchitecture(),
+    "fno-tiny": FNOArchitecture(width=8, modes=4, layers=1),
 }
-
 
 def default_device() -> torch.device:
     """The torch device (the one place it is chosen): the CPU when Taichi was started on the CPU
@@ -93,6 +103,8 @@ class DeepONet(nn.Module):
         super().__init__()
         if architecture.activation not in _ACTIVATIONS:
             raise OperatorError(f"unknown activation {architecture.activation!r}; expected {sorted(_ACTIVATIONS)}")
+        if architecture.normalisation not in ("scalar", "pointwise"):
+            raise OperatorError(f"unknown normalisation {architecture.normalisation!r}; expected 'scalar' or 'pointwise'")
         self.nx, self.architecture = nx, architecture
         act = _ACTIVATIONS[architecture.activation]
         if architecture.branch == "seed":
@@ -115,10 +127,11 @@ class DeepONet(nn.Module):
         self.register_buffer("tri_rows", rows, persistent=False)
         self.register_buffer("tri_cols", cols, persistent=False)
         self.register_buffer("tri_points", torch.stack([x[rows], x[cols]], dim=-1), persistent=False)
-        self.register_buffer("input_mean", torch.zeros(()))
-        self.register_buffer("input_std", torch.ones(()))
+        pointwise = architecture.normalisation == "pointwise"
+        self.register_buffer("input_mean", torch.zeros(nx if pointwise else ()))
+        self.register_buffer("input_std", torch.ones(nx if pointwise else ()))
         self.register_buffer("output_mean", torch.zeros(rows.numel()))
-        self.register_buffer("output_std", torch.ones(()))
+        self.register_buffer("output_std", torch.ones(rows.numel() if pointwise else ()))
         self._cached_trunk = None
 
     def trunk_basis(self) -> torch.Tensor:
@@ -134,12 +147,26 @@ class DeepONet(nn.Module):
         self._cached_trunk = None
         return super().train(mode)
 
-    def forward_normalised(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        """The network's own output: the normalised, packed triangle (B, N (N+1)/2).
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        """Normalisation buffers are data, not architecture: scalar or per-point ones are taken as
+        they come (a checkpoint's buffers say which), so a loader that rebuilds the architecture
+        without ``normalisation`` still loads a per-point model exactly."""
+        for name in ("input_mean", "input_std", "output_std"):
+            incoming = state_dict.get(prefix + name)
+            if incoming is not None and incoming.shape != getattr(self, name).shape:
+                setattr(self, name, torch.empty_like(incoming, device=getattr(self, name).device))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def forward_normalised(self, lambda_hat: torch.Tensor, points: torch.Tensor | None = None) -> torch.Tensor:
+        """The network's own output: the normalised, packed triangle (B, N (N+1)/2), or only its
+        entries ``points`` (indices into the packed triangle; training on a random subset of points
+        per step costs the trunk and the merge that fraction of the work).
 
         The Cartesian-product merge ``sum_p branch_p trunk_p`` is one matrix product.
         """
         coefficients = self.branch((lambda_hat - self.input_mean) / self.input_std)
+        if points is not None:
+            return coefficients @ self.trunk_activation(self.trunk(self.tri_points[points])).T + self.bias
         return coefficients @ self.trunk_basis() + self.bias
 
     def forward_packed(self, lambda_hat: torch.Tensor) -> torch.Tensor:
@@ -154,11 +181,65 @@ class DeepONet(nn.Module):
         return out
 
     def set_normalisation(self, lambda_hat: torch.Tensor, packed_kernels: torch.Tensor) -> None:
-        """Input mean/std (scalars), output mean (per triangle point) and std (scalar) from training data."""
-        self.input_mean.copy_(lambda_hat.mean())
-        self.input_std.copy_(lambda_hat.std().clamp_min(1e-6))
-        self.output_mean.copy_(packed_kernels.mean(dim=0))
-        self.output_std.copy_((packed_kernels - packed_kernels.mean(dim=0)).std().clamp_min(1e-6))
+        """Input mean/std, output mean (per triangle point) and std from training data: scalars, or
+        per sensor / per point with ``normalisation = "pointwise"`` (a point whose kernel never
+        varies, k(x, 0) = 0, gets std 1e-6 of the largest: its normalised target stays 0)."""
+        set_normalisation(self, lambda_hat, packed_kernels, self.architecture.normalisation == "pointwise")
+
+    def forward_points(self, lambda_hat: torch.Tensor, points: torch.Tensor, nx: int) -> torch.Tensor:
+        """Kernels (B, nx, nx) on another grid of ``nx`` points: the branch reads ``lambda_hat``
+        (B, nx) interpolated (linearly) to this model's sensors, the trunk is evaluated at the new
+        grid's triangle points ``points`` (P, 2) (row by row), and the output normalisation (per
+        point of the training grid) is interpolated bilinearly to them."""
+        sensors = resample_line(lambda_hat, self.nx)
+        coefficients = self.branch((sensors - self.input_mean) / self.input_std)
+        packed = coefficients @ self.trunk_activation(self.trunk(points)).T + self.bias
+        mean, std = (resample_packed(v, self.nx, nx) for v in (self.output_mean, self.output_std.expand_as(self.output_mean)))
+        packed = packed * std + mean
+        rows, cols = torch.tril_indices(nx, nx, device=packed.device)
+        out = packed.new_zeros(packed.shape[0], nx, nx)
+        out[:, rows, cols] = packed
+        return out
+
+
+def set_normalisation(model, lambda_hat: torch.Tensor, packed_kernels: torch.Tensor, pointwise: bool) -> None:
+    """The normalisation buffers of a DeepONet or FNO from its training pairs (see DeepONet.set_normalisation)."""
+    mean = packed_kernels.mean(dim=0)
+    if pointwise:
+        model.input_mean.copy_(lambda_hat.mean(dim=0))
+        model.input_std.copy_(lambda_hat.std(dim=0).clamp_min(1e-6 * float(lambda_hat.std()) + 1e-12))
+        std = packed_kernels.std(dim=0)
+        model.output_std.copy_(std.clamp_min(1e-6 * float(std.max()) + 1e-12))
+    else:
+        model.input_mean.copy_(lambda_hat.mean())
+        model.input_std.copy_(lambda_hat.std().clamp_min(1e-6))
+        model.output_std.copy_((packed_kernels - mean).std().clamp_min(1e-6))
+    model.output_mean.copy_(mean)
+
+
+#: model kind (``Architecture.kind``, recorded in model.json) -> (model class, architecture dataclass)
+MODEL_KINDS = {"deeponet": (DeepONet, Architecture), "fno": (FNO, FNOArchitecture)}
+
+
+def architecture_from_dict(fields: dict):
+    """The architecture dataclass of a model.json ``architecture`` entry (lists back to tuples);
+    ``kind`` absent means a DeepONet (checkpoints written before FNOs existed)."""
+    kind = fields.get("kind", "deeponet")
+    if kind not in MODEL_KINDS:
+        raise OperatorError(f"unknown model kind {kind!r}; expected one of {sorted(MODEL_KINDS)}")
+    cls = MODEL_KINDS[kind][1]
+    known = set(cls.__dataclass_fields__)
+    unknown = set(fields) - known
+    if unknown:
+        raise OperatorError(f"unknown {kind} architecture fields {sorted(unknown)}")
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+
+
+def build_model(nx: int, architecture) -> nn.Module:
+    """A fresh model of ``architecture`` (a dataclass or a model.json dict) on the grid of ``nx`` points."""
+    if isinstance(architecture, dict):
+        architecture = architecture_from_dict(architecture)
+    return MODEL_KINDS[architecture.kind][0](nx, architecture)
 
 
 def _json_safe(value):

@@ -11,9 +11,10 @@ loss stops the run at that epoch and keeps the last good checkpoint.
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -23,9 +24,9 @@ from ..core.files import WriterLock, atomic_write
 from ..data.store import KernelStore, triangle_size
 from ..data.torch_dataset import ChunkShuffleSampler, KernelTorchDataset
 from ..errors import TisimError
-from .operator import ARCHITECTURES, DeepONet, default_device, save_operator
+from .operator import ARCHITECTURES, DeepONet, build_model, default_device, save_operator
 
-__all__ = ["TrainingPlan", "PLANS", "TrainingData", "Checkpoint", "Trainer", "TrainingError", "train",
+__all__ = ["TrainingPlan", "PLANS", "LOSSES", "BudgetCosine", "mse_loss", "relative_l2_loss", "TrainingData", "Checkpoint", "Trainer", "TrainingError", "train",
            "evaluate", "relative_triangle_error", "split_by_plant"]
 
 
@@ -35,7 +36,15 @@ class TrainingError(TisimError):
 
 @dataclass(frozen=True)
 class TrainingPlan:
-    """Optimiser settings of a configuration (docs/math.md, section 5, for ``seed``)."""
+    """Optimiser settings of a configuration (docs/math.md, section 5, for ``seed``).
+
+    ``loss``: ``"mse"`` (on normalised outputs, the seed's) or ``"relative_l2"`` (the per-sample
+    relative L2 error on the triangle, in physical units: the metric itself).  ``schedule``:
+    ``"step"`` (StepLR(step_size, gamma)) or ``"cosine"`` (:class:`BudgetCosine` over the planned
+    epochs, down to ``final_lr_fraction``).  ``budget_minutes``: after the first epoch the planned
+    epochs are cut to what the budget allows at that epoch's pace, and the cosine is fitted to them.
+    ``architecture``: the :data:`ARCHITECTURES` entry (default: the plan's own name).
+    """
 
     epochs: int
     batch_size: int = 100
@@ -43,12 +52,27 @@ class TrainingPlan:
     weight_decay: float = 1e-4
     step_size: int = 50
     gamma: float = 0.5
+    loss: str = "mse"
+    schedule: str = "step"
+    final_lr_fraction: float = 0.01
+    budget_minutes: float | None = None
+    architecture: str | None = None
+    points_per_step: int | None = None  # DeepONet: train each step on this many random triangle points
+    samples_per_epoch: int | None = None  # an epoch of this many shuffled rows (default: all of them)
 
 
 PLANS = {
     "seed": TrainingPlan(epochs=500, step_size=50),
     "light": TrainingPlan(epochs=150, batch_size=50, step_size=40, weight_decay=0.0),
     "tiny": TrainingPlan(epochs=5, batch_size=32, step_size=2),
+    # issue 12: light's size with per-point normalisation, the relative L2 loss and a cosine fitted
+    # to a 9-minute CPU budget (train on a store with the early transient: dataset.early_until)
+    "accurate": TrainingPlan(epochs=400, batch_size=64, learning_rate=2e-3, weight_decay=0.0, loss="relative_l2",
+                             schedule="cosine", budget_minutes=9.0, points_per_step=600),
+    "fno": TrainingPlan(epochs=400, batch_size=16, learning_rate=3e-3, weight_decay=0.0, loss="relative_l2",
+                        schedule="cosine", budget_minutes=9.0, samples_per_epoch=512),
+    "fno-tiny": TrainingPlan(epochs=3, batch_size=8, learning_rate=3e-3, weight_decay=0.0, loss="relative_l2",
+                             schedule="cosine"),
 }
 
 #: A loss on normalised packed triangles: (prediction, target) -> scalar.
@@ -58,6 +82,34 @@ LossFunction = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 def mse_loss(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Mean squared error over the (normalised) triangle."""
     return ((prediction - target) ** 2).mean()
+
+
+def relative_l2_loss(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The batch mean of the per-sample relative L2 error ||k - k_hat||_T / ||k||_T (physical units)."""
+    return relative_triangle_error(prediction, target).mean()
+
+
+relative_l2_loss.physical = True  # the Trainer passes physical kernels, not normalised ones
+
+#: the plan's ``loss`` names
+LOSSES = {"mse": mse_loss, "relative_l2": relative_l2_loss}
+
+
+class BudgetCosine(torch.optim.lr_scheduler.LRScheduler):
+    """Cosine decay from the base learning rate to ``final_fraction`` of it over ``horizon`` epochs
+    (stepped once per epoch); ``horizon`` can be cut after the first epoch to fit a time budget,
+    and is saved with the scheduler's state (a resumed run keeps the same curve)."""
+
+    def __init__(self, optimizer: torch.optim.Optimizer, horizon: int, final_fraction: float = 0.01) -> None:
+        self.horizon, self.final_fraction = int(horizon), float(final_fraction)
+        super().__init__(optimizer)
+
+    def factor(self, epoch: int) -> float:
+        progress = min(epoch / max(self.horizon, 1), 1.0)  # plain floats: the state loads with weights_only
+        return float(self.final_fraction + (1 - self.final_fraction) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+    def get_lr(self) -> list[float]:
+        return [base * self.factor(self.last_epoch) for base in self.base_lrs]
 
 
 def relative_triangle_error(k_hat: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
@@ -169,15 +221,23 @@ class Checkpoint:
 class Trainer:
     """Epochs of ``optimizer`` steps on ``data`` for ``model``, with ``scheduler`` stepped per epoch.
 
-    ``loss`` works on normalised packed triangles (default MSE).  ``checkpoint`` (optional) is
+    ``loss`` works on normalised packed triangles (default MSE), or on physical ones when it has
+    ``loss.physical = True`` (:func:`relative_l2_loss`).  ``points_per_step`` (DeepONet) trains each
+    step on that many triangle points drawn at random (from the epoch's generator);
+    ``samples_per_epoch`` ends an epoch after that many shuffled rows (a model too slow for whole
+    epochs in its budget); each epoch's test figure is on ``monitor_rows`` evenly spaced test rows.  ``checkpoint`` (optional) is
     restored at construction and saved after every epoch.
     """
 
     def __init__(self, model: DeepONet, data: TrainingData, optimizer: torch.optim.Optimizer,
                  scheduler: torch.optim.lr_scheduler.LRScheduler, *, batch_size: int, seed: int = 0,
                  device: torch.device | None = None, checkpoint: Checkpoint | None = None,
-                 loss: LossFunction = mse_loss) -> None:
+                 loss: LossFunction = mse_loss, points_per_step: int | None = None,
+                 samples_per_epoch: int | None = None, monitor_rows: int = 256) -> None:
         self.model, self.data, self.optimizer, self.scheduler = model, data, optimizer, scheduler
+        self.points_per_step, self.samples_per_epoch = points_per_step, samples_per_epoch
+        step = max(1, -(-len(data.test_lambda_hat) // monitor_rows))  # every epoch's test figure: evenly spaced rows
+        self._monitor = (data.test_lambda_hat[::step], data.test_kernels[::step])
         self.batch_size, self.seed, self.loss, self.checkpoint = batch_size, seed, loss, checkpoint
         self.device = device or next(model.parameters()).device
         self.epoch, self.history = 0, []
@@ -189,19 +249,29 @@ class Trainer:
         started = time.perf_counter()
         generator = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)  # resume == no stop
         self.model.train()
-        total, count = 0.0, 0
+        total, count, seen = 0.0, 0, 0
         mean, std = self.model.output_mean, self.model.output_std
+        physical = getattr(self.loss, "physical", False)
+        size = mean.numel()
         for lambda_hat, packed in self.data.batches(self.batch_size, generator, self.device):
-            loss = self.loss(self.model.forward_normalised(lambda_hat), (packed - mean) / std)
+            if self.points_per_step and self.points_per_step < size:
+                points = torch.randperm(size, generator=generator)[: self.points_per_step].to(self.device)
+                output, packed = self.model.forward_normalised(lambda_hat, points), packed[:, points]
+                m, s = mean[points], (std[points] if std.ndim else std)
+            else:
+                output, m, s = self.model.forward_normalised(lambda_hat), mean, std
+            loss = self.loss(output * s + m, packed) if physical else self.loss(output, (packed - m) / s)
             if not torch.isfinite(loss):
                 raise TrainingError(f"the loss became non-finite in epoch {self.epoch + 1}; the last good checkpoint"
                                     f" (epoch {self.epoch}) is kept; lower the learning rate or check the data")
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()
-            total, count = total + loss.item(), count + 1
+            total, count, seen = total + loss.item(), count + 1, seen + len(lambda_hat)
+            if self.samples_per_epoch is not None and seen >= self.samples_per_epoch:
+                break
         self.scheduler.step()
-        test = evaluate(self.model, self.data.test_lambda_hat, self.data.test_kernels)["mean"]
+        test = evaluate(self.model, *self._monitor)["mean"]
         self.epoch += 1
         entry = {"epoch": self.epoch, "train_loss": total / max(count, 1), "test_rel_l2_mean": test,
                  "seconds": time.perf_counter() - started}
@@ -247,19 +317,60 @@ def evaluate(model: DeepONet, lambda_hat: torch.Tensor, kernels: torch.Tensor, b
             "sup_relative": float((sup_values / np.maximum(scales, 1e-30)).max()), "count": int(values.size)}
 
 
+def _plan(config: str, overrides: dict | None) -> TrainingPlan:
+    if config not in PLANS:
+        raise TrainingError(f"unknown configuration {config!r}; expected one of {sorted(PLANS)}")
+    plan = PLANS[config]
+    unknown = set(overrides or {}) - {f.name for f in fields(TrainingPlan)}
+    if unknown:
+        raise TrainingError(f"unknown training plan keys {sorted(unknown)}")
+    plan = replace(plan, **(overrides or {}))
+    if plan.loss not in LOSSES:
+        raise TrainingError(f"unknown loss {plan.loss!r}; expected one of {sorted(LOSSES)}")
+    if plan.schedule not in ("step", "cosine"):
+        raise TrainingError(f"unknown schedule {plan.schedule!r}; expected 'step' or 'cosine'")
+    if (plan.architecture or config) not in ARCHITECTURES:
+        raise TrainingError(f"unknown architecture {plan.architecture!r}; expected one of {sorted(ARCHITECTURES)}")
+    return plan
+
+
+def _fit_to_budget(trainer: Trainer, plan: TrainingPlan, epochs: int, progress, max_minutes: float | None) -> int:
+    """Epochs until ``plan.budget_minutes`` of training time is spent, the cosine's horizon refitted
+    after every epoch to what the rest of the budget allows at the recent pace (the mean of the last
+    three epochs), so the schedule reaches its floor when the budget ends even if the shared machine
+    speeds up or slows down.  Returns the epochs the run ended with; a resumed run goes on from its
+    checkpoint's epoch, horizon and time spent; ``max_minutes`` stops this call early (resumably)."""
+    budget, limit, started = 60.0 * plan.budget_minutes, epochs, time.perf_counter()
+    horizon = trainer.scheduler.horizon if isinstance(trainer.scheduler, BudgetCosine) and trainer.epoch else limit
+    while True:
+        spent = sum(h.get("seconds", 0.0) for h in trainer.history)
+        if trainer.epoch >= horizon or spent >= budget:
+            return trainer.epoch
+        trainer.fit(trainer.epoch + 1, progress=progress)
+        spent += trainer.history[-1]["seconds"]
+        pace = float(np.mean([h["seconds"] for h in trainer.history[-3:]]))
+        # longer or shorter as the pace changes, never past the plan's epochs
+        horizon = max(trainer.epoch, min(limit, trainer.epoch + int(max(budget - spent, 0.0) / max(pace, 1e-9))))
+        if isinstance(trainer.scheduler, BudgetCosine):
+            trainer.scheduler.horizon = horizon
+            if trainer.checkpoint is not None:  # the horizon with the epoch it belongs to
+                trainer.checkpoint.save(trainer)
+        if max_minutes is not None and time.perf_counter() - started > 60 * max_minutes:
+            return horizon
+
+
 def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None = None, seed: int = 0,
           test_fraction: float = 0.1, device: torch.device | None = None, max_minutes: float | None = None,
-          in_memory_limit_bytes: float = 2 * 2**30,
+          in_memory_limit_bytes: float = 2 * 2**30, plan_overrides: dict | None = None,
           progress: Callable[[int, int, float, float], None] | None = None) -> dict:
     """Train configuration ``config`` on the store ``data``; write the model to ``out``; return its metrics.
 
-    The model, Adam and StepLR come from the configuration's :data:`PLANS` entry; a run that stops
-    (interrupted, or ``max_minutes``) leaves ``out/train_state.pt`` and the same call continues
-    from it.  ``progress(epoch, epochs, train_loss, test_error_mean)`` per epoch.
+    The model, Adam, the schedule and the loss come from the configuration's :data:`PLANS` entry
+    (``plan_overrides`` replaces fields of it: the ablations); a run that stops (interrupted, or
+    ``max_minutes``) leaves ``out/train_state.pt`` and the same call continues from it.
+    ``progress(epoch, epochs, train_loss, test_error_mean)`` per epoch.
     """
-    if config not in ARCHITECTURES:
-        raise TrainingError(f"unknown configuration {config!r}; expected one of {sorted(ARCHITECTURES)}")
-    plan = PLANS[config]
+    plan = _plan(config, plan_overrides)
     epochs = plan.epochs if epochs is None else epochs
     if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 1:
         raise TrainingError(f"epochs must be an integer >= 1, got {epochs!r}")
@@ -270,16 +381,23 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
     with WriterLock(out / "writer.lock", f"model directory {out}"):
         torch.manual_seed(seed)
         split = TrainingData(store, test_fraction=test_fraction, seed=seed, in_memory_limit_bytes=in_memory_limit_bytes)
-        model = DeepONet(store.nx, ARCHITECTURES[config])
+        model = build_model(store.nx, ARCHITECTURES[plan.architecture or config])
         model.set_normalisation(split.train_lambda_hat, split.train_kernels)
         model.to(device)
         optimizer = torch.optim.Adam(model.parameters(), lr=plan.learning_rate, weight_decay=plan.weight_decay)
-        scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=plan.step_size, gamma=plan.gamma)
-        checkpoint = Checkpoint(out / "train_state.pt", fingerprint=store.fingerprint(), config=config)
+        scheduler = (BudgetCosine(optimizer, epochs, plan.final_lr_fraction) if plan.schedule == "cosine" else
+                     torch.optim.lr_scheduler.StepLR(optimizer, step_size=plan.step_size, gamma=plan.gamma))
+        checkpoint = Checkpoint(out / "train_state.pt", fingerprint=store.fingerprint(),
+                                config=config if not plan_overrides else f"{config}:{json.dumps(plan_overrides, sort_keys=True)}")
         trainer = Trainer(model, split, optimizer, scheduler, batch_size=plan.batch_size, seed=seed, device=device,
-                          checkpoint=checkpoint)
+                          checkpoint=checkpoint, loss=LOSSES[plan.loss], points_per_step=plan.points_per_step,
+                          samples_per_epoch=plan.samples_per_epoch)
         start = trainer.epoch
-        history = trainer.fit(epochs, max_minutes=max_minutes, progress=progress)
+        if plan.budget_minutes is not None:
+            epochs = _fit_to_budget(trainer, plan, epochs, progress, max_minutes)
+            history = trainer.history
+        else:
+            history = trainer.fit(epochs, max_minutes=max_minutes, progress=progress)
         metrics = {"train": evaluate(model, split.train_lambda_hat, split.train_kernels),
                    "test": evaluate(model, split.test_lambda_hat, split.test_kernels) if len(split.test_rows) else None,
                    "epochs_done": trainer.epoch, "epochs_planned": epochs, "epochs_this_call": trainer.epoch - start,

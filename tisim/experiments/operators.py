@@ -1,0 +1,145 @@
+"""Architectures x grids x plant families: each model (trained at its own N) against the FD kernel on
+plants it never saw, at N = 51, 101 and 201 (resolution transfer), with the forward-pass time.
+
+``run_operators({"deeponet": DIR, "fno": DIR}, out)`` writes ``operators.json`` and ``report.md``.
+For every grid and family the test pairs come from the FD adaptive loop run at that grid
+(the recipe's scheme and sums, unseen plant seeds), sampled through the early transient
+and after it; the FD kernel of the loop's lambda_hat is the reference.  A DeepONet reads
+lambda_hat at its own sensors (linear interpolation) and evaluates its trunk at the new
+grid's points; an FNO runs on the new grid itself (:meth:`tisim.neural.fno.FNO.forward_grid`).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..core.files import atomic_write_text
+from ..data.generate import RECIPES, generate
+from ..data.store import KernelStore
+from ._report import fmt
+
+__all__ = ["run_operators", "FAMILIES", "load_model"]
+
+#: never-seen plants of each family (seeds no recipe uses); the sweep's Chebyshev range
+FAMILIES = {
+    "chebyshev": {"lambda": {"family": "chebyshev", "amplitude": 25.0, "offset": 25.0}, "g_range": [8.0, 10.0],
+                  "seed": 901},
+    "random_smooth": {"lambda": {"family": "random_smooth", "modes": 8, "bound": 50.0, "mean": 25.0}, "seed": 902},
+    "constant": {"lambda": {"family": "constant", "c": 25.0}, "c_range": [-20.0, 50.0], "seed": 903},
+}
+
+
+def _test_store(root: Path, family: str, nx: int, plants: int, t_end: float) -> KernelStore:
+    """Pairs every T/20 and every 100 steps through t < T/50 from the FD loops of ``plants`` unseen plants."""
+    recipe = copy.deepcopy(RECIPES["broad"]["parts"][0])
+    recipe["plant"] = {**FAMILIES[family], "plants": plants}
+    recipe["grid"] = {"nx": nx, "dt": 1e-5, "t_end": t_end}
+    steps = round(t_end / 1e-5)
+    recipe["dataset"] = {"sample_every": max(1, steps // 20), "early_until": t_end / 50,
+                         "early_every": max(1, min(100, steps // 200)), "chunk_rows": 256}
+    return KernelStore(generate(recipe, root / f"{family}-{nx}.zarr").path)
+
+
+def load_model(directory: str | Path):
+    """A model directory of any kind (DeepONet or FNO), on the CPU, in eval mode: model.json's
+    architecture through :func:`tisim.neural.operator.build_model`, the weights from safetensors."""
+    from safetensors.torch import load_file
+
+    from ..neural.operator import build_model
+
+    info = json.loads((Path(directory) / "model.json").read_text())
+    model = build_model(int(info["nx"]), info["architecture"])
+    model.load_state_dict(load_file(str(Path(directory) / "model.safetensors")))
+    return model.eval()
+
+
+def _predict(model, lambda_hat, nx: int):
+    """Packed kernels (B, nx (nx+1)/2) of a model on the grid of nx points."""
+    import torch
+
+    rows, cols = torch.tril_indices(nx, nx)
+    if nx == model.nx:
+        return model.forward_packed(lambda_hat)
+    if model.architecture.kind == "fno":
+        return model.forward_grid(lambda_hat)[:, rows, cols]
+    x = torch.linspace(0.0, 1.0, nx, device=lambda_hat.device)
+    points = torch.stack([x[rows], x[cols]], dim=-1)
+    return model.forward_points(lambda_hat, points, nx)[:, rows.to(lambda_hat.device), cols.to(lambda_hat.device)]
+
+
+def _errors(model, store: KernelStore) -> dict:
+    import torch
+
+    from ..neural.training import relative_triangle_error
+
+    lam = torch.as_tensor(store.lambda_hat(), dtype=torch.float32)
+    k = torch.as_tensor(store.kernels_packed(), dtype=torch.float32)
+    relative, sup = [], []
+    with torch.inference_mode():
+        for i in range(0, len(lam), 64):
+            k_hat = _predict(model, lam[i:i + 64], store.nx)
+            relative.append(relative_triangle_error(k_hat, k[i:i + 64]))
+            sup.append((k_hat - k[i:i + 64]).abs().amax(-1))
+    values, sups = torch.cat(relative).numpy().astype(np.float64), torch.cat(sup).numpy()
+    return {"mean": float(values.mean()), "median": float(np.median(values)), "p90": float(np.quantile(values, 0.9)),
+            "max": float(values.max()), "sup": float(sups.max()), "count": int(values.size)}
+
+
+def _timing(model, nx: int, batch: int, budget_s: float = 0.3) -> float:
+    """Seconds per kernel of one forward pass of ``batch`` kernels on the grid of nx points."""
+    import torch
+
+    lam = torch.full((batch, nx), 25.0)
+    with torch.inference_mode():
+        _predict(model, lam, nx)
+        calls, started = 0, time.perf_counter()
+        while calls < 3 or time.perf_counter() - started < budget_s:
+            _predict(model, lam, nx)
+            calls += 1
+    return (time.perf_counter() - started) / calls / batch
+
+
+def run_operators(models: dict, out_dir: str | Path = "runs/operators", *, grids=(51, 101, 201), plants: int = 8,
+                  t_end: float = 0.5, log=print) -> dict:
+    """The architecture x grid x family table for ``models`` (name -> model directory); see the module."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    loaded = {name: load_model(directory) for name, directory in models.items()}
+    rows = []
+    for nx in grids:
+        for family in FAMILIES:
+            log(f"operators: {family} plants at N = {nx}")
+            store = _test_store(out / "data", family, nx, plants, t_end)
+            for name, model in loaded.items():
+                rows.append({"model": name, "kind": model.architecture.kind, "trained_nx": model.nx, "nx": nx,
+                             "family": family, **_errors(model, store)})
+        for name, model in loaded.items():
+            b1, b256 = _timing(model, nx, 1), _timing(model, nx, 256)
+            for row in rows:
+                if row["model"] == name and row["nx"] == nx:
+                    row.update(us_per_kernel_b1=1e6 * b1, us_per_kernel_b256=1e6 * b256)
+    report = {"models": {k: str(v) for k, v in models.items()}, "grids": list(grids), "plants_per_family": plants,
+              "t_end": t_end,
+              "rows": rows}
+    atomic_write_text(out / "operators.json", json.dumps(report, indent=2))
+    atomic_write_text(out / "report.md", _markdown(report))
+    return report
+
+
+def _markdown(report: dict) -> str:
+    lines = ["# Architectures x grids x families", "",
+             f"{report['plants_per_family']} unseen plants per family, lambda_hat along each one's FD adaptive loop "
+             "(early transient and after); relative L2 on the triangle and sup-norm error vs the FD kernel at that grid;"
+             " forward pass per kernel on this machine's CPU (shared; timings inflated)", "",
+             "| model | trained N | N | family | mean | median | p90 | max | sup | us/kernel B=1 | us/kernel B=256 |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in report["rows"]:
+        lines.append(f"| {r['model']} | {r['trained_nx']} | {r['nx']} | {r['family']} | {r['mean']:.2%} | "
+                     f"{r['median']:.2%} | {r['p90']:.2%} | {r['max']:.2%} | {fmt(r['sup'], '.3g')} | "
+                     f"{fmt(r.get('us_per_kernel_b1'), '.3g')} | {fmt(r.get('us_per_kernel_b256'), '.3g')} |")
+    return "\n".join(lines) + "\n"
