@@ -10,15 +10,8 @@ import torch
 from safetensors.torch import load_file
 
 from tisim.neural.fno import FNO, FNOArchitecture, SpectralConv2d
-from tisim.neural.operator import (
-    ARCHITECTURES,
-    Architecture,
-    DeepONet,
-    OperatorError,
-    architecture_from_dict,
-    build_model,
-    save_operator,
-)
+from tisim.neural.operator import ARCHITECTURES, Architecture, DeepONet, OperatorError, save_operator
+from tisim.neural.registry import architecture_from_dict, build_model
 
 SMALL = FNOArchitecture(width=6, modes=4, layers=2)
 
@@ -55,12 +48,19 @@ def test_resolution_transfer_runs_on_other_grids_and_matches_on_its_own():
         for n in (11, 41):
             out = model.forward_grid(torch.randn(2, n))
             assert out.shape == (2, n, n) and torch.isfinite(out).all()
-    deeponet = DeepONet(21, ARCHITECTURES["tiny"]).eval()
-    x = torch.linspace(0, 1, 21)
-    rows, cols = torch.tril_indices(21, 21)
+    from tisim.experiments.operators import deeponet_on_grid
+
+    deeponet = DeepONet(21, ARCHITECTURES["accurate"])
+    deeponet.set_normalisation(torch.randn(30, 21) * 3 + 20, torch.randn(30, 231) * torch.linspace(0.1, 3, 231))
     with torch.no_grad():
-        same = deeponet.forward_points(lam, torch.stack([x[rows], x[cols]], -1), 21)
-        assert torch.allclose(same, deeponet(lam), atol=1e-5)
+        deeponet.eval()
+        assert torch.allclose(deeponet_on_grid(deeponet, lam, 21), deeponet.forward_packed(lam), atol=1e-5)
+        # on the grid of 11 points (every other point of 21) the trunk sees the same points
+        rows, cols = torch.tril_indices(21, 21)
+        on_11 = deeponet_on_grid(deeponet, lam[:, ::2], 11)
+        coarse = torch.zeros(2, 21, 21)
+        coarse[:, rows, cols] = deeponet_on_grid(deeponet, lam[:, ::2].repeat_interleave(2, 1)[:, :21], 21)
+        assert on_11.shape == (2, 66) and torch.isfinite(on_11).all()
 
 
 def test_save_and_rebuild_is_bitwise(tmp_path):

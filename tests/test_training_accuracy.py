@@ -79,8 +79,8 @@ def test_plans_train_and_load(store, tmp_path, config):
     metrics = train(store, config, tmp_path / config, epochs=3, plan_overrides=plan)  # resumes from the checkpoint
     assert metrics["epochs_done"] == 3 and metrics["epochs_this_call"] == 2 and np.isfinite(metrics["test"]["mean"])
     assert metrics["test"]["sup"] >= 0 and metrics["test"]["p90"] <= metrics["test"]["max"]
-    if config == "accurate":  # the DeepONet kinds load through load_operator today
-        assert load_operator(tmp_path / config).model.architecture.normalisation == "pointwise"
+    if config == "accurate":  # DeepONets load through load_operator, their per-point buffers as saved
+        assert load_operator(tmp_path / config).model.output_std.shape == (15 * 16 // 2,)
 
 
 def test_budget_cuts_the_planned_epochs_and_bad_plans_are_refused(store, tmp_path):

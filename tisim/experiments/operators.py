@@ -23,7 +23,7 @@ from ..data.generate import RECIPES, generate
 from ..data.store import KernelStore
 from ._report import fmt
 
-__all__ = ["run_operators", "FAMILIES", "load_model"]
+__all__ = ["run_operators", "FAMILIES", "load_model", "deeponet_on_grid"]
 
 #: never-seen plants of each family (seeds no recipe uses); the sweep's Chebyshev range
 FAMILIES = {
@@ -50,12 +50,30 @@ def load_model(directory: str | Path):
     architecture through :func:`tisim.neural.operator.build_model`, the weights from safetensors."""
     from safetensors.torch import load_file
 
-    from ..neural.operator import build_model
+    from ..neural.registry import build_model
 
     info = json.loads((Path(directory) / "model.json").read_text())
     model = build_model(int(info["nx"]), info["architecture"])
     model.load_state_dict(load_file(str(Path(directory) / "model.safetensors")))
     return model.eval()
+
+
+def deeponet_on_grid(model, lambda_hat, nx: int):
+    """A DeepONet's packed kernels on another grid of ``nx`` points: the branch reads ``lambda_hat``
+    (B, nx) interpolated linearly to the model's own sensors, the trunk is evaluated at the new grid's
+    triangle points, and the output normalisation (per point of the training grid) is resampled
+    bilinearly to them."""
+    import torch
+
+    from ..neural.fno import resample_line, resample_packed
+
+    rows, cols = torch.tril_indices(nx, nx, device=lambda_hat.device)
+    x = torch.linspace(0.0, 1.0, nx, device=lambda_hat.device)
+    sensors = resample_line(lambda_hat, model.nx)
+    coefficients = model.branch((sensors - model.input_mean) / model.input_std)
+    packed = coefficients @ model.trunk_activation(model.trunk(torch.stack([x[rows], x[cols]], -1))).T + model.bias
+    std = model.output_std.expand_as(model.output_mean)
+    return packed * resample_packed(std, model.nx, nx) + resample_packed(model.output_mean, model.nx, nx)
 
 
 def _predict(model, lambda_hat, nx: int):
@@ -67,9 +85,7 @@ def _predict(model, lambda_hat, nx: int):
         return model.forward_packed(lambda_hat)
     if model.architecture.kind == "fno":
         return model.forward_grid(lambda_hat)[:, rows, cols]
-    x = torch.linspace(0.0, 1.0, nx, device=lambda_hat.device)
-    points = torch.stack([x[rows], x[cols]], dim=-1)
-    return model.forward_points(lambda_hat, points, nx)[:, rows.to(lambda_hat.device), cols.to(lambda_hat.device)]
+    return deeponet_on_grid(model, lambda_hat, nx)
 
 
 def _errors(model, store: KernelStore) -> dict:

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-__all__ = ["FNOArchitecture", "FNO", "resample_line", "resample_square", "resample_packed"]
+__all__ = ["FNOArchitecture", "FNO", "resample_line", "resample_square", "resample_packed", "set_normalisation"]
 
 _ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU, "tanh": nn.Tanh, "silu": nn.SiLU}
 
@@ -215,13 +215,27 @@ class FNO(nn.Module):
         return out
 
     def set_normalisation(self, lambda_hat: torch.Tensor, packed_kernels: torch.Tensor) -> None:
-        """Input mean/std (scalars), output mean per point, output std per point or scalar."""
-        self.input_mean.copy_(lambda_hat.mean())
-        self.input_std.copy_(lambda_hat.std().clamp_min(1e-6))
-        mean = packed_kernels.mean(dim=0)
-        self.output_mean.copy_(mean)
-        if self.architecture.normalisation == "pointwise":
-            std = packed_kernels.std(dim=0)
-            self.output_std.copy_(std.clamp_min(1e-6 * float(std.max()) + 1e-12))
-        else:
-            self.output_std.copy_((packed_kernels - mean).std().clamp_min(1e-6))
+        """Input mean/std (scalars: the lifted input is grid-free), output mean per point, output std
+        per point or scalar."""
+        set_normalisation(self, lambda_hat, packed_kernels, pointwise_input=False,
+                          pointwise_output=self.architecture.normalisation == "pointwise")
+
+
+def set_normalisation(model: nn.Module, lambda_hat: torch.Tensor, packed_kernels: torch.Tensor, *,
+                      pointwise_input: bool, pointwise_output: bool) -> None:
+    """A DeepONet's or FNO's normalisation buffers from its training pairs: input mean/std per sensor
+    or scalar, output mean per triangle point, output std per point or scalar.  A point that never
+    varies (k(x, 0) = 0) gets std 1e-6 of the largest, so its normalised target stays 0."""
+    mean = packed_kernels.mean(dim=0)
+    if pointwise_input:
+        model.input_mean.copy_(lambda_hat.mean(dim=0))
+        model.input_std.copy_(lambda_hat.std(dim=0).clamp_min(1e-6 * float(lambda_hat.std()) + 1e-12))
+    else:
+        model.input_mean.copy_(lambda_hat.mean())
+        model.input_std.copy_(lambda_hat.std().clamp_min(1e-6))
+    if pointwise_output:
+        std = packed_kernels.std(dim=0)
+        model.output_std.copy_(std.clamp_min(1e-6 * float(std.max()) + 1e-12))
+    else:
+        model.output_std.copy_((packed_kernels - mean).std().clamp_min(1e-6))
+    model.output_mean.copy_(mean)

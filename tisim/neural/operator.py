@@ -32,11 +32,10 @@ from ..core import backend
 from ..core.files import atomic_write_bytes, atomic_write_json
 from ..core.resources import available_memory_bytes, format_bytes
 from ..errors import TisimError
-from .fno import FNO, FNOArchitecture, resample_line, resample_packed
+from .fno import FNOArchitecture, set_normalisation
 
 __all__ = ["ARCHITECTURES", "Architecture", "DeepONet", "save_operator", "load_operator", "OperatorError",
-           "LoadedOperator", "NeuralKernels", "default_device", "FORMAT", "parameter_count", "MODEL_KINDS",
-           "build_model", "architecture_from_dict"]
+           "LoadedOperator", "NeuralKernels", "default_device", "FORMAT", "parameter_count"]
 
 FORMAT = "tisim-deeponet/2"
 _OLD_FORMATS = ("tisim-deeponet/1",)
@@ -59,9 +58,7 @@ class Architecture:
     trunk_widths: tuple = (128, 128)
     basis: int = 128
     activation: str = "gelu"
-    #: "scalar": one mean/std for the input and the output std (and a mean per output point);
-    #: "pointwise": a mean and std per sensor and per triangle point (each output point O(1))
-    normalisation: str = "scalar"
+    normalisation: str = "scalar"  # or "pointwise": a mean and std per sensor and per triangle point
     kind: str = "deeponet"
 
 
@@ -148,9 +145,7 @@ class DeepONet(nn.Module):
         return super().train(mode)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        """Normalisation buffers are data, not architecture: scalar or per-point ones are taken as
-        they come (a checkpoint's buffers say which), so a loader that rebuilds the architecture
-        without ``normalisation`` still loads a per-point model exactly."""
+        """Scalar or per-point normalisation buffers, as the checkpoint has them (data, not architecture)."""
         for name in ("input_mean", "input_std", "output_std"):
             incoming = state_dict.get(prefix + name)
             if incoming is not None and incoming.shape != getattr(self, name).shape:
@@ -158,9 +153,8 @@ class DeepONet(nn.Module):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward_normalised(self, lambda_hat: torch.Tensor, points: torch.Tensor | None = None) -> torch.Tensor:
-        """The network's own output: the normalised, packed triangle (B, N (N+1)/2), or only its
-        entries ``points`` (indices into the packed triangle; training on a random subset of points
-        per step costs the trunk and the merge that fraction of the work).
+        """The network's own output: the normalised, packed triangle (B, N (N+1)/2), or its entries
+        ``points`` only (training on random points: the trunk and merge cost that fraction).
 
         The Cartesian-product merge ``sum_p branch_p trunk_p`` is one matrix product.
         """
@@ -182,64 +176,9 @@ class DeepONet(nn.Module):
 
     def set_normalisation(self, lambda_hat: torch.Tensor, packed_kernels: torch.Tensor) -> None:
         """Input mean/std, output mean (per triangle point) and std from training data: scalars, or
-        per sensor / per point with ``normalisation = "pointwise"`` (a point whose kernel never
-        varies, k(x, 0) = 0, gets std 1e-6 of the largest: its normalised target stays 0)."""
-        set_normalisation(self, lambda_hat, packed_kernels, self.architecture.normalisation == "pointwise")
-
-    def forward_points(self, lambda_hat: torch.Tensor, points: torch.Tensor, nx: int) -> torch.Tensor:
-        """Kernels (B, nx, nx) on another grid of ``nx`` points: the branch reads ``lambda_hat``
-        (B, nx) interpolated (linearly) to this model's sensors, the trunk is evaluated at the new
-        grid's triangle points ``points`` (P, 2) (row by row), and the output normalisation (per
-        point of the training grid) is interpolated bilinearly to them."""
-        sensors = resample_line(lambda_hat, self.nx)
-        coefficients = self.branch((sensors - self.input_mean) / self.input_std)
-        packed = coefficients @ self.trunk_activation(self.trunk(points)).T + self.bias
-        mean, std = (resample_packed(v, self.nx, nx) for v in (self.output_mean, self.output_std.expand_as(self.output_mean)))
-        packed = packed * std + mean
-        rows, cols = torch.tril_indices(nx, nx, device=packed.device)
-        out = packed.new_zeros(packed.shape[0], nx, nx)
-        out[:, rows, cols] = packed
-        return out
-
-
-def set_normalisation(model, lambda_hat: torch.Tensor, packed_kernels: torch.Tensor, pointwise: bool) -> None:
-    """The normalisation buffers of a DeepONet or FNO from its training pairs (see DeepONet.set_normalisation)."""
-    mean = packed_kernels.mean(dim=0)
-    if pointwise:
-        model.input_mean.copy_(lambda_hat.mean(dim=0))
-        model.input_std.copy_(lambda_hat.std(dim=0).clamp_min(1e-6 * float(lambda_hat.std()) + 1e-12))
-        std = packed_kernels.std(dim=0)
-        model.output_std.copy_(std.clamp_min(1e-6 * float(std.max()) + 1e-12))
-    else:
-        model.input_mean.copy_(lambda_hat.mean())
-        model.input_std.copy_(lambda_hat.std().clamp_min(1e-6))
-        model.output_std.copy_((packed_kernels - mean).std().clamp_min(1e-6))
-    model.output_mean.copy_(mean)
-
-
-#: model kind (``Architecture.kind``, recorded in model.json) -> (model class, architecture dataclass)
-MODEL_KINDS = {"deeponet": (DeepONet, Architecture), "fno": (FNO, FNOArchitecture)}
-
-
-def architecture_from_dict(fields: dict):
-    """The architecture dataclass of a model.json ``architecture`` entry (lists back to tuples);
-    ``kind`` absent means a DeepONet (checkpoints written before FNOs existed)."""
-    kind = fields.get("kind", "deeponet")
-    if kind not in MODEL_KINDS:
-        raise OperatorError(f"unknown model kind {kind!r}; expected one of {sorted(MODEL_KINDS)}")
-    cls = MODEL_KINDS[kind][1]
-    known = set(cls.__dataclass_fields__)
-    unknown = set(fields) - known
-    if unknown:
-        raise OperatorError(f"unknown {kind} architecture fields {sorted(unknown)}")
-    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
-
-
-def build_model(nx: int, architecture) -> nn.Module:
-    """A fresh model of ``architecture`` (a dataclass or a model.json dict) on the grid of ``nx`` points."""
-    if isinstance(architecture, dict):
-        architecture = architecture_from_dict(architecture)
-    return MODEL_KINDS[architecture.kind][0](nx, architecture)
+        per sensor / per point with ``normalisation = "pointwise"`` (:func:`tisim.neural.fno.set_normalisation`)."""
+        pointwise = self.architecture.normalisation == "pointwise"
+        set_normalisation(self, lambda_hat, packed_kernels, pointwise_input=pointwise, pointwise_output=pointwise)
 
 
 def _json_safe(value):

@@ -24,7 +24,8 @@ from ..core.files import WriterLock, atomic_write
 from ..data.store import KernelStore, triangle_size
 from ..data.torch_dataset import ChunkShuffleSampler, KernelTorchDataset
 from ..errors import TisimError
-from .operator import ARCHITECTURES, DeepONet, build_model, default_device, save_operator
+from .operator import ARCHITECTURES, DeepONet, default_device, save_operator
+from .registry import build_model
 
 __all__ = ["TrainingPlan", "PLANS", "LOSSES", "BudgetCosine", "mse_loss", "relative_l2_loss", "TrainingData", "Checkpoint", "Trainer", "TrainingError", "train",
            "evaluate", "relative_triangle_error", "split_by_plant"]
