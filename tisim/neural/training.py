@@ -347,7 +347,8 @@ def _fit_to_budget(trainer: Trainer, plan: TrainingPlan, epochs: int, progress, 
         spent = sum(h.get("seconds", 0.0) for h in trainer.history)
         if trainer.epoch >= horizon or spent >= budget:
             return trainer.epoch
-        trainer.fit(trainer.epoch + 1, progress=progress)
+        trainer.fit(trainer.epoch + 1, progress=None if progress is None else
+                    lambda epoch, _, loss, test, total=horizon: progress(epoch, total, loss, test))  # total: the horizon
         spent += trainer.history[-1]["seconds"]
         pace = float(np.mean([h["seconds"] for h in trainer.history[-3:]]))
         # longer or shorter as the pace changes, never past the plan's epochs
