@@ -86,6 +86,9 @@ def test_plans_train_and_load(store, tmp_path, config):
 def test_budget_cuts_the_planned_epochs_and_bad_plans_are_refused(store, tmp_path):
     metrics = train(store, "accurate", tmp_path / "budget", epochs=50, plan_overrides={"budget_minutes": 1e-6})
     assert metrics["epochs_planned"] == 1 and metrics["epochs_done"] == 1
+    bounded = train(store, "accurate", tmp_path / "bounded", epochs=1, plan_overrides={"lambda_hat_bound": 30.0})
+    assert 0 < bounded["dropped_rows"] < KernelStore(store).rows
+    assert bounded["test"]["count"] + bounded["train"]["count"] + bounded["dropped_rows"] == KernelStore(store).rows
     with pytest.raises(TrainingError, match="unknown loss"):
         train(store, "accurate", tmp_path / "bad", plan_overrides={"loss": "l1"})
     with pytest.raises(TrainingError, match="unknown training plan keys"):

@@ -39,12 +39,10 @@ class TrainingError(TisimError):
 class TrainingPlan:
     """Optimiser settings of a configuration (docs/math.md, section 5, for ``seed``).
 
-    ``loss``: ``"mse"`` (on normalised outputs, the seed's) or ``"relative_l2"`` (the per-sample
-    relative L2 error on the triangle, in physical units: the metric itself).  ``schedule``:
-    ``"step"`` (StepLR(step_size, gamma)) or ``"cosine"`` (:class:`BudgetCosine` over the planned
-    epochs, down to ``final_lr_fraction``).  ``budget_minutes``: after the first epoch the planned
-    epochs are cut to what the budget allows at that epoch's pace, and the cosine is fitted to them.
-    ``architecture``: the :data:`ARCHITECTURES` entry (default: the plan's own name).
+    ``loss``: ``"mse"`` (normalised outputs, the seed's) or ``"relative_l2"`` (per-sample relative L2
+    on the triangle, physical units: the metric itself).  ``schedule``: ``"step"`` (StepLR) or
+    ``"cosine"`` (:class:`BudgetCosine`, down to ``final_lr_fraction``), refitted to ``budget_minutes``
+    after every epoch.  ``architecture``: the :data:`ARCHITECTURES` entry (default: the plan's name).
     """
 
     epochs: int
@@ -60,6 +58,7 @@ class TrainingPlan:
     architecture: str | None = None
     points_per_step: int | None = None  # DeepONet: train each step on this many random triangle points
     samples_per_epoch: int | None = None  # an epoch of this many shuffled rows (default: all of them)
+    lambda_hat_bound: float | None = None  # train and test on rows with max |lambda_hat| <= this only
 
 
 PLANS = {
@@ -69,14 +68,15 @@ PLANS = {
     # issue 12: light's size with per-point normalisation, the relative L2 loss and a cosine fitted
     # to a 9-minute CPU budget (train on a store with the early transient: dataset.early_until)
     "accurate": TrainingPlan(epochs=400, batch_size=64, learning_rate=2e-3, weight_decay=0.0, loss="relative_l2",
-                             schedule="cosine", budget_minutes=9.0, points_per_step=600),
+                             schedule="cosine", budget_minutes=9.0, points_per_step=600,
+                             lambda_hat_bound=100.0),
     "fno": TrainingPlan(epochs=400, batch_size=16, learning_rate=3e-3, weight_decay=0.0, loss="relative_l2",
-                        schedule="cosine", budget_minutes=9.0, samples_per_epoch=512),
+                        schedule="cosine", budget_minutes=9.0, samples_per_epoch=512,
+                        lambda_hat_bound=100.0),
     "fno-tiny": TrainingPlan(epochs=3, batch_size=8, learning_rate=3e-3, weight_decay=0.0, loss="relative_l2",
                              schedule="cosine"),
 }
 
-#: A loss on normalised packed triangles: (prediction, target) -> scalar.
 LossFunction = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
@@ -91,8 +91,6 @@ def relative_l2_loss(prediction: torch.Tensor, target: torch.Tensor) -> torch.Te
 
 
 relative_l2_loss.physical = True  # the Trainer passes physical kernels, not normalised ones
-
-#: the plan's ``loss`` names
 LOSSES = {"mse": mse_loss, "relative_l2": relative_l2_loss}
 
 
@@ -130,13 +128,21 @@ def split_by_plant(plant_ids: np.ndarray, test_fraction: float, seed: int) -> tu
 
 class TrainingData:
     """A store split by plant: the training rows (in memory, or streamed a chunk at a time when they
-    would not fit in ``in_memory_limit_bytes`` as float32) and the test rows (in memory)."""
+    would not fit in ``in_memory_limit_bytes`` as float32) and the test rows (in memory).
+
+    ``lambda_hat_bound``: rows with max |lambda_hat| above it are left out of both (:attr:`dropped_rows`;
+    an unprojected loop of an extreme plant drives lambda_hat to 600 and k to 1e8, swamping the normalisation)."""
 
     def __init__(self, store: KernelStore, *, test_fraction: float = 0.1, seed: int = 0,
-                 in_memory_limit_bytes: float = 2 * 2**30) -> None:
+                 in_memory_limit_bytes: float = 2 * 2**30, lambda_hat_bound: float | None = None) -> None:
         self.store, self.seed = store, seed
         self._resident = None
         self.train_rows, self.test_rows = split_by_plant(store.plant_ids(), test_fraction, seed)
+        self.dropped_rows = 0
+        if lambda_hat_bound is not None:
+            inside = np.abs(store.lambda_hat()).max(axis=1) <= lambda_hat_bound
+            self.dropped_rows = int((~inside).sum())
+            self.train_rows, self.test_rows = self.train_rows[inside[self.train_rows]], self.test_rows[inside[self.test_rows]]
         self._dataset = KernelTorchDataset(store, self.train_rows, packed=True)
         self.streaming = len(self.train_rows) * (store.nx + triangle_size(store.nx)) * 4 > in_memory_limit_bytes
         if self.streaming:  # normalisation from a sample of the training rows
@@ -382,7 +388,8 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
     out.mkdir(parents=True, exist_ok=True)
     with WriterLock(out / "writer.lock", f"model directory {out}"):
         torch.manual_seed(seed)
-        split = TrainingData(store, test_fraction=test_fraction, seed=seed, in_memory_limit_bytes=in_memory_limit_bytes)
+        split = TrainingData(store, test_fraction=test_fraction, seed=seed, in_memory_limit_bytes=in_memory_limit_bytes,
+                             lambda_hat_bound=plan.lambda_hat_bound)
         model = build_model(store.nx, ARCHITECTURES[plan.architecture or config])
         model.set_normalisation(split.train_lambda_hat, split.train_kernels)
         model.to(device)
@@ -403,6 +410,7 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
         metrics = {"train": evaluate(model, split.train_lambda_hat, split.train_kernels),
                    "test": evaluate(model, split.test_lambda_hat, split.test_kernels) if len(split.test_rows) else None,
                    "epochs_done": trainer.epoch, "epochs_planned": epochs, "epochs_this_call": trainer.epoch - start,
+                   "dropped_rows": split.dropped_rows,
                    # every epoch's time, over the calls that made them (a resumed run counts the earlier ones too)
                    "train_seconds": sum(h.get("seconds", 0.0) for h in history), "history": history}
         save_operator(model, out, metadata={"config": config, "data": str(data), "data_fingerprint": store.fingerprint(),
