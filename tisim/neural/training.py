@@ -407,7 +407,8 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
             history = trainer.history
         else:
             history = trainer.fit(epochs, max_minutes=max_minutes, progress=progress)
-        metrics = {"train": evaluate(model, split.train_lambda_hat, split.train_kernels),
+        every = max(1, -(-len(split.train_lambda_hat) // 2000))  # the training figure on <= 2000 evenly spaced rows
+        metrics = {"train": evaluate(model, split.train_lambda_hat[::every], split.train_kernels[::every]),
                    "test": evaluate(model, split.test_lambda_hat, split.test_kernels) if len(split.test_rows) else None,
                    "epochs_done": trainer.epoch, "epochs_planned": epochs, "epochs_this_call": trainer.epoch - start,
                    "dropped_rows": split.dropped_rows,
