@@ -32,6 +32,7 @@ from ..core import backend
 from ..core.files import atomic_write_bytes, atomic_write_json
 from ..core.resources import available_memory_bytes, format_bytes
 from ..errors import TisimError
+from .fno import FNOArchitecture, set_normalisation
 
 __all__ = ["ARCHITECTURES", "Architecture", "DeepONet", "save_operator", "load_operator", "OperatorError",
            "LoadedOperator", "NeuralKernels", "default_device", "FORMAT", "parameter_count"]
@@ -57,6 +58,8 @@ class Architecture:
     trunk_widths: tuple = (128, 128)
     basis: int = 128
     activation: str = "gelu"
+    normalisation: str = "scalar"  # or "pointwise": a mean and std per sensor and per triangle point
+    kind: str = "deeponet"
 
 
 ARCHITECTURES = {
@@ -65,8 +68,12 @@ ARCHITECTURES = {
     "light": Architecture(branch="mlp", branch_widths=(256, 256), trunk_widths=(128, 128), basis=128,
                           activation="gelu"),
     "tiny": Architecture(branch="mlp", branch_widths=(32,), trunk_widths=(32,), basis=16, activation="tanh"),
+    # light's size, per-point normalisation, a smooth activation (issue 12: 1% on the seed recipe)
+    "accurate": Architecture(branch="mlp", branch_widths=(256, 256), trunk_widths=(128, 128), basis=128,
+                             activation="gelu", normalisation="pointwise"),
+    "fno": FNOArchitecture(),
+    "fno-tiny": FNOArchitecture(width=8, modes=4, layers=1),
 }
-
 
 def default_device() -> torch.device:
     """The torch device (the one place it is chosen): the CPU when Taichi was started on the CPU
@@ -93,6 +100,8 @@ class DeepONet(nn.Module):
         super().__init__()
         if architecture.activation not in _ACTIVATIONS:
             raise OperatorError(f"unknown activation {architecture.activation!r}; expected {sorted(_ACTIVATIONS)}")
+        if architecture.normalisation not in ("scalar", "pointwise"):
+            raise OperatorError(f"unknown normalisation {architecture.normalisation!r}; expected 'scalar' or 'pointwise'")
         self.nx, self.architecture = nx, architecture
         act = _ACTIVATIONS[architecture.activation]
         if architecture.branch == "seed":
@@ -115,10 +124,11 @@ class DeepONet(nn.Module):
         self.register_buffer("tri_rows", rows, persistent=False)
         self.register_buffer("tri_cols", cols, persistent=False)
         self.register_buffer("tri_points", torch.stack([x[rows], x[cols]], dim=-1), persistent=False)
-        self.register_buffer("input_mean", torch.zeros(()))
-        self.register_buffer("input_std", torch.ones(()))
+        pointwise = architecture.normalisation == "pointwise"
+        self.register_buffer("input_mean", torch.zeros(nx if pointwise else ()))
+        self.register_buffer("input_std", torch.ones(nx if pointwise else ()))
         self.register_buffer("output_mean", torch.zeros(rows.numel()))
-        self.register_buffer("output_std", torch.ones(()))
+        self.register_buffer("output_std", torch.ones(rows.numel() if pointwise else ()))
         self._cached_trunk = None
 
     def trunk_basis(self) -> torch.Tensor:
@@ -134,12 +144,23 @@ class DeepONet(nn.Module):
         self._cached_trunk = None
         return super().train(mode)
 
-    def forward_normalised(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        """The network's own output: the normalised, packed triangle (B, N (N+1)/2).
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        """Scalar or per-point normalisation buffers, as the checkpoint has them (data, not architecture)."""
+        for name in ("input_mean", "input_std", "output_std"):
+            incoming = state_dict.get(prefix + name)
+            if incoming is not None and incoming.shape != getattr(self, name).shape:
+                setattr(self, name, torch.empty_like(incoming, device=getattr(self, name).device))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def forward_normalised(self, lambda_hat: torch.Tensor, points: torch.Tensor | None = None) -> torch.Tensor:
+        """The network's own output: the normalised, packed triangle (B, N (N+1)/2), or its entries
+        ``points`` only (training on random points: the trunk and merge cost that fraction).
 
         The Cartesian-product merge ``sum_p branch_p trunk_p`` is one matrix product.
         """
         coefficients = self.branch((lambda_hat - self.input_mean) / self.input_std)
+        if points is not None:
+            return coefficients @ self.trunk_activation(self.trunk(self.tri_points[points])).T + self.bias
         return coefficients @ self.trunk_basis() + self.bias
 
     def forward_packed(self, lambda_hat: torch.Tensor) -> torch.Tensor:
@@ -154,11 +175,10 @@ class DeepONet(nn.Module):
         return out
 
     def set_normalisation(self, lambda_hat: torch.Tensor, packed_kernels: torch.Tensor) -> None:
-        """Input mean/std (scalars), output mean (per triangle point) and std (scalar) from training data."""
-        self.input_mean.copy_(lambda_hat.mean())
-        self.input_std.copy_(lambda_hat.std().clamp_min(1e-6))
-        self.output_mean.copy_(packed_kernels.mean(dim=0))
-        self.output_std.copy_((packed_kernels - packed_kernels.mean(dim=0)).std().clamp_min(1e-6))
+        """Input mean/std, output mean (per triangle point) and std from training data: scalars, or
+        per sensor / per point with ``normalisation = "pointwise"`` (:func:`tisim.neural.fno.set_normalisation`)."""
+        pointwise = self.architecture.normalisation == "pointwise"
+        set_normalisation(self, lambda_hat, packed_kernels, pointwise_input=pointwise, pointwise_output=pointwise)
 
 
 def _json_safe(value):

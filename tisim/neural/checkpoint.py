@@ -1,0 +1,70 @@
+"""Training checkpoints (``train_state.pt``): written atomically, read without pickle, refused when
+damaged, foreign or non-finite."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import torch
+
+from ..core.files import atomic_write
+from ..errors import TisimError
+
+if TYPE_CHECKING:
+    from .training import Trainer
+
+__all__ = ["Checkpoint", "TrainingError"]
+
+
+class TrainingError(TisimError):
+    """A training run that cannot go on (a damaged checkpoint, a non-finite loss, bad settings)."""
+
+
+
+def _finite_state(state: dict) -> bool:
+    return all(torch.isfinite(v).all() for v in state.values() if torch.is_tensor(v) and v.is_floating_point())
+
+
+class Checkpoint:
+    """``train_state.pt``: model, optimiser, scheduler, epoch, history and RNG after an epoch.
+
+    Written atomically (a run killed mid-write leaves the previous checkpoint); read with
+    ``weights_only=True`` (no pickle executed); a checkpoint of another dataset or
+    configuration, a damaged one, or one with non-finite weights is refused with what to do.
+    """
+
+    def __init__(self, path: str | Path, *, fingerprint: str, config: str) -> None:
+        self.path, self.fingerprint, self.config = Path(path), fingerprint, config
+
+    def save(self, trainer: Trainer) -> None:
+        state = {"model": trainer.model.state_dict(), "optimizer": trainer.optimizer.state_dict(),
+                 "scheduler": trainer.scheduler.state_dict(), "epoch": trainer.epoch,
+                 "history": json.dumps(trainer.history), "fingerprint": self.fingerprint, "config": self.config,
+                 "rng": torch.get_rng_state()}
+        atomic_write(self.path, lambda tmp: torch.save(state, tmp))
+
+    def restore(self, trainer: Trainer) -> bool:
+        """Load into ``trainer``; False when there is no checkpoint yet."""
+        if not self.path.exists():
+            return False
+        remedy = f"remove {self.path} to start this training again, or use another --out"
+        try:
+            state = torch.load(self.path, map_location=trainer.device, weights_only=True)
+            fingerprint, config = state["fingerprint"], state["config"]
+        except Exception as error:  # torch raises many kinds for a truncated or foreign file
+            raise TrainingError(f"{self.path} is damaged ({type(error).__name__}); {remedy}") from None
+        if fingerprint != self.fingerprint or config != self.config:
+            raise TrainingError(f"{self.path} belongs to another dataset or configuration; {remedy}")
+        if not _finite_state(state["model"]):
+            raise TrainingError(f"{self.path} holds non-finite weights; {remedy}")
+        try:
+            trainer.model.load_state_dict(state["model"])
+            trainer.optimizer.load_state_dict(state["optimizer"])
+            trainer.scheduler.load_state_dict(state["scheduler"])
+            trainer.epoch, trainer.history = int(state["epoch"]), json.loads(state["history"])
+            torch.set_rng_state(state["rng"])
+        except (KeyError, RuntimeError, ValueError, TypeError) as error:
+            raise TrainingError(f"{self.path} does not fit this model ({type(error).__name__}); {remedy}") from None
+        return True
