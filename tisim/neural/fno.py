@@ -137,7 +137,24 @@ class Pointwise(nn.Module):
             v.shape[0], v.shape[2], v.shape[3], -1).movedim(-1, 1)
 
 
-class FNO(nn.Module):
+class TriangleModel(nn.Module):
+    """A model whose own output is the normalised packed triangle (``forward_normalised``); this base
+    gives both kinds (DeepONet, FNO) the physical-unit outputs from the buffers ``output_mean``,
+    ``output_std``, ``tri_rows``, ``tri_cols`` and ``nx``."""
+
+    def forward_packed(self, lambda_hat: torch.Tensor) -> torch.Tensor:
+        """Packed triangles (B, N (N+1)/2) in physical units (row by row, as in the dataset store)."""
+        return self.forward_normalised(lambda_hat) * self.output_std + self.output_mean
+
+    def forward(self, lambda_hat: torch.Tensor) -> torch.Tensor:
+        """Kernels (B, N, N) in physical units, zero above the diagonal."""
+        packed = self.forward_packed(lambda_hat)
+        out = packed.new_zeros(packed.shape[0], self.nx, self.nx)
+        out[:, self.tri_rows, self.tri_cols] = packed
+        return out
+
+
+class FNO(TriangleModel):
     """lambda_hat (B, N) -> kernel (B, N, N) on x_j = j/(N-1); the interface of
     :class:`tisim.neural.operator.DeepONet` (forward_normalised / forward_packed / forward,
     set_normalisation, tri_rows / tri_cols, nx, architecture)."""
@@ -193,15 +210,6 @@ class FNO(nn.Module):
     def forward_normalised(self, lambda_hat: torch.Tensor) -> torch.Tensor:
         """Normalised packed triangles (B, N (N+1)/2)."""
         return self._square(lambda_hat)[:, self.tri_rows, self.tri_cols]
-
-    def forward_packed(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        return self.forward_normalised(lambda_hat) * self.output_std + self.output_mean
-
-    def forward(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        packed = self.forward_packed(lambda_hat)
-        out = packed.new_zeros(packed.shape[0], self.nx, self.nx)
-        out[:, self.tri_rows, self.tri_cols] = packed
-        return out
 
     def forward_grid(self, lambda_hat: torch.Tensor) -> torch.Tensor:
         """Kernels (B, n, n) on the grid of ``lambda_hat``'s own n points (any n: resolution transfer)."""

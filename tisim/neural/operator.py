@@ -32,7 +32,7 @@ from ..core import backend
 from ..core.files import atomic_write_bytes, atomic_write_json
 from ..core.resources import available_memory_bytes, format_bytes
 from ..errors import TisimError
-from .fno import FNOArchitecture, set_normalisation
+from .fno import FNOArchitecture, TriangleModel, set_normalisation
 
 __all__ = ["ARCHITECTURES", "Architecture", "DeepONet", "save_operator", "load_operator", "OperatorError",
            "LoadedOperator", "NeuralKernels", "default_device", "FORMAT", "parameter_count"]
@@ -93,7 +93,7 @@ def _mlp(widths: list[int], activation: str) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-class DeepONet(nn.Module):
+class DeepONet(TriangleModel):
     """lambda_hat (B, N) -> kernel (B, N, N) on the grid x_j = j/(N-1)."""
 
     def __init__(self, nx: int, architecture: Architecture) -> None:
@@ -162,17 +162,6 @@ class DeepONet(nn.Module):
         if points is not None:
             return coefficients @ self.trunk_activation(self.trunk(self.tri_points[points])).T + self.bias
         return coefficients @ self.trunk_basis() + self.bias
-
-    def forward_packed(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        """Packed triangles (B, N (N+1)/2) in physical units (row by row, as in the dataset store)."""
-        return self.forward_normalised(lambda_hat) * self.output_std + self.output_mean
-
-    def forward(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        """Kernels (B, N, N) in physical units, zero above the diagonal."""
-        packed = self.forward_packed(lambda_hat)
-        out = packed.new_zeros(packed.shape[0], self.nx, self.nx)
-        out[:, self.tri_rows, self.tri_cols] = packed
-        return out
 
     def set_normalisation(self, lambda_hat: torch.Tensor, packed_kernels: torch.Tensor) -> None:
         """Input mean/std, output mean (per triangle point) and std from training data: scalars, or
