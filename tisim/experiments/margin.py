@@ -165,9 +165,9 @@ def run_margin(model_dir: str | Path, out_dir: str | Path = "runs/margin", *, pl
 
 
 def _family_entry(config: dict, crit: dict, model_eps: np.ndarray, fd_run) -> dict:
-    lambda_bar = 50.0
+    lambda_bar = 50.0  # the families' bound |lambda| <= 50 (the seed's loop has no projection)
     star = theory.eps_star(lambda_bar)
-    k_sup = float(np.nanmax(np.abs(fd_run.logs.lambda_hat))) if fd_run is not None else None
+    max_lambda_hat = float(np.nanmax(np.abs(fd_run.logs.lambda_hat)))
     k_scale = float(np.median([np.abs(solve_kernel(fd_run.logs.lambda_hat[-1, b], config["kernel"]["scheme"])).max()
                                for b in range(config["plant"]["plants"]) if np.isfinite(fd_run.logs.lambda_hat[-1, b]).all()]))
     ratio = crit["model"] / np.maximum(model_eps, 1e-300)
@@ -178,7 +178,7 @@ def _family_entry(config: dict, crit: dict, model_eps: np.ndarray, fd_run) -> di
             "safety_factor": float(ratio.min()), "safety_factor_p50": float(np.median(ratio)),
             "eps_star": star.value, "eps_star_log10": star.log10, "eps_star_underflow": star.underflow,
             "eps_star_relative": star.value / k_scale if k_scale else None, "lambda_bar": lambda_bar,
-            "max_lambda_hat": k_sup, "kernel_sup_median": k_scale}
+            "max_lambda_hat": max_lambda_hat, "kernel_sup_median": k_scale}
 
 
 def _record_worst(config: dict, plant: int, eps: float, direction: np.ndarray, path: Path, record) -> None:
