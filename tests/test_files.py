@@ -11,8 +11,15 @@ import time
 import pytest
 
 from tisim.core import files
-from tisim.core.files import (LockError, WriterLock, atomic_write, atomic_write_bytes, atomic_write_json,
-                              atomic_write_text, sweep_temporaries)
+from tisim.core.files import (
+    LockError,
+    WriterLock,
+    atomic_write,
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    sweep_temporaries,
+)
 
 
 def test_atomic_write_keeps_the_old_file_when_the_writer_fails(tmp_path):

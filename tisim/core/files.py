@@ -30,7 +30,7 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-from ..errors import TisimError
+from ..errors import TisimError, diagnose_write, torch_write_failure
 
 __all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "WriterLock",
            "LockError", "check_writable", "sweep_temporaries", "file_mode", "TEMPORARY_SUFFIX"]
@@ -112,11 +112,18 @@ class WriteError(OSError):
     """An OSError raised while a target was written, carrying the target's path as ``filename``."""
 
 
-def _name_the_target(error: BaseException, path: Path) -> BaseException:
-    """The error of a failed write with the target named (a bare ``File too large`` names nothing)."""
+def _name_the_target(error: BaseException, path: Path, tmp: Path) -> BaseException:
+    """The error of a failed write with the target named: a bare ``File too large`` names nothing, and
+    torch's ``[enforce fail at inline_container.cc ...]`` names neither the file nor the cause."""
     if isinstance(error, OSError) and not error.filename:
-        named = WriteError(error.errno, error.strerror or str(error), str(path))
-        return named
+        return WriteError(error.errno, error.strerror or str(error), str(path))
+    if torch_write_failure(error):
+        try:
+            written = tmp.stat().st_size
+        except OSError:
+            written = 0
+        code = diagnose_write(path.parent, written)
+        return WriteError(code, os.strerror(code), str(path))
     return error
 
 
@@ -135,9 +142,9 @@ def atomic_write(path: str | Path, write: Callable[[Path], None]) -> Path:
                 os.fsync(handle.fileno())
             os.replace(tmp, path)
         except BaseException as error:
+            named = _name_the_target(error, path, tmp)
             with contextlib.suppress(OSError):
                 tmp.unlink()
-            named = _name_the_target(error, path)
             if named is not error:
                 raise named from error
             raise

@@ -135,10 +135,6 @@ def require(path: str | os.PathLike, expects: str, option: str) -> Path:
     return path
 
 
-class _ClickPath:
-    """Built lazily so that importing :mod:`tisim.core.paths` needs no click."""
-
-
 def PathParam(expects: str):  # noqa: N802 (a click type factory)
     """A click parameter type that checks its value with :func:`require` (the option's name in the message)."""
     import click

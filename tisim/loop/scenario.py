@@ -42,22 +42,25 @@ Built-in scenarios: ``seed`` (docs/math.md, section 4: seed scheme and sums, T =
 from __future__ import annotations
 
 import copy
-import math
+import dataclasses
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import tomllib
 
 from ..core.grid import Grid
 from ..core.kernel import SCHEMES
+from ..core.options import SCENARIO, check_steps
+from ..core.paths import Kind, classify
 from ..core.transforms import QUADRATURES
-from ..errors import TisimError
+from ..errors import InputError
 from .closed_loop import BACKENDS
 
 __all__ = ["DEFAULTS", "BUILTIN", "load_scenario", "resolve", "parse_assignment", "steps_of", "ScenarioError"]
 
 
-class ScenarioError(TisimError):
+class ScenarioError(InputError):
     """A scenario that does not fit the schema; the message names the key."""
 
 
@@ -90,39 +93,45 @@ _FAMILY_KEYS = {
 }
 
 
-def _number(value, key, *, positive=False, minimum=None, integer=False, allow_none=False):
-    if value is None and allow_none:
-        return None
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ScenarioError(f"{key} must be a number, got {value!r}")
-    if integer and not float(value).is_integer():
-        raise ScenarioError(f"{key} must be an integer, got {value!r}")
-    if not math.isfinite(value):
-        raise ScenarioError(f"{key} must be finite, got {value!r}")
-    if positive and value <= 0:
-        raise ScenarioError(f"{key} must be > 0, got {value!r}")
-    if minimum is not None and value < minimum:
-        raise ScenarioError(f"{key} must be >= {minimum}, got {value!r}")
-    return int(value) if integer else float(value)
+def _check(key: str, value, **changes):
+    """``value`` checked by the schema's option ``key`` (:data:`tisim.core.options.SCENARIO`)."""
+    option = SCENARIO[key] if not changes else dataclasses.replace(SCENARIO[key], **changes)
+    try:
+        return option.check(value)
+    except InputError as error:
+        raise ScenarioError(str(error)) from None
 
 
 def _profile(value, key, nx):
-    if isinstance(value, list):
+    """A number, or nx numbers (a list, tuple or 1-D numpy array), each checked as ``key``."""
+    if isinstance(value, np.ndarray):
+        if value.ndim > 1:
+            raise ScenarioError(f"{key} must be a number or nx = {nx} numbers, got an array of shape {value.shape}")
+        value = value.tolist()
+    if isinstance(value, (list, tuple)):
         if len(value) != nx:
             raise ScenarioError(f"{key} has {len(value)} values, expected nx = {nx}")
-        return [_number(v, f"{key}[{i}]") for i, v in enumerate(value)]
-    return _number(value, key)
+        return [_check(key, v) for v in value]
+    return _check(key, value)
 
 
-def _range(value, key):
-    if value is None:
-        return None
-    if not (isinstance(value, list) and len(value) == 2):
-        raise ScenarioError(f"{key} must be a list [low, high], got {value!r}")
-    low, high = (_number(v, key) for v in value)
-    if low > high:
-        raise ScenarioError(f"{key} must have low <= high, got {value!r}")
-    return [low, high]
+def _value_at(config: dict, key: str):
+    value = config
+    for part in key.split("."):
+        value = value.get(part) if isinstance(value, dict) else None
+    return value
+
+
+def _user_keys(update: dict) -> set[str]:
+    """The keys a scenario or override sets (``section.key``, and ``plant.lambda.<name>``)."""
+    keys: set[str] = set()
+    for section, values in update.items():
+        if isinstance(values, dict):
+            for key, value in values.items():
+                keys.add(f"{section}.{key}")
+                if key == "lambda" and isinstance(value, dict):
+                    keys |= {f"plant.lambda.{name}" for name in value}
+    return keys
 
 
 def _merge(base: dict, update: dict, where: str = "") -> None:
@@ -151,16 +160,18 @@ def load_scenario(source: str | Path | dict) -> dict:
     if name in BUILTIN:
         return copy.deepcopy(BUILTIN[name])
     path = Path(name)
-    if not path.exists():
+    kind = classify(path)
+    if kind is Kind.MISSING:
         raise ScenarioError(f"no built-in scenario or file named {name!r}; built-ins: {sorted(BUILTIN)}")
-    if not path.is_file():
-        raise ScenarioError(f"{path} is a folder; give a scenario TOML file or a built-in name {sorted(BUILTIN)}")
+    if kind is not Kind.FILE:
+        raise ScenarioError(f"{path} is {kind.value}; give a scenario TOML file or a built-in name {sorted(BUILTIN)}")
     try:
         return tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as error:
         raise ScenarioError(f"{path}: not valid TOML ({error})") from None
     except (OSError, UnicodeDecodeError) as error:
-        raise ScenarioError(f"{path}: cannot read it ({getattr(error, 'strerror', None) or error})") from None
+        fix = "; fix its permissions (chmod)" if isinstance(error, PermissionError) else ""
+        raise ScenarioError(f"{path}: cannot read it ({getattr(error, 'strerror', None) or error}){fix}") from None
 
 
 def parse_assignment(text: str) -> tuple[str, str, Any]:
@@ -177,21 +188,32 @@ def parse_assignment(text: str) -> tuple[str, str, Any]:
 
 
 def resolve(source: str | Path | dict, *, plants: int | None = None, overrides: dict | None = None) -> dict:
-    """The scenario with every default filled in and every value checked.
+    """The scenario with every default filled in and every value checked (:mod:`tisim.core.options`).
 
     ``overrides`` is a dict of sections (``{"kernel": {"backend": "exact"}}``), applied
-    after the scenario; ``plants`` overrides ``plant.plants``.
+    after the scenario; ``plants`` overrides ``plant.plants``.  A key the user set that has no
+    effect under the other settings (``plant.g_range`` on a constant family) is refused.
     """
     config = copy.deepcopy(DEFAULTS)
-    _merge(config, load_scenario(source))
+    raw = load_scenario(source)
+    if not isinstance(raw, dict):
+        raise ScenarioError(f"a scenario must be a table of sections, got {type(raw).__name__}")
+    _merge(config, raw)
+    given = _user_keys(raw)
     if overrides:
+        if not isinstance(overrides, dict):
+            raise ScenarioError(f"overrides must be a dict of sections, got {type(overrides).__name__}")
         _merge(config, overrides, " (in the overrides)")
+        given |= _user_keys(overrides)
     if plants is not None:
         config["plant"]["plants"] = plants
     grid, plant, adaptation, kernel, output = (config[s] for s in ("grid", "plant", "adaptation", "kernel", "output"))
-    grid["nx"] = _number(grid["nx"], "grid.nx", integer=True, minimum=3)
-    grid["dt"] = _number(grid["dt"], "grid.dt", positive=True)
-    grid["t_end"] = _number(grid["t_end"], "grid.t_end", positive=True)
+    for key in ("nx", "dt", "t_end"):
+        grid[key] = _check(f"grid.{key}", grid[key])
+    try:  # the step count they make, bounded before anything converts it (5e-324 or 1e308: no infinity)
+        check_steps(grid["t_end"], grid["dt"])
+    except InputError as error:
+        raise ScenarioError(str(error)) from None
     try:  # one place checks stability and whole steps: the Grid
         Grid(grid["nx"], dt=grid["dt"]).steps_for(grid["t_end"])
     except ValueError as error:
@@ -205,32 +227,33 @@ def resolve(source: str | Path | dict, *, plants: int | None = None, overrides: 
         raise ScenarioError(f"unknown key plant.lambda.{sorted(unknown)[0]} for family {lam['family']!r};"
                             f" expected {sorted(_FAMILY_KEYS[lam['family']])}")
     for key in set(lam) - {"family", "values"}:
-        lam[key] = _number(lam[key], f"plant.lambda.{key}", integer=(key == "modes"))
+        lam[key] = _check(f"plant.lambda.{key}", lam[key])
     if lam["family"] == "array":
         lam["values"] = _profile(lam.get("values"), "plant.lambda.values", grid["nx"])
         if not isinstance(lam["values"], list):
             raise ScenarioError("plant.lambda.values must be a list of nx numbers")
     plant["u0"] = _profile(plant["u0"], "plant.u0", grid["nx"])
-    plant["plants"] = _number(plant["plants"], "plant.plants", integer=True, minimum=1)
-    plant["g_range"] = _range(plant["g_range"], "plant.g_range")
-    plant["c_range"] = _range(plant["c_range"], "plant.c_range")
-    plant["seed"] = _number(plant["seed"], "plant.seed", integer=True, minimum=0)
-    adaptation["gain"] = _number(adaptation["gain"], "adaptation.gain", positive=True)
+    for key in ("plants", "g_range", "c_range", "seed"):
+        plant[key] = _check(f"plant.{key}", plant[key])
+    adaptation["gain"] = _check("adaptation.gain", adaptation["gain"])
     adaptation["lambda_hat0"] = _profile(adaptation["lambda_hat0"], "adaptation.lambda_hat0", grid["nx"])
-    adaptation["lambda_bar"] = _number(adaptation["lambda_bar"], "adaptation.lambda_bar", positive=True,
-                                       allow_none=True)
+    adaptation["lambda_bar"] = _check("adaptation.lambda_bar", adaptation["lambda_bar"])
     for key, options in (("backend", BACKENDS), ("scheme", SCHEMES), ("quadrature", QUADRATURES)):
-        if kernel[key] not in options:
-            raise ScenarioError(f"kernel.{key} must be one of {sorted(options)}, got {kernel[key]!r}")
-    kernel["update_every"] = _number(kernel["update_every"], "kernel.update_every", integer=True, minimum=1)
+        kernel[key] = _check(f"kernel.{key}", kernel[key], choices=tuple(options))
+    kernel["update_every"] = _check("kernel.update_every", kernel["update_every"])
+    kernel["model"] = _check("kernel.model", None if kernel["model"] is None else str(kernel["model"])
+                             if isinstance(kernel["model"], Path) else kernel["model"])
     if kernel["backend"] == "neural" and not kernel["model"]:
         raise ScenarioError("kernel.model must name a model directory when kernel.backend = 'neural'")
-    if not isinstance(kernel["reference"], bool):
-        raise ScenarioError(f"kernel.reference must be true or false, got {kernel['reference']!r}")
-    output["log_every"] = _number(output["log_every"], "output.log_every", integer=True, minimum=1)
-    output["field_plants"] = _number(output["field_plants"], "output.field_plants", integer=True, minimum=0,
-                                     allow_none=True)
-    output["divergence_bound"] = _number(output["divergence_bound"], "output.divergence_bound", positive=True)
+    kernel["reference"] = _check("kernel.reference", kernel["reference"])
+    for key in ("log_every", "field_plants", "divergence_bound"):
+        output[key] = _check(f"output.{key}", output[key])
+    for key in sorted(given):  # what the user set (to other than its default) must do something
+        if key in SCENARIO and _value_at(config, key) not in (None, _value_at(DEFAULTS, key)):
+            try:
+                SCENARIO[key].refuse_unused(config)
+            except InputError as error:
+                raise ScenarioError(str(error)) from None
     return config
 
 
