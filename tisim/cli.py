@@ -1,24 +1,29 @@
 """The ``tisim`` command line.  Every command is a thin layer over the Python API.
 
 A user's mistake or an environment fault (a bad key, a damaged or unwritable file, a full disk,
-too little memory, Ctrl-C) ends in one line, ``Error: ...``, and a non-zero exit; ``--debug``
-(or ``TISIM_DEBUG=1``) shows the traceback instead, for bug reports.
+a file size limit, too little memory, Ctrl-C or SIGTERM) ends in one line, ``Error: ...``, and a
+non-zero exit; ``--debug`` (or ``TISIM_DEBUG=1``) shows the traceback instead, for bug reports.
+Faults are classified by :func:`tisim.errors.describe` with the remedy of the command that ran;
+path options are judged by what the path is (:mod:`tisim.core.paths`), numeric options by the
+option schema (:mod:`tisim.core.options`).  SIGTERM is handled as Ctrl-C (exit status 143).
 """
 
 from __future__ import annotations
 
 import contextlib
-import errno
 import json
 import logging
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 import click
 
-from .core.files import check_writable
-from .errors import TisimError
+from .core.options import click_type
+from .core.paths import PathParam
+from .errors import ACTIVITIES, TisimError, describe
 from .loop.scenario import parse_assignment
 
 
@@ -68,42 +73,71 @@ _precision = click.option("--precision", type=click.Choice(["f64", "f32"]), defa
                           envvar="TISIM_PRECISION")
 
 
-def _one_line(error: BaseException) -> str:
+def _one_line(error: BaseException, command: str | None = None) -> str:
     """The message of a user error or environment fault, as one line that says what to do."""
-    if isinstance(error, MemoryError):
-        return "out of memory; lower --plants, raise output.log_every or lower output.field_plants"
-    if isinstance(error, OSError):
-        where = f"{error.filename}: " if error.filename else ""
-        text = f"{where}{error.strerror or error}"
-        if error.errno == errno.ENOSPC:
-            text += "; free some space and run the same command again (finished work is kept)"
-        elif error.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
-            text += "; choose a path you can write to"
-        return text
+    fault = describe(error, command)
+    if fault is not None:
+        return " ".join(fault.split())
     message = str(error) or type(error).__name__
     if not isinstance(error, (TisimError, ValueError)):  # a bug: say how to report it
         message = f"internal error ({type(error).__name__}: {message}); run again with --debug and report the traceback"
     return " ".join(message.split())
 
 
-class _Group(click.Group):
-    """Turns every exception a command raises into one ``Error:`` line (unless --debug)."""
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like Ctrl-C's KeyboardInterrupt (atomic writes clean up alike)."""
+
+
+def _on_sigterm(signum, frame) -> None:
+    raise _Terminated()
+
+
+def _interrupted(command: str | None, terminated: bool) -> str:
+    how = "terminated (SIGTERM)" if terminated else "interrupted"
+    if ACTIVITIES.get(command or "", (None, False))[1]:
+        return f"{how}; run the same command again to continue (finished work is kept)"
+    return f"{how}; this run's results were not written; run the command again"
+
+
+class _Command(click.Command):
+    """Records which command runs (``simulate``, ``experiment sweep``), for the remedy of its errors."""
 
     def invoke(self, ctx: click.Context):
+        names, context = [], ctx
+        while context.parent is not None:
+            names.append(context.info_name)
+            context = context.parent
+        ctx.meta["tisim.command"] = " ".join(reversed(names))
+        return super().invoke(ctx)
+
+
+class _Group(click.Group):
+    """Turns every exception a command raises into one ``Error:`` line (unless --debug); SIGTERM as Ctrl-C."""
+
+    command_class = _Command
+    group_class = type  # subgroups (experiment) are _Groups too
+
+    def invoke(self, ctx: click.Context):
+        handle = ctx.parent is None and threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGTERM, _on_sigterm) if handle else None
         try:
             return super().invoke(ctx)
         except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
             raise
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as error:
             if _debug(ctx):
                 raise
-            click.echo("Error: interrupted; run the same command again to continue (finished work is kept)", err=True)
-            ctx.exit(130)
+            terminated = isinstance(error, _Terminated)
+            click.echo(f"Error: {_interrupted(ctx.meta.get('tisim.command'), terminated)}", err=True)
+            ctx.exit(143 if terminated else 130)
         except Exception as error:
             if _debug(ctx):
                 raise
-            click.echo(f"Error: {_one_line(error)}", err=True)
+            click.echo(f"Error: {_one_line(error, ctx.meta.get('tisim.command'))}", err=True)
             ctx.exit(1)
+        finally:
+            if handle:
+                signal.signal(signal.SIGTERM, previous)
 
 
 def _debug(ctx: click.Context) -> bool:
@@ -156,12 +190,12 @@ def _record_plants(text: str, field_plants: int) -> list[int]:
 
 @main.command()
 @click.argument("scenario")
-@click.option("--plants", type=click.IntRange(min=1), default=None, help="Number of plants (overrides plant.plants).")
+@click.option("--plants", type=click_type("--plants"), default=None, help="Number of plants (overrides plant.plants).")
 @click.option("--set", "assignments", multiple=True, metavar="SECTION.KEY=VALUE",
               help="Override a scenario value (TOML syntax), e.g. --set kernel.backend=frozen. Repeatable.")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
+@click.option("--out", "out_dir", type=PathParam("output folder"), required=True,
               help="Folder for summary.json and trajectory.npz.")
-@click.option("--record", "record_path", type=click.Path(dir_okay=False), default=None,
+@click.option("--record", "record_path", type=PathParam("output file"), default=None,
               help="Also write a Rerun recording (.rrd) of the run.")
 @click.option("--record-plants", default="0", show_default=True,
               help="Comma-separated plant indices to record (among the logged field plants).")
@@ -175,10 +209,8 @@ def simulate(scenario, plants, assignments, out_dir, record_path, record_plants,
 
     config = resolve(scenario, plants=plants, overrides=_overrides(assignments))  # every check before any work
     check_memory(config)
-    check_writable(out_dir, "--out")
     indices = None
     if record_path:
-        check_writable(record_path, "--record")
         field = config["output"]["field_plants"]
         indices = _record_plants(record_plants, min(config["plant"]["plants"], 64 if field is None else field))
     _start(arch, precision)
@@ -201,8 +233,9 @@ def simulate(scenario, plants, assignments, out_dir, record_path, record_plants,
 
 @main.command()
 @click.argument("recipe")
-@click.option("--out", "out_path", type=click.Path(), required=True, help="The zarr store to create or resume.")
-@click.option("--plants", type=click.IntRange(min=1), default=None, help="Number of plants (overrides plant.plants).")
+@click.option("--out", "out_path", type=PathParam("output store"), required=True,
+              help="The zarr store (a folder) to create or resume.")
+@click.option("--plants", type=click_type("--plants"), default=None, help="Number of plants (overrides plant.plants).")
 @click.option("--set", "assignments", multiple=True, metavar="SECTION.KEY=VALUE",
               help="Override a recipe value, e.g. --set dataset.sample_every=50. Repeatable.")
 @_arch
@@ -218,7 +251,6 @@ def generate(recipe, out_path, plants, assignments, arch, precision, ray_address
     from .data.generate import check_dataset_size, resolve_recipe
     from .data.generate import generate as run_generate
 
-    check_writable(Path(out_path).parent, "--out")
     config = resolve_recipe(recipe, plants=plants, overrides=_overrides(assignments))
     plan = check_dataset_size(config, Path(out_path))
     click.echo(f"planned: {plan['pairs']:,} pairs in {plan['batches']} batch(es), about"
@@ -234,22 +266,21 @@ def generate(recipe, out_path, plants, assignments, arch, precision, ray_address
 
 
 @main.command()
-@click.option("--data", "data_path", type=click.Path(exists=True, file_okay=False), required=True,
+@click.option("--data", "data_path", type=PathParam("input folder"), required=True,
               help="A dataset store written by tisim generate.")
 @click.option("--config", "config_name", type=click.Choice(["seed", "light", "tiny", "accurate", "fno", "fno-tiny"]),
               default="light",
               show_default=True, help="Architecture and optimiser plan.")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Model directory.")
-@click.option("--epochs", type=click.IntRange(min=1), default=None, help="Override the plan's number of epochs.")
-@click.option("--max-minutes", type=click.FloatRange(min=0, min_open=True), default=None,
+@click.option("--out", "out_dir", type=PathParam("output folder"), required=True, help="Model directory.")
+@click.option("--epochs", type=click_type("--epochs"), default=None, help="Override the plan's number of epochs.")
+@click.option("--max-minutes", type=click_type("--max-minutes"), default=None,
               help="Stop (resumably) after this many minutes.")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--seed", type=click_type("--seed"), default=0, show_default=True)
 @_arch
 def train(data_path, config_name, out_dir, epochs, max_minutes, seed, arch):
     """Train a DeepONet on DATA; resumes from OUT/train_state.pt if present."""
     from .neural.training import train as run_train
 
-    check_writable(out_dir, "--out")
     _start(arch)
     with _Progress("epoch", "train") as bar:
         metrics = run_train(data_path, config_name, out_dir, epochs=epochs, seed=seed, max_minutes=max_minutes,
@@ -271,13 +302,13 @@ def experiment() -> None:
 
 @experiment.command("seed")
 @click.option("--quick", is_flag=True, help="A minutes-long version (tiny data and network) for CI.")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/seed", show_default=True,
+@click.option("--out", "out_dir", type=PathParam("output folder"), default="runs/seed", show_default=True,
               help="Folder for report.md, report.json, the dataset and the model.")
-@click.option("--recordings", "recordings_dir", type=click.Path(file_okay=False), default=None,
+@click.option("--recordings", "recordings_dir", type=PathParam("output folder"), default=None,
               help="Folder for the .rrd recordings (default recordings/, or OUT when --out is given).")
 @click.option("--config", "config_name", type=click.Choice(["light", "seed"]), default="light", show_default=True,
               help="DeepONet configuration to train.")
-@click.option("--max-train-minutes", type=click.FloatRange(min=0, min_open=True), default=8.0, show_default=True,
+@click.option("--max-train-minutes", type=click_type("--max-train-minutes"), default=8.0, show_default=True,
               help="Stop training after the epoch that passes this; run again to continue it.")
 @_arch
 def experiment_seed(quick, out_dir, recordings_dir, config_name, max_train_minutes, arch):
@@ -295,13 +326,13 @@ def experiment_seed(quick, out_dir, recordings_dir, config_name, max_train_minut
 
 
 @experiment.command("sweep")
-@click.option("--model", "model_dir", type=click.Path(exists=True, file_okay=False), required=True,
+@click.option("--model", "model_dir", type=PathParam("input folder"), required=True,
               help="A model trained for N = 101 (tisim experiment seed writes runs/seed/models/light).")
-@click.option("--plants", type=click.IntRange(min=1), default=1000, show_default=True)
-@click.option("--t-end", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True)
-@click.option("--neural-update-every", type=click.IntRange(min=1), default=10, show_default=True,
+@click.option("--plants", type=click_type("--plants"), default=1000, show_default=True)
+@click.option("--t-end", type=click_type("--t-end"), default=1.0, show_default=True)
+@click.option("--neural-update-every", type=click_type("--neural-update-every"), default=10, show_default=True,
               help="Steps between the neural kernel's refreshes (one batched forward pass).")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/sweep", show_default=True)
+@click.option("--out", "out_dir", type=PathParam("output folder"), default="runs/sweep", show_default=True)
 @_arch
 @_ray
 def experiment_sweep(model_dir, plants, t_end, neural_update_every, out_dir, arch, ray_address):
@@ -312,7 +343,6 @@ def experiment_sweep(model_dir, plants, t_end, neural_update_every, out_dir, arc
     """
     from .experiments.sweep import run_sweep
 
-    check_writable(out_dir, "--out")
     with _executor(ray_address, arch) as executor:
         _start(arch)
         run_sweep(model_dir, out_dir, plants=plants, t_end=t_end, neural_update_every=neural_update_every,
@@ -321,19 +351,18 @@ def experiment_sweep(model_dir, plants, t_end, neural_update_every, out_dir, arc
 
 
 @experiment.command("margin")
-@click.option("--model", "model_dir", type=click.Path(exists=True, file_okay=False), default="runs/seed/models/light",
+@click.option("--model", "model_dir", type=PathParam("input folder"), default="runs/seed/models/light",
               show_default=True, help="A model trained for N = 101 (tisim experiment seed writes this one).")
-@click.option("--plants", type=click.IntRange(min=2), default=64, show_default=True,
+@click.option("--plants", type=click_type("--plants", low=2), default=64, show_default=True,
               help="Unseen plants, half Chebyshev (g ~ U(8.5, 9.5)), half random smooth.")
-@click.option("--rounds", type=click.IntRange(min=0, max=8), default=2, show_default=True,
+@click.option("--rounds", type=click_type("--rounds"), default=2, show_default=True,
               help="Geometric bisections after the eps grid round.")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/margin", show_default=True)
+@click.option("--out", "out_dir", type=PathParam("output folder"), default="runs/margin", show_default=True)
 @_arch
 def experiment_margin(model_dir, plants, rounds, out_dir, arch):
     """The measured stability margin: eps_crit per plant for perturbed kernels, beside the model's error and eps*."""
     from .experiments.margin import run_margin
 
-    check_writable(out_dir, "--out")
     _start(arch)
     run_margin(model_dir, out_dir, plants=plants, rounds=rounds, log=lambda m: click.echo(m, err=True))
     click.echo((Path(out_dir) / "report.md").read_text())
@@ -354,7 +383,7 @@ def _lambda_of(spec: str, nx: int):
 
 @main.command()
 @click.argument("lambda_spec", default="seed")
-@click.option("--nx", type=click.IntRange(min=3, max=20001), default=101, show_default=True)
+@click.option("--nx", type=click_type("--nx"), default=101, show_default=True)
 @click.option("--scheme", type=click.Choice(["second_order", "seed"]), default="second_order", show_default=True)
 @_arch
 @_precision
@@ -375,11 +404,11 @@ def kernel(lambda_spec, nx, scheme, arch, precision):
 
 
 @main.command()
-@click.argument("recording", type=click.Path())
+@click.argument("recording", type=PathParam("input file"))
 @click.option("--web", is_flag=True, help="Serve the web viewer on 127.0.0.1 and print its URL (instead of the native viewer).")
-@click.option("--web-port", type=click.IntRange(0, 65535), default=9090, show_default=True,
+@click.option("--web-port", type=click_type("--port"), default=9090, show_default=True,
               help="HTTP port of the web viewer (with --web).")
-@click.option("--grpc-port", type=click.IntRange(0, 65535), default=9876, show_default=True,
+@click.option("--grpc-port", type=click_type("--port"), default=9876, show_default=True,
               help="Port the recording is served from (with --web).")
 def view(recording, web, web_port, grpc_port):
     """Open RECORDING (a .rrd file) in the Rerun viewer; Ctrl-C stops a --web server."""

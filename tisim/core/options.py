@@ -34,7 +34,7 @@ import numpy as np
 from ..errors import InputError
 
 __all__ = ["INT32_MAX", "INT64_MAX", "Option", "SCENARIO", "DATASET", "COMMAND", "as_integer", "as_real",
-           "check_steps", "click_type", "is_number"]
+           "check_steps", "resolve_dataset", "click_type", "is_number"]
 
 #: the largest count a compiled (Taichi) kernel's 32-bit integer argument holds
 INT32_MAX = 2**31 - 1
@@ -220,6 +220,40 @@ COMMAND: dict[str, Option] = {o.key: o for o in [
 ]}
 
 
+def resolve_dataset(values: dict, defaults: dict, *, given: set[str], t_end: float, steps: int,
+                    error: type[Exception] = InputError) -> dict:
+    """A recipe's ``[dataset]`` section checked by :data:`DATASET` (``values`` over ``defaults``).
+
+    ``given``: the keys the user set (a key at its default counts as unset), ``steps`` the run's
+    step count: ``samples_per_plant`` fits in it, ``early_until`` in ``[0, t_end]``, and
+    ``early_every`` (checked only when ``early_until > 0``) in ``[1, sample_every]``.
+    """
+    try:
+        unknown = sorted(set(values) - {key.split(".", 1)[1] for key in DATASET})
+        if unknown:
+            raise InputError(f"unknown key dataset.{unknown[0]}; expected one of {sorted(defaults)}")
+        dataset = {**defaults, **values}
+        for name in dataset:
+            option = DATASET[f"dataset.{name}"]
+            dataset[name] = option.check(dataset[name])
+        available = steps // dataset["sample_every"]
+        if dataset["samples_per_plant"] is None:
+            dataset["samples_per_plant"] = max(available, 1)
+        as_integer(dataset["samples_per_plant"], "dataset.samples_per_plant", 1, available + 1,
+                   "the samples a run of grid.t_end / grid.dt steps holds at dataset.sample_every")
+        as_real(dataset["early_until"], "dataset.early_until", 0.0, t_end, feeds=f"grid.t_end = {t_end}")
+        config = {"dataset": dataset}
+        for name in sorted(given):
+            if name in dataset and dataset[name] != defaults.get(name):
+                DATASET[f"dataset.{name}"].refuse_unused(config)
+        if dataset["early_until"] > 0:
+            as_integer(dataset["early_every"], "dataset.early_every", 1, dataset["sample_every"],
+                       "dataset.sample_every: the early samples are the denser ones")
+    except InputError as failure:
+        raise error(str(failure)) from None
+    return dataset
+
+
 def check_steps(t_end: float, dt: float, what: str = "grid.t_end / grid.dt") -> None:
     """Bound the step count that ``t_end`` and ``dt`` make (a 32-bit step counter; no infinity)."""
     with np.errstate(over="ignore"):
@@ -254,7 +288,7 @@ def click_type(key: str, **changes):
             name = param.opts[0] if param is not None and getattr(param, "opts", None) else key
             try:
                 return option.check(parsed, name=name)
-            except InputError as error:
-                self.fail(str(error), param, ctx)
+            except InputError as error:  # click names the option itself
+                self.fail(str(error).removeprefix(f"{name} "), param, ctx)
 
     return _SchemaType()

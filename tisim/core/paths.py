@@ -77,9 +77,9 @@ EXPECTS = {
 def _described(path: Path, kind: Kind) -> str:
     if kind is Kind.DANGLING:
         try:
-            return f"{kind.value} ({os.readlink(path)})"
+            return f"is {kind.value} ({os.readlink(path)})"
         except OSError:
-            return kind.value
+            return f"is {kind.value}"
     if kind is Kind.MISSING:
         return "does not exist"
     return f"is {kind.value}"

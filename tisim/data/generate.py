@@ -45,6 +45,7 @@ from .._version import __version__
 from ..core.backend import ensure_initialized
 from ..core.files import WriterLock
 from ..core.kernel import solve_kernel
+from ..core.options import resolve_dataset
 from ..core.resources import format_bytes, require_disk, require_memory
 from ..errors import NonFiniteError
 from ..loop.closed_loop import loop_memory_per_plant
@@ -129,43 +130,17 @@ def _resolve_single(source, *, plants: int | None = None, overrides: dict | None
     """A recipe with every default filled in; the scenario part checked by :func:`tisim.scenario.resolve`."""
     raw = copy.deepcopy(RECIPES[source]) if isinstance(source, str) and source in RECIPES else load_scenario(source)
     overrides = copy.deepcopy(overrides or {})
-    dataset = {**DATASET_DEFAULTS, **raw.pop("dataset", {})}
-    extra = overrides.pop("dataset", {})
-    for key in list(dataset) + list(extra):
-        if key not in DATASET_DEFAULTS:
-            raise ScenarioError(f"unknown key dataset.{key}; expected one of {sorted(DATASET_DEFAULTS)}")
-    dataset.update(extra)
+    given, extra = raw.pop("dataset", {}), overrides.pop("dataset", {})
     config = resolve(raw, plants=plants, overrides=overrides)
-    steps = steps_of(config)
-    for key in ("sample_every", "memory_budget_mb", "chunk_rows"):
-        value = dataset[key]
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ScenarioError(f"dataset.{key} must be an integer >= 1, got {value!r}")
-    if not isinstance(dataset["batch_plants"], int) or dataset["batch_plants"] < 0:
-        raise ScenarioError(f"dataset.batch_plants must be an integer >= 0, got {dataset['batch_plants']!r}")
-    available = steps // dataset["sample_every"]
-    if dataset["samples_per_plant"] is None:
-        dataset["samples_per_plant"] = max(available, 1)
-    if not isinstance(dataset["samples_per_plant"], int) or not 1 <= dataset["samples_per_plant"] <= available + 1:
-        raise ScenarioError(f"dataset.samples_per_plant must be in [1, {available + 1}], got {dataset['samples_per_plant']!r}")
-    if dataset["kernel_dtype"] not in ("float64", "float32"):
-        raise ScenarioError(f"dataset.kernel_dtype must be 'float64' or 'float32', got {dataset['kernel_dtype']!r}")
+    dataset = resolve_dataset({**given, **extra}, DATASET_DEFAULTS, given=set(given) | set(extra), steps=steps_of(config),
+                              t_end=config["grid"]["t_end"], error=ScenarioError)  # the one schema: tisim.core.options
     if config["kernel"]["backend"] != "fd":
         raise ScenarioError("datasets are generated with kernel.backend = 'fd'")
-    _check_early(dataset, config)
     for key, default in _OPTIONAL_DEFAULTS.items():
         if dataset[key] == default:
             del dataset[key]
     config["dataset"] = dataset
     return config
-
-
-def _check_early(dataset: dict, config: dict) -> None:
-    until, every = dataset["early_until"], dataset["early_every"]
-    if isinstance(until, bool) or not isinstance(until, (int, float)) or not 0 <= until <= config["grid"]["t_end"]:
-        raise ScenarioError(f"dataset.early_until must be a time in [0, grid.t_end = {config['grid']['t_end']}], got {until!r}")
-    if isinstance(every, bool) or not isinstance(every, int) or not 1 <= every <= dataset["sample_every"]:
-        raise ScenarioError(f"dataset.early_every must be an integer in [1, dataset.sample_every], got {every!r}")
 
 
 def early_steps(config: dict) -> list[int]:
