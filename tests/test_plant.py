@@ -85,3 +85,57 @@ def test_bad_state_refused():
         stepper.advance(np.zeros((1, 11)), 3, boundary=np.nan)
     with pytest.raises(ValueError, match="finite"):
         tisim.PlantStepper(tisim.Grid(11, dt=1e-3), np.full(11, np.nan))
+
+
+# ---- guards of the low-level API: no silent NaN, no wrapped step counts ---------------------------------
+
+@pytest.mark.parametrize("lam, steps", [(1e4, 10000), (3e4, 5000), (1e5, 2000)])
+def test_overflow_raises_instead_of_returning_nan(lam, steps):
+    grid = tisim.Grid(101, dt=1e-5)
+    stepper = tisim.PlantStepper(grid, np.full(101, lam))
+    u = stepper.initial_state(20.0)
+    with pytest.raises(tisim.errors.NonFiniteError, match=r"plant\(s\) \[0\] overflowed"):
+        stepper.advance(u, steps)
+
+
+def test_a_finite_state_is_returned_as_before():
+    stepper = tisim.PlantStepper(tisim.Grid(101, dt=1e-5), np.full(101, 1e4))
+    u = stepper.initial_state(20.0)
+    assert np.isfinite(stepper.advance(u, 100)).all()
+
+
+@pytest.mark.parametrize("steps", [-1, 2.0, True, np.float64(3), "5", None])
+def test_step_counts_that_are_not_counts_are_refused(steps):
+    stepper = tisim.PlantStepper(tisim.Grid(11, dt=1e-3), np.zeros(11))
+    with pytest.raises(ValueError, match="steps must be a non-negative integer"):
+        stepper.advance(stepper.initial_state(1.0), steps)
+
+
+@pytest.mark.parametrize("boundary", ["held", "per step"])
+def test_counts_beyond_one_launch_are_exact(monkeypatch, boundary):
+    """Counts past a launch's 32-bit step counter run in pieces: the same as one launch (here with 7-step launches)."""
+    from tisim.core import plant
+
+    nx, steps = 21, 40
+    grid = tisim.Grid(nx, dt=2e-4)
+    lam = np.linspace(0.0, 20.0, nx)
+    rng = np.random.default_rng(3)
+    values = rng.normal(size=(2, steps)) if boundary == "per step" else np.array([1.5, -0.5])
+    stepper = tisim.PlantStepper(grid, np.stack([lam, lam[::-1]]))
+    start = stepper.initial_state(rng.normal(size=nx))
+    whole = stepper.advance(start.copy(), steps, boundary=values)
+    monkeypatch.setattr(plant, "LAUNCH_STEPS", 7)
+    pieced = stepper.advance(start.copy(), steps, boundary=values)
+    np.testing.assert_array_equal(pieced, whole)
+    assert not np.array_equal(whole, stepper.advance(start.copy(), steps - 7, boundary=values[..., :steps - 7]
+                                                     if boundary == "per step" else values))
+
+
+def test_a_count_past_two_to_the_32_is_not_wrapped(monkeypatch):
+    from tisim.core import plant
+
+    launched = []
+    monkeypatch.setattr(plant, "_advance", lambda u, lam, boundary, count, ratio, dt: launched.append(count))
+    stepper = tisim.PlantStepper(tisim.Grid(11, dt=1e-3), np.zeros(11))
+    stepper.advance(stepper.initial_state(0.0), 2**32 + 5)
+    assert sum(launched) == 2**32 + 5 and max(launched) <= 2**31 - 1

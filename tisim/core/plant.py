@@ -11,15 +11,21 @@ the steps of a launch; the interior update runs in place with two carried
 values, so a plant needs no scratch memory.
 """
 
+import math
+
 import numpy as np
 import taichi as ti
 
+from ..errors import InputError, NonFiniteError
 from . import checks
 from .backend import ensure_initialized
 from .grid import Grid
 from .spread import spread_factor
 
-__all__ = ["PlantStepper", "ftcs_interior"]
+__all__ = ["PlantStepper", "ftcs_interior", "LAUNCH_STEPS"]
+
+#: the most steps one launch takes (its step counter is a 32-bit kernel argument)
+LAUNCH_STEPS = 2**31 - 1
 
 
 @ti.func
@@ -77,27 +83,48 @@ class PlantStepper:
 
         ``boundary`` is U at each new time level: a number, shape (B,) (held), or
         (B, steps) (one value per step).  ``u`` must be a C-contiguous array of the
-        running precision (use :meth:`initial_state` to make one).
+        running precision (use :meth:`initial_state` to make one).  Any count is exact (counts past
+        2^31 are launched in pieces); a state that overflows to inf/NaN raises
+        :class:`~tisim.errors.NonFiniteError` instead of being returned.
         """
         if not isinstance(u, np.ndarray) or u.dtype != self._dtype or not u.flags.c_contiguous:
-            raise ValueError(f"u must be a C-contiguous {np.dtype(self._dtype).name} numpy array; "
+            raise InputError(f"u must be a C-contiguous {np.dtype(self._dtype).name} numpy array; "
                              "make one with PlantStepper.initial_state(u0)")
         batch = self.batch if self.batch > 1 else u.shape[0]
         if u.shape != (batch, self.grid.nx):
-            raise ValueError(f"u must have shape {(batch, self.grid.nx)}, got {u.shape}")
-        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
-            raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
+            raise InputError(f"u must have shape {(batch, self.grid.nx)}, got {u.shape}")
+        if isinstance(steps, (bool, np.bool_)) or not isinstance(steps, (int, np.integer)) or steps < 0:
+            raise InputError(f"steps must be a non-negative integer, got {steps!r}")
+        steps = int(steps)  # a Python int: a count beyond 2^31 is launched in pieces, never wrapped
         values = checks.as_real_array(boundary, "boundary", self._dtype)
+        per_step = False
         if values.ndim == 0:
             values = np.full((batch, 1), values, dtype=self._dtype)
         elif values.shape == (batch,):
             values = values.reshape(batch, 1).copy()
-        elif values.shape != (batch, steps):
-            raise ValueError(f"boundary must be a number, shape ({batch},) or ({batch}, {steps}), got {values.shape}")
+        elif values.shape == (batch, steps):
+            per_step = True
+        else:
+            raise InputError(f"boundary must be a number, shape ({batch},) or ({batch}, {steps}), got {values.shape}")
         lam = self.lam if self.lam.shape[0] == batch else np.repeat(self.lam, batch, axis=0)
-        if steps:
-            _advance(u, lam, values, int(steps), self.grid.dt / self.grid.dx**2, self.grid.dt)
+        ratio, dt = self.grid.dt / self.grid.dx**2, self.grid.dt
+        for start in range(0, steps, LAUNCH_STEPS):  # the kernel's step counter is 32-bit
+            count = min(LAUNCH_STEPS, steps - start)
+            piece = np.ascontiguousarray(values[:, start:start + count]) if per_step else values
+            _advance(u, lam, piece, count, ratio, dt)
+        if steps and not math.isfinite(float(u.sum())):
+            self._refuse_non_finite(u, steps)
         return u
+
+    def _refuse_non_finite(self, u: np.ndarray, steps: int) -> None:
+        bad = np.flatnonzero(~np.isfinite(u).all(axis=1))
+        if bad.size == 0:  # finite entries whose sum overflows: still beyond what f64 holds
+            bad = np.flatnonzero(~np.isfinite(np.abs(u).sum(axis=1)))
+        lam_max = float(self.lam.max())
+        raise NonFiniteError(
+            f"plant(s) {bad.tolist()[:10]} overflowed to inf/NaN within {steps} steps (t = {steps * self.grid.dt:.3g}):"
+            f" with lambda up to {lam_max:.3g} the state grows like exp({lam_max:.3g} t); advance fewer steps,"
+            " apply a control, or lower lambda (u now holds the non-finite values)")
 
     def initial_state(self, u0, batch: int | None = None) -> np.ndarray:
         """A fresh state array (B, N) from ``u0``: a number, (N,) or (B, N)."""
