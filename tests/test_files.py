@@ -52,15 +52,16 @@ def test_atomic_writes_get_the_mode_the_umask_asks_for(tmp_path, umask):
         from tisim.core.files import atomic_write_bytes, atomic_write_json, WriterLock
         atomic_write_bytes(sys.argv[1] + "/a.bin", b"x")
         atomic_write_json(sys.argv[1] + "/b.json", {{"k": 1}})
-        with WriterLock(sys.argv[1] + "/writer.lock", "x"):
-            pass
+        with WriterLock(sys.argv[1] + "/writer.lock", "x"):  # (removed at release: its mode is read while held)
+            print(os.stat(sys.argv[1] + "/writer.lock").st_mode & 0o777)
         with open(sys.argv[1] + "/plain", "w"):
             pass
     """)
-    subprocess.run([sys.executable, "-c", code, str(tmp_path)], check=True)
+    lock_mode = subprocess.run([sys.executable, "-c", code, str(tmp_path)], check=True, capture_output=True,
+                               text=True).stdout
     plain = stat.S_IMODE((tmp_path / "plain").stat().st_mode)
-    assert plain == 0o666 & ~umask
-    for name in ("a.bin", "b.json", "writer.lock"):
+    assert plain == 0o666 & ~umask and int(lock_mode) == plain
+    for name in ("a.bin", "b.json"):
         assert stat.S_IMODE((tmp_path / name).stat().st_mode) == plain, name
 
 
@@ -130,7 +131,8 @@ def test_second_writer_refused_and_named(tmp_path):
     with WriterLock(lock, "store S"):
         with pytest.raises(LockError, match=rf"store S is being written by another process \(pid {os.getpid()}"):
             WriterLock(lock, "store S").acquire()
-    with WriterLock(lock, "store S") as held:  # released: free again
+    assert not lock.exists()  # released
+    with WriterLock(lock, "store S") as held:  # free again
         assert held.held and held._holder()["pid"] == os.getpid()
 
 

@@ -214,3 +214,65 @@ def test_sigterm_is_handled_like_ctrl_c(tmp_path, command):
     kept = "finished work is kept" in lines[0]
     assert kept == (args[0] == "generate")
     assert not [p for p in tmp_path.rglob(".*.tmp")]  # no temporary left behind
+
+
+# ---- a file unreadable for permissions is a permission problem, never "damaged" -----------------------------
+
+def _denied(*args, **kwargs):
+    raise PermissionError(errno.EACCES, "Permission denied")
+
+
+def _open_store(tmp_path, monkeypatch):
+    import zarr
+
+    from tisim.data.store import KernelStore
+
+    for name in ("zarr.json", "commit.json"):
+        (tmp_path / name).write_text("{}")
+    monkeypatch.setattr(zarr, "open_group", _denied)
+    KernelStore(tmp_path)
+
+
+def _open_model(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from tisim.neural.operator import load_operator
+
+    (tmp_path / "model.json").write_text("{}")
+    real = Path.read_text
+    monkeypatch.setattr(Path, "read_text", lambda self, *a, **k: _denied() if self.name == "model.json"
+                        else real(self, *a, **k))
+    load_operator(tmp_path)
+
+
+def _open_checkpoint(tmp_path, monkeypatch):
+    import types
+
+    import torch
+
+    from tisim.neural.checkpoint import Checkpoint
+
+    (tmp_path / "train_state.pt").write_bytes(b"x")
+    monkeypatch.setattr(torch, "load", _denied)
+    Checkpoint(tmp_path / "train_state.pt", fingerprint="f", config="c").restore(types.SimpleNamespace(device="cpu"))
+
+
+def _open_scenario(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from tisim.loop.scenario import resolve
+
+    (tmp_path / "s.toml").write_text("[grid]\nnx = 11\n")
+    monkeypatch.setattr(Path, "read_text", _denied)
+    resolve(str(tmp_path / "s.toml"))
+
+
+@pytest.mark.parametrize("reader", [_open_store, _open_model, _open_checkpoint, _open_scenario])
+def test_an_unreadable_file_is_reported_as_a_permission_problem(tmp_path, monkeypatch, reader):
+    from tisim.errors import TisimError
+
+    with pytest.raises(TisimError) as caught:
+        reader(tmp_path, monkeypatch)
+    message = str(caught.value).lower()
+    assert "permission denied" in message and str(tmp_path) in str(caught.value), message
+    assert "damaged" not in message and "delete" not in message and "regenerate" not in message

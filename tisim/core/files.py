@@ -11,7 +11,9 @@
 - :class:`WriterLock`: ``fcntl.flock(LOCK_EX | LOCK_NB)`` on a lock file kept open for the
   ``with`` block.  The kernel releases it when the holding process dies (killed, zombie or not),
   and never lets two processes hold it.  The holder's pid, host and command are written into
-  the locked file, for the refusal message only: they decide nothing.
+  the locked file, for the refusal message only: they decide nothing.  A release unlinks the file
+  while still holding it; a taker checks that the file it locked is still the one at the path
+  (else it opens again), so an unlinked file is never held beside a new one.
 
 flock is local to a host: on a shared (NFS) file system, lock on the machine that writes (the
 Ray driver already holds the store's lock for its tasks).
@@ -211,22 +213,25 @@ class WriterLock:
         if self._fd is not None:
             raise LockError(f"{self.what}: this lock is already held by this WriterLock")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, file_mode())
-        except OSError as error:
-            raise LockError(f"{self.what}: cannot open its lock file {self.path} ({error.strerror or error});"
-                            " choose a path you can write to") from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as error:
+        while True:
+            fd = self._open()
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as error:
+                os.close(fd)
+                if error.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                    raise LockError(f"{self.what}: cannot lock {self.path} ({error.strerror or error})") from None
+                holder = self._holder()
+                who = (f" (pid {holder.get('pid')} on {holder.get('host')}: {holder.get('command')!r})"
+                       if holder else "")
+                raise LockError(f"{self.what} is being written by another process{who}; wait for it to finish"
+                                " (the lock is freed when that process ends)") from None
+            try:  # the file we locked must still be the one at the path (a releasing holder unlinks it)
+                if os.stat(self.path).st_ino == os.fstat(fd).st_ino:
+                    break
+            except FileNotFoundError:
+                pass
             os.close(fd)
-            if error.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                raise LockError(f"{self.what}: cannot lock {self.path} ({error.strerror or error})") from None
-            holder = self._holder()
-            who = (f" (pid {holder.get('pid')} on {holder.get('host')}: {holder.get('command')!r})"
-                   if holder else "")
-            raise LockError(f"{self.what} is being written by another process{who}; wait for it to finish"
-                            " (the lock is freed when that process ends)") from None
         me = {"pid": os.getpid(), "host": socket.gethostname(), "command": " ".join(sys.argv)[:200]}
         with contextlib.suppress(OSError):  # the record is for messages only; the flock is the lock
             os.ftruncate(fd, 0)
@@ -235,12 +240,19 @@ class WriterLock:
         sweep_temporaries(self.path.parent)
         return self
 
+    def _open(self) -> int:
+        try:
+            return os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, file_mode())
+        except OSError as error:
+            raise LockError(f"{self.what}: cannot open its lock file {self.path} ({error.strerror or error});"
+                            " choose a path you can write to") from None
+
     def release(self) -> None:
         if self._fd is None:
             return
         fd, self._fd = self._fd, None
-        with contextlib.suppress(OSError):
-            os.ftruncate(fd, 0)  # the file stays (unlinking a locked file races a waiting writer)
+        with contextlib.suppress(OSError):  # unlinked while still locked: a writer that opened it re-checks
+            os.unlink(self.path)
         os.close(fd)  # closing the last descriptor releases the flock
 
     def __enter__(self) -> WriterLock:

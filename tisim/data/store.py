@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.files import atomic_write_json
-from ..errors import TisimError
+from ..errors import TisimError, environment_fault
 
 __all__ = ["DatasetError", "KernelStore", "pack_triangle", "unpack_triangle", "triangle_size", "FORMAT"]
 
@@ -127,7 +127,7 @@ class KernelStore:
             self._group = zarr.open_group(str(self.path), mode="r" if mode == "r" else "r+")
             self.attrs = dict(self._group.attrs)
         except Exception as error:  # zarr raises many kinds for damaged metadata
-            raise DatasetError(f"{self.path}: damaged dataset store ({type(error).__name__}: {error}); "
+            raise environment_fault(error, self.path) or DatasetError(f"{self.path}: damaged dataset store ({type(error).__name__}: {error}); "
                                f"{_REGENERATE}") from None
         found = self.attrs.get("format")
         if found in _OLD_FORMATS:
@@ -142,7 +142,7 @@ class KernelStore:
         except DatasetError:
             raise
         except Exception as error:
-            raise DatasetError(f"{self.path}: damaged dataset store ({type(error).__name__}: {error}); "
+            raise environment_fault(error, self.path) or DatasetError(f"{self.path}: damaged dataset store ({type(error).__name__}: {error}); "
                                f"{_REGENERATE}") from None
         for name, array in self._arrays.items():
             if array.shape[0] < self.rows:
@@ -309,8 +309,8 @@ class KernelStore:
                 try:
                     array[chunk * size:min((chunk + 1) * size, hi)]
                 except Exception as failed:
-                    raise self._damaged(name, chunk, f"{type(failed).__name__}: {failed}") from None
-            raise DatasetError(f"{self.path}: cannot read {name} rows {lo}-{hi - 1} ({type(error).__name__}: "
+                    raise environment_fault(failed, self.path) or self._damaged(name, chunk, f"{type(failed).__name__}: {failed}") from None
+            raise environment_fault(error, self.path) or DatasetError(f"{self.path}: cannot read {name} rows {lo}-{hi - 1} ({type(error).__name__}: "
                                f"{error}); the store is damaged; {_REGENERATE}") from None
 
     def _chunks_per_read(self, name: str) -> int:

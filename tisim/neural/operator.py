@@ -31,7 +31,7 @@ from torch import nn
 from ..core import backend
 from ..core.files import atomic_write_bytes, atomic_write_json
 from ..core.resources import available_memory_bytes, format_bytes
-from ..errors import TisimError
+from ..errors import TisimError, environment_fault
 from .fno import FNOArchitecture, TriangleModel, set_normalisation
 
 __all__ = ["ARCHITECTURES", "Architecture", "DeepONet", "save_operator", "load_operator", "OperatorError",
@@ -341,7 +341,7 @@ def _read_info(directory: Path) -> dict:
     try:
         return json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, ValueError) as error:
-        raise OperatorError(f"{path} is damaged ({type(error).__name__}: {error})") from None
+        raise environment_fault(error, path) or OperatorError(f"{path} is damaged ({type(error).__name__}: {error})") from None
 
 
 def _read_weights(directory: Path, digest: str) -> dict:
