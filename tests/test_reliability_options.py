@@ -180,3 +180,32 @@ def test_the_env_builds_its_scenario_through_the_schema():
         ReactionDiffusionVectorEnv(2, scenario="seed", overrides={"kernel": {"update_every": 2**40}})
     with pytest.raises(InputError, match="plant.g_range has no effect"):
         ReactionDiffusionVectorEnv(2, scenario={"plant": {"lambda": {"family": "constant"}, "g_range": [1.0, 2.0]}})
+
+
+ENV_SHORT = {"grid": {"nx": 21, "dt": 1e-4, "t_end": 0.005}}
+
+
+def test_a_kernel_function_is_never_silently_ignored():
+    import tisim
+    from tisim.env import ReactionDiffusionVectorEnv
+
+    def kernels(lambda_hat):
+        return np.zeros(lambda_hat.shape + lambda_hat.shape[-1:])
+
+    with pytest.raises(InputError, match="kernel_function has no effect unless kernel.backend = 'neural'"):
+        tisim.simulate("seed", grid={"t_end": 0.001}, kernel_function=kernels)
+    with pytest.raises(InputError, match="kernel_function has no effect"):
+        ReactionDiffusionVectorEnv(2, scenario=ENV_SHORT, frame_skip=10, controller="adaptive_fd",
+                                   kernel_function=kernels)
+
+
+@pytest.mark.parametrize("seed, message", [(1.5, "seed must be an integer, got 1.5"), ([1, 2.5], "got 2.5"),
+                                           (-1, "seed must be >= 0"), (True, "got True"), (2**64, "<= ")])
+def test_env_seeds_are_integers(seed, message):
+    from tisim.env import ReactionDiffusionVectorEnv
+
+    env = ReactionDiffusionVectorEnv(2, scenario=ENV_SHORT, frame_skip=10)
+    with pytest.raises(InputError, match=message):
+        env.reset(seed=seed)
+    for good in (3, np.int64(3), [np.int32(1), 2], 4.0):
+        env.reset(seed=good)

@@ -46,6 +46,7 @@ from ..core.backend import ensure_initialized
 from ..core.files import WriterLock
 from ..core.kernel import solve_kernel
 from ..core.options import resolve_dataset
+from ..core.paths import require
 from ..core.resources import format_bytes, require_disk, require_memory
 from ..errors import NonFiniteError
 from ..loop.closed_loop import loop_memory_per_plant
@@ -312,7 +313,7 @@ def generate(recipe="seed", out: str | Path = "data/seed.zarr", *, plants: int |
     """
     config = resolve_recipe(recipe, plants=plants, overrides=overrides)
     fingerprint = _fingerprint(config)
-    out = Path(out)
+    out = require(out, "output store", "out")  # judged by what it is (tisim.core.paths)
     if out.exists() and not out.is_dir():
         raise DatasetError(f"{out} is a file; --out must name a dataset store (a folder)")
     plan = check_dataset_size(config, out, _committed_rows(out))

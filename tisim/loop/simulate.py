@@ -19,7 +19,9 @@ from ..core import families
 from ..core.backend import ensure_initialized
 from ..core.files import atomic_write, atomic_write_json
 from ..core.grid import Grid
+from ..core.paths import require
 from ..core.resources import require_memory
+from ..errors import InputError
 from .closed_loop import SCALARS, ClosedLoop, LoopLogs
 from .kernels import loop_memory_per_plant
 from .scenario import resolve, steps_of
@@ -70,6 +72,9 @@ def build_loop(config: dict, kernel_function: Callable | None = None, *, indices
     lam, parameters = build_plants(config, indices)
     kernel, output, adaptation = config["kernel"], config["output"], config["adaptation"]
     training_range = None
+    if kernel_function is not None and kernel["backend"] != "neural":  # never silently ignored (tisim.core.options)
+        raise InputError(f"kernel_function has no effect unless kernel.backend = 'neural' (the env's controller"
+                         f" 'adaptive_neural'), got {kernel['backend']!r}; remove it")
     if kernel["backend"] == "neural" and kernel_function is None:
         from ..neural.operator import load_operator  # torch only when asked for
 
@@ -128,7 +133,7 @@ class SimulationResult:
 
     def save(self, out_dir: str | Path) -> Path:
         """Write ``summary.json`` and ``trajectory.npz`` (time vector, logged arrays) under ``out_dir``."""
-        out = Path(out_dir)
+        out = require(out_dir, "output folder", "out_dir")  # judged by what it is (tisim.core.paths)
         out.mkdir(parents=True, exist_ok=True)
         arrays = {"time": self.logs.time, "x": self.x, "lambda": self.lam, "u": self.logs.u,
                   "lambda_hat": self.logs.lambda_hat, "diverged": self.logs.diverged}

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from ..core.files import WriterLock
+from ..core.paths import require
 from ..data.store import KernelStore, triangle_size
 from ..data.torch_dataset import ChunkShuffleSampler, KernelTorchDataset
 from .checkpoint import Checkpoint, TrainingError
@@ -339,8 +340,8 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
     if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 1:
         raise TrainingError(f"epochs must be an integer >= 1, got {epochs!r}")
     device = device or default_device()
-    store = KernelStore(data)
-    out = Path(out)
+    store = KernelStore(require(data, "input folder", "data"))  # judged by what they are (tisim.core.paths)
+    out = require(out, "output folder", "out")
     out.mkdir(parents=True, exist_ok=True)
     with WriterLock(out / "writer.lock", f"model directory {out}"):
         torch.manual_seed(seed)
