@@ -235,3 +235,17 @@ def test_an_unopenable_lock_file_is_a_clear_error(tmp_path):
 
 def test_the_umask_is_read_once_at_import():
     assert files.file_mode() == 0o666 & ~files._UMASK
+
+
+def test_two_generate_runs_started_together_never_both_write(tmp_path):
+    out = tmp_path / "d.zarr"
+    command = [sys.executable, "-m", "tisim.cli", "generate", "seed", "--out", str(out), "--plants", "4",
+               "--set", "grid.t_end=0.02", "--set", "dataset.batch_plants=1"]
+    env = {**os.environ, "TISIM_ARCH": "cpu"}
+    runs = [subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+            for _ in range(2)]
+    results = [(run.wait(timeout=300), *run.communicate()) for run in runs]
+    wrote = [stdout for code, stdout, _ in results if code == 0 and ", 4 new)" in stdout]
+    refused = [stderr for code, _, stderr in results if code == 1 and "being written by another process" in stderr]
+    found_complete = [stdout for code, stdout, _ in results if code == 0 and ", 0 new)" in stdout]
+    assert len(wrote) == 1 and len(refused) + len(found_complete) == 1, results

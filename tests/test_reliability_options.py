@@ -209,3 +209,18 @@ def test_env_seeds_are_integers(seed, message):
         env.reset(seed=seed)
     for good in (3, np.int64(3), [np.int32(1), 2], 4.0):
         env.reset(seed=good)
+
+
+@pytest.mark.parametrize("keyword, value, message", [("max_minutes", float("nan"), "max_minutes must be finite"),
+                                                     ("max_minutes", -1.0, "max_minutes must be > 0"),
+                                                     ("seed", 1.5, "seed must be an integer, got 1.5"),
+                                                     ("seed", np.float64(2.0), None)])
+def test_the_training_api_takes_its_options_through_the_schema(tmp_path, keyword, value, message):
+    from tisim.neural.training import train
+
+    if message is None:  # accepted: the next check (the data folder) speaks
+        with pytest.raises(InputError, match="does not exist"):
+            train(tmp_path / "missing", "tiny", tmp_path / "m", **{keyword: value})
+        return
+    with pytest.raises(InputError, match=message):
+        train(tmp_path / "missing", "tiny", tmp_path / "m", **{keyword: value})

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from ..core.files import WriterLock
+from ..core.options import COMMAND
 from ..core.paths import require
 from ..data.store import KernelStore, triangle_size
 from ..data.torch_dataset import ChunkShuffleSampler, KernelTorchDataset
@@ -339,6 +340,8 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
     epochs = plan.epochs if epochs is None else epochs
     if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 1:
         raise TrainingError(f"epochs must be an integer >= 1, got {epochs!r}")
+    seed = COMMAND["--seed"].check(seed, "seed")  # the one schema (tisim.core.options): no float seeds, no nan minutes
+    max_minutes = None if max_minutes is None else COMMAND["--max-minutes"].check(max_minutes, "max_minutes")
     device = device or default_device()
     store = KernelStore(require(data, "input folder", "data"))  # judged by what they are (tisim.core.paths)
     out = require(out, "output folder", "out")
