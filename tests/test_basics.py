@@ -62,3 +62,20 @@ def test_grid_steps():
     assert grid.steps_for(0.5) == 50000
     with pytest.raises(ValueError, match="whole number"):
         grid.steps_for(0.5e-5 * 3)
+
+
+@pytest.mark.parametrize("z2, sign", [(2600.0, 1.0), (101.0, -1.0), (np.nan, 1.0), (-1.0, 1.0), (np.inf, -1.0)])
+def test_the_bessel_series_refuses_where_it_is_not_exact(z2, sign):
+    with pytest.raises(tisim.errors.InputError, match="bessel_ratio"):
+        bessel_ratio(np.array([0.0, z2]), sign)
+
+
+def test_closed_forms_refuse_instead_of_returning_wrong_or_infinite_values():
+    from tisim.testing.validation import constant_kernel, plant_mode_solution
+
+    x = np.linspace(0.0, 1.0, 11)
+    assert np.isfinite(constant_kernel(2500.0, x)).all() and np.isfinite(constant_kernel(-100.0, x)).all()
+    with pytest.raises(tisim.errors.InputError, match="c in"):
+        constant_kernel(1e4, x)  # the series would be 2% off here, silently
+    with pytest.raises(tisim.errors.NonFiniteError, match="overflows"):
+        plant_mode_solution(1e4, x, 1.0)
