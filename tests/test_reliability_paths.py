@@ -53,7 +53,7 @@ def test_classify_by_what_the_path_is(tmp_path, what, kind):
 REQUIRE = [
     ("missing", "output folder", None), ("folder", "output folder", None), ("m.v2", "output folder", None),
     ("sweep.2026", "output folder", None), ("tmp.Xy3kq9", "output folder", None),
-    ("link-to-folder", "output folder", None), ("file", "output folder", "is a file; give a folder"),
+    ("link-to-folder", "output folder", None), ("file", "output folder", "is a file, not a folder; give a folder"),
     ("notes.txt", "output folder", "is a file"), ("device", "output folder", "/dev/null is a device"),
     ("fifo", "output folder", "is a special file"), ("loop", "output folder", "is a symbolic link loop"),
     ("dangling", "output folder", "symbolic link to a missing target"),
@@ -62,7 +62,7 @@ REQUIRE = [
     ("missing", "output store", None), ("m.v2", "output store", None), ("file", "output store", "is a file"),
     ("device", "output store", "is a device"),
     ("missing", "output file", None), ("file", "output file", None), ("notes.txt", "output file", None),
-    ("folder", "output file", "is a folder; give a file path"), ("m.v2", "output file", "is a folder"),
+    ("folder", "output file", "is a folder, not a file; give a file path"), ("m.v2", "output file", "is a folder"),
     ("device", "output file", "is a device"), ("loop", "output file", "symbolic link loop"),
     ("file", "input file", None), ("missing", "input file", "does not exist"),
     ("folder", "input file", "is a folder"), ("device", "input file", "is a device"),

@@ -1,30 +1,51 @@
 """The ``tisim`` command line.  Every command is a thin layer over the Python API.
 
-A user's mistake or an environment fault (a bad key, a damaged or unwritable file, a full disk,
-a file size limit, too little memory, Ctrl-C or SIGTERM) ends in one line, ``Error: ...``, and a
-non-zero exit; ``--debug`` (or ``TISIM_DEBUG=1``) shows the traceback instead, for bug reports.
-Faults are classified by :func:`tisim.errors.describe` with the remedy of the command that ran;
-path options are judged by what the path is (:mod:`tisim.core.paths`), numeric options by the
-option schema (:mod:`tisim.core.options`).  SIGTERM is handled as Ctrl-C (exit status 143).
+A user's mistake or an environment fault (a bad key or path, a damaged or unwritable file, a full
+disk, too little memory, Ctrl-C or SIGTERM, exit 143) ends in one line, ``Error: ...`` (tisim.errors),
+and a non-zero exit; ``--debug`` (or ``TISIM_DEBUG=1``) shows the traceback instead, for bug reports.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import os
-import signal
 import sys
-import threading
 from pathlib import Path
 
 import click
 
-from .core.options import click_type
-from .core.paths import PathParam
-from .errors import ACTIVITIES, TisimError, describe
+from .core.options import COMMAND
+from .core.paths import require
+from .errors import InputError, Terminated, interrupted, one_line, sigterm_as_interrupt
 from .loop.scenario import parse_assignment
+
+
+class _Checked(click.ParamType):
+    """A click type whose value ``check(value, option_name)`` converts or refuses (a one-line InputError)."""
+
+    def __init__(self, name: str, check) -> None:
+        self.name, self.check = name, check
+
+    def convert(self, value, param, ctx):
+        option = param.opts[0] if param is not None and getattr(param, "opts", None) else self.name
+        try:
+            return self.check(value, option)
+        except InputError as error:  # click names the option itself
+            self.fail(str(error).removeprefix(f"{option} "), param, ctx)
+
+
+def PathParam(expects: str) -> _Checked:  # noqa: N802 (a click type)
+    """A path option judged by what the path is (:func:`tisim.core.paths.require`)."""
+    return _Checked("path", lambda value, option: require(value, expects, option))
+
+
+def SchemaParam(key: str, **changes) -> _Checked:  # noqa: N802 (a click type)
+    """A numeric option by the schema (:data:`tisim.core.options.COMMAND`; ``changes`` e.g. ``low=2``)."""
+    option = dataclasses.replace(COMMAND[key], **changes)
+    return _Checked("integer" if option.kind == "int" else "number", option.parse)
 
 
 def _overrides(assignments: tuple[str, ...]) -> dict:
@@ -73,71 +94,26 @@ _precision = click.option("--precision", type=click.Choice(["f64", "f32"]), defa
                           envvar="TISIM_PRECISION")
 
 
-def _one_line(error: BaseException, command: str | None = None) -> str:
-    """The message of a user error or environment fault, as one line that says what to do."""
-    fault = describe(error, command)
-    if fault is not None:
-        return " ".join(fault.split())
-    message = str(error) or type(error).__name__
-    if not isinstance(error, (TisimError, ValueError)):  # a bug: say how to report it
-        message = f"internal error ({type(error).__name__}: {message}); run again with --debug and report the traceback"
-    return " ".join(message.split())
-
-
-class _Terminated(KeyboardInterrupt):
-    """SIGTERM, raised in the main thread like Ctrl-C's KeyboardInterrupt (atomic writes clean up alike)."""
-
-
-def _on_sigterm(signum, frame) -> None:
-    raise _Terminated()
-
-
-def _interrupted(command: str | None, terminated: bool) -> str:
-    how = "terminated (SIGTERM)" if terminated else "interrupted"
-    if ACTIVITIES.get(command or "", (None, False))[1]:
-        return f"{how}; run the same command again to continue (finished work is kept)"
-    return f"{how}; this run's results were not written; run the command again"
-
-
-class _Command(click.Command):
-    """Records which command runs (``simulate``, ``experiment sweep``), for the remedy of its errors."""
-
-    def invoke(self, ctx: click.Context):
-        names, context = [], ctx
-        while context.parent is not None:
-            names.append(context.info_name)
-            context = context.parent
-        ctx.meta["tisim.command"] = " ".join(reversed(names))
-        return super().invoke(ctx)
-
-
 class _Group(click.Group):
     """Turns every exception a command raises into one ``Error:`` line (unless --debug); SIGTERM as Ctrl-C."""
 
-    command_class = _Command
-    group_class = type  # subgroups (experiment) are _Groups too
+    group_class = type  # subgroups (experiment) are _Groups too: their commands are named "experiment sweep"
 
     def invoke(self, ctx: click.Context):
-        handle = ctx.parent is None and threading.current_thread() is threading.main_thread()
-        previous = signal.signal(signal.SIGTERM, _on_sigterm) if handle else None
         try:
-            return super().invoke(ctx)
+            with sigterm_as_interrupt() if ctx.parent is None else contextlib.nullcontext():
+                return super().invoke(ctx)
         except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
             raise
-        except KeyboardInterrupt as error:
+        except (KeyboardInterrupt, Exception) as error:
             if _debug(ctx):
                 raise
-            terminated = isinstance(error, _Terminated)
-            click.echo(f"Error: {_interrupted(ctx.meta.get('tisim.command'), terminated)}", err=True)
-            ctx.exit(143 if terminated else 130)
-        except Exception as error:
-            if _debug(ctx):
-                raise
-            click.echo(f"Error: {_one_line(error, ctx.meta.get('tisim.command'))}", err=True)
+            command = " ".join(name for name in (ctx.parent and ctx.info_name, ctx.invoked_subcommand) if name)
+            if isinstance(error, KeyboardInterrupt):
+                click.echo(f"Error: {interrupted(command, isinstance(error, Terminated))}", err=True)
+                ctx.exit(143 if isinstance(error, Terminated) else 130)
+            click.echo(f"Error: {one_line(error, command)}", err=True)
             ctx.exit(1)
-        finally:
-            if handle:
-                signal.signal(signal.SIGTERM, previous)
 
 
 def _debug(ctx: click.Context) -> bool:
@@ -190,7 +166,7 @@ def _record_plants(text: str, field_plants: int) -> list[int]:
 
 @main.command()
 @click.argument("scenario")
-@click.option("--plants", type=click_type("--plants"), default=None, help="Number of plants (overrides plant.plants).")
+@click.option("--plants", type=SchemaParam("--plants"), default=None, help="Number of plants (overrides plant.plants).")
 @click.option("--set", "assignments", multiple=True, metavar="SECTION.KEY=VALUE",
               help="Override a scenario value (TOML syntax), e.g. --set kernel.backend=frozen. Repeatable.")
 @click.option("--out", "out_dir", type=PathParam("output folder"), required=True,
@@ -235,7 +211,7 @@ def simulate(scenario, plants, assignments, out_dir, record_path, record_plants,
 @click.argument("recipe")
 @click.option("--out", "out_path", type=PathParam("output store"), required=True,
               help="The zarr store (a folder) to create or resume.")
-@click.option("--plants", type=click_type("--plants"), default=None, help="Number of plants (overrides plant.plants).")
+@click.option("--plants", type=SchemaParam("--plants"), default=None, help="Number of plants (overrides plant.plants).")
 @click.option("--set", "assignments", multiple=True, metavar="SECTION.KEY=VALUE",
               help="Override a recipe value, e.g. --set dataset.sample_every=50. Repeatable.")
 @_arch
@@ -272,10 +248,10 @@ def generate(recipe, out_path, plants, assignments, arch, precision, ray_address
               default="light",
               show_default=True, help="Architecture and optimiser plan.")
 @click.option("--out", "out_dir", type=PathParam("output folder"), required=True, help="Model directory.")
-@click.option("--epochs", type=click_type("--epochs"), default=None, help="Override the plan's number of epochs.")
-@click.option("--max-minutes", type=click_type("--max-minutes"), default=None,
+@click.option("--epochs", type=SchemaParam("--epochs"), default=None, help="Override the plan's number of epochs.")
+@click.option("--max-minutes", type=SchemaParam("--max-minutes"), default=None,
               help="Stop (resumably) after this many minutes.")
-@click.option("--seed", type=click_type("--seed"), default=0, show_default=True)
+@click.option("--seed", type=SchemaParam("--seed"), default=0, show_default=True)
 @_arch
 def train(data_path, config_name, out_dir, epochs, max_minutes, seed, arch):
     """Train a DeepONet on DATA; resumes from OUT/train_state.pt if present."""
@@ -308,7 +284,7 @@ def experiment() -> None:
               help="Folder for the .rrd recordings (default recordings/, or OUT when --out is given).")
 @click.option("--config", "config_name", type=click.Choice(["light", "seed"]), default="light", show_default=True,
               help="DeepONet configuration to train.")
-@click.option("--max-train-minutes", type=click_type("--max-train-minutes"), default=8.0, show_default=True,
+@click.option("--max-train-minutes", type=SchemaParam("--max-train-minutes"), default=8.0, show_default=True,
               help="Stop training after the epoch that passes this; run again to continue it.")
 @_arch
 def experiment_seed(quick, out_dir, recordings_dir, config_name, max_train_minutes, arch):
@@ -328,9 +304,9 @@ def experiment_seed(quick, out_dir, recordings_dir, config_name, max_train_minut
 @experiment.command("sweep")
 @click.option("--model", "model_dir", type=PathParam("input folder"), required=True,
               help="A model trained for N = 101 (tisim experiment seed writes runs/seed/models/light).")
-@click.option("--plants", type=click_type("--plants"), default=1000, show_default=True)
-@click.option("--t-end", type=click_type("--t-end"), default=1.0, show_default=True)
-@click.option("--neural-update-every", type=click_type("--neural-update-every"), default=10, show_default=True,
+@click.option("--plants", type=SchemaParam("--plants"), default=1000, show_default=True)
+@click.option("--t-end", type=SchemaParam("--t-end"), default=1.0, show_default=True)
+@click.option("--neural-update-every", type=SchemaParam("--neural-update-every"), default=10, show_default=True,
               help="Steps between the neural kernel's refreshes (one batched forward pass).")
 @click.option("--out", "out_dir", type=PathParam("output folder"), default="runs/sweep", show_default=True)
 @_arch
@@ -353,9 +329,9 @@ def experiment_sweep(model_dir, plants, t_end, neural_update_every, out_dir, arc
 @experiment.command("margin")
 @click.option("--model", "model_dir", type=PathParam("input folder"), default="runs/seed/models/light",
               show_default=True, help="A model trained for N = 101 (tisim experiment seed writes this one).")
-@click.option("--plants", type=click_type("--plants", low=2), default=64, show_default=True,
+@click.option("--plants", type=SchemaParam("--plants", low=2), default=64, show_default=True,
               help="Unseen plants, half Chebyshev (g ~ U(8.5, 9.5)), half random smooth.")
-@click.option("--rounds", type=click_type("--rounds"), default=2, show_default=True,
+@click.option("--rounds", type=SchemaParam("--rounds"), default=2, show_default=True,
               help="Geometric bisections after the eps grid round.")
 @click.option("--out", "out_dir", type=PathParam("output folder"), default="runs/margin", show_default=True)
 @_arch
@@ -383,7 +359,7 @@ def _lambda_of(spec: str, nx: int):
 
 @main.command()
 @click.argument("lambda_spec", default="seed")
-@click.option("--nx", type=click_type("--nx"), default=101, show_default=True)
+@click.option("--nx", type=SchemaParam("--nx"), default=101, show_default=True)
 @click.option("--scheme", type=click.Choice(["second_order", "seed"]), default="second_order", show_default=True)
 @_arch
 @_precision
@@ -404,11 +380,11 @@ def kernel(lambda_spec, nx, scheme, arch, precision):
 
 
 @main.command()
-@click.argument("recording", type=PathParam("input file"))
+@click.argument("recording", type=click.Path())
 @click.option("--web", is_flag=True, help="Serve the web viewer on 127.0.0.1 and print its URL (instead of the native viewer).")
-@click.option("--web-port", type=click_type("--port"), default=9090, show_default=True,
+@click.option("--web-port", type=SchemaParam("--port"), default=9090, show_default=True,
               help="HTTP port of the web viewer (with --web).")
-@click.option("--grpc-port", type=click_type("--port"), default=9876, show_default=True,
+@click.option("--grpc-port", type=SchemaParam("--port"), default=9876, show_default=True,
               help="Port the recording is served from (with --web).")
 def view(recording, web, web_port, grpc_port):
     """Open RECORDING (a .rrd file) in the Rerun viewer; Ctrl-C stops a --web server."""
@@ -417,7 +393,7 @@ def view(recording, web, web_port, grpc_port):
     from .viz.viewer import check_recording, viewer_command, web_url
 
     try:
-        path = check_recording(recording)
+        path = check_recording(require(recording, "input file", "RECORDING"))
     except ValueError as error:
         raise click.ClickException(str(error)) from None
     if web:

@@ -22,12 +22,16 @@ import contextlib
 import errno
 import os
 import re
+import resource
 import shutil
+import signal
+import threading
 import traceback
 from collections.abc import Iterator
 
 __all__ = ["TisimError", "InputError", "SizeError", "NonFiniteError", "UseAfterClose", "EnvironmentFault",
-           "describe", "environment_fault", "during", "ACTIVITIES", "torch_write_failure"]
+           "describe", "environment_fault", "during", "ACTIVITIES", "torch_write_failure", "one_line", "interrupted",
+           "Terminated", "sigterm_as_interrupt"]
 
 
 class TisimError(ValueError):
@@ -109,8 +113,6 @@ def torch_write_failure(error: BaseException) -> bool:
 def diagnose_write(folder: str | os.PathLike, written: int = 0) -> int:
     """The errno most likely behind a write that failed without one: EFBIG (ulimit -f), ENOSPC or EIO."""
     try:
-        import resource
-
         limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
         if limit != resource.RLIM_INFINITY and written >= limit:
             return errno.EFBIG
@@ -201,6 +203,47 @@ def _is_fault(error: BaseException | None) -> bool:
     if isinstance(error, MemoryError) or torch_write_failure(error):
         return True
     return isinstance(error, OSError) and error.errno in _FAULTS
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like Ctrl-C's KeyboardInterrupt (so atomic writes clean up alike)."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """Inside the block (in the main thread), SIGTERM raises :class:`Terminated`, as Ctrl-C raises
+    KeyboardInterrupt: finished work is kept and temporaries removed; the handler before is restored."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def one_line(error: BaseException, command: str | None = None) -> str:
+    """The command line's message for ``error``: a classified fault, a user error, or a bug to report."""
+    message = describe(error, command)
+    if message is None:
+        message = str(error) or type(error).__name__
+        if not isinstance(error, (TisimError, ValueError)):  # a bug: say how to report it
+            message = (f"internal error ({type(error).__name__}: {message}); run again with --debug and report the"
+                       " traceback")
+    return " ".join(message.split())
+
+
+def interrupted(command: str | None, terminated: bool = False) -> str:
+    """The message of a run stopped by Ctrl-C or SIGTERM: only resumable commands say work is kept."""
+    how = "terminated (SIGTERM)" if terminated else "interrupted"
+    if ACTIVITIES.get(command or "", (None, False))[1]:
+        return f"{how}; run the same command again to continue (finished work is kept)"
+    return f"{how}; this run's results were not written; run the command again"
 
 
 def environment_fault(error: BaseException, path: str | os.PathLike | None = None) -> EnvironmentFault | None:

@@ -33,6 +33,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ..errors import TisimError, diagnose_write, torch_write_failure
+from .paths import require
 
 __all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "WriterLock",
            "LockError", "check_writable", "sweep_temporaries", "file_mode", "TEMPORARY_SUFFIX"]
@@ -180,8 +181,6 @@ def check_writable(path: str | Path, what: str, expects: str = "output folder") 
     ``expects``: "output folder" (the default), "output file" or "output store" (see
     :func:`tisim.core.paths.require`); the path is judged by what it is on disk, never by its spelling.
     """
-    from .paths import require
-
     return require(path, expects, what)
 
 

@@ -6,7 +6,7 @@ the Python API) and returns it in its canonical type, or raises one
 
 - TOML scenarios, ``--set`` and ``resolve(dict)`` (:func:`tisim.loop.scenario.resolve`, which the
   env's constructor also calls): :data:`SCENARIO` and :data:`DATASET`;
-- the command line's numeric options (:func:`click_type`), from :data:`COMMAND`;
+- the command line's numeric options (:data:`COMMAND`, as click types in :mod:`tisim.cli`);
 - quantities derived from several options (:func:`check_steps`: ``grid.t_end / grid.dt`` steps).
 
 Rules, each a kind of hole closed:
@@ -34,7 +34,7 @@ import numpy as np
 from ..errors import InputError
 
 __all__ = ["INT32_MAX", "INT64_MAX", "Option", "SCENARIO", "DATASET", "COMMAND", "as_integer", "as_real",
-           "check_steps", "resolve_dataset", "click_type", "is_number"]
+           "check_steps", "resolve_dataset", "is_number"]
 
 #: the largest count a compiled (Taichi) kernel's 32-bit integer argument holds
 INT32_MAX = 2**31 - 1
@@ -137,6 +137,16 @@ class Option:
                 raise InputError(f"{key} must be a non-empty string, got {_shown(value)}")
             return value
         raise ValueError(f"unknown option kind {self.kind!r}")
+
+    def parse(self, value, name: str | None = None) -> Any:
+        """``value`` (text from the command line, or a value) parsed as the option's kind, then checked."""
+        if isinstance(value, str) and self.kind in ("int", "float"):
+            try:
+                value = int(value.strip()) if self.kind == "int" else float(value.strip())
+            except ValueError:
+                kind = "an integer" if self.kind == "int" else "a number"
+                raise InputError(f"{name or self.key} must be {kind}, got {value!r}") from None
+        return self.check(value, name)
 
     def refuse_unused(self, config: dict) -> None:
         """Refuse a value the user set for an option that has no effect under ``config``."""
@@ -262,33 +272,3 @@ def check_steps(t_end: float, dt: float, what: str = "grid.t_end / grid.dt") -> 
         shown = "infinitely many" if not math.isfinite(steps) else f"{steps:.3g}"
         raise InputError(f"{what} = {shown} steps; at most {INT32_MAX} steps fit ({_KERNEL_I32}): raise grid.dt"
                          " or lower grid.t_end")
-
-
-def click_type(key: str, **changes):
-    """A click parameter type that parses the text and checks it with the schema's option ``key``
-    (``changes``: fields of the option this command sets otherwise, e.g. ``low=2``)."""
-    import dataclasses
-
-    import click
-
-    option = dataclasses.replace(COMMAND[key], **changes)
-
-    class _SchemaType(click.ParamType):
-        name = "integer" if option.kind == "int" else "number"
-
-        def convert(self, value, param, ctx):
-            if not isinstance(value, str):
-                parsed = value
-            else:
-                text = value.strip()
-                try:
-                    parsed = int(text) if option.kind == "int" else float(text)
-                except ValueError:
-                    self.fail(f"{text!r} is not {'an integer' if option.kind == 'int' else 'a number'}", param, ctx)
-            name = param.opts[0] if param is not None and getattr(param, "opts", None) else key
-            try:
-                return option.check(parsed, name=name)
-            except InputError as error:  # click names the option itself
-                self.fail(str(error).removeprefix(f"{name} "), param, ctx)
-
-    return _SchemaType()

@@ -9,8 +9,8 @@ folder) and raises one true :class:`~tisim.errors.InputError` naming the option,
 is and what to do.  A dot in a name means nothing here: ``models/m.v2``, ``runs/2026.12/seed.zarr``
 and ``mktemp -d`` folders are folders when they are folders.
 
-Every path option of the command line (:class:`PathParam`) and of the Python API goes through
-:func:`require`.
+Every path option of the command line (as a click type in :mod:`tisim.cli`) and of the Python
+API goes through :func:`require`.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from pathlib import Path
 
 from ..errors import InputError
 
-__all__ = ["Kind", "classify", "require", "EXPECTS", "PathParam"]
+__all__ = ["Kind", "classify", "require", "EXPECTS"]
 
 
 class Kind(enum.Enum):
@@ -81,7 +81,7 @@ def _described(path: Path, kind: Kind) -> str:
         except OSError:
             return f"is {kind.value}"
     if kind is Kind.MISSING:
-        return "does not exist"
+        return "does not exist (no such file or folder)"
     return f"is {kind.value}"
 
 
@@ -95,26 +95,28 @@ def _writable_folder(folder: Path) -> str | None:
     return None
 
 
-def require(path: str | os.PathLike, expects: str, option: str) -> Path:
+def require(path: str | os.PathLike, expects: str, option: str, *, error: type[Exception] = InputError) -> Path:
     """``path`` as a :class:`~pathlib.Path` when it is what ``expects`` says; else an InputError.
 
     ``expects``: one of :data:`EXPECTS`.  An output must be creatable or replaceable: its nearest
     existing folder must take new files.  An input must be readable (a folder also listable).
-    Nothing is created.
+    Nothing is created.  ``error``: the class raised (an InputError by default; a subclass of it or a
+    module's own TisimError where its callers expect that).
     """
     if expects not in EXPECTS:
         raise ValueError(f"unknown expectation {expects!r}; expected one of {sorted(EXPECTS)}")
     if isinstance(path, bytes) or not isinstance(path, (str, os.PathLike)) or str(path) == "":
-        raise InputError(f"{option} must be a path, got {path!r}")
+        raise error(f"{option} must be a path, got {path!r}")
     path = Path(path)
     accepted, noun = EXPECTS[expects]
     kind = classify(path)
     if kind not in accepted:
-        raise InputError(f"{option} {path} {_described(path, kind)}; give {noun}")
+        contrast = {Kind.FOLDER: ", not a file", Kind.FILE: ", not a folder"}.get(kind, "")
+        raise error(f"{option} {path} {_described(path, kind)}{contrast}; give {noun}")
     if expects.startswith("input"):
         need = os.R_OK | (os.X_OK if kind is Kind.FOLDER else 0)
         if not os.access(path, need):
-            raise InputError(f"{option} {path}: permission denied (cannot read it); fix its permissions"
+            raise error(f"{option} {path}: permission denied (cannot read it); fix its permissions"
                              f" (chmod) or give {noun} you can read")
         return path
     if kind is Kind.FOLDER:
@@ -126,29 +128,10 @@ def require(path: str | os.PathLike, expects: str, option: str) -> Path:
             if above is Kind.FOLDER:
                 break
             if above is not Kind.MISSING or folder == folder.parent:
-                raise InputError(f"{option} {path}: {folder} {_described(folder, above)}, so nothing can be"
+                raise error(f"{option} {path}: {folder} {_described(folder, above)}, so nothing can be"
                                  f" created below it; give {noun} elsewhere")
             folder = folder.parent
     why = _writable_folder(folder)
     if why:
-        raise InputError(f"{option} {path}: cannot write in {folder} ({why}); choose a path you can write to")
+        raise error(f"{option} {path}: cannot write in {folder} ({why}); choose a path you can write to")
     return path
-
-
-def PathParam(expects: str):  # noqa: N802 (a click type factory)
-    """A click parameter type that checks its value with :func:`require` (the option's name in the message)."""
-    import click
-
-    class _PathParam(click.ParamType):
-        name = "path"
-
-        def convert(self, value, param, ctx):
-            option = param.opts[0] if param is not None and getattr(param, "opts", None) else "path"
-            if param is not None and param.param_type_name == "argument":
-                option = param.human_readable_name
-            try:
-                return require(value, expects, option)
-            except InputError as error:
-                raise click.UsageError(str(error), ctx) from None
-
-    return _PathParam()

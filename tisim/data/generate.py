@@ -313,7 +313,7 @@ def generate(recipe="seed", out: str | Path = "data/seed.zarr", *, plants: int |
     """
     config = resolve_recipe(recipe, plants=plants, overrides=overrides)
     fingerprint = _fingerprint(config)
-    out = require(out, "output store", "out")  # judged by what it is (tisim.core.paths)
+    out = require(out, "output store", "out", error=DatasetError)  # judged by what it is (tisim.core.paths)
     if out.exists() and not out.is_dir():
         raise DatasetError(f"{out} is a file; --out must name a dataset store (a folder)")
     plan = check_dataset_size(config, out, _committed_rows(out))
