@@ -175,10 +175,10 @@ SCENARIO: dict[str, Option] = {o.key: o for o in [
     Option("plant.c_range", "range", none_ok=True, applies=_family("constant"),
            when="plant.lambda.family = 'constant'"),
     Option("plant.u0", "float"),
-    Option("plant.lambda.g", "float", applies=lambda c: c["plant"]["g_range"] is None,
-           when="plant.g_range is unset (g_range draws g per plant)"),
-    Option("plant.lambda.c", "float", applies=lambda c: c["plant"]["c_range"] is None,
-           when="plant.c_range is unset (c_range draws c per plant)"),
+    # g (c) beside g_range (c_range) is the family's placeholder, drawn over per plant: built-in recipes
+    # (broad) set both, and their stores' fingerprints include it, so it is not refused
+    Option("plant.lambda.g", "float"),
+    Option("plant.lambda.c", "float"),
     Option("plant.lambda.amplitude", "float"),
     Option("plant.lambda.offset", "float"),
     Option("plant.lambda.modes", "int", 1, _RANDOM_SMOOTH_MODES, feeds="the (modes, N) Chebyshev basis of the random series"),
