@@ -47,7 +47,8 @@ REFUSED = [
     ({"plant": {"lambda": {"family": "constant", "c": 5.0}, "g_range": [1.0, 2.0]}},
      "plant.g_range has no effect unless plant.lambda.family = 'chebyshev'"),
     ({"plant": {"c_range": [1.0, 2.0]}}, "plant.c_range has no effect unless plant.lambda.family = 'constant'"),
-    ({"kernel": {"backend": "fd", "model": "models/seed"}}, "kernel.model has no effect unless kernel.backend = 'neural'"),
+    ({"kernel": {"backend": "fd", "model": "models/seed"}},
+     "kernel.model has no effect unless kernel.backend = 'neural'"),
     ({"kernel": {"backend": "frozen", "update_every": 5}}, "kernel.update_every has no effect"),
 ]
 

@@ -133,8 +133,8 @@ def _resolve_single(source, *, plants: int | None = None, overrides: dict | None
     overrides = copy.deepcopy(overrides or {})
     given, extra = raw.pop("dataset", {}), overrides.pop("dataset", {})
     config = resolve(raw, plants=plants, overrides=overrides)
-    dataset = resolve_dataset({**given, **extra}, DATASET_DEFAULTS, given=set(given) | set(extra), steps=steps_of(config),
-                              t_end=config["grid"]["t_end"], error=ScenarioError)  # the one schema: tisim.core.options
+    dataset = resolve_dataset({**given, **extra}, DATASET_DEFAULTS, given=set(given) | set(extra),  # tisim.core.options
+                              steps=steps_of(config), t_end=config["grid"]["t_end"], error=ScenarioError)
     if config["kernel"]["backend"] != "fd":
         raise ScenarioError("datasets are generated with kernel.backend = 'fd'")
     for key, default in _OPTIONAL_DEFAULTS.items():

@@ -127,8 +127,8 @@ class KernelStore:
             self._group = zarr.open_group(str(self.path), mode="r" if mode == "r" else "r+")
             self.attrs = dict(self._group.attrs)
         except Exception as error:  # zarr raises many kinds for damaged metadata
-            raise environment_fault(error, self.path) or DatasetError(f"{self.path}: damaged dataset store ({type(error).__name__}: {error}); "
-                               f"{_REGENERATE}") from None
+            raise environment_fault(error, self.path) or DatasetError(
+                f"{self.path}: damaged dataset store ({type(error).__name__}: {error}); {_REGENERATE}") from None
         found = self.attrs.get("format")
         if found in _OLD_FORMATS:
             raise DatasetError(f"{self.path}: a dataset store of the old format {found!r} (no checksums); "
@@ -142,8 +142,8 @@ class KernelStore:
         except DatasetError:
             raise
         except Exception as error:
-            raise environment_fault(error, self.path) or DatasetError(f"{self.path}: damaged dataset store ({type(error).__name__}: {error}); "
-                               f"{_REGENERATE}") from None
+            raise environment_fault(error, self.path) or DatasetError(
+                f"{self.path}: damaged dataset store ({type(error).__name__}: {error}); {_REGENERATE}") from None
         for name, array in self._arrays.items():
             if array.shape[0] < self.rows:
                 raise DatasetError(f"{self.path}: array {name} has {array.shape[0]} rows but {self.rows} are committed; "
@@ -309,9 +309,11 @@ class KernelStore:
                 try:
                     array[chunk * size:min((chunk + 1) * size, hi)]
                 except Exception as failed:
-                    raise environment_fault(failed, self.path) or self._damaged(name, chunk, f"{type(failed).__name__}: {failed}") from None
-            raise environment_fault(error, self.path) or DatasetError(f"{self.path}: cannot read {name} rows {lo}-{hi - 1} ({type(error).__name__}: "
-                               f"{error}); the store is damaged; {_REGENERATE}") from None
+                    raise environment_fault(failed, self.path) or self._damaged(
+                        name, chunk, f"{type(failed).__name__}: {failed}") from None
+            raise environment_fault(error, self.path) or DatasetError(
+                f"{self.path}: cannot read {name} rows {lo}-{hi - 1} ({type(error).__name__}: "
+                f"{error}); the store is damaged; {_REGENERATE}") from None
 
     def _chunks_per_read(self, name: str) -> int:
         array = self._arrays[name]

@@ -158,7 +158,8 @@ class ReactionDiffusionVectorEnv(VectorEnv):
         (each reset slot starts its next episode; the first reset uses the scenario's ``plant.seed``).
         ``info["lam"]`` (B, N) holds the true lambda of the reset slots (mask ``info["_lam"]``).
         """
-        checked = None if seed is None else [as_integer(s, "seed", 0, INT64_MAX) for s in np.ravel(np.asarray(seed, dtype=object))]
+        checked = None if seed is None else [as_integer(s, "seed", 0, INT64_MAX)
+                                             for s in np.ravel(np.asarray(seed, dtype=object))]
         super().reset(seed=checked[0] if checked and np.ndim(seed) == 0 else None)  # a Python int (the one schema)
         mask = np.ones(self.num_envs, dtype=bool)
         if options and "reset_mask" in options:

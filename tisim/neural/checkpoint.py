@@ -54,7 +54,8 @@ class Checkpoint:
             state = torch.load(self.path, map_location=trainer.device, weights_only=True)
             fingerprint, config = state["fingerprint"], state["config"]
         except Exception as error:  # torch raises many kinds for a truncated or foreign file
-            raise environment_fault(error, self.path) or TrainingError(f"{self.path} is damaged ({type(error).__name__}); {remedy}") from None
+            raise environment_fault(error, self.path) or TrainingError(
+                f"{self.path} is damaged ({type(error).__name__}); {remedy}") from None
         if fingerprint != self.fingerprint or config != self.config:
             raise TrainingError(f"{self.path} belongs to another dataset or configuration; {remedy}")
         if not _finite_state(state["model"]):

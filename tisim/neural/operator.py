@@ -341,7 +341,8 @@ def _read_info(directory: Path) -> dict:
     try:
         return json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, ValueError) as error:
-        raise environment_fault(error, path) or OperatorError(f"{path} is damaged ({type(error).__name__}: {error})") from None
+        raise environment_fault(error, path) or OperatorError(
+            f"{path} is damaged ({type(error).__name__}: {error})") from None
 
 
 def _read_weights(directory: Path, digest: str) -> dict:
