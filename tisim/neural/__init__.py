@@ -1,1 +1,15 @@
-"""Neural operators (torch): the DeepONet, its checkpoints, and the trainer."""
+"""Neural operators (torch): the DeepONet and the FNO, their model directories, and the trainer.
+
+Public names are re-exported (``from tisim.neural import load_operator, train``), each imported on
+first use: ``import tisim.neural`` does not load torch.
+"""
+
+from ..core.lazy import lazy_exports
+
+_EXPORTS = {
+    "DeepONet": "operator", "ARCHITECTURES": "operator", "load_operator": "operator", "save_operator": "operator",
+    "OperatorError": "operator", "FNO": "fno", "Trainer": "training", "TrainingPlan": "training", "PLANS": "training",
+    "train": "training", "evaluate": "training",
+}
+__all__ = sorted(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

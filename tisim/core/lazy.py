@@ -1,0 +1,33 @@
+"""Lazy re-exports for the subpackages' ``__init__`` (PEP 562).
+
+``from tisim.data import KernelStore`` works, and ``import tisim.data`` still loads nothing heavy:
+each name is imported from its module the first time it is used (torch, rerun or zarr only then).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+__all__ = ["lazy_exports"]
+
+
+def lazy_exports(package: str, exports: dict[str, str]):
+    """``__getattr__`` and ``__dir__`` for ``package``: ``exports`` maps a public name to its submodule.
+
+    The first use of a name imports ``package.submodule`` and keeps the object in the package, so a
+    name is looked up once; a name not in ``exports`` raises AttributeError as usual.
+    """
+
+    def __getattr__(name: str):
+        module = exports.get(name)
+        if module is None:
+            raise AttributeError(f"module {package!r} has no attribute {name!r}")
+        value = getattr(importlib.import_module(f"{package}.{module}"), name)
+        setattr(sys.modules[package], name, value)
+        return value
+
+    def __dir__() -> list[str]:
+        return sorted(set(vars(sys.modules[package])) | set(exports))
+
+    return __getattr__, __dir__
