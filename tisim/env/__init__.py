@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import gymnasium
 
+from ..core.lazy import lazy_exports
 from .episodes import draw_lambda, episode_stream
 from .single import ReactionDiffusionEnv
 from .vector import CONTROLLERS, ReactionDiffusionVectorEnv
@@ -22,15 +23,10 @@ __all__ = ["ENV_ID", "CONTROLLERS", "ReactionDiffusionEnv", "ReactionDiffusionVe
            "draw_lambda", "episode_stream"]
 
 ENV_ID = "tisim/ReactionDiffusion-v0"
+#: stable_baselines3 (and torch) only when the adapter is asked for
+__getattr__, __dir__ = lazy_exports(__name__, {"Sb3VecEnv": "sb3"})
 
 if ENV_ID not in gymnasium.registry:
     gymnasium.register(id=ENV_ID, entry_point="tisim.env.single:ReactionDiffusionEnv",
                        vector_entry_point="tisim.env.vector:ReactionDiffusionVectorEnv")
 
-
-def __getattr__(name: str):
-    if name == "Sb3VecEnv":  # stable_baselines3 (and torch) only when asked for
-        from .sb3 import Sb3VecEnv
-
-        return Sb3VecEnv
-    raise AttributeError(f"module 'tisim.env' has no attribute {name!r}")
