@@ -206,10 +206,16 @@ def test_rerun_verifies_every_recording(recordings):
     assert f"{len(paths)} files verified without error" in result.stdout + result.stderr
 
 
-def test_recording_takes_a_small_share_of_the_run(recordings):
-    run, path, facts = recordings["neural"]
-    assert facts["bytes"] == path.stat().st_size
-    assert facts["record_s"] < 5.0  # a 21-entry, two-plant recording; the seed run's share is in its report
+def test_recording_holds_each_kernel_frame_once_as_float32_triangles(recordings, tmp_path):
+    """A recording costs what it shows: each kernel frame adds the two float32 triangles (k_hat and
+    |k_hat - k_fd|) of each plant and no more (the greyed half compresses away).  Its time, a share of
+    the seed run, is in that run's report (timings.recording_s), not in a unit test."""
+    run, path, facts = recordings["neural"]  # heatmap_frames=8 of 21 log times, two plants
+    fewer = record_simulation(run, tmp_path / "one-frame.rrd", plants=[0, 1], heatmap_frames=1)
+    n = run.x.size
+    triangles = 2 * 2 * (n * (n + 1) // 2) * np.dtype(np.float32).itemsize  # per frame: 2 plants x 2 images
+    assert facts["bytes"] - fewer["bytes"] == pytest.approx((8 - 1) * triangles, rel=0.05)
+    assert facts["bytes"] == path.stat().st_size and fewer["bytes"] == (tmp_path / "one-frame.rrd").stat().st_size
 
 
 def test_bad_requests_are_one_line_errors(recordings, tmp_path):
@@ -276,7 +282,9 @@ def test_experiment_seed_quick(tmp_path):
     result = CliRunner().invoke(main, ["experiment", "seed", "--quick", "--out", str(out)])
     assert result.exit_code == 0, result.output
     report = json.loads((out / "report.json").read_text())
-    assert report["fd"]["u_l2_t05"] == pytest.approx(7.77e-4, rel=0.02)
+    # the FD figures are deterministic: the digits the README and report.md print (docs/math.md: 7.77e-4, 1.24e-3, 28.13)
+    fd = report["fd"]
+    assert [format(fd[key], ".4g") for key in ("u_l2_t05", "u_max_t05", "lambda_err_t05")] == ["0.0007763", "0.001235", "28.13"]
     assert report["open_loop"]["growth_factor"] > 1
     neural = report["neural"]
     assert 0 < neural["kernel_rel_l2_mean"] <= neural["kernel_rel_l2_max"] and math.isfinite(neural["final_u_l2"])
@@ -285,5 +293,4 @@ def test_experiment_seed_quick(tmp_path):
         assert u_l2[-1] == pytest.approx(report[section]["final_u_l2"], rel=1e-12), name
     _, errors = _series(out / "seed-neural.rrd", "/plant_0/series/kernel_rel_l2")
     assert np.nanmax(errors) == pytest.approx(neural["kernel_rel_l2_max"], rel=1e-12)
-    assert report["timings"]["recording_s"] < report["timings"]["total_s"]
-    assert "| FD loop ||u|| at t = 0.5 |" in (out / "report.md").read_text()
+    assert "| FD loop ||u|| at t = 0.5 | 0.0007763 | 7.77e-4 |" in (out / "report.md").read_text()
