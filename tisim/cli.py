@@ -266,7 +266,7 @@ def train(data_path, config_name, out_dir, epochs, max_minutes, seed, arch):
 
 @main.group()
 def experiment() -> None:
-    """End-to-end experiments (the paper's seed experiment; a plant sweep)."""
+    """End-to-end experiments: the paper's seed experiment, a plant sweep, the stability margin."""
 
 
 @experiment.command("seed")
