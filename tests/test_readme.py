@@ -91,6 +91,14 @@ def test_cli_doc_is_every_commands_help():
         "docs/cli.md differs from the commands' --help: run `python tests/test_readme.py` to rewrite it")
 
 
+def test_group_help_names_every_subcommand():
+    """`tisim experiment --help` names each experiment (it once left out margin)."""
+    for name, group in _main().commands.items():
+        if isinstance(group, click.Group):
+            missing = [sub for sub in group.commands if sub not in (group.help or "")]
+            assert not missing, f"tisim {name}'s help does not name {missing}"
+
+
 def _cli_lines() -> list[str]:
     block = next(b for b in _blocks("") if b.startswith("tisim "))
     return [line for line in block.splitlines() if line.strip()]
