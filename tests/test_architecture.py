@@ -8,6 +8,7 @@ draws both; its generated part is checked here, and ``python tests/test_architec
 from __future__ import annotations
 
 import ast
+import re
 import sys
 from pathlib import Path
 
@@ -148,6 +149,43 @@ def test_subpackages_export_their_public_names_lazily():
             f"print(sorted(m for m in {HEAVY!r} if m in sys.modules))")
     loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert loaded == "[]", f"importing the subpackages loaded {loaded}"
+
+
+def _module_entries() -> dict[str, str]:
+    """docs/architecture.md's module block: subpackage (or top-level file) -> its text."""
+    block = DOC.read_text().split("## Modules", 1)[1].split("```", 2)[1]
+    entries: dict[str, str] = {}
+    current = None
+    for line in block.splitlines():
+        head = line[2:].split(" ", 1)[0] if line.startswith("  ") and not line.startswith("   ") else None
+        if head:
+            current = head.rstrip("/")
+            entries[current] = line
+        elif current and line.startswith("   "):
+            entries[current] += " " + line
+        else:
+            current = None
+    return entries
+
+
+def test_architecture_page_names_every_module():
+    """Every module file is named on its subpackage's line of docs/architecture.md, and every file named there exists."""
+    entries = _module_entries()
+    wrong = []
+    for directory in sorted(p for p in PACKAGE.iterdir() if (p / "__init__.py").exists()):
+        text = entries.get(directory.name)
+        if text is None:
+            wrong.append(f"no entry for {directory.name}/")
+            continue
+        words = set(re.findall(r"[a-z_0-9]+(?:\.py)?", text))
+        stems = {path.stem for path in directory.glob("*.py") if path.stem != "__init__"}
+        wrong += [f"{directory.name}/{stem}.py not named" for stem in sorted(stems) if not {stem, stem + ".py"} & words]
+        wrong += [f"{directory.name}/{word} named but absent" for word in sorted(words)
+                  if word.endswith(".py") and word[:-3] not in stems]
+    for path in PACKAGE.glob("*.py"):
+        if path.name not in entries:
+            wrong.append(f"tisim/{path.name} not named")
+    assert not wrong, "docs/architecture.md's module list: " + "; ".join(wrong)
 
 
 if __name__ == "__main__":  # rewrite docs/architecture.md's generated part (it needs only what is above)
