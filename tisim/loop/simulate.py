@@ -21,7 +21,8 @@ from ..core.files import atomic_write, atomic_write_json
 from ..core.grid import Grid
 from ..core.resources import require_memory
 from .closed_loop import SCALARS, ClosedLoop, LoopLogs
-from .kernels import loop_memory_per_plant
+from .sources import source_of
+from .state import loop_memory_per_plant
 from .scenario import resolve, steps_of
 
 __all__ = ["simulate", "SimulationResult", "build_plants", "build_loop", "l2_norm", "memory_estimate", "check_memory"]
@@ -101,8 +102,9 @@ def memory_estimate(config: dict, *, plants: int | None = None) -> int:
     nx, kernel, output = config["grid"]["nx"], config["kernel"], config["output"]
     field = min(plants, 64) if output["field_plants"] is None else min(output["field_plants"], plants)
     entries = steps_of(config) // output["log_every"] + 1
-    stored = not (kernel["backend"] == "fd" and kernel["update_every"] == 1)
-    per_plant = loop_memory_per_plant(nx, entries, stored=stored, field_fraction=field / plants)
+    source = source_of(kernel["backend"], update_every=kernel["update_every"], estimate=True)
+    per_plant = loop_memory_per_plant(nx, entries, stored_bytes=source.memory_per_plant(nx),
+                                      field_fraction=field / plants)
     transient = 3 * field * nx * nx * 8 if kernel["reference"] else 0  # FD and backend kernels at one log time
     return plants * (per_plant + 4 * nx * 8) + transient  # plus lambda, lambda_hat0, u0 and the final copies
 

@@ -9,24 +9,26 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..core import checks
-from ..core.backend import ensure_initialized
-from ..core.kernel import launch_solve
-from .kernels import FLOAT_PARAMS, INT_PARAMS, LANES, SCALARS, SCRATCH_ROWS, loop_kernel
-from .simd import simd_loop_kernel, use_simd
-from .stored import perturb_stride
+from .group import ChunkKernel, field_memory_per_plant
+from .sources import warn_failed
+from .step import FLOAT_PARAMS, INT_PARAMS, SCALARS
 
 if TYPE_CHECKING:
     from .closed_loop import ClosedLoop
 
-__all__ = ["LoopLogs", "RunState", "LoopState", "chunk_kernel"]
+__all__ = ["LoopLogs", "RunState", "LoopState", "loop_memory_per_plant"]
 
 
-def chunk_kernel(loop: ClosedLoop, simd: bool):
-    """The chunk kernel a run launches: the SIMD path (:mod:`tisim.loop.simd`, plants across vector
-    lanes) where :func:`tisim.loop.simd.use_simd` says so, else one plant per thread; same arguments."""
-    if simd:
-        return simd_loop_kernel(loop._scheme_id, loop._quadrature_id)
-    return loop_kernel(loop._scheme_id, loop._quadrature_id, loop.stored, ensure_initialized().precision)
+def loop_memory_per_plant(nx: int, log_entries: int, *, stored: bool = False, field_fraction: float = 1.0,
+                          itemsize: int = 8, stored_bytes: int | None = None) -> int:
+    """Bytes one plant needs in the loop: state and copies (4N), its lane-field share, the stored
+    kernels (``stored_bytes``, from the source's :meth:`~tisim.loop.sources.KernelSource.memory_per_plant`;
+    ``stored=True`` alone counts one kernel) and its logs (the SCALARS per entry, plus u and
+    lambda_hat for the field plants)."""
+    if stored_bytes is None:
+        stored_bytes = 2 * nx * nx * itemsize if stored else 0
+    logs = log_entries * (len(SCALARS) + 2 * nx * field_fraction)
+    return int(itemsize * (4 * nx + logs) + field_memory_per_plant(nx, itemsize=itemsize) + stored_bytes)
 
 
 @dataclass
@@ -53,26 +55,25 @@ class LoopLogs:
 
 
 class RunState:
-    """The arrays of one run: state, scratch, stored kernels, parameters, status and logs."""
+    """The arrays of one run: state, stored kernels, parameters, status and logs, allocated once;
+    :meth:`launch` runs the chunk kernel on them."""
 
-    def __init__(self, loop: ClosedLoop, steps: int, *, simd: bool = False) -> None:
-        batch, n, dtype = loop.batch, loop.grid.nx, loop._dtype
+    def __init__(self, loop: ClosedLoop, steps: int, *, layout: str | None = None, lanes: int | None = None) -> None:
+        batch, n, dtype, source = loop.batch, loop.grid.nx, loop.dtype, loop.source
         self.batch, self.nx, self.field_plants, self.log_every = batch, n, loop.field_plants, loop.log_every
         self.entries = steps // loop.log_every + 1
         self.u = loop.u0.copy()
-        self.lambda_hat = loop.lambda_hat0.copy()
-        scratch = 0 if simd else batch * SCRATCH_ROWS * n  # the SIMD path keeps its scratch in its lane field
-        # per-plant scratch, then (stored backends) the B kernels and the sweep's factor rows
-        perturbation = loop.perturbation
-        records = batch * perturb_stride(n) if perturbation is not None else 0
-        self.work = np.zeros(max(1, scratch + (batch * (n * n + n) if loop.stored else 0) + records), dtype=dtype)
-        if perturbation is not None:  # after the kernels and factor rows: eps, relative, phi per plant
-            view = self.work[scratch + batch * (n * n + n):].reshape(batch, perturb_stride(n))
-            view[:, 0], view[:, 1] = perturbation.eps, perturbation.relative
-            if perturbation.fields is not None:
-                view[:, 2:] = perturbation.fields.reshape(batch, n * n)
-        self.kernels = self.work[scratch : scratch + batch * n * n].reshape(batch, n, n) if loop.stored else None
-        self.lanes = np.zeros((1 if loop.stored or simd else batch * n, LANES), dtype=dtype)  # the fd path's scratch
+        self.lambda_hat = np.ascontiguousarray(source.initial_lambda_hat(loop.lambda_hat0, loop.lam), dtype=dtype)
+        self.lam = loop.lam
+        shape = (batch, n, n) if source.stored else (1, 1, 1)
+        self.kernels = np.zeros(shape, dtype=dtype)
+        perturbed = source.components == 2
+        self.phi = np.zeros(shape if perturbed else (1, 1, 1), dtype=dtype)
+        self.perturb = np.zeros((batch if perturbed else 1, 2), dtype=dtype)
+        if perturbed:  # eps, the relative flag, phi per plant
+            self.perturb[:, 0], self.perturb[:, 1] = source.eps, source.relative
+            if source.shape is not None:
+                self.phi[:] = source.shape
         self.log_scalars = np.full(self.entries * batch * len(SCALARS), np.nan, dtype=dtype)
         self.log_u = np.full(max(self.entries * loop.field_plants * n, 1), np.nan, dtype=dtype)
         self.log_lambda_hat = np.full_like(self.log_u, np.nan)
@@ -83,19 +84,42 @@ class RunState:
         bar = loop.lambda_bar if loop.lambda_bar is not None else np.finfo(dtype).max  # no projection
         floats = {"dt": loop.grid.dt, "gain": loop.gain, "lambda_bar": bar, "divergence_bound": loop.divergence_bound}
         self.fparams = np.array([floats[name] for name in FLOAT_PARAMS], dtype=dtype)
-        ints = {"log_every": loop.log_every, "adapt": int(loop.backend in ("fd", "neural")),
-                "control": int(loop.backend != "open"), "field_plants": loop.field_plants,
-                "update_every": loop.update_every, "sweep": int(loop.backend == "fd"),
-                "perturb": int(loop.perturbation is not None)}
+        ints = {"log_every": loop.log_every, "adapt": int(source.adapts), "control": int(source.controls),
+                "field_plants": loop.field_plants, "update_every": source.every}
         self.iparams = np.array([ints.get(name, 0) for name in INT_PARAMS], dtype=np.int32)
+        self.kernel = ChunkKernel(loop.scheme_id, loop.quadrature_id, source.mode, layout=layout, lanes=lanes)
+
+    @property
+    def stopped(self) -> np.ndarray:
+        """(B,) bool: the stopped plants (diverged or kernel failed)."""
+        return self.status[0::2] == 1
 
     def set_chunk(self, n0: int, n1: int, *, final: bool) -> None:
         for name, value in (("n0", n0), ("n1", n1), ("final", int(final))):
             self.iparams[INT_PARAMS.index(name)] = value
 
+    def launch(self, lam: np.ndarray | None = None) -> None:
+        """One launch of the chunk kernel over the steps :meth:`set_chunk` set (``lam``: the true
+        lambda, default the loop's)."""
+        self.kernel(self.batch, self.u, self.lam if lam is None else lam, self.lambda_hat, self.kernels, self.phi,
+                    self.perturb, self.fparams, self.iparams, self.status, self.log_scalars, self.log_u,
+                    self.log_lambda_hat, self.inputs)
+
+    def stop_failed(self, bad: np.ndarray, step: int, name: str) -> None:
+        """Stop and flag the plants ``bad`` whose kernel is not finite; the others go on."""
+        if not bad.any():
+            return
+        plants = np.flatnonzero(bad)
+        self.status[2 * plants] = 1
+        self.status[2 * plants + 1] = step
+        self.kernel_failed[plants] = True
+        if self.kernels.shape[0] == self.batch:
+            self.kernels[plants] = 0.0  # finite, unused: the kernel skips stopped plants
+        warn_failed(name, plants, step)
+
     def logs(self, dt: float) -> LoopLogs:
         entries, fields = self.entries, self.entries * self.field_plants * self.nx
-        stopped = self.status[0::2] == 1
+        stopped = self.stopped
         return LoopLogs(
             time=np.arange(entries) * self.log_every * dt,
             scalars=self.log_scalars.reshape(entries, self.batch, len(SCALARS)).astype(np.float64),
@@ -123,71 +147,65 @@ class LoopState:
     whose kernel is not finite) stops where it is, ``stopped``, until it is reset.
 
     Kernel updates (``update_every``) fall on multiples of ``update_every`` of :attr:`step`, the
-    steps advanced since :meth:`ClosedLoop.start`; a reset plant gets its backend's kernel for
+    steps advanced since :meth:`ClosedLoop.start`; a reset plant gets its source's kernel for
     its initial estimate at once.
     """
 
-    def __init__(self, loop: ClosedLoop) -> None:
+    def __init__(self, loop: ClosedLoop, **layout) -> None:
         self.loop = loop
-        simd = use_simd(loop.stored, loop.batch)
-        self._run = run = RunState(loop, 0, simd=simd)
+        self._run = run = RunState(loop, 0, **layout)
         for name in ("no_logs", "inputs"):
             run.iparams[INT_PARAMS.index(name)] = 1
         self.u, self.lambda_hat, self.inputs = run.u, run.lambda_hat, run.inputs
         self.lam = loop.lam.copy()
         self.step = 0
-        self._kernel = chunk_kernel(loop, simd)
-        self._refresh = loop.backend == "neural"
+        self._refresh = loop.source.refreshes_on_host
         self.reset_plants(np.arange(loop.batch))
 
     @property
     def stopped(self) -> np.ndarray:
         """(B,) bool: the plants stopped (diverged or kernel failed) since their last reset."""
-        return self._run.status[0::2] == 1
+        return self._run.stopped
 
     @property
     def kernel_failed(self) -> np.ndarray:
-        """(B,) bool: the stopped plants whose backend kernel was not finite."""
+        """(B,) bool: the stopped plants whose kernel was not finite."""
         return self._run.kernel_failed.copy()
 
     def advance(self, steps: int) -> None:
-        """Advance every running plant by ``steps`` steps (one launch, or one per kernel update for neural)."""
+        """Advance every running plant by ``steps`` steps (one launch, or one per host kernel refresh)."""
         if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
             raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
-        loop, run, every = self.loop, self._run, self.loop.update_every
+        loop, run, source = self.loop, self._run, self.loop.source
+        every = source.every
         end = self.step + int(steps)
         while self.step < end:
             chunk_end = end
-            if loop.backend == "neural":
+            if source.refreshes_on_host:
                 if self.step % every == 0 or self._refresh:
-                    loop._refresh_neural(run, self.step)
+                    source.refresh(loop, run, self.step)
                     self._refresh = False
                 chunk_end = min(end, (self.step // every + 1) * every)
             phase = self.step % every  # the kernel only needs the step modulo update_every (no logs)
             run.set_chunk(phase, phase + chunk_end - self.step, final=False)
-            self._kernel(loop.batch, run.u, self.lam, run.lambda_hat, run.work, run.lanes, run.fparams, run.iparams,
-                         run.status, run.log_scalars, run.log_u, run.log_lambda_hat, run.inputs)
+            run.launch(self.lam)
             self.step = chunk_end
 
     def reset_plants(self, plants, lam=None) -> None:
         """Plants ``plants`` back to the loop's u0 and lambda_hat0 (and, with ``lam`` (len(plants), N)
         or (N,), a new true lambda), running again; the other plants are untouched."""
-        loop, run = self.loop, self._run
+        loop, run, source = self.loop, self._run, self.loop.source
         plants = np.asarray(plants, dtype=np.int64).reshape(-1)
         if plants.size and (plants.min() < 0 or plants.max() >= loop.batch):
             raise ValueError(f"plants must be in [0, {loop.batch}), got {plants.tolist()[:10]}")
         if lam is not None:
-            values, _ = checks.as_profile_batch(lam, "lam", loop._dtype, nx=loop.grid.nx)
+            values, _ = checks.as_profile_batch(lam, "lam", loop.dtype, nx=loop.grid.nx)
             loop.grid.check_dt(lambda_min=float(values.min()))
             self.lam[plants] = values
         self.u[plants] = loop.u0[plants]
-        self.lambda_hat[plants] = self.lam[plants] if loop.backend == "exact" else loop.lambda_hat0[plants]
+        self.lambda_hat[plants] = source.initial_lambda_hat(loop.lambda_hat0[plants], self.lam[plants])
         run.status[2 * plants] = 0
         run.status[2 * plants + 1] = 0
         run.kernel_failed[plants] = False
-        if plants.size and loop.stored and loop.backend in ("frozen", "exact", "fd"):
-            run.kernels[plants] = launch_solve(self.lambda_hat[plants], loop._scheme_id, check=False)
-            bad = np.zeros(loop.batch, dtype=bool)
-            bad[plants] = ~np.isfinite(run.kernels[plants, -1, :]).all(axis=1)
-            loop._stop_failed(run, run.kernels, bad, self.step)
-        self._refresh = self._refresh or loop.backend == "neural"
+        source.prepare(loop, run, plants, self.step)
+        self._refresh = self._refresh or source.refreshes_on_host

@@ -1,0 +1,532 @@
+"""The closed loop's one step (Taichi functions), on groups of plants side by side in vector lanes.
+
+One step n -> n+1 (docs/math.md, section 3; the seed's order):
+
+1. k_hat from lambda_hat^n (the kernel source: a fresh sweep, a stored kernel, or none);
+2. w_hat = u^n - int_0^x k_hat u^n and the adjoint A = int_x^1 k_hat(y, x) w_hat(y) dy,
+   accumulated row by row as the kernel rows appear (:func:`group_row`);
+3. the update law with projection (:func:`update_law`):
+   phi = gain u^n (w_hat - A) / (1 + ||w_hat||^2), lambda_hat^{n+1} = lambda_hat^n + dt Proj(phi);
+4. interior of u^{n+1} by FTCS from u^n, u_0 = 0, then the control law (:func:`control_law`)
+   U = int_0^1 k_hat(1, y) u^{n+1}(y) dy at x = 1 (with the trapezoid rule U appears on both
+   sides and is solved for), plus the plant's boundary input when the ``inputs`` flag is set
+   (a residual on top of the controller's U; with the flag clear U is untouched, bit for bit).
+
+Projection (bound ``lambda_bar``): the update is zeroed where |lambda_hat| >= lambda_bar and
+phi lambda_hat > 0, and the discrete step is clipped to [-lambda_bar, lambda_bar].
+
+Layout: a thread owns a *group* of plants (:class:`GroupLayout`: ``lanes`` plants per group),
+and every value of the loop at a node (lambda_hat, lambda, the sweep's factor, two rolling
+kernel rows, u, w_hat, A) is a ``ti.Vector`` of the group's plants side by side, so one vector
+instruction advances every plant of the group.  Taichi's vector operations are elementwise
+(fast_math off), so a plant gives the same bits alone or in any group, at any lane count.
+Plants that are not there (padding) and plants that stop ride along as zero lanes.
+
+* CPU: node-major, a group's nodes one after another (:func:`nd`), 8 f64 / 16 f32 lanes (one
+  plant alone: 1 lane, no wasted width).
+* CUDA: component-major, the groups' node j side by side, one plant per thread (lanes = 1):
+  the threads of a warp read neighbouring addresses.
+
+The compile-time variant axes (``ti.template()`` / ``ti.static``): the scheme, the quadrature,
+the precision and lane count (the layout), and what the step does with the kernel
+(:data:`KERNEL_MODES`): sweep it on the fly (``SWEPT``), sweep it into the stored kernel at
+update steps and read it in between (``PERIODIC``), read a stored kernel (``READ``: fixed or
+supplied kernels), sweep, perturb and read (``PERTURBED``), or no kernel at all (``ABSENT``:
+FTCS and the boundary input only).  Reading a stored row is the sweep's own row pass with the
+recursion replaced by a load (:func:`group_row`), so a stored kernel equal to the sweep's gives
+the sweep's bits.  A stored kernel's column y = 0 is not read: it is the boundary condition
+k(x, 0) = 0 (it would only meet u(0) at t = 0: u_0 = 0 from the first step on).
+"""
+
+import taichi as ti
+
+from ..core.kernel import factor_of, first_diagonal_of, row_end_below, row_end_diagonal
+from ..core.transforms import forward_weight
+
+__all__ = ["SCALARS", "FLOAT_PARAMS", "INT_PARAMS", "KERNEL_MODES", "SWEPT", "PERIODIC", "READ", "PERTURBED",
+           "ABSENT", "COMPONENTS", "GroupLayout", "advance_group"]
+
+#: Logged scalar series, in column order; the log functions write each by its index here.
+SCALARS = ("U", "u_l2", "u_max", "lambda_err_l2", "w_hat_l2", "lyapunov")
+_NS = len(SCALARS)
+_COL = {name: SCALARS.index(name) for name in SCALARS}
+
+#: Slots of the float and int parameter arrays handed to the chunk kernel.
+FLOAT_PARAMS = ("dt", "gain", "lambda_bar", "divergence_bound")
+#: ``no_logs = 1``: nothing is logged (persistent stepping); ``inputs = 1``: inputs[b] is added to U.
+INT_PARAMS = ("n0", "n1", "log_every", "update_every", "final", "adapt", "control", "field_plants", "no_logs",
+              "inputs")
+_FP = {name: FLOAT_PARAMS.index(name) for name in FLOAT_PARAMS}
+_IP = {name: INT_PARAMS.index(name) for name in INT_PARAMS}
+
+#: What the step does with the kernel, chosen at compile time (see the module docstring).
+KERNEL_MODES = ("swept", "periodic", "read", "perturbed", "absent")
+SWEPT, PERIODIC, READ, PERTURBED, ABSENT = range(len(KERNEL_MODES))
+_STORED = (PERIODIC, READ, PERTURBED)
+
+# The row pass's variants: sweep (transforms fused), sweep and store, sweep and store only, read.
+_SWEEP, _SWEEP_STORE, _SWEEP_ONLY, _LOAD = range(4)
+
+#: Components of a node's lane vectors, in memory order: the row pass reads the first five.
+COMPONENTS = ("factor", "row0", "row1", "u", "A", "w_hat", "lambda_hat", "lam")
+_F, _R0, _R1, _U, _A, _W, _LH, _LAM = range(len(COMPONENTS))
+_ROW = (_R0, _R1)  # kernel row i sits in _ROW[i % 2]: row i + 1 overwrites row i - 1 in place
+
+
+class GroupLayout:
+    """What the group functions know at compile time: the lane field (``[node, component]``), the
+    stored-kernel field (``[cell, 0]`` the kernel, ``[cell, 1]`` a perturbed loop's phi; None where
+    the mode stores nothing), plants per group (``lanes``), their vector type and the layout
+    (``gpu``: component-major)."""
+
+    def __init__(self, field, kernels, lanes: int, precision: str, gpu: bool) -> None:
+        self.field, self.kernels, self.lanes, self.gpu = field, kernels, lanes, gpu
+        self.vec = ti.types.vector(lanes, ti.f64 if precision == "f64" else ti.f32)
+
+
+@ti.func
+def nd(lay: ti.template(), p, j):
+    """Row in ``lay.field`` of node j of the group at ``p``: ``p = (g N, groups, g)`` on the CPU
+    (a group's nodes one after another), on CUDA the groups' node j side by side."""
+    row = p[0] + j
+    if ti.static(lay.gpu):
+        row = j * p[1] + p[2]
+    return row
+
+
+@ti.func
+def kd(lay: ti.template(), p, n, i, j):
+    """Row in ``lay.kernels`` of the group's stored entry k(x_i, y_j) (same orders as :func:`nd`)."""
+    cell = (p[0] + i) * n + j
+    if ti.static(lay.gpu):
+        cell = (i * n + j) * p[1] + p[2]
+    return cell
+
+
+@ti.func
+def group_row(lay: ti.template(), p, n, i, dx, w_cur, w2, diagonal_weight, last_weight, prev: ti.template(),
+              cur: ti.template(), scheme: ti.template(), quadrature: ti.template(), how: ti.template()):
+    """Row i -> i+1 of the group's kernel, the forward integral of row i+1 and the adjoint share of
+    row i while both rows are in registers; row i+1 written over row i-1 (``prev``) in place.
+
+    ``how``: sweep row i+1 (k[i+1,j] = -k[i-1,j] + (k[i,j-1] + k[i,j+1]) (1 + lambda_hat_j dx^2 / 2)
+    and the row ends of :func:`tisim.core.kernel.kernel_row_ends`), also store it, only store it
+    (no integrals), or load it from the stored kernel; the integrals are the same code in every
+    case.  Two columns per iteration with two partial sums break the chain of dependent adds.
+    Returns w_hat[i+1] and the update law's sum of w_hat^2 carried on to node i+1."""
+    L = ti.static(lay.field)
+    K = ti.static(lay.kernels)
+    left = L[nd(lay, p, 0), cur]  # k[i, j-1], k[i, j] carried in registers along the row
+    middle = L[nd(lay, p, 1), cur]
+    L[nd(lay, p, 0), prev] = lay.vec(0.0)
+    if ti.static(how in (_SWEEP_STORE, _SWEEP_ONLY)):
+        K[kd(lay, p, n, i + 1, 0), 0] = lay.vec(0.0)
+    t0, t1 = lay.vec(0.0), lay.vec(0.0)
+    for q in range((i - 1) // 2):
+        j = 2 * q + 1
+        r1 = L[nd(lay, p, j + 1), cur]
+        r2 = L[nd(lay, p, j + 2), cur]
+        v1, v2 = lay.vec(0.0), lay.vec(0.0)
+        if ti.static(how == _LOAD):
+            v1 = K[kd(lay, p, n, i + 1, j), 0]
+            v2 = K[kd(lay, p, n, i + 1, j + 1), 0]
+        else:
+            v1 = -L[nd(lay, p, j), prev] + (left + r1) * L[nd(lay, p, j), _F]
+            v2 = -L[nd(lay, p, j + 1), prev] + (middle + r2) * L[nd(lay, p, j + 1), _F]
+        if ti.static(how in (_SWEEP_STORE, _SWEEP_ONLY)):
+            K[kd(lay, p, n, i + 1, j), 0] = v1
+            K[kd(lay, p, n, i + 1, j + 1), 0] = v2
+        L[nd(lay, p, j), prev] = v1
+        L[nd(lay, p, j + 1), prev] = v2
+        if ti.static(how != _SWEEP_ONLY):
+            t0 += v1 * L[nd(lay, p, j), _U]
+            t1 += v2 * L[nd(lay, p, j + 1), _U]
+            L[nd(lay, p, j), _A] = L[nd(lay, p, j), _A] + middle * w_cur
+            L[nd(lay, p, j + 1), _A] = L[nd(lay, p, j + 1), _A] + r1 * w_cur
+        left = r1
+        middle = r2
+    if (i - 1) % 2 == 1:
+        j = i - 1
+        value = lay.vec(0.0)
+        if ti.static(how == _LOAD):
+            value = K[kd(lay, p, n, i + 1, j), 0]
+        else:
+            value = -L[nd(lay, p, j), prev] + (left + L[nd(lay, p, j + 1), cur]) * L[nd(lay, p, j), _F]
+        if ti.static(how in (_SWEEP_STORE, _SWEEP_ONLY)):
+            K[kd(lay, p, n, i + 1, j), 0] = value
+        L[nd(lay, p, j), prev] = value
+        if ti.static(how != _SWEEP_ONLY):
+            t0 += value * L[nd(lay, p, j), _U]
+            L[nd(lay, p, j), _A] = L[nd(lay, p, j), _A] + middle * w_cur
+    diagonal = L[nd(lay, p, i), cur]
+    end_below, end_diagonal = lay.vec(0.0), lay.vec(0.0)
+    if ti.static(how == _LOAD):
+        end_below = K[kd(lay, p, n, i + 1, i), 0]
+        end_diagonal = K[kd(lay, p, n, i + 1, i + 1), 0]
+    else:
+        lambda_i = L[nd(lay, p, i), _LH]
+        other = L[nd(lay, p, i - 1 if ti.static(scheme == 0) else i + 1), _LH]
+        end_below = row_end_below(lambda_i, diagonal, L[nd(lay, p, i - 1), cur], dx, scheme)
+        end_diagonal = row_end_diagonal(lambda_i, other, diagonal, dx)
+    if ti.static(how in (_SWEEP_STORE, _SWEEP_ONLY)):
+        K[kd(lay, p, n, i + 1, i), 0] = end_below
+        K[kd(lay, p, n, i + 1, i + 1), 0] = end_diagonal
+    L[nd(lay, p, i), prev] = end_below
+    L[nd(lay, p, i + 1), prev] = end_diagonal
+    w_next = w_cur
+    if ti.static(how != _SWEEP_ONLY):
+        L[nd(lay, p, i), _A] = L[nd(lay, p, i), _A] + diagonal_weight * diagonal * w_cur
+        u_next = L[nd(lay, p, i + 1), _U]
+        total = (t0 + t1) + end_below * L[nd(lay, p, i), _U] + last_weight * end_diagonal * u_next
+        w_next = u_next - dx * total
+        L[nd(lay, p, i + 1), _W] = w_next
+        w2 += forward_weight(i + 1, n - 1, quadrature) * w_next * w_next
+    return w_next, w2
+
+
+@ti.func
+def evaluate_group(lay: ti.template(), p, n, dx, scheme: ti.template(), quadrature: ti.template(),
+                   how: ti.template()):
+    """The group's kernel rows with w_hat and A (:func:`group_row`, ``how`` as there), on the factors
+    and zeroed A that :func:`load_group` or the last :func:`update_law` left.
+
+    Leaves w_hat and k(1, .) in the lanes and A short of the last row's share, which
+    :func:`update_law` adds as it reads A.  Returns the component holding k(1, .), w_hat(1) and
+    the update law's sum of w_hat^2 (one pass fewer each)."""
+    L = ti.static(lay.field)
+    last_weight = 0.0 if ti.static(quadrature == 0) else 0.5  # forward, node j = m
+    k11 = lay.vec(0.0)
+    if ti.static(how == _LOAD):
+        k11 = lay.kernels[kd(lay, p, n, 1, 1), 0]
+    else:
+        k11 = first_diagonal_of(L[nd(lay, p, 0), _LH], L[nd(lay, p, 1), _LH], dx)
+    if ti.static(how in (_SWEEP_STORE, _SWEEP_ONLY)):
+        lay.kernels[kd(lay, p, n, 0, 0), 0] = lay.vec(0.0)
+        lay.kernels[kd(lay, p, n, 1, 0), 0] = lay.vec(0.0)
+        lay.kernels[kd(lay, p, n, 1, 1), 0] = k11
+    L[nd(lay, p, 0), _ROW[1]] = lay.vec(0.0)  # row 1 = (0, k11); no other entry is read before it is written
+    L[nd(lay, p, 1), _ROW[1]] = k11
+    w0 = L[nd(lay, p, 0), _U]  # k(0, 0) = 0: w(0) = u(0), no adjoint share
+    u1 = L[nd(lay, p, 1), _U]
+    w_cur = u1 - dx * last_weight * k11 * u1
+    w2 = lay.vec(0.0)
+    if ti.static(how != _SWEEP_ONLY):
+        L[nd(lay, p, 0), _W] = w0
+        L[nd(lay, p, 1), _W] = w_cur
+        w2 += forward_weight(0, n - 1, quadrature) * w0 * w0
+        w2 += forward_weight(1, n - 1, quadrature) * w_cur * w_cur
+    i = 1
+    while i < n - 1:  # i odd here: row i in _ROW[1], row i + 1 goes over row i - 1 in _ROW[0]
+        for r in ti.static(range(2)):
+            if i + r < n - 1:
+                w_cur, w2 = group_row(lay, p, n, i + r, dx, w_cur, w2, 1.0 if ti.static(quadrature == 0) else 0.5,
+                                      last_weight, _ROW[r % 2], _ROW[(r + 1) % 2], scheme, quadrature, how)
+        i += 2
+    return _ROW[0] + (n - 1) % 2, w_cur, w2
+
+
+@ti.func
+def last_row_only(lay: ti.template(), p, n):
+    """A stored kernel's k(1, .) into component row0 (all the control law needs where neither the
+    update law nor a log reads w_hat and A: a fixed kernel between log steps).  Returns row0."""
+    for j in range(n):
+        lay.field[nd(lay, p, j), _R0] = lay.kernels[kd(lay, p, n, n - 1, j), 0]
+    return _R0
+
+
+@ti.func
+def perturb_group(lay: ti.template(), p, n, eps, relative):
+    """k_hat = k + eps ||k||_inf phi on the group's stored triangles (lane by lane: ``eps``, and
+    ``relative`` != 0 for phi = k / ||k||_inf, i.e. k_hat = k + eps k; otherwise phi is component 1
+    of the stored kernel).  eps = 0 leaves every bit (k + 0 = k)."""
+    K = ti.static(lay.kernels)
+    sup = lay.vec(0.0)
+    for i in range(n):
+        for j in range(i + 1):
+            sup = ti.max(sup, ti.abs(K[kd(lay, p, n, i, j), 0]))
+    scale = eps * sup
+    for i in range(n):
+        for j in range(i + 1):
+            k = K[kd(lay, p, n, i, j), 0]
+            K[kd(lay, p, n, i, j), 0] = ti.select(relative != 0, k + eps * k, k + scale * K[kd(lay, p, n, i, j), 1])
+
+
+@ti.func
+def update_law(lay: ti.template(), p, n, dx, dt, gain, bar, last, w_last, w2, quadrature: ti.template()):
+    """The Lyapunov update with projection, in place on the lanes' lambda_hat, in one pass with the
+    last row's adjoint share (k(1, .) in component ``last``, w_hat(1) = ``w_last``) and the next
+    sweep's factors and zeroed A.  ``w2``: the sum of w_hat^2 from the rows.
+
+    phi = gain u (w_hat - A) / (1 + ||w_hat||^2); zeroed where |lambda_hat| >= bar pushes
+    outward; the step clipped to [-bar, bar].  Returns sum |lambda_hat^{n+1}| per plant."""
+    L = ti.static(lay.field)
+    if ti.static(quadrature == 0):
+        w2 += L[nd(lay, p, n - 1), _W] * L[nd(lay, p, n - 1), _W]  # the seed sums every node
+    scale = gain / (1.0 + dx * w2)
+    share = w_last if ti.static(quadrature == 0) else 0.5 * w_last  # last row: seed 1; trapezoid 1/2, 0 at x = 1
+    size = lay.vec(0.0)
+    for j in range(n):
+        adjoint = L[nd(lay, p, j), _A]
+        if 0 < j < n - 1:
+            adjoint += L[nd(lay, p, j), last] * share
+        if ti.static(quadrature == 0):
+            if j == n - 1:
+                adjoint += L[nd(lay, p, j), last] * w_last
+        phi = scale * L[nd(lay, p, j), _U] * (L[nd(lay, p, j), _W] - dx * adjoint)
+        current = L[nd(lay, p, j), _LH]
+        phi = ti.select((ti.abs(current) >= bar) & (phi * current > 0), 0.0, phi)
+        updated = ti.min(ti.max(current + dt * phi, -bar), bar)
+        L[nd(lay, p, j), _LH] = updated
+        L[nd(lay, p, j), _F] = factor_of(updated, dx)
+        L[nd(lay, p, j), _A] = lay.vec(0.0)
+        size += ti.abs(updated)
+    return size
+
+
+@ti.func
+def clear_adjoint(lay: ti.template(), p, n):
+    """A = 0 for the next rows, where no update law ran (lambda_hat, so the factors, unchanged)."""
+    for j in range(n):
+        lay.field[nd(lay, p, j), _A] = lay.vec(0.0)
+
+
+@ti.func
+def control_law(lay: ti.template(), p, n, dx, ratio, dt, last, control, with_inputs, residual,
+                quadrature: ti.template()):
+    """The FTCS step of the interior (``u_j + dt/dx^2 (u_{j-1} - 2 u_j + u_{j+1}) + dt lambda_j u_j``),
+    u_0 = 0, and the control law (U from k(1, .) in component ``last``, plus each plant's boundary
+    input ``residual`` when ``with_inputs``, written to u_{N-1}) in one pass.  ``control = 0``:
+    U = 0 (k(1, .) is not read).  Returns (max |u|, sum |u|) per plant."""
+    L = ti.static(lay.field)
+    left = L[nd(lay, p, 0), _U]
+    middle = L[nd(lay, p, 1), _U]
+    zero = lay.vec(0.0)
+    L[nd(lay, p, 0), _U] = zero
+    peak, size, integral = ti.max(zero, ti.abs(zero)), zero + ti.abs(zero), zero  # node 0 of the control sums
+    if control != 0:
+        integral += forward_weight(0, n - 1, quadrature) * L[nd(lay, p, 0), last] * zero
+    for j in range(1, n - 1):
+        right = L[nd(lay, p, j + 1), _U]
+        value = middle + ratio * (left - 2.0 * middle + right) + dt * L[nd(lay, p, j), _LAM] * middle
+        L[nd(lay, p, j), _U] = value
+        left = middle
+        middle = right
+        peak = ti.max(peak, ti.abs(value))
+        size += ti.abs(value)
+        if control != 0:
+            integral += forward_weight(j, n - 1, quadrature) * L[nd(lay, p, j), last] * value
+    boundary = lay.vec(0.0)
+    if control != 0:
+        k_end = L[nd(lay, p, n - 1), last]
+        boundary = dx * integral / (1.0 - dx * forward_weight(n - 1, n - 1, quadrature) * k_end)
+    if with_inputs:
+        boundary += residual
+    L[nd(lay, p, n - 1), _U] = boundary
+    return ti.max(peak, ti.abs(boundary)), size + ti.abs(boundary)
+
+
+@ti.func
+def log_state(lay: ti.template(), p, g, entry, n, dx, gain, status: ti.template(), log_scalars: ti.template(),
+              log_u: ti.template(), log_lambda_hat: ti.template(), field_plants, batch, mode: ti.template()):
+    """Log entry ``entry`` of the group's running plants: the :data:`SCALARS` columns, and their
+    fields for the field plants (without a kernel, w_hat = u)."""
+    L = ti.static(lay.field)
+    u2, umax, e2, w2 = lay.vec(0.0), lay.vec(0.0), lay.vec(0.0), lay.vec(0.0)
+    for j in range(n):
+        u = L[nd(lay, p, j), _U]
+        u2 += u * u
+        umax = ti.max(umax, ti.abs(u))
+        e = L[nd(lay, p, j), _LAM] - L[nd(lay, p, j), _LH]
+        e2 += e * e
+        if ti.static(mode == ABSENT):
+            w2 += u * u  # w_hat = u
+        else:
+            w2 += L[nd(lay, p, j), _W] * L[nd(lay, p, j), _W]
+    u2 *= dx
+    e2 *= dx
+    w2 *= dx
+    boundary = L[nd(lay, p, n - 1), _U]
+    fields = 0
+    for k in range(lay.lanes):
+        b = g * lay.lanes + k
+        if b < batch:
+            if status[2 * b] == 0:
+                s = (entry * batch + b) * _NS
+                log_scalars[s + _COL["U"]] = boundary[k]
+                log_scalars[s + _COL["u_l2"]] = ti.sqrt(u2[k])
+                log_scalars[s + _COL["u_max"]] = umax[k]
+                log_scalars[s + _COL["lambda_err_l2"]] = ti.sqrt(e2[k])
+                log_scalars[s + _COL["w_hat_l2"]] = ti.sqrt(w2[k])
+                log_scalars[s + _COL["lyapunov"]] = 0.5 * ti.log(1.0 + w2[k]) + e2[k] / (2.0 * gain)
+                if b < field_plants:
+                    fields += 1
+    if fields > 0:
+        for j in range(n):
+            u, lambda_hat = L[nd(lay, p, j), _U], L[nd(lay, p, j), _LH]
+            for k in range(lay.lanes):
+                b = g * lay.lanes + k
+                if b < field_plants:
+                    if status[2 * b] == 0:
+                        o = (entry * field_plants + b) * n
+                        log_u[o + j] = u[k]
+                        log_lambda_hat[o + j] = lambda_hat[k]
+
+
+@ti.func
+def load_group(lay: ti.template(), p, g, n, dx, u: ti.template(), lam: ti.template(), lambda_hat: ti.template(),
+               kernels: ti.template(), phi: ti.template(), status: ti.template(), batch, mode: ti.template()):
+    """The group's running plants into the lanes (absent and stopped ones as zeros), with the first
+    rows' factors and zeroed A, and (stored modes) their kernels' triangles (and a perturbed loop's
+    phi); returns how many run."""
+    L = ti.static(lay.field)
+    alive = 0
+    for k in range(lay.lanes):
+        b = g * lay.lanes + k
+        if b < batch:
+            if status[2 * b] == 0:
+                alive += 1
+    for j in range(n):
+        vu, vlam, vlh = lay.vec(0.0), lay.vec(0.0), lay.vec(0.0)
+        for k in range(lay.lanes):
+            b = g * lay.lanes + k
+            if b < batch:
+                if status[2 * b] == 0:
+                    vu[k] = u[b, j]
+                    vlam[k] = lam[b, j]
+                    vlh[k] = lambda_hat[b, j]
+        L[nd(lay, p, j), _U] = vu
+        L[nd(lay, p, j), _LAM] = vlam
+        L[nd(lay, p, j), _LH] = vlh
+        L[nd(lay, p, j), _F] = factor_of(vlh, dx)
+        L[nd(lay, p, j), _A] = lay.vec(0.0)
+    if ti.static(mode in _STORED):
+        for i in range(n):
+            for j in range(i + 1):
+                vk, vphi = lay.vec(0.0), lay.vec(0.0)
+                for k in range(lay.lanes):
+                    b = g * lay.lanes + k
+                    if b < batch:
+                        if status[2 * b] == 0:
+                            vk[k] = kernels[b, i, j]
+                            if ti.static(mode == PERTURBED):
+                                vphi[k] = phi[b, i, j]
+                lay.kernels[kd(lay, p, n, i, j), 0] = vk
+                if ti.static(mode == PERTURBED):
+                    lay.kernels[kd(lay, p, n, i, j), 1] = vphi
+    return alive
+
+
+@ti.func
+def store_plant(lay: ti.template(), p, k, b, n, u: ti.template(), lambda_hat: ti.template(), kernels: ti.template(),
+                clear, mode: ti.template()):
+    """Plant b (lane k) back to ``u``, ``lambda_hat`` and (where the step rewrites the stored kernel)
+    ``kernels``; ``clear``: its lanes become zeros (it stopped)."""
+    L = ti.static(lay.field)
+    for j in range(n):
+        u[b, j] = L[nd(lay, p, j), _U][k]
+        lambda_hat[b, j] = L[nd(lay, p, j), _LH][k]
+        if clear:  # a zero plant: lambda_hat = 0, factor 1, so every value it computes is 0
+            L[nd(lay, p, j), _U][k] = 0.0
+            L[nd(lay, p, j), _LH][k] = 0.0
+            L[nd(lay, p, j), _LAM][k] = 0.0
+            L[nd(lay, p, j), _F][k] = 1.0
+    if ti.static(mode in (PERIODIC, PERTURBED)):
+        for i in range(n):
+            for j in range(i + 1):
+                kernels[b, i, j] = lay.kernels[kd(lay, p, n, i, j), 0][k]
+                if clear:
+                    lay.kernels[kd(lay, p, n, i, j), 0][k] = 0.0
+
+
+@ti.func
+def kernel_rows(lay: ti.template(), p, n, dx, step, every, transforms, eps, relative, scheme: ti.template(),
+                quadrature: ti.template(), mode: ti.template()):
+    """Step 1-2 for the kernel ``mode``: the rows (swept, stored, perturbed or read) with w_hat and A
+    where ``transforms`` (or wherever the mode computes them anyway).  Returns what
+    :func:`evaluate_group` returns (a fixed kernel without transforms: k(1, .) alone)."""
+    last, w_last, w2 = _R0, lay.vec(0.0), lay.vec(0.0)
+    if ti.static(mode == SWEPT):
+        last, w_last, w2 = evaluate_group(lay, p, n, dx, scheme, quadrature, _SWEEP)
+    elif ti.static(mode == PERIODIC):
+        if step % every == 0:
+            last, w_last, w2 = evaluate_group(lay, p, n, dx, scheme, quadrature, _SWEEP_STORE)
+        else:
+            last, w_last, w2 = evaluate_group(lay, p, n, dx, scheme, quadrature, _LOAD)
+    elif ti.static(mode == PERTURBED):
+        if step % every == 0:
+            evaluate_group(lay, p, n, dx, scheme, quadrature, _SWEEP_ONLY)
+            perturb_group(lay, p, n, eps, relative)
+        last, w_last, w2 = evaluate_group(lay, p, n, dx, scheme, quadrature, _LOAD)
+    elif ti.static(mode == READ):
+        if transforms:
+            last, w_last, w2 = evaluate_group(lay, p, n, dx, scheme, quadrature, _LOAD)
+        else:
+            last = last_row_only(lay, p, n)
+    return last, w_last, w2
+
+
+@ti.func
+def advance_group(lay: ti.template(), g, n, dx, fparams: ti.template(), iparams: ti.template(), u: ti.template(),
+                  lam: ti.template(), lambda_hat: ti.template(), kernels: ti.template(), phi: ti.template(),
+                  perturb: ti.template(), status: ti.template(), log_scalars: ti.template(),
+                  log_u: ti.template(), log_lambda_hat: ti.template(), inputs: ti.template(), batch, groups,
+                  scheme: ti.template(), quadrature: ti.template(), mode: ti.template()):
+    """Group g through the steps [n0, n1) of the chunk (and the final evaluation), each plant's stop
+    test (a non-finite or too large state) lane by lane: a stopping plant's state (and kernel) is
+    copied out at once and its lanes zeroed."""
+    dt, gain, bar, bound = fparams[_FP["dt"]], fparams[_FP["gain"]], fparams[_FP["lambda_bar"]], \
+        fparams[_FP["divergence_bound"]]
+    n0, n1, log_every, final = iparams[_IP["n0"]], iparams[_IP["n1"]], iparams[_IP["log_every"]], iparams[_IP["final"]]
+    adapt, control, field_plants = iparams[_IP["adapt"]], iparams[_IP["control"]], iparams[_IP["field_plants"]]
+    every = iparams[_IP["update_every"]]
+    logging, with_inputs = iparams[_IP["no_logs"]] == 0, iparams[_IP["inputs"]] != 0
+    ratio = dt / (dx * dx)
+    p = ti.Vector([g * n, groups, g])
+    alive = load_group(lay, p, g, n, dx, u, lam, lambda_hat, kernels, phi, status, batch, mode)
+    residual, eps, relative = lay.vec(0.0), lay.vec(0.0), lay.vec(0.0)  # per lane; stopped and absent: 0
+    for k in range(lay.lanes):
+        b = g * lay.lanes + k
+        if b < batch:
+            if status[2 * b] == 0:
+                if with_inputs:
+                    residual[k] = inputs[b]
+                if ti.static(mode == PERTURBED):
+                    eps[k] = perturb[b, 0]
+                    relative[k] = perturb[b, 1]
+    last_step = n1 + (1 if final != 0 else 0)
+    for step in range(n0, last_step):
+        if alive > 0:
+            due = logging and step % log_every == 0
+            advancing = step < n1
+            last, w_last, w2 = _R0, lay.vec(0.0), lay.vec(0.0)
+            if ti.static(mode != ABSENT):
+                last, w_last, w2 = kernel_rows(lay, p, n, dx, step, every, due or (adapt != 0 and advancing), eps,
+                                               relative, scheme, quadrature, mode)
+            if due:
+                log_state(lay, p, g, step // log_every, n, dx, gain, status, log_scalars, log_u, log_lambda_hat,
+                          field_plants, batch, mode)
+            if advancing:
+                size = lay.vec(0.0)
+                if ti.static(mode == ABSENT):
+                    pass  # no rows ran: nothing to update or clear (an open loop does not adapt)
+                elif adapt != 0:
+                    size = update_law(lay, p, n, dx, dt, gain, bar, last, w_last, w2, quadrature)
+                else:
+                    clear_adjoint(lay, p, n)
+                peak, u_size = control_law(lay, p, n, dx, ratio, dt, last, control, with_inputs, residual, quadrature)
+                size += u_size
+                for k in range(lay.lanes):
+                    b = g * lay.lanes + k
+                    if b < batch:
+                        if status[2 * b] == 0:
+                            if not (size[k] == size[k] and size[k] < 1e300) or peak[k] > bound:  # NaN fails ==
+                                status[2 * b] = 1
+                                status[2 * b + 1] = step + 1
+                                store_plant(lay, p, k, b, n, u, lambda_hat, kernels, True, mode)
+                                residual[k] = 0.0
+                                alive -= 1
+    for k in range(lay.lanes):
+        b = g * lay.lanes + k
+        if b < batch:
+            if status[2 * b] == 0:
+                store_plant(lay, p, k, b, n, u, lambda_hat, kernels, False, mode)
