@@ -194,3 +194,42 @@ def test_files_and_functions_are_small(name, path):
             doc = ast.get_docstring(node) or ""
             justified = "Long because" in doc
             assert length <= 85 or justified, f"{path}:{node.lineno} {node.name} is {length} lines"
+
+
+def _private_names_defined(tree: ast.AST) -> set[str]:
+    """The private names a module defines: its functions, classes and their methods, module
+    globals, the attributes it assigns (``self._x``) and the names it imports."""
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(node.name)
+        elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
+            names.add(node.id)
+        elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store):
+            names.add(node.attr)
+        elif isinstance(node, ast.alias):
+            names.add(node.asname or node.name.split(".")[0])
+    return {name for name in names if name.startswith("_") and not name.startswith("__")}
+
+
+def test_no_reach_into_private_members_across_modules():
+    """``obj._member`` only on ``self``/``cls``, or for a private name the module itself defines: a
+    private name of one tisim module (a class's ``_state``, a helper ``_solve``) is not used from
+    another, which asks a public method instead.  (Other packages' private names, such as
+    Taichi's internals behind tisim.core.launch, are not tisim's to police here.)"""
+    trees = {name: ast.parse(path.read_text()) for name, path in _modules()}
+    defined = {name: _private_names_defined(tree) for name, tree in trees.items()}
+    wrong = []
+    for name, tree in trees.items():
+        others = set().union(*(names for module, names in defined.items() if module != name))
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.Attribute):
+                continue
+            attr = node.attr
+            if not attr.startswith("_") or attr.startswith("__") or attr in defined[name]:
+                continue
+            if isinstance(node.value, ast.Name) and node.value.id in ("self", "cls"):
+                continue
+            if attr in others:
+                wrong.append(f"{name}:{node.lineno} reaches into .{attr}")
+    assert not wrong, "private members used across modules: " + "; ".join(wrong)
