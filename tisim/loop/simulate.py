@@ -21,9 +21,9 @@ from ..core.files import atomic_write, atomic_write_json
 from ..core.grid import Grid
 from ..core.resources import require_memory
 from .closed_loop import SCALARS, ClosedLoop, LoopLogs
+from .scenario import resolve, steps_of
 from .sources import source_of
 from .state import loop_memory_per_plant
-from .scenario import resolve, steps_of
 
 __all__ = ["simulate", "SimulationResult", "build_plants", "build_loop", "l2_norm", "memory_estimate", "check_memory"]
 

@@ -63,7 +63,7 @@ class RunState:
         self.batch, self.nx, self.field_plants, self.log_every = batch, n, loop.field_plants, loop.log_every
         self.entries = steps // loop.log_every + 1
         self.u = loop.u0.copy()
-        self.lambda_hat = np.ascontiguousarray(source.initial_lambda_hat(loop.lambda_hat0, loop.lam), dtype=dtype)
+        self.lambda_hat = np.array(source.initial_lambda_hat(loop.lambda_hat0, loop.lam), dtype=dtype)  # a copy
         self.lam = loop.lam
         shape = (batch, n, n) if source.stored else (1, 1, 1)
         self.kernels = np.zeros(shape, dtype=dtype)
