@@ -1,20 +1,27 @@
 """Env-steps per second of tisim's vector environment, beside a one-plant numpy FTCS environment.
 
-    python bench/env.py [--quick] [--out bench/results/env.json]
+    python bench/env.py [--quick] [--out bench/results/env.json] [--baseline OTHER.json]
 
-N = 101, f64, the ``seed`` scenario's plant (dt = 1e-5), B = 1, 64 and 1024 plants, frame_skip
-1 and 100, controller ``none`` (open loop, U = action) and ``adaptive_fd`` (the adaptive
-backstepping loop, kernel swept every plant step).  An env-step is one plant advanced one
-control period (frame_skip plant steps) with its observation, reward and flags.  The baseline
-is what PDEControlGym offers: one numpy plant per ``gymnasium.Env``, the same FTCS dynamics,
-reward and checks, no controller, timed in the same run.  Best of three timings (these machines
-are shared and noisy); zero actions, the episodes long enough that no reset falls in a timing
-at frame_skip 1.
+The rows of issue 18's table, f64, the ``seed`` scenario's plant (dt = 1e-5): controller
+``none`` (open loop, U = action) at frame_skip 1 (B = 4096) and 100 (B = 1024, N = 101 and
+201), and ``adaptive_fd`` (the adaptive loop, kernel swept every plant step) at frame_skip 100
+(B = 1024) against the closed loop's own plant-step rate over the same plants
+(``ClosedLoop.run``, timed in the same run) divided by frame_skip.  An env-step is one plant
+advanced one control period (frame_skip plant steps) with its observation, reward and flags.
+The fixed baseline is what PDEControlGym offers: one numpy plant per ``gymnasium.Env``, the same
+FTCS dynamics, reward and checks, no controller, timed in the same run at the same N and
+frame_skip.  Best of three timings (these machines are shared and noisy); zero actions,
+episodes long enough that no reset falls in a timing at frame_skip 1.
+
+The script uses only the public API, so it runs on an older checkout too (``PYTHONPATH=<it>``);
+``--baseline`` prints that run's figures beside this one's (both against their own numpy env).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import time
 
 import gymnasium
@@ -23,7 +30,12 @@ import numpy as np
 import tisim
 from tisim.env import ReactionDiffusionVectorEnv, draw_lambda, episode_stream
 from tisim.experiments.timing import machine, print_table, write_json
+from tisim.loop.closed_loop import ClosedLoop
 from tisim.loop.scenario import resolve
+
+#: (controller, N, B, frame_skip, target env-steps/s; None: the loop's rate / frame_skip within 10%)
+ROWS = [("none", 101, 4096, 1, 1e7), ("none", 101, 1024, 100, 2e5), ("none", 201, 1024, 100, 1e5),
+        ("adaptive_fd", 101, 1024, 100, None)]
 
 
 class NumpyFTCSEnv(gymnasium.Env):
@@ -57,65 +69,91 @@ class NumpyFTCSEnv(gymnasium.Env):
         return u.astype(np.float32), reward, terminated, self.elapsed >= self.episode_steps, {}
 
 
-def _best_rate(step, count: int, batch: int, repeats: int = 3) -> float:
-    """Env-steps per second: ``count`` calls of ``step`` of ``batch`` plants each, best of ``repeats``."""
+def _best_time(call, count: int, repeats: int = 3) -> float:
+    """Seconds for ``count`` calls of ``call``, best of ``repeats``."""
     best = float("inf")
     for _ in range(repeats):
         start = time.perf_counter()
         for _ in range(count):
-            step()
+            call()
         best = min(best, time.perf_counter() - start)
-    return batch * count / best
+    return best
 
 
-def _calls(batch: int, frame_skip: int, controller: str, quick: bool) -> int:
-    """Calls per timing: about 0.2-0.5 s of work each (measured per-plant-step costs)."""
-    per_call = batch * frame_skip * (1e-6 if controller == "none" else 6e-6) / 2 + 60e-6
-    return int(max(2, min(2000, (0.1 if quick else 0.3) / per_call)))
+def _numpy_rate(nx: int, frame_skip: int, quick: bool) -> float:
+    config = resolve("seed", overrides={"grid": {"nx": nx}})
+    env = NumpyFTCSEnv(draw_lambda(config, episode_stream(0, 0, 0)), dt=config["grid"]["dt"], frame_skip=frame_skip,
+                       u0=20.0, episode_steps=10**9)
+    env.reset(seed=0)
+    action = np.zeros(1, dtype=np.float32)
+    count = (500 if quick else 2000) if frame_skip == 1 else (20 if quick else 60)
+    return count / _best_time(lambda: env.step(action), count)
+
+
+def _env_rate(controller: str, nx: int, batch: int, frame_skip: int, quick: bool) -> float:
+    overrides = {"grid": {"nx": nx, "t_end": 1.0 if frame_skip == 1 else 0.5}}
+    env = ReactionDiffusionVectorEnv(batch, scenario="seed", frame_skip=frame_skip, controller=controller,
+                                     overrides=overrides)
+    env.reset(seed=0)
+    actions = np.zeros((batch, 1), dtype=np.float32)
+    env.step(actions)  # compile, warm up
+    per_call = time.perf_counter()
+    env.step(actions)
+    per_call = time.perf_counter() - per_call
+    count = int(max(3, min(2000 if frame_skip == 1 else 200, (0.15 if quick else 0.5) / max(per_call, 1e-6))))
+    rate = batch * count / _best_time(lambda: env.step(actions), count)
+    env.close()
+    return rate
+
+
+def _loop_rate(nx: int, batch: int, quick: bool) -> float:
+    """Plant-steps/s of ``ClosedLoop.run`` (fd every step, the seed's scheme and sums) over the env's plants."""
+    config = resolve("seed", overrides={"grid": {"nx": nx}}, plants=batch)
+    lam = np.stack([draw_lambda(config, episode_stream(0, b, 0)) for b in range(batch)])
+    loop = ClosedLoop(tisim.Grid(nx, dt=config["grid"]["dt"]), lam, scheme="seed", quadrature="seed",
+                      log_every=10**6, field_plants=0)
+    loop.run(20)
+    steps = 50 if quick else 200
+    return batch * steps / _best_time(lambda: loop.run(steps), 1)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", default="bench/results/env.json")
+    parser.add_argument("--baseline", default=None, help="a JSON this script wrote for another checkout")
     args = parser.parse_args()
     runtime = tisim.init(arch="cpu", precision="f64")
-    config = resolve("seed")
-    lam = draw_lambda(config, episode_stream(0, 0, 0))
-    rows, records, numpy_rates = [], [], {}
-    for frame_skip in (1, 100):
-        env = NumpyFTCSEnv(lam, dt=config["grid"]["dt"], frame_skip=frame_skip, u0=20.0,
-                           episode_steps=50000 // frame_skip)
-        env.reset(seed=0)
-        action = np.zeros(1, dtype=np.float32)
-        rate = _best_rate(lambda env=env, action=action: env.step(action), 2000 if frame_skip == 1 else 100, 1)
-        numpy_rates[frame_skip] = rate
-        records.append({"env": "numpy_ftcs", "controller": "none", "batch": 1, "frame_skip": frame_skip,
-                        "env_steps_per_s": rate})
-        rows.append(["numpy FTCS (1 plant)", "none", 1, frame_skip, rate, rate * frame_skip, 1.0])
-    for controller in ("none", "adaptive_fd"):
-        for frame_skip in (1, 100):
-            for batch in (1, 64, 1024):
-                env = ReactionDiffusionVectorEnv(batch, scenario="seed", frame_skip=frame_skip, controller=controller)
-                env.reset(seed=0)
-                actions = np.zeros((batch, 1), dtype=np.float32)
-                env.step(actions)  # compile, warm up
-                rate = _best_rate(lambda env=env, actions=actions: env.step(actions),
-                                  _calls(batch, frame_skip, controller, args.quick), batch)
-                ratio = rate / numpy_rates[frame_skip]
-                records.append({"env": "tisim", "controller": controller, "batch": batch, "frame_skip": frame_skip,
-                                "env_steps_per_s": rate, "plant_steps_per_s": rate * frame_skip,
-                                "x_numpy_env": ratio})
-                rows.append(["tisim VectorEnv", controller, batch, frame_skip, rate, rate * frame_skip,
-                             ratio if controller == "none" else None])
-                env.close()
-    print(f"Env-steps/s, N = 101, f64, Taichi {runtime.arch} (x numpy: against the numpy env at the same frame_skip)")
-    print_table(["env", "controller", "B", "frame_skip", "env-steps/s", "plant-steps/s", "x numpy env"], rows)
-    target = next(r for r in records if r["env"] == "tisim" and r["controller"] == "none" and r["batch"] == 1024
-                  and r["frame_skip"] == 1)
-    print(f"target (none, frame_skip 1, B = 1024): {target['env_steps_per_s']:.3g} env-steps/s (>= 1e6 wanted), "
-          f"{target['x_numpy_env']:.0f}x the numpy env (>= 100x wanted)")
-    path = write_json(args.out, {"benchmark": "env", "machine": machine(), "arch": runtime.arch, "results": records})
+    baseline = {}
+    if args.baseline:
+        for record in json.loads(open(args.baseline).read())["results"]:
+            baseline[(record["controller"], record["nx"], record["batch"], record["frame_skip"])] = record
+    records, rows = [], []
+    for controller, nx, batch, frame_skip, target in ROWS:
+        numpy_rate = _numpy_rate(nx, frame_skip, args.quick)
+        rate = _env_rate(controller, nx, batch, frame_skip, args.quick)
+        record = {"controller": controller, "nx": nx, "batch": batch, "frame_skip": frame_skip,
+                  "env_steps_per_s": rate, "plant_steps_per_s": rate * frame_skip, "numpy_env_steps_per_s": numpy_rate,
+                  "x_numpy_env": rate / numpy_rate, "target_env_steps_per_s": target}
+        if target is None:
+            loop = _loop_rate(nx, batch, args.quick)
+            record["loop_plant_steps_per_s"] = loop
+            record["target_env_steps_per_s"] = 0.9 * loop / frame_skip
+            record["of_loop_rate"] = rate * frame_skip / loop
+        records.append(record)
+        before = baseline.get((controller, nx, batch, frame_skip))
+        rows.append([controller, nx, batch, frame_skip, f"{rate:.3g}", f"{rate / numpy_rate:.0f}x",
+                     "-" if before is None else f"{before['env_steps_per_s']:.3g}",
+                     "-" if before is None else f"{before['x_numpy_env']:.0f}x",
+                     f"{record['target_env_steps_per_s']:.3g}" + ("" if target else " (loop / fs x 0.9)"),
+                     "yes" if rate >= record["target_env_steps_per_s"] else "no"])
+    load = os.getloadavg()
+    print(f"Env-steps/s, f64, Taichi {runtime.arch}; x numpy: against the one-plant numpy env at the same N and"
+          f" frame_skip, same run; load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}")
+    print_table(["controller", "N", "B", "frame_skip", "env-steps/s", "x numpy env", "baseline env-steps/s",
+                 "baseline x numpy", "target", "met"], rows)
+    path = write_json(args.out, {"benchmark": "env", "machine": machine(), "arch": runtime.arch,
+                                 "load_average": load, "results": records})
     print(f"wrote {path}")
 
 

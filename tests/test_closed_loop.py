@@ -27,9 +27,10 @@ def test_seed_scenario_reproduces_spec_figures(seed_run):
     assert logs.series("u_l2")[transient, 0] == pytest.approx(49.31, rel=0.01)
     assert logs.series("u_max")[transient, 0] == pytest.approx(148.6, rel=0.01)
     assert logs.series("lambda_err_l2")[transient, 0] == pytest.approx(17.71, rel=0.01)
-    assert summary["final_u_l2"][0] == pytest.approx(7.77e-4, rel=0.02)
-    assert summary["final_u_max"][0] == pytest.approx(1.24e-3, rel=0.02)
-    assert summary["final_lambda_err_l2"][0] == pytest.approx(28.13, rel=0.01)
+    # the digits the README prints: ||u||(0.5) = 7.763e-4, max |u| = 1.235e-3, ||lambda - lambda_hat|| = 28.13
+    assert summary["final_u_l2"][0] == pytest.approx(7.763e-4, abs=5e-8)
+    assert summary["final_u_max"][0] == pytest.approx(1.235e-3, abs=5e-7)
+    assert summary["final_lambda_err_l2"][0] == pytest.approx(28.13, abs=5e-3)
     assert logs.series("u_l2")[-1, 0] == pytest.approx(summary["final_u_l2"][0], rel=1e-12)
     assert np.nanmax(logs.lambda_hat) == pytest.approx(92, abs=1.5)  # the overshoot docs/math.md describes
     assert summary["diverged"] == [False]
@@ -145,7 +146,13 @@ def test_neural_plug_in_point_equals_fd():
                         update_every=5).run(200)
     fd = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="fd", update_every=5).run(200)
     assert len(calls) == 40 and calls[0] == (2, nx)
-    np.testing.assert_allclose(neural.final_u, fd.final_u, rtol=1e-12, atol=1e-12)
+    # a supplied kernel equal to the sweep's is read by the sweep's own row pass: the fd loop's bits
+    for name in ("final_u", "final_lambda_hat", "scalars", "u", "lambda_hat"):
+        np.testing.assert_array_equal(getattr(neural, name), getattr(fd, name), err_msg=name)
+    every_step = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="neural", kernel_function=tisim.solve_kernel).run(200)
+    swept = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam).run(200)  # swept on the fly, nothing stored
+    np.testing.assert_array_equal(every_step.final_u, swept.final_u)
+    np.testing.assert_array_equal(every_step.scalars, swept.scalars)
 
     def broken(lambda_hat):
         return np.zeros((2, nx, nx - 1))
@@ -155,12 +162,26 @@ def test_neural_plug_in_point_equals_fd():
 
 
 def test_reference_kernels_measure_the_backend_error():
-    fd = tisim.simulate("seed", grid={"t_end": 0.01}, kernel={"reference": True})
-    assert fd.summary["kernel_rel_l2_max"] == 0.0
+    """The kernel error is computed for every source (none is assumed to be its own reference): a
+    uniform 1% error reads 1%; a shifted estimate's error is what an independent numpy sweep and
+    norm give from the logged lambda_hat; frozen's grows from 0 as lambda_hat moves away."""
     lam = tisim.families.chebyshev(41, 9.0)
     scaled = ClosedLoop(tisim.Grid(41, dt=1e-4), lam, backend="neural", log_every=10,
                         kernel_function=lambda a: 1.01 * tisim.solve_kernel(a)).run(50, reference_kernels=True)
     np.testing.assert_allclose(scaled.kernel_error, 0.01, rtol=1e-9)
+    shifted = ClosedLoop(tisim.Grid(41, dt=1e-4), lam, backend="neural", log_every=10, scheme="seed",
+                         kernel_function=lambda a: tisim.solve_kernel(a + 2.0, "seed")).run(50, reference_kernels=True)
+    for entry, lambda_hat in enumerate(shifted.lambda_hat[:, 0]):
+        k, k_ref = reference.kernel_numpy(lambda_hat + 2.0, "seed"), reference.kernel_numpy(lambda_hat, "seed")
+        mask = np.tril(np.ones((41, 41), dtype=bool))
+        expected = np.sqrt(((k - k_ref)[mask] ** 2).sum() / (k_ref[mask] ** 2).sum())
+        assert shifted.kernel_error[entry, 0] == pytest.approx(expected, rel=1e-9)
+    fd = tisim.simulate("seed", grid={"t_end": 0.01}, kernel={"reference": True})
+    assert fd.summary["kernel_rel_l2_max"] == 0.0  # computed: the sweep against itself
+    frozen = tisim.simulate("seed", grid={"t_end": 0.01}, kernel={"backend": "frozen", "reference": True})
+    assert frozen.logs.kernel_error[0, 0] == 0.0 and frozen.summary["kernel_rel_l2_max"] == 0.0  # never adapts
+    exact = tisim.simulate("seed", grid={"t_end": 0.01}, kernel={"backend": "exact", "reference": True})
+    assert exact.summary["kernel_rel_l2_max"] == 0.0  # lambda_hat = lambda: the FD kernel of the estimate
 
 
 @pytest.mark.parametrize(
@@ -323,8 +344,20 @@ def test_perturbed_loop_with_eps_zero_is_the_fd_loop_bitwise(scheme, quadrature)
     stored = ClosedLoop(grid, lam, store_kernels=True, log_every=50, scheme=scheme, quadrature=quadrature).run(300)
     np.testing.assert_array_equal(logs.final_u, stored.final_u)
     np.testing.assert_array_equal(logs.scalars, stored.scalars)
-    lanes = ClosedLoop(grid, lam, log_every=50, scheme=scheme, quadrature=quadrature).run(300)  # the other fd path
-    np.testing.assert_allclose(stored.final_u, lanes.final_u, rtol=1e-12, atol=1e-13)
+    swept = ClosedLoop(grid, lam, log_every=50, scheme=scheme, quadrature=quadrature).run(300)  # nothing stored
+    for name in ("final_u", "final_lambda_hat", "scalars", "u", "lambda_hat"):
+        np.testing.assert_array_equal(logs.__dict__[name], swept.__dict__[name], err_msg=name)
+
+
+def test_a_loop_runs_twice_from_its_initial_state():
+    """run() starts from u0 and lambda_hat0 each time (it does not write into the loop's arrays)."""
+    lam = tisim.families.chebyshev(21, np.array([8.7, 9.3]))
+    for backend in ("fd", "exact"):
+        loop = ClosedLoop(tisim.Grid(21, dt=1e-4), lam, backend=backend)
+        before = loop.lambda_hat0.copy()
+        first, second = loop.run(60), loop.run(60)
+        np.testing.assert_array_equal(first.final_u, second.final_u)
+        np.testing.assert_array_equal(loop.lambda_hat0, before)
 
 
 def test_perturbation_is_the_kernel_it_says():

@@ -151,7 +151,9 @@ def test_neural_controller_takes_a_kernel_function():
                                      kernel_function=lambda lambda_hat: tisim.solve_kernel(lambda_hat))
     fd = ReactionDiffusionVectorEnv(2, scenario=scenario, frame_skip=10, controller="adaptive_fd")
     neural, reference = rollout(env, 4), rollout(fd, 4)
-    np.testing.assert_allclose(neural[0], reference[0], rtol=1e-5, atol=1e-5)
+    for a, b in zip(neural, reference, strict=True):  # the FD kernel supplied is the sweep's: the same bits
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(env.lambda_hat, fd.lambda_hat)
 
 
 def test_bad_input_is_one_clear_error():
@@ -174,6 +176,30 @@ def test_bad_input_is_one_clear_error():
     before = env.state.u.copy()
     env.step(np.array([[1e9], [-1e9]]))  # clipped to the bounds, not refused
     assert np.isfinite(env.state.u).all() and not np.array_equal(before, env.state.u)
+
+
+def test_an_environment_too_large_is_refused_before_anything_is_allocated():
+    import time
+
+    from tisim.errors import SizeError
+
+    start = time.perf_counter()
+    with pytest.raises(SizeError, match="num_envs"):
+        ReactionDiffusionVectorEnv(10**6, scenario="seed", frame_skip=100, controller="adaptive_neural",
+                                   kernel_function=tisim.solve_kernel)  # 10^6 stored 101 x 101 kernels
+    assert time.perf_counter() - start < 2.0  # refused from the configuration, not after drawing 10^6 plants
+
+
+def test_a_closed_environment_says_so():
+    from tisim.errors import TisimError
+
+    env = make(2)
+    env.reset(seed=0)
+    env.close()
+    with pytest.raises(TisimError, match="closed"):
+        env.step(np.zeros((2, 1)))
+    with pytest.raises(TisimError, match="closed"):
+        env.reset(seed=0)
 
 
 def test_sb3_adapter_resets_in_the_same_step():

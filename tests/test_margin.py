@@ -42,12 +42,37 @@ def test_margin_report_and_bisection_boundary(tiny_model, tmp_path):
     # the boundary is real: at eps_crit the plant regulates, at the next grid value above it does not
     config = resolve(margin.margin_scenario("chebyshev", 1, nx=21, dt=1e-4))
     crit = report["families"]["chebyshev"]["shapes"]["uniform"]["eps_crit"]["0.5"]
-    above = min(e for e in list(margin.GRID) + [np.inf] if e > crit * 1.0001)
+    # a uniform error (1 + eps) k regulates for small eps and not for eps = 10: the boundary is inside the grid
+    assert margin.GRID[0] <= crit < margin.GRID[-1]
+    above = min(e for e in margin.GRID if e > crit * 1.0001)  # the next value tried above eps_crit
     shapes, plants = np.zeros(2, dtype=int), np.zeros(2, dtype=int)
     fields = np.zeros((2, 21, 21))
-    if np.isfinite(above):
-        ok = margin._regulated(config, shapes, np.array([crit, above]), fields, plants)
-        assert ok.tolist() == [True, False] or crit == 0.0
+    ok = margin._regulated(config, shapes, np.array([crit, above]), fields, plants)
+    assert ok.tolist() == [True, False]
+
+
+def test_sweep_counts_kernel_failed_plants():
+    """A plant stopped because its kernel is not finite is counted as kernel_failed (sweep.json and the
+    table), not as 'diverged 0%, regulated 0%'."""
+    import tisim
+    from tisim.experiments import sweep
+    from tisim.loop.closed_loop import ClosedLoop
+
+    nx = 21
+    lam = tisim.families.chebyshev(nx, np.array([8.7, 9.0, 9.3]))
+
+    def kernels(lambda_hat):
+        k = tisim.solve_kernel(lambda_hat)
+        k[1] = np.nan
+        return k
+
+    with pytest.warns(RuntimeWarning, match="kernel_failed"):
+        logs = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="neural", kernel_function=kernels).run(100)
+    final = [None if failed else 1e-3 for failed in logs.kernel_failed]
+    figures = sweep._figures(np.arange(3), final, logs.diverged, logs.series("u_l2")[0], None, logs.kernel_failed)
+    entry = sweep._sweep_entry(figures, 1.0, 100)
+    assert entry["kernel_failed"] == 1 and entry["kernel_failed_fraction"] == pytest.approx(1 / 3)
+    assert entry["diverged_fraction"] == 0.0 and entry["regulated_fraction"] == pytest.approx(2 / 3)
 
 
 def test_margin_refuses_bad_arguments(tiny_model, tmp_path):

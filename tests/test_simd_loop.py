@@ -135,7 +135,9 @@ def test_the_lane_field_grows_and_old_loops_still_run():
     big = _loop(9, width * (nodes // 9) + width, "seed", "seed")  # one group more than the field holds
     grown = big.run(20)
     assert group.lane_field("nodes", runtime().precision, width, 1, len(group.COMPONENTS))[1] > nodes
-    np.testing.assert_array_equal(grown.final_u[:5], small.run(20).final_u)
+    first = ClosedLoop(big.grid, big.lam[:5], lambda_hat0=25.0, u0=big.u0[:5], gain=50.0, scheme="seed",
+                       quadrature="seed", log_every=25).run(20)  # its first plants, alone in the old field
+    np.testing.assert_array_equal(grown.final_u[:5], first.final_u)
     _assert_same(before, small.run(50))
 
 

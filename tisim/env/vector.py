@@ -40,15 +40,28 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from ..core.backend import ensure_initialized
-from ..errors import InputError
+from ..core.resources import require_memory
+from ..errors import InputError, TisimError
+from ..loop.closed_loop import loop_memory_per_plant
 from ..loop.scenario import resolve, steps_of
 from ..loop.simulate import build_loop
+from ..loop.sources import source_of
 from .episodes import episode_lambdas
 
-__all__ = ["CONTROLLERS", "ReactionDiffusionVectorEnv", "autoreset_mode_of"]
+__all__ = ["CONTROLLERS", "ReactionDiffusionVectorEnv", "autoreset_mode_of", "env_memory_estimate"]
 
 #: Controller name -> the closed loop's kernel backend.
 CONTROLLERS = {"none": "open", "adaptive_fd": "fd", "adaptive_neural": "neural", "exact": "exact"}
+
+
+def env_memory_estimate(config: dict, num_envs: int) -> int:
+    """Bytes ``num_envs`` slots of a resolved scenario allocate: the loop's state, lane fields and
+    stored kernels (:func:`tisim.loop.closed_loop.loop_memory_per_plant`, no logs), the true and
+    reset lambdas, the observation and the per-slot bookkeeping, from the configuration alone."""
+    nx, kernel = config["grid"]["nx"], config["kernel"]
+    source = source_of(kernel["backend"], update_every=kernel["update_every"], estimate=True)
+    loop = loop_memory_per_plant(nx, 1, stored_bytes=source.memory_per_plant(nx), field_fraction=0.0)
+    return num_envs * (loop + 8 * 4 * nx + 4 * nx + 64)
 
 
 def autoreset_mode_of(value) -> AutoresetMode:
@@ -95,6 +108,8 @@ class ReactionDiffusionVectorEnv(VectorEnv):
                              f"(grid.t_end / grid.dt)")
         self.episode_steps = steps // self.frame_skip
         self.dt_control = self.frame_skip * config["grid"]["dt"]
+        require_memory(env_memory_estimate(config, self.num_envs), f"an environment of {self.num_envs} plant(s)",
+                       "lower num_envs (or run several environments one after another)")
         ensure_initialized()
         loop, _, _ = build_loop(config, kernel_function, log_every=steps or 1, field_plants=0)
         self.loop, self.state = loop, loop.start()
@@ -121,12 +136,11 @@ class ReactionDiffusionVectorEnv(VectorEnv):
     def _configure(scenario, plants, overrides, controller, model, kernel_function) -> dict:
         """The resolved scenario with the controller's backend (and the model directory for neural)."""
         config = resolve(scenario, plants=plants, overrides=overrides)
-        backend = CONTROLLERS[controller]
-        if backend == "neural":
+        if controller == "adaptive_neural":
             config["kernel"]["model"] = model or config["kernel"]["model"]
             if kernel_function is None and not config["kernel"]["model"]:
                 raise InputError("controller 'adaptive_neural' needs model= (a model directory) or kernel_function=")
-        config["kernel"]["backend"] = backend
+        config["kernel"]["backend"] = CONTROLLERS[controller]
         return config
 
     @staticmethod
@@ -157,6 +171,7 @@ class ReactionDiffusionVectorEnv(VectorEnv):
         (each reset slot starts its next episode; the first reset uses the scenario's ``plant.seed``).
         ``info["lam"]`` (B, N) holds the true lambda of the reset slots (mask ``info["_lam"]``).
         """
+        self._check_open("reset")
         super().reset(seed=seed if isinstance(seed, (int, np.integer)) else None)
         mask = np.ones(self.num_envs, dtype=bool)
         if options and "reset_mask" in options:
@@ -177,6 +192,7 @@ class ReactionDiffusionVectorEnv(VectorEnv):
 
     def step(self, actions):
         """Advance every slot ``frame_skip`` plant steps with its action held; the gymnasium 5-tuple."""
+        self._check_open("step")
         if not self._started:
             raise gymnasium.error.ResetNeeded("call reset() before step()")
         values = self._check_actions(actions)
@@ -212,6 +228,10 @@ class ReactionDiffusionVectorEnv(VectorEnv):
 
     def close_extras(self, **kwargs) -> None:
         self.state = None
+
+    def _check_open(self, call: str) -> None:
+        if self.state is None:
+            raise TisimError(f"{call}() on a closed environment: make a new ReactionDiffusionVectorEnv")
 
     # ---- internals ---------------------------------------------------------------------------------
 

@@ -92,13 +92,16 @@ def run_sweep(model: str | Path, out_dir: str | Path = "runs/sweep", *, plants: 
     lines = ["# tisim sweep", "", f"{plants} unseen plants to t = {t_end} on N = {nx}; neural kernel refreshed every"
              f" {neural_update_every} steps; regulated means final ||u|| < 1% of the initial; the kernel error is"
              " each plant's mean relative L2 error along its trajectory (every 1000 steps)", "",
-             "| family / kernel | plants | regulated | diverged | final ||u|| p10 / p50 / p90 | kernel rel. L2 p50 / p90 / max | wall s |",
-             "|---|---|---|---|---|---|---|"]
+             "| family / kernel | plants | regulated | diverged | kernel failed | final ||u|| p10 / p50 / p90 |"
+             " kernel rel. L2 p50 / p90 / max | wall s |",
+             "|---|---|---|---|---|---|---|---|"]
     for key, e in report["results"].items():
         q = e["final_u_l2_quantiles"]
         k = e.get("kernel_rel_l2_quantiles")
         kernel = f"{k['0.5']:.2%} / {k['0.9']:.2%} / {e['kernel_rel_l2_max']:.2%}" if k else "-"
+        failed = e.get("kernel_failed_fraction")  # absent in a sweep.json from before the count
         lines.append(f"| {key} | {e['plants']} | {e['regulated_fraction']:.1%} | {e['diverged_fraction']:.1%} | "
+                     f"{'-' if failed is None else format(failed, '.1%')} | "
                      f"{fmt(q['0.1'], '.3g')} / {fmt(q['0.5'], '.3g')} / {fmt(q['0.9'], '.3g')} | {kernel} | {e['wall_s']:.1f} |")
     (out / "report.md").write_text("\n".join(lines) + "\n")
     return report
@@ -110,7 +113,7 @@ def _run(sections: dict, executor) -> tuple[dict, dict, object]:
     if executor is None:
         run = simulate("seed", **sections)
         figures = _figures(np.arange(run.summary["plants"]), run.summary["final_u_l2"], run.logs.diverged,
-                           run.logs.series("u_l2")[0], run.logs.kernel_error)
+                           run.logs.series("u_l2")[0], run.logs.kernel_error, run.logs.kernel_failed)
         return _sweep_entry(figures, run.summary["wall_s"], run.summary["steps"]), figures, \
             lambda path, plant: _record(run, path, plant)
     config = resolve("seed", overrides=sections)  # what simulate() resolves
@@ -127,11 +130,13 @@ def _run(sections: dict, executor) -> tuple[dict, dict, object]:
     return _sweep_entry(figures, time.perf_counter() - start, steps_of(config)), figures, record
 
 
-def _figures(plants, final_u_l2, diverged, initial_u_l2, kernel_error) -> dict:
-    """Per-plant figures of a run: final ||u|| (NaN where stopped), diverged, initial ||u||, kernel error (L, B)."""
+def _figures(plants, final_u_l2, diverged, initial_u_l2, kernel_error, kernel_failed) -> dict:
+    """Per-plant figures of a run: final ||u|| (NaN where stopped), diverged, kernel_failed (stopped
+    because the kernel was not finite), initial ||u||, kernel error (L, B)."""
     return {"plant": np.asarray(plants, dtype=np.int64),
             "final_u_l2": np.array([np.nan if v is None else v for v in final_u_l2], dtype=np.float64),
-            "diverged": np.asarray(diverged, dtype=bool), "initial_u_l2": np.asarray(initial_u_l2, dtype=np.float64),
+            "diverged": np.asarray(diverged, dtype=bool), "kernel_failed": np.asarray(kernel_failed, dtype=bool),
+            "initial_u_l2": np.asarray(initial_u_l2, dtype=np.float64),
             "kernel_rel_l2": (np.full((0, len(plants)), np.nan) if kernel_error is None
                               else np.asarray(kernel_error, dtype=np.float64))}
 
@@ -148,7 +153,7 @@ def shard_figures(config: dict, plants: np.ndarray) -> dict:
     logs = _shard_run(config, plants).logs
     stopped = logs.diverged | logs.kernel_failed
     final = [None if s or not np.isfinite(v) else float(v) for v, s in zip(l2_norm(logs.final_u), stopped, strict=True)]
-    return _figures(plants, final, logs.diverged, logs.series("u_l2")[0], logs.kernel_error)
+    return _figures(plants, final, logs.diverged, logs.series("u_l2")[0], logs.kernel_error, logs.kernel_failed)
 
 
 class _Shifted:
@@ -197,6 +202,8 @@ def _sweep_entry(figures: dict, wall_s: float, steps: int) -> dict:
     entry = {"plants": plants, "wall_s": wall_s, "plant_steps_per_s": plants * steps / wall_s if wall_s > 0 else None,
              "regulated_fraction": float(regulated.mean()),
              "diverged_fraction": float(np.mean(figures["diverged"])),
+             "kernel_failed": int(np.sum(figures["kernel_failed"])),
+             "kernel_failed_fraction": float(np.mean(figures["kernel_failed"])),
              "final_u_l2_quantiles": quantiles(final) or {str(q): None for q in (0.1, 0.5, 0.9)},
              "worst_plant": int(np.argmax(final))}
     errors = figures["kernel_rel_l2"]
