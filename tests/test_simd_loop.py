@@ -181,3 +181,24 @@ def test_persistent_stepping_with_boundary_inputs_is_the_same_in_every_layout():
             np.testing.assert_array_equal(u_a, u_b)
             np.testing.assert_array_equal(lh_a, lh_b)
             np.testing.assert_array_equal(s_a, s_b)
+
+
+def test_an_open_loop_in_short_chunks_is_the_same_on_its_own_state():
+    """Without a kernel, chunks of fewer than DIRECT_STEPS_BELOW steps run plant by plant on the state
+    itself (not in the lanes): one step at a time gives the bits of the whole run in one launch, a
+    boundary input and a diverging plant included."""
+    from tisim.loop.step import DIRECT_STEPS_BELOW
+
+    nx = 21
+    lam = tisim.families.chebyshev(nx, np.linspace(8.6, 9.4, 11))
+    lam[4] = 3000.0
+    states = []
+    for chunk in (1, 3 * DIRECT_STEPS_BELOW):
+        state = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="open", divergence_bound=1e6).start()
+        state.inputs[:] = np.linspace(-2.0, 2.0, 11)
+        for _ in range(72 // chunk):
+            state.advance(chunk)
+        states.append((state.u.copy(), state.stopped.copy()))
+    assert states[0][1][4] and not states[0][1][3]
+    for a, b in zip(*states, strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -112,7 +112,7 @@ class ReactionDiffusionVectorEnv(VectorEnv):
                        "lower num_envs (or run several environments one after another)")
         ensure_initialized()
         loop, _, _ = build_loop(config, kernel_function, log_every=steps or 1, field_plants=0)
-        self.loop, self.state = loop, loop.start()
+        self.loop, self.state = loop, loop.start(outputs=True)
         nx = loop.grid.nx
         self.dx, self.bound = loop.grid.dx, loop.divergence_bound
         self.sensors = None if sensors is None else self._check_sensors(sensors, nx)
@@ -129,8 +129,10 @@ class ReactionDiffusionVectorEnv(VectorEnv):
         self._episodes = np.full(batch, -1, dtype=np.int64)  # the episode each slot runs (-1: none yet)
         self._elapsed = np.zeros(batch, dtype=np.int64)
         self._pending = np.zeros(batch, dtype=bool)  # NEXT_STEP: done last call, reset by this one
-        self._actions = np.zeros(batch, dtype=loop.lam.dtype)
         self._started = False
+        # what every step's launch reads besides the state: the observed nodes and (cost, dt_control, bound)
+        self._sensors = (np.arange(nx) if self.sensors is None else self.sensors).astype(np.int32)
+        self._env_params = np.array([self.control_cost, self.dt_control, self.bound], dtype=loop.lam.dtype)
 
     @staticmethod
     def _configure(scenario, plants, overrides, controller, model, kernel_function) -> dict:
@@ -195,16 +197,14 @@ class ReactionDiffusionVectorEnv(VectorEnv):
         self._check_open("step")
         if not self._started:
             raise gymnasium.error.ResetNeeded("call reset() before step()")
-        values = self._check_actions(actions)
         state, pending = self.state, self._pending
-        np.copyto(state.inputs, values)
-        state.advance(self.frame_skip)
-        u = state.u
-        observations = self._observe()
-        rewards = self._rewards(u)
-        terminated = state.stopped
-        if terminated.any():
-            self._clip_terminal(observations, rewards, terminated)
+        self._check_actions(actions, state.inputs)
+        # the outputs are the caller's (a learner keeps them): fresh, unfilled; the launch writes each once
+        observations = np.empty((self.num_envs, len(self._sensors)), dtype=np.float32)
+        rewards = np.empty(self.num_envs, dtype=self._env_params.dtype)
+        done = np.empty(self.num_envs, dtype=np.uint8)
+        state.advance(self.frame_skip, (observations, rewards, done, self._sensors, self._env_params))
+        terminated = done.view(bool)
         self._elapsed += 1
         truncated = (self._elapsed >= self.episode_steps) & ~terminated
         info: dict = {}
@@ -250,20 +250,22 @@ class ReactionDiffusionVectorEnv(VectorEnv):
         """(B,) the episode number each slot is running (under its seed)."""
         return self._episodes.copy()
 
-    def _check_actions(self, actions) -> np.ndarray:
-        try:
-            values = np.asarray(actions, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise InputError(f"actions must be numbers, shape ({self.num_envs}, 1), got {type(actions).__name__}") \
-                from None
+    def _check_actions(self, actions, out: np.ndarray) -> None:
+        """The actions, checked and clipped to the bounds, into ``out`` (B,) (no copy of a float array)."""
+        values = actions
+        if not (isinstance(actions, np.ndarray) and actions.dtype.kind == "f"):
+            try:
+                values = np.asarray(actions, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise InputError(f"actions must be numbers, shape ({self.num_envs}, 1), got"
+                                 f" {type(actions).__name__}") from None
         if values.shape not in ((self.num_envs, 1), (self.num_envs,)):
             raise InputError(f"actions must have shape ({self.num_envs}, 1) (or ({self.num_envs},)), got {values.shape}")
         values = values.reshape(self.num_envs)
-        if not np.isfinite(values).all():
-            bad = np.flatnonzero(~np.isfinite(values))
+        if not np.isfinite(np.add.reduce(values, dtype=np.float64)) and not np.isfinite(values).all():
+            bad = np.flatnonzero(~np.isfinite(values))  # (a float64 sum overflows only for finite actions near 1e308)
             raise InputError(f"actions must be finite; slot(s) {bad.tolist()[:10]} got {values[bad].tolist()[:10]}")
-        np.clip(values, self._low, self._high, out=self._actions)
-        return self._actions
+        np.clip(values, self._low, self._high, out=out)
 
     def _reset_slots(self, slots: np.ndarray) -> dict:
         """Start the next episode of ``slots`` (a fresh lambda each); returns the info with their lambda."""
@@ -282,17 +284,3 @@ class ReactionDiffusionVectorEnv(VectorEnv):
     def _observe(self, slots=None) -> np.ndarray:
         u = self.state.u if slots is None else self.state.u[slots]
         return (u if self.sensors is None else u[:, self.sensors]).astype(np.float32)
-
-    def _rewards(self, u: np.ndarray) -> np.ndarray:
-        energy = np.einsum("ij,ij->i", u, u) * self.dx
-        if self.control_cost:
-            boundary = u[:, -1]
-            energy += self.control_cost * boundary * boundary
-        return -energy * self.dt_control
-
-    def _clip_terminal(self, observations: np.ndarray, rewards: np.ndarray, terminated: np.ndarray) -> None:
-        """The terminal observation and reward of a diverged slot, clipped to the divergence bound (NaN as the bound)."""
-        slots = np.flatnonzero(terminated)
-        u = np.clip(np.nan_to_num(self.state.u[slots], nan=self.bound), -self.bound, self.bound)
-        observations[slots] = (u if self.sensors is None else u[:, self.sensors]).astype(np.float32)
-        rewards[slots] = self._rewards(u)

@@ -7,6 +7,7 @@ step of the chunk) and compiles one per (scheme, quadrature, kernel mode, precis
 layout): :class:`ChunkKernel`.
 """
 
+import numpy as np
 import taichi as ti
 
 from ..core import backend
@@ -92,7 +93,9 @@ def _make_kernel(scheme: int, quadrature: int, mode: int, lay: GroupLayout) -> V
                 fparams: ti.types.ndarray(ndim=1), iparams: ti.types.ndarray(ndim=1),
                 status: ti.types.ndarray(ndim=1), log_scalars: ti.types.ndarray(ndim=1),
                 log_u: ti.types.ndarray(ndim=1), log_lambda_hat: ti.types.ndarray(ndim=1),
-                inputs: ti.types.ndarray(ndim=1)):
+                inputs: ti.types.ndarray(ndim=1), obs: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                reward: ti.types.ndarray(ndim=1), done: ti.types.ndarray(dtype=ti.u8, ndim=1),
+                sensors: ti.types.ndarray(dtype=ti.i32, ndim=1), env_params: ti.types.ndarray(ndim=1)):
             # Parallel over groups, each thread running its group through every step of the chunk
             # (spread on the CPU: tisim.core.spread); one group runs serialised.
             batch, n = u.shape[0], u.shape[1]
@@ -102,14 +105,15 @@ def _make_kernel(scheme: int, quadrature: int, mode: int, lay: GroupLayout) -> V
                 ti.loop_config(serialize=True)
                 for g in range(groups):
                     advance_group(lay, g, n, dx, fparams, iparams, u, lam, lambda_hat, kernels, phi, perturb, status,
-                                  log_scalars, log_u, log_lambda_hat, inputs, batch, groups, scheme, quadrature, mode)
+                                  log_scalars, log_u, log_lambda_hat, inputs, (obs, reward, done, sensors, env_params),
+                                  batch, groups, scheme, quadrature, mode)
             else:
                 spread = spread_factor(groups)
                 for task in range(groups * spread):
                     if task % spread == 0:
                         advance_group(lay, task // spread, n, dx, fparams, iparams, u, lam, lambda_hat, kernels, phi,
-                                      perturb, status, log_scalars, log_u, log_lambda_hat, inputs, batch, groups,
-                                      scheme, quadrature, mode)
+                                      perturb, status, log_scalars, log_u, log_lambda_hat, inputs,
+                                      (obs, reward, done, sensors, env_params), batch, groups, scheme, quadrature, mode)
 
         return run
 
@@ -119,22 +123,24 @@ def _make_kernel(scheme: int, quadrature: int, mode: int, lay: GroupLayout) -> V
 class ChunkKernel:
     """The chunk kernel for one (scheme, quadrature, kernel mode), called as
     ``kernel(batch, u, lam, lambda_hat, kernels, phi, perturb, fparams, iparams, status, log_scalars,
-    log_u, log_lambda_hat, inputs)`` (``kernels``, ``phi`` (B, N, N) and ``perturb`` (B, 2) are
+    log_u, log_lambda_hat, inputs[, obs, reward, done, sensors, env_params])`` (the last five for a
+    kernel built with ``outputs=True``: the environment's, :func:`tisim.loop.step.env_outputs`) (``kernels``, ``phi`` (B, N, N) and ``perturb`` (B, 2) are
     read only by the modes that store or perturb a kernel; pass (1, 1, 1) / (1, 2) arrays
     otherwise).  The lane fields and the compiled kernel are looked up at each call, so a field
     grown for a larger loop in between is picked up.  ``layout``: "gpu" or "cpu" forces that
     layout on any arch (the tests run CUDA's on the CPU); ``lanes`` forces the plants per group;
     defaults: the arch's own (:func:`group_lanes`)."""
 
-    def __init__(self, scheme: int, quadrature: int, mode: int, layout=None, lanes=None) -> None:
+    def __init__(self, scheme: int, quadrature: int, mode: int, layout=None, lanes=None, outputs: bool = False) -> None:
         if layout not in (None, "cpu", "gpu"):
             raise ValueError(f"layout must be 'cpu', 'gpu' or None, got {layout!r}")
         if not 0 <= mode < len(KERNEL_MODES):
             raise ValueError(f"mode must be one of {list(range(len(KERNEL_MODES)))}, got {mode!r}")
         self.scheme, self.quadrature, self.mode, self.layout, self.lanes = scheme, quadrature, mode, layout, lanes
+        self.outputs = bool(outputs)
 
     def __call__(self, batch, u, lam, lambda_hat, kernels, phi, perturb, fparams, iparams, status, log_scalars,
-                 log_u, log_lambda_hat, inputs) -> None:
+                 log_u, log_lambda_hat, inputs, *outputs) -> None:
         runtime = backend.ensure_initialized()
         gpu = runtime.arch == "cuda" if self.layout is None else self.layout == "gpu"
         width = self.lanes or group_lanes(runtime.precision, "cuda" if gpu else "cpu", batch)
@@ -148,13 +154,16 @@ class ChunkKernel:
             components = 2 if self.mode == PERTURBED else 1
             stored, kernel_capacity = lane_field("kernels", runtime.precision, width, groups * n * n, components, gpu)
         key = (backend.generation(), self.scheme, self.quadrature, self.mode, runtime.precision, width, gpu, capacity,
-               kernel_capacity)
+               kernel_capacity, self.outputs)
         kernel = _KERNELS.get(key)
         if kernel is None:
-            lay = GroupLayout(field, stored, width, runtime.precision, gpu)
+            lay = GroupLayout(field, stored, width, runtime.precision, gpu, self.outputs)
             kernel = _KERNELS[key] = _make_kernel(self.scheme, self.quadrature, self.mode, lay)
+        if self.outputs != bool(outputs):
+            raise ValueError("a kernel built with outputs=True takes (obs, reward, done, sensors, env_params), and only it")
         kernel(groups, u, lam, lambda_hat, kernels, phi, perturb, fparams, iparams, status, log_scalars, log_u,
-               log_lambda_hat, inputs)
+               log_lambda_hat, inputs, *(outputs or _NO_OUTPUTS))
 
 
+_NO_OUTPUTS = (np.zeros((1, 1), np.float32), np.zeros(1), np.zeros(1, np.uint8), np.zeros(1, np.int32), np.zeros(3))
 _STORING = tuple(KERNEL_MODES.index(name) for name in ("periodic", "read", "perturbed"))

@@ -23,11 +23,11 @@ _ROW = (_R0, _R1)  # kernel row i sits in _ROW[i % 2]: row i + 1 overwrites row 
 class GroupLayout:
     """What the group functions know at compile time: the lane field (``[node, component]``), the
     stored-kernel field (``[cell, 0]`` the kernel, ``[cell, 1]`` a perturbed loop's phi; None where
-    the mode stores nothing), plants per group (``lanes``), their vector type and the layout
-    (``gpu``: component-major)."""
+    the mode stores nothing), plants per group (``lanes``), their vector type, the layout
+    (``gpu``: component-major) and whether the launch writes the environment's outputs."""
 
-    def __init__(self, field, kernels, lanes: int, precision: str, gpu: bool) -> None:
-        self.field, self.kernels, self.lanes, self.gpu = field, kernels, lanes, gpu
+    def __init__(self, field, kernels, lanes: int, precision: str, gpu: bool, outputs: bool = False) -> None:
+        self.field, self.kernels, self.lanes, self.gpu, self.outputs = field, kernels, lanes, gpu, outputs
         self.vec = ti.types.vector(lanes, ti.f64 if precision == "f64" else ti.f32)
 
 

@@ -58,7 +58,8 @@ class RunState:
     """The arrays of one run: state, stored kernels, parameters, status and logs, allocated once;
     :meth:`launch` runs the chunk kernel on them."""
 
-    def __init__(self, loop: ClosedLoop, steps: int, *, layout: str | None = None, lanes: int | None = None) -> None:
+    def __init__(self, loop: ClosedLoop, steps: int, *, layout: str | None = None, lanes: int | None = None,
+                 outputs: bool = False) -> None:
         batch, n, dtype, source = loop.batch, loop.grid.nx, loop.dtype, loop.source
         self.batch, self.nx, self.field_plants, self.log_every = batch, n, loop.field_plants, loop.log_every
         self.entries = steps // loop.log_every + 1
@@ -87,7 +88,8 @@ class RunState:
         ints = {"log_every": loop.log_every, "adapt": int(source.adapts), "control": int(source.controls),
                 "field_plants": loop.field_plants, "update_every": source.every}
         self.iparams = np.array([ints.get(name, 0) for name in INT_PARAMS], dtype=np.int32)
-        self.kernel = ChunkKernel(loop.scheme_id, loop.quadrature_id, source.mode, layout=layout, lanes=lanes)
+        self.kernel = ChunkKernel(loop.scheme_id, loop.quadrature_id, source.mode, layout=layout, lanes=lanes,
+                                  outputs=outputs)
 
     @property
     def stopped(self) -> np.ndarray:
@@ -98,12 +100,12 @@ class RunState:
         for name, value in (("n0", n0), ("n1", n1), ("final", int(final))):
             self.iparams[INT_PARAMS.index(name)] = value
 
-    def launch(self, lam: np.ndarray | None = None) -> None:
+    def launch(self, lam: np.ndarray | None = None, outputs: tuple = ()) -> None:
         """One launch of the chunk kernel over the steps :meth:`set_chunk` set (``lam``: the true
-        lambda, default the loop's)."""
+        lambda, default the loop's; ``outputs``: the environment's arrays, for a state built with them)."""
         self.kernel(self.batch, self.u, self.lam if lam is None else lam, self.lambda_hat, self.kernels, self.phi,
                     self.perturb, self.fparams, self.iparams, self.status, self.log_scalars, self.log_u,
-                    self.log_lambda_hat, self.inputs)
+                    self.log_lambda_hat, self.inputs, *outputs)
 
     def stop_failed(self, bad: np.ndarray, step: int, name: str) -> None:
         """Stop and flag the plants ``bad`` whose kernel is not finite; the others go on."""
@@ -148,7 +150,9 @@ class LoopState:
 
     Kernel updates (``update_every``) fall on multiples of ``update_every`` of :attr:`step`, the
     steps advanced since :meth:`ClosedLoop.start`; a reset plant gets its source's kernel for
-    its initial estimate at once.
+    its initial estimate at once.  Built with ``outputs=True`` (the environment), every
+    :meth:`advance` also writes each plant's observation, reward and stopped flag in the same
+    launch (:func:`tisim.loop.step.env_outputs`).
     """
 
     def __init__(self, loop: ClosedLoop, **layout) -> None:
@@ -172,8 +176,10 @@ class LoopState:
         """(B,) bool: the stopped plants whose kernel was not finite."""
         return self._run.kernel_failed.copy()
 
-    def advance(self, steps: int) -> None:
-        """Advance every running plant by ``steps`` steps (one launch, or one per host kernel refresh)."""
+    def advance(self, steps: int, outputs: tuple = ()) -> None:
+        """Advance every running plant by ``steps`` steps (one launch, or one per host kernel refresh);
+        ``outputs`` = (obs (B, S) float32, reward (B,), done (B,) uint8, sensors (S,) int32,
+        env_params (control_cost, dt_control, bound)) for a state built with ``outputs=True``."""
         if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
             raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
         loop, run, source = self.loop, self._run, self.loop.source
@@ -188,7 +194,7 @@ class LoopState:
                 chunk_end = min(end, (self.step // every + 1) * every)
             phase = self.step % every  # the kernel only needs the step modulo update_every (no logs)
             run.set_chunk(phase, phase + chunk_end - self.step, final=False)
-            run.launch(self.lam)
+            run.launch(self.lam, outputs)
             self.step = chunk_end
 
     def reset_plants(self, plants, lam=None) -> None:

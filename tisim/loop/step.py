@@ -41,6 +41,7 @@ k(x, 0) = 0 (it would only meet u(0) at t = 0: u_0 = 0 from the first step on).
 import taichi as ti
 
 from ..core.kernel import factor_of
+from ..core.plant import ftcs_interior
 from ..core.transforms import forward_weight
 from .rows import (
     _A,
@@ -83,6 +84,11 @@ _IP = {name: INT_PARAMS.index(name) for name in INT_PARAMS}
 KERNEL_MODES = ("swept", "periodic", "read", "perturbed", "absent")
 SWEPT, PERIODIC, READ, PERTURBED, ABSENT = range(len(KERNEL_MODES))
 _STORED = (PERIODIC, READ, PERTURBED)
+
+#: Without a kernel, chunks shorter than this run on the state itself, not in the lanes (measured at
+#: B = 4096, N = 101: one step in the lanes costs about 3x the plant-by-plant step in copies; from
+#: about 8 steps on, the vector FTCS step wins).
+DIRECT_STEPS_BELOW = 8
 
 @ti.func
 def update_law(lay: ti.template(), p, n, dx, dt, gain, bar, last, w_last, w2, quadrature: ti.template()):
@@ -180,7 +186,7 @@ def log_state(lay: ti.template(), p, g, entry, n, dx, gain, status: ti.template(
     w2 *= dx
     boundary = L[nd(lay, p, n - 1), _U]
     fields = 0
-    for k in range(lay.lanes):
+    for k in ti.static(range(lay.lanes)):
         b = g * lay.lanes + k
         if b < batch:
             if status[2 * b] == 0:
@@ -196,7 +202,7 @@ def log_state(lay: ti.template(), p, g, entry, n, dx, gain, status: ti.template(
     if fields > 0:
         for j in range(n):
             u, lambda_hat = L[nd(lay, p, j), _U], L[nd(lay, p, j), _LH]
-            for k in range(lay.lanes):
+            for k in ti.static(range(lay.lanes)):
                 b = g * lay.lanes + k
                 if b < field_plants:
                     if status[2 * b] == 0:
@@ -207,36 +213,41 @@ def log_state(lay: ti.template(), p, g, entry, n, dx, gain, status: ti.template(
 
 @ti.func
 def load_group(lay: ti.template(), p, g, n, dx, u: ti.template(), lam: ti.template(), lambda_hat: ti.template(),
-               kernels: ti.template(), phi: ti.template(), status: ti.template(), batch, mode: ti.template()):
+               kernels: ti.template(), phi: ti.template(), status: ti.template(), batch, logging, mode: ti.template()):
     """The group's running plants into the lanes (absent and stopped ones as zeros), with the first
     rows' factors and zeroed A, and (stored modes) their kernels' triangles (and a perturbed loop's
-    phi); returns how many run."""
+    phi); returns how many run.  Without a kernel only u and lambda are loaded (and lambda_hat for
+    the logs): a launch of a few steps is bound by these copies."""
     L = ti.static(lay.field)
     alive = 0
-    for k in range(lay.lanes):
+    for k in ti.static(range(lay.lanes)):
         b = g * lay.lanes + k
         if b < batch:
             if status[2 * b] == 0:
                 alive += 1
+    estimate = ti.static(mode != ABSENT) or logging
     for j in range(n):
         vu, vlam, vlh = lay.vec(0.0), lay.vec(0.0), lay.vec(0.0)
-        for k in range(lay.lanes):
+        for k in ti.static(range(lay.lanes)):
             b = g * lay.lanes + k
             if b < batch:
                 if status[2 * b] == 0:
                     vu[k] = u[b, j]
                     vlam[k] = lam[b, j]
-                    vlh[k] = lambda_hat[b, j]
+                    if estimate:
+                        vlh[k] = lambda_hat[b, j]
         L[nd(lay, p, j), _U] = vu
         L[nd(lay, p, j), _LAM] = vlam
-        L[nd(lay, p, j), _LH] = vlh
-        L[nd(lay, p, j), _F] = factor_of(vlh, dx)
-        L[nd(lay, p, j), _A] = lay.vec(0.0)
+        if estimate:
+            L[nd(lay, p, j), _LH] = vlh
+        if ti.static(mode != ABSENT):  # no rows: no factors, no adjoint
+            L[nd(lay, p, j), _F] = factor_of(vlh, dx)
+            L[nd(lay, p, j), _A] = lay.vec(0.0)
     if ti.static(mode in _STORED):
         for i in range(n):
             for j in range(i + 1):
                 vk, vphi = lay.vec(0.0), lay.vec(0.0)
-                for k in range(lay.lanes):
+                for k in ti.static(range(lay.lanes)):
                     b = g * lay.lanes + k
                     if b < batch:
                         if status[2 * b] == 0:
@@ -257,7 +268,8 @@ def store_plant(lay: ti.template(), p, k, b, n, u: ti.template(), lambda_hat: ti
     L = ti.static(lay.field)
     for j in range(n):
         u[b, j] = L[nd(lay, p, j), _U][k]
-        lambda_hat[b, j] = L[nd(lay, p, j), _LH][k]
+        if ti.static(mode != ABSENT):  # an open loop does not adapt
+            lambda_hat[b, j] = L[nd(lay, p, j), _LH][k]
         if clear:  # a zero plant: lambda_hat = 0, factor 1, so every value it computes is 0
             L[nd(lay, p, j), _U][k] = 0.0
             L[nd(lay, p, j), _LH][k] = 0.0
@@ -269,6 +281,33 @@ def store_plant(lay: ti.template(), p, k, b, n, u: ti.template(), lambda_hat: ti
                 kernels[b, i, j] = lay.kernels[kd(lay, p, n, i, j), 0][k]
                 if clear:
                     lay.kernels[kd(lay, p, n, i, j), 0][k] = 0.0
+
+
+@ti.func
+def env_outputs(b, n, dx, u: ti.template(), status: ti.template(), obs: ti.template(), reward: ti.template(),
+                done: ti.template(), sensors: ti.template(), env_params: ti.template()):
+    """The environment's outputs of plant b at the end of a launch: the observation (float32, u at
+    the nodes ``sensors``), the reward -(||u||^2 + control_cost U^2) dt_control (``env_params`` =
+    control_cost, dt_control, bound) and the stopped flag; a stopped plant's u is clipped to
+    +-bound first (NaN counts as the bound), so its terminal figures stay finite."""
+    cost, dt_control, bound = env_params[0], env_params[1], env_params[2]
+    stopped = status[2 * b] != 0
+    energy = 0.0
+    for j in range(n):
+        value = u[b, j]
+        if stopped:
+            value = ti.select(value != value, bound, ti.min(ti.max(value, -bound), bound))
+        energy += value * value
+    boundary = u[b, n - 1]
+    if stopped:
+        boundary = ti.select(boundary != boundary, bound, ti.min(ti.max(boundary, -bound), bound))
+    reward[b] = -(energy * dx + cost * boundary * boundary) * dt_control
+    for s in range(sensors.shape[0]):
+        value = u[b, sensors[s]]
+        if stopped:
+            value = ti.select(value != value, bound, ti.min(ti.max(value, -bound), bound))
+        obs[b, s] = ti.cast(value, ti.f32)
+    done[b] = ti.cast(1 if stopped else 0, ti.u8)
 
 
 @ti.func
@@ -299,14 +338,14 @@ def kernel_rows(lay: ti.template(), p, n, dx, step, every, transforms, eps, rela
 
 
 @ti.func
-def advance_group(lay: ti.template(), g, n, dx, fparams: ti.template(), iparams: ti.template(), u: ti.template(),
+def advance_lanes(lay: ti.template(), g, n, dx, fparams: ti.template(), iparams: ti.template(), u: ti.template(),
                   lam: ti.template(), lambda_hat: ti.template(), kernels: ti.template(), phi: ti.template(),
                   perturb: ti.template(), status: ti.template(), log_scalars: ti.template(),
                   log_u: ti.template(), log_lambda_hat: ti.template(), inputs: ti.template(), batch, groups,
                   scheme: ti.template(), quadrature: ti.template(), mode: ti.template()):
-    """Group g through the steps [n0, n1) of the chunk (and the final evaluation), each plant's stop
-    test (a non-finite or too large state) lane by lane: a stopping plant's state (and kernel) is
-    copied out at once and its lanes zeroed."""
+    """Group g through the steps [n0, n1) of the chunk (and the final evaluation) in the lanes, each
+    plant's stop test (a non-finite or too large state) lane by lane: a stopping plant's state (and
+    kernel) is copied out at once and its lanes zeroed."""
     dt, gain, bar, bound = fparams[_FP["dt"]], fparams[_FP["gain"]], fparams[_FP["lambda_bar"]], \
         fparams[_FP["divergence_bound"]]
     n0, n1, log_every, final = iparams[_IP["n0"]], iparams[_IP["n1"]], iparams[_IP["log_every"]], iparams[_IP["final"]]
@@ -315,9 +354,9 @@ def advance_group(lay: ti.template(), g, n, dx, fparams: ti.template(), iparams:
     logging, with_inputs = iparams[_IP["no_logs"]] == 0, iparams[_IP["inputs"]] != 0
     ratio = dt / (dx * dx)
     p = ti.Vector([g * n, groups, g])
-    alive = load_group(lay, p, g, n, dx, u, lam, lambda_hat, kernels, phi, status, batch, mode)
+    alive = load_group(lay, p, g, n, dx, u, lam, lambda_hat, kernels, phi, status, batch, logging, mode)
     residual, eps, relative = lay.vec(0.0), lay.vec(0.0), lay.vec(0.0)  # per lane; stopped and absent: 0
-    for k in range(lay.lanes):
+    for k in ti.static(range(lay.lanes)):
         b = g * lay.lanes + k
         if b < batch:
             if status[2 * b] == 0:
@@ -363,3 +402,58 @@ def advance_group(lay: ti.template(), g, n, dx, fparams: ti.template(), iparams:
         if b < batch:
             if status[2 * b] == 0:
                 store_plant(lay, p, k, b, n, u, lambda_hat, kernels, False, mode)
+
+
+@ti.func
+def advance_open_plant(b, n, dt, ratio, bound, n0, n1, u: ti.template(), lam: ti.template(), status: ti.template(),
+                       inputs: ti.template(), with_inputs):
+    """Plant b without a kernel and without logs (the environment's ``controller="none"``) through the
+    steps [n0, n1) on its own state: the FTCS step (:func:`tisim.core.plant.ftcs_interior`, the
+    arithmetic of :func:`control_law`'s), u_0 = 0, U = the boundary input, and the stop test.
+    A few steps per launch are bound by memory: no copy into the lanes and back."""
+    residual = 0.0
+    if with_inputs:
+        residual = inputs[b]
+    for step in range(n0, n1):
+        if status[2 * b] == 0:
+            ftcs_interior(u, lam, b, n, ratio, dt)
+            u[b, 0] = 0.0
+            u[b, n - 1] = residual
+            peak, size = 0.0, 0.0
+            for j in range(n):
+                peak = ti.max(peak, ti.abs(u[b, j]))
+                size += ti.abs(u[b, j])
+            if not (size == size and size < 1e300) or peak > bound:  # NaN fails ==
+                status[2 * b] = 1
+                status[2 * b + 1] = step + 1
+
+
+@ti.func
+def advance_group(lay: ti.template(), g, n, dx, fparams: ti.template(), iparams: ti.template(), u: ti.template(),
+                  lam: ti.template(), lambda_hat: ti.template(), kernels: ti.template(), phi: ti.template(),
+                  perturb: ti.template(), status: ti.template(), log_scalars: ti.template(),
+                  log_u: ti.template(), log_lambda_hat: ti.template(), inputs: ti.template(), outputs: ti.template(),
+                  batch, groups, scheme: ti.template(), quadrature: ti.template(), mode: ti.template()):
+    """Group g through a chunk: in the lanes (:func:`advance_lanes`), or, without a kernel and without
+    logs for fewer than :data:`DIRECT_STEPS_BELOW` steps, plant by plant on the state itself
+    (:func:`advance_open_plant`: the same bits).  With ``lay.outputs``
+    (the environment), each plant's observation, reward and stopped flag are then written
+    (:func:`env_outputs`; ``outputs`` = obs, reward, done, sensors, env_params)."""
+    direct = False
+    if ti.static(mode == ABSENT):  # a short chunk costs more in copies to the lanes and back than in steps
+        direct = iparams[_IP["no_logs"]] != 0 and iparams[_IP["n1"]] - iparams[_IP["n0"]] < DIRECT_STEPS_BELOW
+    if direct:
+        dt, bound = fparams[_FP["dt"]], fparams[_FP["divergence_bound"]]
+        for k in range(lay.lanes):
+            b = g * lay.lanes + k
+            if b < batch:
+                advance_open_plant(b, n, dt, dt / (dx * dx), bound, iparams[_IP["n0"]], iparams[_IP["n1"]], u, lam,
+                                   status, inputs, iparams[_IP["inputs"]] != 0)
+    else:
+        advance_lanes(lay, g, n, dx, fparams, iparams, u, lam, lambda_hat, kernels, phi, perturb, status, log_scalars,
+                      log_u, log_lambda_hat, inputs, batch, groups, scheme, quadrature, mode)
+    if ti.static(lay.outputs):  # the environment's observation, reward and flag, from the stored state
+        for k in range(lay.lanes):
+            b = g * lay.lanes + k
+            if b < batch:
+                env_outputs(b, n, dx, u, status, outputs[0], outputs[1], outputs[2], outputs[3], outputs[4])
