@@ -183,17 +183,20 @@ class ClosedLoop:
         # chunk boundaries: a source refreshed on the host returns to Python every update_every steps
         chunk = source.every if source.refreshes_on_host else max(1, int(chunk_steps))
         done = 0
-        while True:
+        while done < steps:
             end = min(steps, done + chunk)
             if source.refreshes_on_host:
                 source.refresh(self, state, done)
-            state.set_chunk(done, end, final=end == steps)
+            state.set_chunk(done, end, final=False)
             state.launch()
             done = end
             if progress is not None:
                 progress(done)
-            if done >= steps:
-                break
+        # the final evaluation and log entry, with the kernel of that step (a host refresh falls due there too)
+        if source.refreshes_on_host and steps % source.every == 0:
+            source.refresh(self, state, steps)
+        state.set_chunk(steps, steps, final=True)
+        state.launch()
         logs = state.logs(self.grid.dt)
         if reference_kernels:
             logs.kernel_error = self._kernel_errors(logs)
