@@ -145,7 +145,7 @@ def test_neural_plug_in_point_equals_fd():
     neural = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="neural", kernel_function=kernel_function,
                         update_every=5).run(200)
     fd = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="fd", update_every=5).run(200)
-    assert len(calls) == 40 and calls[0] == (2, nx)
+    assert len(calls) == 41 and calls[0] == (2, nx)  # steps 0, 5, ..., 195, and 200 for the final log entry
     # a supplied kernel equal to the sweep's is read by the sweep's own row pass: the fd loop's bits
     for name in ("final_u", "final_lambda_hat", "scalars", "u", "lambda_hat"):
         np.testing.assert_array_equal(getattr(neural, name), getattr(fd, name), err_msg=name)

@@ -41,14 +41,19 @@ def test_margin_report_and_bisection_boundary(tiny_model, tmp_path):
     assert "| chebyshev | uniform |" in (tmp_path / "m" / "report.md").read_text()
     # the boundary is real: at eps_crit the plant regulates, at the next grid value above it does not
     config = resolve(margin.margin_scenario("chebyshev", 1, nx=21, dt=1e-4))
-    crit = report["families"]["chebyshev"]["shapes"]["uniform"]["eps_crit"]["0.5"]
-    # a uniform error (1 + eps) k regulates for small eps and not for eps = 10: the boundary is inside the grid
-    assert margin.GRID[0] <= crit < margin.GRID[-1]
-    above = min(e for e in margin.GRID if e > crit * 1.0001)  # the next value tried above eps_crit
-    shapes, plants = np.zeros(2, dtype=int), np.zeros(2, dtype=int)
-    fields = np.zeros((2, 21, 21))
-    ok = margin._regulated(config, shapes, np.array([crit, above]), fields, plants)
-    assert ok.tolist() == [True, False]
+    fields_of = {"uniform": np.zeros((21, 21)), "smooth": margin._smooth_shape(21)}
+    inside = {}
+    for name in fields_of:  # a shape whose eps_crit lies inside the grid (uniform: often censored at 10)
+        crit = report["families"]["chebyshev"]["shapes"][name]["eps_crit"]["0.5"]
+        if margin.GRID[0] <= crit < margin.GRID[-1]:
+            inside[name] = crit
+    assert inside, "no shape's eps_crit inside the grid: the boundary cannot be checked"
+    for name, crit in inside.items():
+        above = min(e for e in margin.GRID if e > crit * 1.0001)  # the next value tried above eps_crit
+        shapes = np.full(2, margin.SHAPES.index(name))
+        fields = np.repeat(fields_of[name][None], 2, axis=0)
+        ok = margin._regulated(config, shapes, np.array([crit, above]), fields, np.zeros(2, dtype=int))
+        assert ok.tolist() == [True, False], name
 
 
 def test_sweep_counts_kernel_failed_plants():
