@@ -133,12 +133,15 @@ def test_a_diverging_plant_is_terminated_alone():
     np.testing.assert_array_equal(obs[2, 1], np.full(21, 20.0, np.float32))  # autoreset: slot 1 from u0 again
 
 
-@pytest.mark.parametrize("controller,backend", [("adaptive_fd", "fd"), ("exact", "exact"), ("none", "open")])
-def test_zero_action_is_the_controller_alone(controller, backend):
+@pytest.mark.parametrize("controller,backend,frame_skip", [("adaptive_fd", "fd", 20), ("exact", "exact", 20),
+                                                          ("none", "open", 20), ("none", "open", 1)])
+def test_zero_action_is_the_controller_alone(controller, backend, frame_skip):
+    """frame_skip 1 without a controller: the plant-by-plant path on the state itself; 20: the lanes."""
     scenario = {"grid": {"nx": 21, "dt": 1e-4, "t_end": 0.02}, "plant": {"g_range": [8.5, 9.5], "seed": 5}}
     result = tisim.simulate(scenario, plants=3, kernel={"backend": backend})
-    env = ReactionDiffusionVectorEnv(3, scenario=scenario, frame_skip=20, controller=controller)
-    obs, _, _, truncated = rollout(env, 10, seed=5)
+    env = ReactionDiffusionVectorEnv(3, scenario=scenario, frame_skip=frame_skip, controller=controller)
+    episode = 200 // frame_skip
+    obs, _, _, truncated = rollout(env, episode, seed=5)
     assert truncated[-1].all() and not truncated[:-1].any()
     np.testing.assert_array_equal(env.state.u, result.logs.final_u)
     np.testing.assert_array_equal(env.lambda_hat, result.logs.final_lambda_hat)
@@ -151,7 +154,9 @@ def test_neural_controller_takes_a_kernel_function():
                                      kernel_function=lambda lambda_hat: tisim.solve_kernel(lambda_hat))
     fd = ReactionDiffusionVectorEnv(2, scenario=scenario, frame_skip=10, controller="adaptive_fd")
     neural, reference = rollout(env, 4), rollout(fd, 4)
-    np.testing.assert_allclose(neural[0], reference[0], rtol=1e-5, atol=1e-5)
+    for a, b in zip(neural, reference, strict=True):  # the FD kernel supplied is the sweep's: the same bits
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(env.lambda_hat, fd.lambda_hat)
 
 
 def test_bad_input_is_one_clear_error():
@@ -174,6 +179,30 @@ def test_bad_input_is_one_clear_error():
     before = env.state.u.copy()
     env.step(np.array([[1e9], [-1e9]]))  # clipped to the bounds, not refused
     assert np.isfinite(env.state.u).all() and not np.array_equal(before, env.state.u)
+
+
+def test_an_environment_too_large_is_refused_before_anything_is_allocated():
+    import time
+
+    from tisim.errors import SizeError
+
+    start = time.perf_counter()
+    with pytest.raises(SizeError, match="num_envs"):
+        ReactionDiffusionVectorEnv(10**6, scenario="seed", frame_skip=100, controller="adaptive_neural",
+                                   kernel_function=tisim.solve_kernel)  # 10^6 stored 101 x 101 kernels
+    assert time.perf_counter() - start < 2.0  # refused from the configuration, not after drawing 10^6 plants
+
+
+def test_a_closed_environment_says_so():
+    from tisim.errors import TisimError
+
+    env = make(2)
+    env.reset(seed=0)
+    env.close()
+    with pytest.raises(TisimError, match="closed"):
+        env.step(np.zeros((2, 1)))
+    with pytest.raises(TisimError, match="closed"):
+        env.reset(seed=0)
 
 
 def test_sb3_adapter_resets_in_the_same_step():

@@ -41,13 +41,43 @@ def test_margin_report_and_bisection_boundary(tiny_model, tmp_path):
     assert "| chebyshev | uniform |" in (tmp_path / "m" / "report.md").read_text()
     # the boundary is real: at eps_crit the plant regulates, at the next grid value above it does not
     config = resolve(margin.margin_scenario("chebyshev", 1, nx=21, dt=1e-4))
-    crit = report["families"]["chebyshev"]["shapes"]["uniform"]["eps_crit"]["0.5"]
-    above = min(e for e in list(margin.GRID) + [np.inf] if e > crit * 1.0001)
-    shapes, plants = np.zeros(2, dtype=int), np.zeros(2, dtype=int)
-    fields = np.zeros((2, 21, 21))
-    if np.isfinite(above):
-        ok = margin._regulated(config, shapes, np.array([crit, above]), fields, plants)
-        assert ok.tolist() == [True, False] or crit == 0.0
+    fields_of = {"uniform": np.zeros((21, 21)), "smooth": margin._smooth_shape(21)}
+    inside = {}
+    for name in fields_of:  # a shape whose eps_crit lies inside the grid (uniform: often censored at 10)
+        crit = report["families"]["chebyshev"]["shapes"][name]["eps_crit"]["0.5"]
+        if margin.GRID[0] <= crit < margin.GRID[-1]:
+            inside[name] = crit
+    assert inside, "no shape's eps_crit inside the grid: the boundary cannot be checked"
+    for name, crit in inside.items():
+        above = min(e for e in margin.GRID if e > crit * 1.0001)  # the next value tried above eps_crit
+        shapes = np.full(2, margin.SHAPES.index(name))
+        fields = np.repeat(fields_of[name][None], 2, axis=0)
+        ok = margin._regulated(config, shapes, np.array([crit, above]), fields, np.zeros(2, dtype=int))
+        assert ok.tolist() == [True, False], name
+
+
+def test_sweep_counts_kernel_failed_plants():
+    """A plant stopped because its kernel is not finite is counted as kernel_failed (sweep.json and the
+    table), not as 'diverged 0%, regulated 0%'."""
+    import tisim
+    from tisim.experiments import sweep
+    from tisim.loop.closed_loop import ClosedLoop
+
+    nx = 21
+    lam = tisim.families.chebyshev(nx, np.array([8.7, 9.0, 9.3]))
+
+    def kernels(lambda_hat):
+        k = tisim.solve_kernel(lambda_hat)
+        k[1] = np.nan
+        return k
+
+    with pytest.warns(RuntimeWarning, match="kernel_failed"):
+        logs = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="neural", kernel_function=kernels).run(100)
+    final = [None if failed else 1e-3 for failed in logs.kernel_failed]
+    figures = sweep._figures(np.arange(3), final, logs.diverged, logs.series("u_l2")[0], None, logs.kernel_failed)
+    entry = sweep._sweep_entry(figures, 1.0, 100)
+    assert entry["kernel_failed"] == 1 and entry["kernel_failed_fraction"] == pytest.approx(1 / 3)
+    assert entry["diverged_fraction"] == 0.0 and entry["regulated_fraction"] == pytest.approx(2 / 3)
 
 
 def test_margin_refuses_bad_arguments(tiny_model, tmp_path):

@@ -41,15 +41,28 @@ from gymnasium.vector.utils import batch_space
 
 from ..core.backend import ensure_initialized
 from ..core.options import INT64_MAX, as_integer
-from ..errors import InputError
+from ..core.resources import require_memory
+from ..errors import InputError, TisimError
+from ..loop.closed_loop import loop_memory_per_plant
 from ..loop.scenario import resolve, steps_of
 from ..loop.simulate import build_loop
+from ..loop.sources import source_of
 from .episodes import episode_lambdas
 
-__all__ = ["CONTROLLERS", "ReactionDiffusionVectorEnv", "autoreset_mode_of"]
+__all__ = ["CONTROLLERS", "ReactionDiffusionVectorEnv", "autoreset_mode_of", "env_memory_estimate"]
 
 #: Controller name -> the closed loop's kernel backend.
 CONTROLLERS = {"none": "open", "adaptive_fd": "fd", "adaptive_neural": "neural", "exact": "exact"}
+
+
+def env_memory_estimate(config: dict, num_envs: int) -> int:
+    """Bytes ``num_envs`` slots of a resolved scenario allocate: the loop's state, lane fields and
+    stored kernels (:func:`tisim.loop.closed_loop.loop_memory_per_plant`, no logs), the true and
+    reset lambdas, the observation and the per-slot bookkeeping, from the configuration alone."""
+    nx, kernel = config["grid"]["nx"], config["kernel"]
+    source = source_of(kernel["backend"], update_every=kernel["update_every"], estimate=True)
+    loop = loop_memory_per_plant(nx, 1, stored_bytes=source.memory_per_plant(nx), field_fraction=0.0)
+    return num_envs * (loop + 8 * 4 * nx + 4 * nx + 64)
 
 
 def autoreset_mode_of(value) -> AutoresetMode:
@@ -96,9 +109,11 @@ class ReactionDiffusionVectorEnv(VectorEnv):
                              f"(grid.t_end / grid.dt)")
         self.episode_steps = steps // self.frame_skip
         self.dt_control = self.frame_skip * config["grid"]["dt"]
+        require_memory(env_memory_estimate(config, self.num_envs), f"an environment of {self.num_envs} plant(s)",
+                       "lower num_envs (or run several environments one after another)")
         ensure_initialized()
         loop, _, _ = build_loop(config, kernel_function, log_every=steps or 1, field_plants=0)
-        self.loop, self.state = loop, loop.start()
+        self.loop, self.state = loop, loop.start(outputs=True)
         nx = loop.grid.nx
         self.dx, self.bound = loop.grid.dx, loop.divergence_bound
         self.sensors = None if sensors is None else self._check_sensors(sensors, nx)
@@ -115,19 +130,20 @@ class ReactionDiffusionVectorEnv(VectorEnv):
         self._episodes = np.full(batch, -1, dtype=np.int64)  # the episode each slot runs (-1: none yet)
         self._elapsed = np.zeros(batch, dtype=np.int64)
         self._pending = np.zeros(batch, dtype=bool)  # NEXT_STEP: done last call, reset by this one
-        self._actions = np.zeros(batch, dtype=loop.lam.dtype)
         self._started = False
+        # what every step's launch reads besides the state: the observed nodes and (cost, dt_control, bound)
+        self._sensors = (np.arange(nx) if self.sensors is None else self.sensors).astype(np.int32)
+        self._env_params = np.array([self.control_cost, self.dt_control, self.bound], dtype=loop.lam.dtype)
 
     @staticmethod
     def _configure(scenario, plants, overrides, controller, model, kernel_function) -> dict:
         """The resolved scenario with the controller's backend (and the model directory for neural)."""
         config = resolve(scenario, plants=plants, overrides=overrides)
-        backend = CONTROLLERS[controller]
-        if backend == "neural":
+        if controller == "adaptive_neural":
             config["kernel"]["model"] = model or config["kernel"]["model"]
             if kernel_function is None and not config["kernel"]["model"]:
                 raise InputError("controller 'adaptive_neural' needs model= (a model directory) or kernel_function=")
-        config["kernel"]["backend"] = backend
+        config["kernel"]["backend"] = CONTROLLERS[controller]
         return config
 
     @staticmethod
@@ -158,6 +174,7 @@ class ReactionDiffusionVectorEnv(VectorEnv):
         (each reset slot starts its next episode; the first reset uses the scenario's ``plant.seed``).
         ``info["lam"]`` (B, N) holds the true lambda of the reset slots (mask ``info["_lam"]``).
         """
+        self._check_open("reset")
         checked = None if seed is None else [as_integer(s, "seed", 0, INT64_MAX)
                                              for s in np.ravel(np.asarray(seed, dtype=object))]
         super().reset(seed=checked[0] if checked and np.ndim(seed) == 0 else None)  # a Python int (the one schema)
@@ -180,18 +197,17 @@ class ReactionDiffusionVectorEnv(VectorEnv):
 
     def step(self, actions):
         """Advance every slot ``frame_skip`` plant steps with its action held; the gymnasium 5-tuple."""
+        self._check_open("step")
         if not self._started:
             raise gymnasium.error.ResetNeeded("call reset() before step()")
-        values = self._check_actions(actions)
         state, pending = self.state, self._pending
-        np.copyto(state.inputs, values)
-        state.advance(self.frame_skip)
-        u = state.u
-        observations = self._observe()
-        rewards = self._rewards(u)
-        terminated = state.stopped
-        if terminated.any():
-            self._clip_terminal(observations, rewards, terminated)
+        self._check_actions(actions, state.inputs)
+        # the outputs are the caller's (a learner keeps them): fresh, unfilled; the launch writes each once
+        observations = np.empty((self.num_envs, len(self._sensors)), dtype=np.float32)
+        rewards = np.empty(self.num_envs, dtype=self._env_params.dtype)
+        done = np.empty(self.num_envs, dtype=np.uint8)
+        state.advance(self.frame_skip, (observations, rewards, done, self._sensors, self._env_params))
+        terminated = done.view(bool)
         self._elapsed += 1
         truncated = (self._elapsed >= self.episode_steps) & ~terminated
         info: dict = {}
@@ -216,6 +232,10 @@ class ReactionDiffusionVectorEnv(VectorEnv):
     def close_extras(self, **kwargs) -> None:
         self.state = None
 
+    def _check_open(self, call: str) -> None:
+        if self.state is None:
+            raise TisimError(f"{call}() on a closed environment: make a new ReactionDiffusionVectorEnv")
+
     # ---- internals ---------------------------------------------------------------------------------
 
     @property
@@ -233,20 +253,22 @@ class ReactionDiffusionVectorEnv(VectorEnv):
         """(B,) the episode number each slot is running (under its seed)."""
         return self._episodes.copy()
 
-    def _check_actions(self, actions) -> np.ndarray:
-        try:
-            values = np.asarray(actions, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise InputError(f"actions must be numbers, shape ({self.num_envs}, 1), got {type(actions).__name__}") \
-                from None
+    def _check_actions(self, actions, out: np.ndarray) -> None:
+        """The actions, checked and clipped to the bounds, into ``out`` (B,) (no copy of a float array)."""
+        values = actions
+        if not (isinstance(actions, np.ndarray) and actions.dtype.kind == "f"):
+            try:
+                values = np.asarray(actions, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise InputError(f"actions must be numbers, shape ({self.num_envs}, 1), got"
+                                 f" {type(actions).__name__}") from None
         if values.shape not in ((self.num_envs, 1), (self.num_envs,)):
             raise InputError(f"actions must have shape ({self.num_envs}, 1) (or ({self.num_envs},)), got {values.shape}")
         values = values.reshape(self.num_envs)
-        if not np.isfinite(values).all():
-            bad = np.flatnonzero(~np.isfinite(values))
+        if not np.isfinite(np.add.reduce(values, dtype=np.float64)) and not np.isfinite(values).all():
+            bad = np.flatnonzero(~np.isfinite(values))  # (a float64 sum overflows only for finite actions near 1e308)
             raise InputError(f"actions must be finite; slot(s) {bad.tolist()[:10]} got {values[bad].tolist()[:10]}")
-        np.clip(values, self._low, self._high, out=self._actions)
-        return self._actions
+        np.clip(values, self._low, self._high, out=out)
 
     def _reset_slots(self, slots: np.ndarray) -> dict:
         """Start the next episode of ``slots`` (a fresh lambda each); returns the info with their lambda."""
@@ -265,17 +287,3 @@ class ReactionDiffusionVectorEnv(VectorEnv):
     def _observe(self, slots=None) -> np.ndarray:
         u = self.state.u if slots is None else self.state.u[slots]
         return (u if self.sensors is None else u[:, self.sensors]).astype(np.float32)
-
-    def _rewards(self, u: np.ndarray) -> np.ndarray:
-        energy = np.einsum("ij,ij->i", u, u) * self.dx
-        if self.control_cost:
-            boundary = u[:, -1]
-            energy += self.control_cost * boundary * boundary
-        return -energy * self.dt_control
-
-    def _clip_terminal(self, observations: np.ndarray, rewards: np.ndarray, terminated: np.ndarray) -> None:
-        """The terminal observation and reward of a diverged slot, clipped to the divergence bound (NaN as the bound)."""
-        slots = np.flatnonzero(terminated)
-        u = np.clip(np.nan_to_num(self.state.u[slots], nan=self.bound), -self.bound, self.bound)
-        observations[slots] = (u if self.sensors is None else u[:, self.sensors]).astype(np.float32)
-        rewards[slots] = self._rewards(u)
