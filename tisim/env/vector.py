@@ -42,7 +42,7 @@ from gymnasium.vector.utils import batch_space
 from ..core.backend import ensure_initialized
 from ..core.options import INT64_MAX, as_integer
 from ..core.resources import require_memory
-from ..errors import InputError, TisimError
+from ..errors import InputError, UseAfterClose
 from ..loop.closed_loop import loop_memory_per_plant
 from ..loop.scenario import resolve, steps_of
 from ..loop.simulate import build_loop
@@ -234,7 +234,7 @@ class ReactionDiffusionVectorEnv(VectorEnv):
 
     def _check_open(self, call: str) -> None:
         if self.state is None:
-            raise TisimError(f"{call}() on a closed environment: make a new ReactionDiffusionVectorEnv")
+            raise UseAfterClose(f"{call}() on a closed environment: make a new ReactionDiffusionVectorEnv")
 
     # ---- internals ---------------------------------------------------------------------------------
 
