@@ -13,7 +13,7 @@ import pytest
 
 import tisim
 from tisim.data.generate import generate, resolve_recipe
-from tisim.data.store import DatasetError, KernelStore, pack_triangle, unpack_triangle
+from tisim.data.store import DatasetError, KernelStore, _record_digest, pack_triangle, unpack_triangle
 from tisim.data.torch_dataset import KernelTorchDataset
 from tisim.loop.scenario import ScenarioError
 
@@ -96,8 +96,12 @@ def test_recipe_mismatch_and_corruption_refused(tmp_path):
     store = KernelStore(path)
     with pytest.raises(DatasetError, match=r"kernel_tri rows \d+-\d+: chunk missing or damaged"):
         store.kernels()
-    (path / "commit.json").write_text(json.dumps({**json.loads(commit), "rows": 999}))
-    with pytest.raises(DatasetError, match="committed"):
+    edited = {**json.loads(commit), "rows": 999, "batch_rows": [*json.loads(commit)["batch_rows"][:-1], 999]}
+    (path / "commit.json").write_text(json.dumps(edited))
+    with pytest.raises(DatasetError, match="does not match its own digest"):  # an edit by hand
+        KernelStore(path)
+    (path / "commit.json").write_text(json.dumps({**edited, "record_digest": _record_digest(edited)}))
+    with pytest.raises(DatasetError, match="committed"):  # a consistent record, but the arrays are shorter
         KernelStore(path)
 
 

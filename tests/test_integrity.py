@@ -119,6 +119,25 @@ def test_old_format_and_damaged_commit_record_refused(store_copy):
         KernelStore(store_copy / "commit.json")
 
 
+@pytest.mark.parametrize("edit", [{"batches": 2}, {"rows": 40}, {"batches": 2, "rows": 32, "batch_rows": [16, 32]},
+                                  {"digests": "edited below"}])
+def test_an_edited_commit_record_is_refused_before_anything_is_written(store_copy, edit):
+    """Issue 22: "batches" set lower in a complete store's commit.json made the next generate store
+    plants twice with the integrity check passing.  Every field of the record is covered."""
+    commit = json.loads((store_copy / "commit.json").read_text())
+    if edit.get("digests"):
+        digests = {**commit["digests"], "time": [*commit["digests"]["time"][:-1], "0" * 32]}
+        edit = {"digests": digests}
+    (store_copy / "commit.json").write_text(json.dumps({**commit, **edit}))
+    before = _files(store_copy)
+    with pytest.raises(DatasetError, match=r"commit.json (does not match its own digest|is damaged)") as refused:
+        generate(TINY, store_copy)
+    assert "\n" not in str(refused.value)
+    assert _files(store_copy) == before
+    with pytest.raises(DatasetError, match="commit.json"):
+        KernelStore(store_copy)
+
+
 def test_non_finite_rows_are_never_written(tmp_path):
     store = KernelStore.create(tmp_path / "s.zarr", nx=5, attrs={}, chunk_rows=4)
     batch = {"lambda_hat": np.ones((6, 5)), "kernel_tri": np.ones((6, 15)), "lambda_true": np.ones((6, 5)),
@@ -196,6 +215,7 @@ def test_a_batch_larger_than_memory_refused(tmp_path, monkeypatch):
     import tisim.core.resources as resources
 
     monkeypatch.setattr(resources, "available_memory_bytes", lambda: 64 * 1024)
+    monkeypatch.setattr(resources, "UNCHECKED_BELOW_BYTES", 0)  # this tiny batch is checked too
     with pytest.raises(SizeError, match=r"a batch of 2 plants needs about .* of memory.*dataset.batch_plants"):
         generate(TINY, tmp_path / "m.zarr")
     assert not (tmp_path / "m.zarr").exists()

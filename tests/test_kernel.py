@@ -126,24 +126,85 @@ def test_fast_launcher_gives_taichi_own_results_and_a_fallback_is_reported(monke
     """The captured launch fills Taichi's context itself: it must give what Taichi's own call gives,
     and when Taichi's internals are missing the launcher must say so and still be right."""
     from tisim.core import launch
-    from tisim.core.kernel import _SOLVE_KERNELS, SCHEMES
+    from tisim.core.kernel import SCHEMES, _solve_kernels
 
     lam = tisim.families.chebyshev(31, np.linspace(8.5, 9.5, 40))  # parallel variant (B >= 32)
-    variants = _SOLVE_KERNELS[SCHEMES["second_order"]]
+    variants = _solve_kernels(SCHEMES["second_order"], False, "float64")
     fast = tisim.solve_kernel(lam)
     fast_again = tisim.solve_kernel(lam[::-1].copy())
     assert variants.parallel.fast  # the second call went through the captured path
-    own = np.zeros(40 * 31 * 31 + 40 * 31)
-    variants.parallel._kernel(lam, own)  # Taichi's own call of the same kernel
-    np.testing.assert_array_equal(own[: 40 * 31 * 31].reshape(40, 31, 31), fast)
+    rows, own = np.empty(40 * 4 * 31), np.full(40 * 31 * 31, 7.0)
+    variants.parallel._kernel(lam, rows, own)  # Taichi's own call of the same kernel
+    np.testing.assert_array_equal(own.reshape(40, 31, 31), fast)
     np.testing.assert_array_equal(tisim.solve_kernel(lam[::-1].copy()), fast_again)
 
     fresh = launch.Launcher(variants.parallel._kernel)
     monkeypatch.setattr(launch, "_impl", None)  # a Taichi without the internals
-    out = np.zeros_like(own)
+    out = np.full_like(own, 7.0)
     with pytest.warns(RuntimeWarning, match="fast kernel launcher is off"):
-        fresh(lam, out)
+        fresh(lam, rows, out)
     assert not fresh.fast
-    out2 = np.zeros_like(own)
-    fresh(lam, out2)  # the normal path from now on, still right
-    np.testing.assert_array_equal(out2[: 40 * 31 * 31].reshape(40, 31, 31), fast)
+    out2 = np.full_like(own, 7.0)
+    fresh(lam, rows, out2)  # the normal path from now on, still right
+    np.testing.assert_array_equal(out2.reshape(40, 31, 31), fast)
+
+
+@pytest.mark.parametrize("scheme", ["seed", "second_order"])
+def test_packed_float32_and_out_buffer_are_the_same_sweep(scheme):
+    """triangle=True is the full solve's lower triangle row by row (the store's layout), float32 is its
+    rounding, and out= is written whole (a reused buffer full of other values) and returned."""
+    from tisim.data.store import pack_triangle
+
+    for batch in (1, 3, 40):  # the serial and the parallel kernels
+        lam = tisim.families.chebyshev(41, np.linspace(8.5, 9.5, batch))
+        full = reference.kernel_numpy(lam, scheme)
+        k = tisim.solve_kernel(lam, scheme)
+        assert np.abs(k - full).max() <= 1e-13 * np.abs(full).max()
+        packed = tisim.solve_kernel(lam, scheme, triangle=True)
+        assert packed.shape == (batch, 41 * 42 // 2)
+        np.testing.assert_array_equal(packed, pack_triangle(k))
+        np.testing.assert_array_equal(tisim.solve_kernel(lam, scheme, triangle=True, dtype="float32"),
+                                      pack_triangle(k).astype(np.float32))
+        for triangle, shape in ((False, k.shape), (True, packed.shape)):
+            out = np.full(shape, np.nan, dtype=np.float32)
+            assert tisim.solve_kernel(lam, scheme, triangle=triangle, out=out) is out
+            np.testing.assert_array_equal(out, (packed if triangle else k).astype(np.float32))
+    one = tisim.families.chebyshev(41, 9.0)
+    out = np.full((41, 41), 3.0)
+    tisim.solve_kernel(one, scheme, out=out)
+    np.testing.assert_array_equal(out, tisim.solve_kernel(one, scheme))  # zeros above the diagonal written
+
+
+def test_bad_out_and_dtype_refused():
+    lam = tisim.families.chebyshev(21, np.linspace(8.5, 9.5, 3))
+    with pytest.raises(ValueError, match=r"out must be .* shape \(3, 231\) \(the packed triangle\), got shape \(3, 21, 21\)"):
+        tisim.solve_kernel(lam, triangle=True, out=np.empty((3, 21, 21)))
+    with pytest.raises(ValueError, match="C-contiguous"):
+        tisim.solve_kernel(lam, out=np.empty((3, 21, 42))[:, :, ::2])
+    with pytest.raises(ValueError, match="out has dtype int64"):
+        tisim.solve_kernel(lam, out=np.empty((3, 21, 21), dtype=np.int64))
+    with pytest.raises(ValueError, match="out has dtype float64, expected float32"):
+        tisim.solve_kernel(lam, out=np.empty((3, 21, 21)), dtype="float32")
+    with pytest.raises(ValueError, match="dtype must be one of"):
+        tisim.solve_kernel(lam, dtype="float16")
+
+
+def test_float32_output_that_overflows_is_refused():
+    """A kernel finite in float64 but beyond float32's range is refused, not returned as inf."""
+    lam = np.full(101, 1.5e4)  # max |k| about 1e50: finite in float64
+    assert np.isfinite(tisim.solve_kernel(lam)).all()
+    with pytest.raises(tisim.errors.NonFiniteError, match="plant 0"):
+        tisim.solve_kernel(lam, dtype="float32", triangle=True)
+
+
+def test_small_memory_checks_read_nothing(monkeypatch):
+    """A solve too small to matter does not read the available memory (it cost more than the solve);
+    a large one still does."""
+    from tisim.core import resources
+
+    calls = []
+    monkeypatch.setattr(resources, "available_memory_bytes", lambda: calls.append(1) or 2**40)
+    tisim.solve_kernel(tisim.families.chebyshev(101, 9.0))
+    assert calls == []
+    resources.require_memory(resources.UNCHECKED_BELOW_BYTES, "a large solve", "solve fewer")
+    assert calls == [1]

@@ -22,7 +22,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from ..errors import NonFiniteError
+from ..errors import InputError, NonFiniteError, SizeError
 from . import checks
 from .backend import ensure_initialized
 from .launch import Variants
@@ -31,7 +31,7 @@ from .spread import spread_factor
 
 __all__ = ["SCHEMES", "solve_kernel", "solve_kernel_boundary", "sweep_rolling", "sweep_full", "kernel_first_rows",
            "kernel_first_diagonal", "kernel_factor", "kernel_factors", "kernel_next_row", "kernel_row_ends",
-           "factor_of", "first_diagonal_of", "row_end_below", "row_end_diagonal", "scheme_code"]
+           "factor_of", "first_diagonal_of", "row_end_below", "row_end_diagonal", "scheme_code", "OUTPUT_DTYPES"]
 
 #: Kernel schemes: name -> compile-time code used by the Taichi functions.
 SCHEMES = {"seed": 0, "second_order": 1}
@@ -163,18 +163,52 @@ def sweep_full(lambda_hat: ti.template(), k: ti.template(), base, b, n, dx, sche
 #: Below this many plants the CPU backend sweeps on one thread (see tisim.core.launch.Variants).
 SOLVE_SERIAL_BELOW = 32
 
+#: Output dtypes a solve can write (the sweep itself runs in the backend's precision).
+OUTPUT_DTYPES = {"float64": ti.f64, "float32": ti.f32}
 
-def _make_solve_kernels(scheme: int):
-    """The serial and parallel full-triangle kernels for one scheme.
 
-    Only the two arrays are arguments (n, dx and the batch come from the shapes,
-    the scheme from the closure): Taichi's Python-side argument handling costs
-    about 10 us per argument, several times the N = 101 sweep itself.
+@ti.func
+def _emit_row(rows: ti.template(), src, out: ti.template(), out_base, i, n, triangle: ti.template(), out_dtype: ti.template()):
+    """Row i (entries 0..i, at ``rows[src:]``) into plant's output from ``out_base``: packed
+    (row i at i (i+1) / 2) or square (row i at i n, zeros written above the diagonal)."""
+    start = out_base + (i * (i + 1) // 2 if ti.static(triangle) else i * n)
+    for j in range(i + 1):
+        out[start + j] = ti.cast(rows[src + j], out_dtype)
+    if ti.static(not triangle):
+        for j in range(i + 1, n):
+            out[start + j] = ti.cast(0.0, out_dtype)
+
+
+def _make_solve_kernels(scheme: int, triangle: bool, out_dtype):
+    """The serial and parallel solve kernels for one scheme, output layout and output dtype.
+
+    Each plant is swept on a rolling buffer (its factors and three rows, 4 N values: in cache
+    whatever N) and every finished row is copied out, so the output is written once, in order,
+    in any layout and dtype, and the whole triangle is never read back.  Only the arrays are
+    arguments (n, dx and the batch come from the shapes, the rest from the closure): Taichi's
+    Python-side argument handling costs about 10 us per argument.
     """
+
+    @ti.func
+    def one_plant(lambda_hat: ti.template(), rows: ti.template(), out: ti.template(), b, n, dx):
+        size = n * (n + 1) // 2 if ti.static(triangle) else n * n
+        out_base = b * size
+        f_off = b * 4 * n
+        base = f_off + n
+        kernel_factors(lambda_hat, b, rows, f_off, n, dx)
+        kernel_first_rows(lambda_hat, b, rows, base, base + n, dx)
+        _emit_row(rows, base, out, out_base, 0, n, triangle, out_dtype)
+        _emit_row(rows, base + n, out, out_base, 1, n, triangle, out_dtype)
+        for i in range(1, n - 1):
+            following = base + ((i + 1) % 3) * n
+            kernel_next_row(lambda_hat, b, rows, f_off, base + ((i - 1) % 3) * n, base + (i % 3) * n, following, i, dx,
+                            scheme)
+            _emit_row(rows, following, out, out_base, i + 1, n, triangle, out_dtype)
 
     def make(serial: bool):
         @ti.kernel
-        def solve(lambda_hat: ti.types.ndarray(ndim=2), k: ti.types.ndarray(ndim=1)):
+        def solve(lambda_hat: ti.types.ndarray(ndim=2), rows: ti.types.ndarray(ndim=1),
+                  out: ti.types.ndarray(dtype=out_dtype, ndim=1)):
             # Parallel over plants: the outermost loop, spread (see tisim.core.spread) so that
             # Taichi's CPU pool really uses every core for small batches; one thread sweeps
             # one triangle serially.  ``serial``: the same loop on one thread, for a handful
@@ -185,19 +219,26 @@ def _make_solve_kernels(scheme: int):
             if ti.static(serial):
                 ti.loop_config(serialize=True)
                 for b in range(batch):
-                    sweep_full(lambda_hat, k, 0, b, n, dx, scheme)
+                    one_plant(lambda_hat, rows, out, b, n, dx)
             else:
                 spread = spread_factor(batch)
                 for task in range(batch * spread):
                     if task % spread == 0:
-                        sweep_full(lambda_hat, k, 0, task // spread, n, dx, scheme)
+                        one_plant(lambda_hat, rows, out, task // spread, n, dx)
 
         return solve
 
     return Variants(make, SOLVE_SERIAL_BELOW)
 
 
-_SOLVE_KERNELS = {code: _make_solve_kernels(code) for code in SCHEMES.values()}
+_SOLVE_KERNELS: dict = {}  # (scheme code, triangle, output dtype name) -> Variants, made on first use
+
+
+def _solve_kernels(scheme_id: int, triangle: bool, dtype_name: str) -> Variants:
+    key = (scheme_id, triangle, dtype_name)
+    if key not in _SOLVE_KERNELS:
+        _SOLVE_KERNELS[key] = _make_solve_kernels(scheme_id, triangle, OUTPUT_DTYPES[dtype_name])
+    return _SOLVE_KERNELS[key]
 
 
 @ti.func
@@ -248,44 +289,95 @@ def _make_boundary_kernel(scheme: int):
 
 _BOUNDARY_KERNELS = {code: _make_boundary_kernel(code) for code in SCHEMES.values()}
 
-def launch_solve(lambda_hat: np.ndarray, scheme_id: int, *, check: bool = True) -> np.ndarray:
-    """Sweep checked, C-contiguous ``lambda_hat`` (B, N); returns the zero-initialised, filled (B, N, N) kernels.
+#: Taichi indexes an ndarray with 32-bit integers: a flat output must have fewer entries.
+_MAX_ENTRIES = 2**31 - 1
 
-    ``check=False`` leaves an overflowed plant's kernel non-finite for the caller to handle plant by plant.
+
+def launch_solve(lambda_hat: np.ndarray, scheme_id: int, *, check: bool = True, triangle: bool = False,
+                 out: np.ndarray | None = None, dtype: str | None = None) -> np.ndarray:
+    """Sweep checked, C-contiguous ``lambda_hat`` (B, N) into ``out`` (made if None): the kernels,
+    (B, N, N) with zeros above the diagonal, or packed (B, N (N+1) / 2) with ``triangle``.
+
+    ``out`` (float64 or float32, C-contiguous, of that shape) is written whole; a new one has
+    ``dtype`` (default: ``lambda_hat``'s).  ``check=False``
+    leaves an overflowed plant's kernel non-finite for the caller to handle plant by plant.
     """
     batch, n = lambda_hat.shape
-    require_memory(lambda_hat.itemsize * (batch * n * n + batch * n), f"solving {batch} kernel(s) on N = {n}",
-                   "solve fewer at once, or use solve_kernel_boundary for k(1, y) alone")
-    buffer = np.zeros(batch * n * n + batch * n, dtype=lambda_hat.dtype)  # triangles, then scratch factors
-    _SOLVE_KERNELS[scheme_id](batch, lambda_hat, buffer)
-    kernels = buffer[: batch * n * n].reshape(batch, n, n)  # a C-contiguous view
+    size = n * (n + 1) // 2 if triangle else n * n
+    if batch * max(size, 4 * n) > _MAX_ENTRIES:
+        raise SizeError(f"solving {batch} kernel(s) on N = {n} at once needs {batch * size:,} entries, more than the "
+                        f"{_MAX_ENTRIES:,} one kernel launch can index; solve at most {_MAX_ENTRIES // max(size, 4 * n):,} "
+                        "at a time")
+    scratch = lambda_hat.itemsize * batch * 4 * n
+    if out is None:
+        require_memory(scratch + np.dtype(dtype or lambda_hat.dtype).itemsize * batch * size, f"solving {batch} kernel(s) on N = {n}",
+                       "solve fewer at once, pass triangle=True (half the memory), or use solve_kernel_boundary "
+                       "for k(1, y) alone")
+        out = np.empty((batch, size) if triangle else (batch, n, n), dtype=dtype or lambda_hat.dtype)
+    else:
+        require_memory(scratch, f"solving {batch} kernel(s) on N = {n}", "solve fewer at once")
+    rows = np.empty(batch * 4 * n, dtype=lambda_hat.dtype)  # per plant: its factors, then three rows
+    _solve_kernels(scheme_id, triangle, out.dtype.name)(batch, lambda_hat, rows, out.reshape(-1))
     if check:
-        _check_finite(lambda_hat, kernels[:, n - 1, :])
-    return kernels
+        narrowed = out.dtype.itemsize < lambda_hat.itemsize  # a finite value may overflow in the cast
+        last = out.reshape(batch, -1) if narrowed else (out[:, size - n:] if triangle else out[:, n - 1, :])
+        _check_finite(lambda_hat, last)
+    return out
 
 
 def _check_finite(lambda_hat: np.ndarray, last_rows: np.ndarray) -> None:
     """Refuse an overflowed sweep.  The last row suffices: a non-finite entry at (i, j) reaches
     row i+1 at j-1 and j+1 (and row i+2 at j), so its cone always reaches row N-1."""
-    if not math.isfinite(float(last_rows.sum())):
+    with np.errstate(over="ignore", invalid="ignore"):
+        total = float(last_rows.sum())
+    if not math.isfinite(total):
         bad = np.flatnonzero(~np.isfinite(last_rows).all(axis=1))
-        bad = bad if bad.size else np.flatnonzero(~np.isfinite(np.abs(last_rows).max(axis=1)))
-        plant = int(bad[0]) if bad.size else 0
+        if not bad.size:  # the finite values' sum overflowed, nothing else
+            return
+        plant = int(bad[0])
         raise NonFiniteError(f"the gain kernel overflows for lambda_hat of plant {plant} (max |lambda_hat|"
                              f" {np.abs(lambda_hat[plant]).max():.3g}): the kernel grows like exp(sqrt(lambda)),"
                              f" beyond float range here; use a smaller |lambda_hat|")
 
 
-def solve_kernel(lambda_hat, scheme: str = "second_order") -> np.ndarray:
+def _output(out, dtype, batch: int, n: int, triangle: bool, batched: bool, precision) -> tuple[np.ndarray | None, str]:
+    """``out`` checked against the solve's shape and ``dtype`` (None: out's, else the backend's precision)."""
+    if dtype is not None:
+        name = np.dtype(dtype).name if isinstance(dtype, (str, type, np.dtype)) else str(dtype)
+        if name not in OUTPUT_DTYPES:
+            raise InputError(f"dtype must be one of {sorted(OUTPUT_DTYPES)}, got {dtype!r}")
+    if out is None:
+        return None, name if dtype is not None else np.dtype(precision).name
+    shape = ((batch,) if batched else ()) + ((n * (n + 1) // 2,) if triangle else (n, n))
+    if not isinstance(out, np.ndarray) or out.shape != shape or not out.flags.c_contiguous or not out.flags.writeable:
+        found = f"shape {out.shape}" if isinstance(out, np.ndarray) else type(out).__name__
+        raise InputError(f"out must be a writeable C-contiguous numpy array of shape {shape}"
+                         f"{' (the packed triangle)' if triangle else ''}, got {found}")
+    if out.dtype.name not in OUTPUT_DTYPES or (dtype is not None and out.dtype.name != name):
+        raise InputError(f"out has dtype {out.dtype}, expected {name if dtype is not None else 'float64 or float32'}")
+    return out.reshape((batch,) + shape[-1 if triangle else -2:]), out.dtype.name
+
+
+def solve_kernel(lambda_hat, scheme: str = "second_order", *, triangle: bool = False, out: np.ndarray | None = None,
+                 dtype=None) -> np.ndarray:
     """Solve the gain-kernel PDE for ``lambda_hat``.
 
     Args:
         lambda_hat: shape (N,) or (B, N), sampled on ``x_j = j / (N - 1)``; N >= 3.
         scheme: ``"second_order"`` (default, O(dx^2), 0.08% at N = 101 for lambda = 25, see docs/math.md) or ``"seed"``
             (the paper's first-order recursion, kept to reproduce its numbers).
+        triangle: return the packed lower triangle, shape (N (N+1) / 2,) or (B, N (N+1) / 2), row i
+            at ``i (i+1) / 2`` (the dataset store's layout, :func:`tisim.data.store.unpack_triangle`):
+            half the bytes to write, which is what bounds large batches.
+        out: an array to write into (C-contiguous, float64 or float32, the result's shape), reused
+            across calls; it is returned.
+        dtype: ``"float64"`` or ``"float32"`` output (default: ``out``'s, else the backend's
+            precision).  The sweep runs in the backend's precision either way; float32 output
+            rounds each finished value once.
 
     Returns:
-        ``k`` of shape (N, N) or (B, N, N): ``k[..., i, j] ~ k(x_i, y_j)`` for j <= i, 0 above.
+        ``k`` of shape (N, N) or (B, N, N): ``k[..., i, j] ~ k(x_i, y_j)`` for j <= i, 0 above
+        (or the packed triangle with ``triangle=True``).
 
     Good values: ``solve_kernel(25 * np.cos(9 * np.arccos(np.linspace(0, 1, 101))) + 25)``
     has ``k[-1, -1] = -13.75`` and ``max |k| = 68.5``.
@@ -293,7 +385,11 @@ def solve_kernel(lambda_hat, scheme: str = "second_order") -> np.ndarray:
     runtime = ensure_initialized()
     code = scheme_code(scheme)
     lambda_hat, batched = checks.as_profile_batch(lambda_hat, "lambda_hat", runtime.dtype)
-    k = launch_solve(lambda_hat, code)
+    batch, n = lambda_hat.shape
+    target, name = _output(out, dtype, batch, n, triangle, batched, runtime.dtype)
+    k = launch_solve(lambda_hat, code, triangle=triangle, out=target, dtype=name)
+    if out is not None:
+        return out
     return k if batched else k[0]
 
 

@@ -13,7 +13,12 @@ from pathlib import Path
 
 from ..errors import SizeError
 
-__all__ = ["available_memory_bytes", "require_memory", "require_disk", "format_bytes"]
+__all__ = ["available_memory_bytes", "require_memory", "require_disk", "format_bytes", "UNCHECKED_BELOW_BYTES"]
+
+#: Estimates below this are not checked against the available memory: reading /proc/meminfo
+#: costs about 25 us (more than a whole N = 101 kernel solve), and a machine with less than
+#: this to spare fails in its next allocation whatever tisim checks.
+UNCHECKED_BELOW_BYTES = 32 * 2**20
 
 
 def format_bytes(size: float) -> str:
@@ -40,7 +45,10 @@ def available_memory_bytes() -> int:
 
 
 def require_memory(estimate: float, what: str, remedy: str, *, fraction: float = 0.9) -> None:
-    """Refuse ``estimate`` bytes for ``what`` when above ``fraction`` of the available memory."""
+    """Refuse ``estimate`` bytes for ``what`` when above ``fraction`` of the available memory
+    (estimates below :data:`UNCHECKED_BELOW_BYTES` pass without a look)."""
+    if estimate < UNCHECKED_BELOW_BYTES:
+        return
     available = available_memory_bytes()
     if estimate > fraction * available:
         raise SizeError(f"{what} needs about {format_bytes(estimate)} of memory, but {format_bytes(available)} is"

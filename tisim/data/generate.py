@@ -8,7 +8,8 @@ A recipe is a scenario (see :mod:`tisim.loop.scenario`) plus a ``[dataset]`` sec
     memory_budget_mb = 512    # sets the plants per batch
     batch_plants = 0          # > 0 fixes the plants per batch instead
     chunk_rows = 500          # zarr chunk length along the sample axis
-    kernel_dtype = "float64"  # or "float32": half the bytes on disk (networks train in f32)
+    kernel_dtype = "float64"  # or "float32": a third of the bytes on disk (networks train in f32)
+    codec = "lz4"             # the store's blosc codec: lz4, zstd1, zstd3, zstd5 (docs/formats.md)
     early_until = 0.02        # also sample every early_every steps for t < early_until (0: off)
     early_every = 10          # the fast early transient, where lambda_hat moves most
 
@@ -31,6 +32,7 @@ complete.
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import json
 import math
@@ -50,19 +52,29 @@ from ..errors import NonFiniteError
 from ..loop.closed_loop import loop_memory_per_plant
 from ..loop.scenario import BUILTIN, ScenarioError, load_scenario, resolve, steps_of
 from ..loop.simulate import build_loop
-from .store import DatasetError, KernelStore, pack_triangle, triangle_size
+from .store import (
+    CODECS,
+    DEFAULT_CODEC,
+    ChunkLayout,
+    DatasetError,
+    EncodedRows,
+    KernelStore,
+    encode_rows,
+    triangle_size,
+)
 
 __all__ = ["RECIPES", "resolve_recipe", "generate", "GenerateReport", "estimate_dataset", "check_dataset_size",
            "LocalExecutor", "early_steps"]
 
-#: bytes on disk per raw byte: blosc-zstd on these rows (bench/generate.py: 32 KiB a pair of 42 KiB at N = 101)
+#: bytes on disk per raw byte: blosc on these rows (bench/generate.py: 30 KiB a pair of 41 KiB at N = 101)
 _DISK_RATIO = 0.8
 
 DATASET_DEFAULTS = {"sample_every": 100, "samples_per_plant": None, "memory_budget_mb": 512, "batch_plants": 0,
-                    "chunk_rows": 500, "kernel_dtype": "float64", "early_until": 0.0, "early_every": 10}
-#: Keys left out of the resolved recipe (and so of its fingerprint) at their defaults: stores
-#: made before they existed keep their fingerprint and resume.
-_OPTIONAL_DEFAULTS = {"early_until": 0.0, "early_every": 10}
+                    "chunk_rows": 500, "kernel_dtype": "float64", "early_until": 0.0, "early_every": 10,
+                    "codec": DEFAULT_CODEC}
+#: Keys left out of the resolved recipe (and so of its fingerprint) at their defaults: recipes
+#: keep the fingerprint they had before these keys existed.
+_OPTIONAL_DEFAULTS = {"early_until": 0.0, "early_every": 10, "codec": DEFAULT_CODEC}
 
 RECIPES = {
     "seed": {
@@ -148,6 +160,8 @@ def _resolve_single(source, *, plants: int | None = None, overrides: dict | None
         dataset["samples_per_plant"] = max(available, 1)
     if not isinstance(dataset["samples_per_plant"], int) or not 1 <= dataset["samples_per_plant"] <= available + 1:
         raise ScenarioError(f"dataset.samples_per_plant must be in [1, {available + 1}], got {dataset['samples_per_plant']!r}")
+    if dataset["codec"] not in CODECS:
+        raise ScenarioError(f"dataset.codec must be one of {sorted(CODECS)}, got {dataset['codec']!r}")
     if dataset["kernel_dtype"] not in ("float64", "float32"):
         raise ScenarioError(f"dataset.kernel_dtype must be 'float64' or 'float32', got {dataset['kernel_dtype']!r}")
     if config["kernel"]["backend"] != "fd":
@@ -172,7 +186,7 @@ def early_steps(config: dict) -> list[int]:
     """The extra sample steps of the early transient: multiples of ``early_every`` below
     ``early_until`` that are not already regular samples (multiples of ``sample_every``)."""
     dataset = config["dataset"]
-    until, every = (dataset.get(k, v) for k, v in _OPTIONAL_DEFAULTS.items())
+    until, every = (dataset.get(k, _OPTIONAL_DEFAULTS[k]) for k in ("early_until", "early_every"))
     end = min(round(until / config["grid"]["dt"]), (dataset["samples_per_plant"] - 1) * dataset["sample_every"])
     return [s for s in range(every, end, every) if s % dataset["sample_every"]]
 
@@ -181,13 +195,19 @@ def _fingerprint(config: dict) -> str:
     return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
 
 
+def rows_per_plant(config: dict) -> int:
+    """Samples of one plant: the regular ones and those of the early transient."""
+    return config["dataset"]["samples_per_plant"] + len(early_steps(config))
+
+
 def _plant_bytes(config: dict) -> tuple[int, int]:
     """(bytes per plant of a batch, bytes once per batch)."""
-    nx, samples = config["grid"]["nx"], config["dataset"]["samples_per_plant"] + len(early_steps(config))
-    # per plant: the loop and the batch's rows (lambda_hat, lambda_true, packed kernels); once per
-    # batch: one plant's (samples, N, N) kernels while they are solved and packed
-    per_plant = loop_memory_per_plant(nx, samples, stored=False) + 8 * samples * (2 * nx + triangle_size(nx))
-    return per_plant, 8 * samples * nx * nx
+    nx, samples = config["grid"]["nx"], rows_per_plant(config)
+    # per plant: the loop, the batch's rows (lambda_hat, lambda_true, packed kernels) twice (as solved,
+    # and encoded: compressed, at most as large) and the solver's rolling rows (4 N a sample)
+    row = 8 * 2 * nx + np.dtype(config["dataset"]["kernel_dtype"]).itemsize * triangle_size(nx) + 16
+    per_plant = loop_memory_per_plant(nx, samples, stored=False) + samples * (2 * row + 8 * 4 * nx)
+    return per_plant, 0
 
 
 def batch_plants_for(config: dict) -> int:
@@ -211,7 +231,7 @@ def estimate_dataset(config: dict, rows_done: int = 0) -> dict:
                 "batch_plants": max(p["batch_plants"] for p in plans),
                 "batch_memory": max(p["batch_memory"] for p in plans)}
     dataset, nx = config["dataset"], config["grid"]["nx"]
-    pairs = config["plant"]["plants"] * (dataset["samples_per_plant"] + len(early_steps(config)))
+    pairs = config["plant"]["plants"] * rows_per_plant(config)
     raw_per_pair = 8 * 2 * nx + np.dtype(dataset["kernel_dtype"]).itemsize * triangle_size(nx) + 8 + 8
     per_batch = batch_plants_for(config)
     per_plant, once = _plant_bytes(config)
@@ -249,7 +269,7 @@ class GenerateReport:
     bytes_on_disk: int
     skipped_diverged_rows: int
     planned_pairs: int = 0
-    commit_s: float = 0.0  # of wall_s, the driver's commits (compress, hash, write): its own limit
+    commit_s: float = 0.0  # of wall_s, the driver's commits (check, write, record): its own limit
 
 
 def _run_batch(config: dict, indices: np.ndarray) -> tuple[dict, int]:
@@ -272,25 +292,40 @@ def _run_batch(config: dict, indices: np.ndarray) -> tuple[dict, int]:
     lambda_hat = np.ascontiguousarray(np.swapaxes(lambda_hat, 0, 1))  # (plants, samples, N)
     nx = config["grid"]["nx"]
     keep = np.isfinite(lambda_hat).all(axis=2)
-    packed = np.zeros((len(indices), samples, triangle_size(nx)))
-    for b in range(len(indices)):  # one plant at a time keeps the (samples, N, N) kernels small
-        if keep[b].any():
+    flat_keep = keep.reshape(-1)
+    kept = lambda_hat.reshape(-1, nx)[flat_keep]
+    scheme, dtype = config["kernel"]["scheme"], dataset["kernel_dtype"]
+    try:  # every kept row in one launch, packed as the store keeps it
+        kernel_tri = solve_kernel(kept, scheme, triangle=True, dtype=dtype) if len(kept) else \
+            np.empty((0, triangle_size(nx)), dtype=dtype)
+    except NonFiniteError:
+        for b in range(len(indices)):  # which plant (only on this error): one at a time
             try:
-                packed[b, keep[b]] = pack_triangle(solve_kernel(lambda_hat[b, keep[b]], config["kernel"]["scheme"]))
+                solve_kernel(lambda_hat[b, keep[b]], scheme, triangle=True, dtype=dtype)
             except NonFiniteError:
                 raise DatasetError(
                     f"plant {int(indices[b])}: the FD kernel of its lambda_hat overflows (max |lambda_hat| "
                     f"{np.abs(lambda_hat[b, keep[b]]).max():.3g}); plants {int(indices[0])}-{int(indices[-1])} were not "
                     "written; use a smaller plant.lambda") from None
-    flat_keep = keep.reshape(-1)
+        raise
     rows = {
-        "lambda_hat": lambda_hat.reshape(-1, nx)[flat_keep],
-        "kernel_tri": packed.reshape(-1, packed.shape[-1])[flat_keep],
+        "lambda_hat": kept,
+        "kernel_tri": kernel_tri,
         "lambda_true": np.repeat(lam, samples, axis=0)[flat_keep],
         "plant_id": np.repeat(indices, samples)[flat_keep].astype(np.int64),
         "time": np.tile(times, len(indices))[flat_keep],
     }
     return rows, int((~flat_keep).sum())
+
+
+def _encode_batch(config: dict, indices: np.ndarray, *, layout: ChunkLayout, origin: int,
+                  id_offset: int) -> tuple[EncodedRows, int]:
+    """A worker's task: run the batch (:func:`_run_batch`) and encode its rows for the store
+    (:func:`tisim.data.store.encode_rows`) at the rows the plan gives them, ``origin + first plant x
+    rows per plant`` (a batch after dropped rows is encoded again by the writer)."""
+    rows, dropped = _run_batch(config, indices)
+    rows["plant_id"] = rows["plant_id"] + id_offset  # ids unique across the parts
+    return encode_rows(layout, rows, origin + int(indices[0]) * rows_per_plant(config)), dropped
 
 
 def _committed_rows(out: Path) -> int:
@@ -307,7 +342,8 @@ def _open_store(out: Path, config: dict, fingerprint: str) -> KernelStore:
         if not KernelStore.discard_unfinished(out):
             raise DatasetError(f"{out} exists and is not a tisim dataset store; choose another --out or remove it")
         return KernelStore.create(out, nx=config["grid"]["nx"], chunk_rows=config["dataset"]["chunk_rows"],
-                                  kernel_dtype=config["dataset"]["kernel_dtype"], attrs={
+                                  kernel_dtype=config["dataset"]["kernel_dtype"],
+                                  codec=config["dataset"].get("codec", DEFAULT_CODEC), attrs={
             "recipe": config, "fingerprint": fingerprint, "seed": config["plant"]["seed"],
             "scheme": config["kernel"]["scheme"], "tisim_version": __version__,
         })
@@ -365,35 +401,51 @@ class LocalExecutor:
             yield [fn(config, batch)]
 
 
-def _merge(parts: list[tuple[dict, int]]) -> tuple[dict, int]:
-    """One batch's rows from its shards' (rows, dropped), in plant order."""
-    if len(parts) == 1:
-        return parts[0]
-    rows = {name: np.concatenate([p[0][name] for p in parts]) for name in parts[0][0]}
-    return rows, sum(p[1] for p in parts)
+def _check_commit_fits(store: KernelStore, units: list) -> None:
+    """Refuse a commit record that does not fit the recipe's batches (more batches, or more rows in one,
+    than planned): continuing it would write plants twice or skip them."""
+    planned, ends = 0, store._batch_rows
+    if len(ends) > len(units):
+        raise DatasetError(f"{store.path / 'commit.json'} records {len(ends)} batches but the recipe has {len(units)}; "
+                           "the store does not belong to this recipe; choose another --out or remove it")
+    previous = 0
+    for (part, indices, _), end in zip(units, ends, strict=False):
+        planned += len(indices) * rows_per_plant(part)
+        if end > planned or end - previous > len(indices) * rows_per_plant(part):
+            raise DatasetError(f"{store.path / 'commit.json'}: its batch ends {ends[:5]}... do not fit the recipe's "
+                               "batches; the store is damaged; regenerate with the same command after deleting the store")
+        previous = end
 
 
 def _fill(store: KernelStore, config: dict, progress, executor=None) -> GenerateReport:
-    """Run the batches the store has not committed (on ``executor``) and commit each, in order."""
+    """Run the batches the store has not committed (on ``executor``: each task runs a shard and encodes
+    its rows) and commit each batch, in order: this process only checks, writes and records."""
     total = config["plant"]["plants"]
-    units = _units(config)[store.batches:]
+    every_unit = _units(config)
+    _check_commit_fits(store, every_unit)
+    units = every_unit[store.batches:]
     start, first, skipped, commit_s = time.perf_counter(), store.batches, 0, 0.0
     rows_before = store.rows
     executor = executor or LocalExecutor()
+    layout = store.layout()
+    origins, cursor = {}, store.rows  # per part: the planned row of its plant 0 (rows after the committed end)
+    for part, indices, _ in units:
+        origins.setdefault(id(part), cursor - int(indices[0]) * rows_per_plant(part))
+        cursor += len(indices) * rows_per_plant(part)
 
     def results():  # part by part (a multi-part recipe), each part's batches on the executor, in order
         parts = [unit[0] for unit in units]
         for index, part in enumerate(parts):
             if index == 0 or part is not parts[index - 1]:
-                yield from executor.map(_run_batch, part, [u[1] for u in units if u[0] is part])
+                offset = next(u[2] for u in units if u[0] is part)
+                task = functools.partial(_encode_batch, layout=layout, origin=origins[id(part)], id_offset=offset)
+                yield from executor.map(task, part, [u[1] for u in units if u[0] is part])
 
     for (_part, indices, offset), shards in zip(units, results(), strict=True):
-        rows, dropped = _merge(shards)
-        rows["plant_id"] = rows["plant_id"] + offset  # ids unique across the parts
         committing = time.perf_counter()
-        store.append_batch(rows)
+        store.commit([run for run, _ in shards])
         commit_s += time.perf_counter() - committing
-        skipped += dropped
+        skipped += sum(dropped for _, dropped in shards)
         if progress is not None:
             progress(offset + int(indices[-1]) + 1, total, store.rows)
     wall = time.perf_counter() - start

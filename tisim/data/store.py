@@ -1,28 +1,18 @@
 """The (lambda_hat, kernel) dataset store: chunked, compressed, appendable zarr; numpy and torch readers.
 
-Layout of a store (a zarr v3 directory)::
+The format (arrays, attributes, the commit record, the codecs) is described in docs/formats.md.
 
-    lambda_hat   (M, N)            float64   the estimate at the sample time
-    kernel_tri   (M, N (N+1) / 2)  float64   the FD kernel of lambda_hat, lower triangle packed row by row
-                                             (float32 with the recipe's dataset.kernel_dtype = "float32")
-    lambda_true  (M, N)            float64   the plant's true lambda
-    plant_id     (M,)              int64     global plant index (the test split is by plant)
-    time         (M,)              float64   sample time
-    attrs: format, recipe (resolved), fingerprint, seed, nx, scheme, tisim_version, batches
-    commit.json  rows, batches and, per array, the digest of every chunk's committed rows
-    writer.lock  while a writer appends (see :class:`tisim.core.files.WriterLock`)
-
-Commit protocol: a batch's rows are written past the committed end, then
-``commit.json`` (rows, batches, digests) is replaced atomically.  Readers and resumed
-writers trust ``commit.json`` alone, so a writer killed at any point loses only its
-unfinished batch; rows past the committed end are dropped on resume.
+Writing is split in two so that many workers can feed one writer: :func:`encode_rows` (run
+where a batch was computed: a worker) compresses every chunk that lies wholly inside the
+batch's rows with the store's codec and digests it; :meth:`KernelStore.commit` (the one
+writer) checks each chunk's transfer checksum, encodes only the chunks a batch shares with
+its neighbours, writes the files (temp + rename) and replaces ``commit.json`` atomically.
+Readers and resumed writers trust ``commit.json`` alone, so a writer killed at any point
+loses only its unfinished batch; rows past the committed end are dropped on resume.
 
 Integrity: every read decodes whole chunks and compares the sha256 of each chunk's
-committed rows (their decoded bytes) with ``commit.json``.  A deleted chunk file (which
-zarr would read back as zeros), a changed byte, or a chunk that does not decode is
-refused with a :class:`DatasetError` naming the store, the array and the rows;
-:meth:`KernelStore.verify` checks the whole store.  Digests of decoded rows (not of the
-files) do not depend on the rows a killed writer left past the committed end.
+committed rows (their decoded bytes) with ``commit.json``, and ``commit.json`` carries a
+digest of its own fields, so an edited record (rows, batches) is refused as well.
 """
 
 from __future__ import annotations
@@ -32,9 +22,13 @@ import hashlib
 import json
 import logging
 import math
+import os
 import shutil
+import uuid
 import warnings
+import zlib
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -42,10 +36,15 @@ import numpy as np
 from ..core.files import atomic_write_json
 from ..errors import TisimError
 
-__all__ = ["DatasetError", "KernelStore", "pack_triangle", "unpack_triangle", "triangle_size", "FORMAT"]
+__all__ = ["DatasetError", "KernelStore", "pack_triangle", "unpack_triangle", "triangle_size", "FORMAT", "CODECS",
+           "DEFAULT_CODEC", "ChunkLayout", "EncodedRows", "encode_rows"]
 
-FORMAT = "tisim-kernel-dataset/2"
-_OLD_FORMATS = ("tisim-kernel-dataset/1",)
+FORMAT = "tisim-kernel-dataset/3"
+_OLD_FORMATS = ("tisim-kernel-dataset/1", "tisim-kernel-dataset/2")
+#: Store codecs (blosc, byte shuffle): name -> (blosc cname, clevel).  bench/generate.py measures them
+#: (bytes per pair against pairs per second); lz4 writes 4-5x faster than zstd at level 5 for 3% more bytes.
+CODECS = {"lz4": ("lz4", 5), "zstd1": ("zstd", 1), "zstd3": ("zstd", 3), "zstd5": ("zstd", 5)}
+DEFAULT_CODEC = "lz4"
 _ARRAYS = ("lambda_hat", "kernel_tri", "lambda_true", "plant_id", "time")
 _FLOAT_ARRAYS = ("lambda_hat", "kernel_tri", "lambda_true", "time")
 _SPAN_BYTES = 64 * 2**20  # decoded bytes per zarr read: whole chunks, at least one
@@ -101,8 +100,135 @@ def _silence_async_noise() -> None:
                                 category=RuntimeWarning)
 
 
-def _commit_record(rows: int, batches: int, digests: dict) -> dict:
-    return {"format": FORMAT, "rows": rows, "batches": batches, "digests": digests}
+def _record_digest(record: dict) -> str:
+    """sha256 (128 bits) of a commit record's fields, ``record_digest`` left out: covers the metadata
+    that reads the data (rows, batches, the batch ends, the chunk digests)."""
+    fields = {key: value for key, value in record.items() if key != "record_digest"}
+    return hashlib.sha256(json.dumps(fields, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:32]
+
+
+def _commit_record(batch_rows: list[int], digests: dict) -> dict:
+    rows = batch_rows[-1] if batch_rows else 0
+    record = {"format": FORMAT, "rows": rows, "batches": len(batch_rows), "batch_rows": batch_rows,
+              "digests": digests}
+    return {**record, "record_digest": _record_digest(record)}
+
+
+def _blosc(config: dict):
+    """numcodecs' Blosc for a zarr v3 blosc configuration, built as zarr builds it (same bytes)."""
+    from numcodecs import Blosc
+
+    shuffle = {"noshuffle": 0, "shuffle": 1, "bitshuffle": 2}[config["shuffle"]]
+    return Blosc.from_config({"cname": config["cname"], "clevel": config["clevel"], "shuffle": shuffle,
+                              "blocksize": config["blocksize"], "typesize": config["typesize"]})
+
+
+@dataclass
+class ChunkLayout:
+    """What a worker needs to encode a store's chunks: per array its dtype, row shape and blosc
+    configuration (read from the store's zarr metadata), and the rows per chunk.  Plain data: it
+    pickles to Ray workers."""
+
+    where: str
+    chunk_rows: int
+    arrays: dict  # name -> (dtype str, row shape, blosc configuration)
+    _codecs: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def __getstate__(self) -> dict:
+        return {"where": self.where, "chunk_rows": self.chunk_rows, "arrays": self.arrays, "_codecs": {}}
+
+    def values(self, data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """A batch's arrays in the store's dtypes and shapes (a DatasetError naming the one that is not)."""
+        count = len(data["plant_id"])
+        values = {}
+        for name, (dtype, shape, _) in self.arrays.items():
+            with np.errstate(over="ignore", invalid="ignore"):  # an overflow to inf is refused by encode_rows
+                value = np.ascontiguousarray(data[name], dtype=dtype)
+            if value.shape[1:] != tuple(shape) or value.shape[0] != count:
+                raise DatasetError(f"batch array {name} has shape {value.shape}, expected ({count}, *{tuple(shape)})")
+            values[name] = value
+        return values
+
+    def encode(self, name: str, rows: np.ndarray) -> bytes:
+        """One chunk's bytes as zarr writes them: ``rows`` (at most chunk_rows, the rest padded with zeros)."""
+        if name not in self._codecs:
+            self._codecs[name] = _blosc(self.arrays[name][2])
+        if len(rows) < self.chunk_rows:
+            padded = np.zeros((self.chunk_rows,) + rows.shape[1:], dtype=rows.dtype)
+            padded[:len(rows)] = rows
+            rows = padded
+        return self._codecs[name].encode(np.ascontiguousarray(rows))
+
+
+@dataclass
+class EncodedRows:
+    """A run of rows for a store, encoded for rows ``[start, start + count)``: the chunks wholly inside
+    (``chunks[name]``: (bytes, crc32 of the bytes, digest of the rows) from chunk ``first_chunk`` on), and
+    the rows before and after them (``head``, ``tail``), which share chunks with the neighbouring runs."""
+
+    start: int
+    count: int
+    first_chunk: int
+    chunks: dict
+    head: dict
+    tail: dict
+
+    def rows(self, layout: ChunkLayout) -> dict:
+        """All rows, decoded (used when the run must be committed at another start than it was encoded for)."""
+        out = {}
+        for name, (dtype, shape, config) in layout.arrays.items():
+            codec = _blosc(config)
+            middle = [np.frombuffer(codec.decode(data), dtype=dtype).reshape((layout.chunk_rows, *shape))
+                      for data, _, _ in self.chunks[name]]
+            out[name] = np.concatenate([self.head[name], *middle, self.tail[name]])
+        return out
+
+
+def _threads() -> int:
+    return max(1, int(os.environ.get("TISIM_ENCODE_THREADS", 0)) or os.cpu_count() or 1)
+
+
+def encode_rows(layout: ChunkLayout, data: dict, start: int) -> EncodedRows:
+    """Encode a batch's rows (``data``: array name -> rows) meant for rows ``[start, ...)`` of a store:
+    every chunk wholly inside compressed and digested (on ``TISIM_ENCODE_THREADS`` threads, default
+    every CPU: blosc and hashlib release the GIL).  Non-finite rows are refused (DatasetError)."""
+    values = layout.values(data)
+    count = len(values["plant_id"])
+    _refuse_non_finite(layout.where, values)
+    size = layout.chunk_rows
+    first, last = -(-start // size), (start + count) // size  # chunks [first, last) lie wholly inside
+    if last <= first:
+        return EncodedRows(start, count, first, {name: [] for name in values}, dict(values),
+                           {name: v[count:] for name, v in values.items()})
+    lo, hi = first * size - start, last * size - start
+    jobs = [(name, c) for name in values for c in range(first, last)]
+
+    def encode(job):
+        name, chunk = job
+        rows = values[name][chunk * size - start:(chunk + 1) * size - start]
+        data = layout.encode(name, rows)
+        return data, zlib.crc32(data), _digest(rows)
+
+    with ThreadPoolExecutor(min(_threads(), len(jobs))) as pool:
+        encoded = list(pool.map(encode, jobs))
+    chunks = {name: encoded[i * (last - first):(i + 1) * (last - first)] for i, name in enumerate(values)}
+    return EncodedRows(start, count, first, chunks, {name: v[:lo] for name, v in values.items()},
+                       {name: v[hi:] for name, v in values.items()})
+
+
+def _refuse_non_finite(where: str, values: dict[str, np.ndarray]) -> None:
+    for name in _FLOAT_ARRAYS:
+        rows = values[name].reshape(len(values[name]), -1)
+        with np.errstate(over="ignore", invalid="ignore"):  # a row sum is finite iff its values are (or overflow)
+            suspect = np.flatnonzero(~np.isfinite(rows.sum(axis=1)))
+        bad = np.zeros(len(rows), dtype=bool)
+        bad[suspect] = ~np.isfinite(rows[suspect]).all(axis=1)
+        if bad.any():
+            plants = np.unique(values["plant_id"][bad]).tolist()
+            shown = ", ".join(map(str, plants[:10])) + (f" and {len(plants) - 10} more" if len(plants) > 10 else "")
+            raise DatasetError(f"{where}: {name} of plant(s) {shown} is not finite (NaN or inf) in "
+                               f"{int(bad.sum())} row(s); the batch was not written (check the recipe's plant.lambda and grid "
+                               "for these plants)")
 
 
 class KernelStore:
@@ -131,14 +257,14 @@ class KernelStore:
                                f"{_REGENERATE}") from None
         found = self.attrs.get("format")
         if found in _OLD_FORMATS:
-            raise DatasetError(f"{self.path}: a dataset store of the old format {found!r} (no checksums); "
-                               f"{_REGENERATE}")
+            raise DatasetError(f"{self.path}: a dataset store of the old format {found!r} (no digest of its commit "
+                               f"record); {_REGENERATE}")
         if found != FORMAT:
             raise DatasetError(f"{self.path}: unknown format {found!r}, expected {FORMAT!r}")
         try:
             self._arrays = {name: self._group[name] for name in _ARRAYS}
             self.nx = int(self.attrs["nx"])
-            self.rows, self.batches, self._digests = self._read_commit()
+            self.rows, self._batch_rows, self._digests = self._read_commit()
         except DatasetError:
             raise
         except Exception as error:
@@ -151,30 +277,46 @@ class KernelStore:
             if array.chunks[0] != self.chunk_rows:
                 raise DatasetError(f"{self.path}: array {name} has chunks of {array.chunks[0]} rows, "
                                    f"lambda_hat of {self.chunk_rows}; the store is damaged; {_REGENERATE}")
+        self._tail: dict | None = None  # the committed rows of the last, partial chunk (a writer's, read once)
+        self._layout: ChunkLayout | None = None
+        self._known_folders: set = set()
 
-    def _read_commit(self) -> tuple[int, int, dict]:
+    @property
+    def batches(self) -> int:
+        """Batches committed (each a run of rows; ``commit.json``'s ``batch_rows`` holds where each ends)."""
+        return len(self._batch_rows)
+
+    def _read_commit(self) -> tuple[int, list[int], dict]:
         where = f"{self.path / 'commit.json'}"
         try:
             commit = json.loads((self.path / "commit.json").read_text())
         except (OSError, ValueError) as error:
             raise DatasetError(f"{where} is damaged ({type(error).__name__}: {error}); {_REGENERATE}") from None
-        rows, batches, digests = (commit.get(k) if isinstance(commit, dict) else None
-                                  for k in ("rows", "batches", "digests"))
+        rows, batches, batch_rows, digests = (commit.get(k) if isinstance(commit, dict) else None
+                                              for k in ("rows", "batches", "batch_rows", "digests"))
         if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in (rows, batches)):
             raise DatasetError(f"{where} is damaged (rows and batches must be integers >= 0); {_REGENERATE}")
+        if (not isinstance(batch_rows, list) or len(batch_rows) != batches or batch_rows != sorted(batch_rows)
+                or (batch_rows and batch_rows[-1] != rows) or (not batch_rows and rows)):
+            raise DatasetError(f"{where} is damaged (batch_rows does not end at {rows} rows after {batches} batches); "
+                               f"{_REGENERATE}")
         chunks = math.ceil(rows / self.chunk_rows)
         if (not isinstance(digests, dict) or set(digests) != set(_ARRAYS)
                 or any(not isinstance(d, list) or len(d) != chunks or not all(isinstance(x, str) for x in d)
                        for d in digests.values())):
             raise DatasetError(f"{where} is damaged (the chunk digests do not match {rows} committed rows); "
                                f"{_REGENERATE}")
-        return rows, batches, {name: list(digests[name]) for name in _ARRAYS}
+        if commit.get("record_digest") != _record_digest(commit):
+            raise DatasetError(f"{where} does not match its own digest (record_digest): it was changed after tisim "
+                               f"wrote it; {_REGENERATE}")
+        return rows, list(batch_rows), {name: list(digests[name]) for name in _ARRAYS}
 
     # -- writing -------------------------------------------------------------------------
     @classmethod
     def create(cls, path: str | Path, *, nx: int, attrs: dict, chunk_rows: int = 500,
-               kernel_dtype: str = "float64") -> KernelStore:
-        """A new, empty store at ``path`` (which must not exist, or be a folder holding only ``writer.lock``)."""
+               kernel_dtype: str = "float64", codec: str = DEFAULT_CODEC) -> KernelStore:
+        """A new, empty store at ``path`` (which must not exist, or be a folder holding only ``writer.lock``);
+        ``codec`` one of :data:`CODECS`."""
         import zarr
         from zarr.codecs import BloscCodec
 
@@ -183,7 +325,10 @@ class KernelStore:
             raise DatasetError(f"{path} already exists")
         group = zarr.open_group(str(path), mode="a")
         group.attrs.update({"format": FORMAT, "nx": nx, **attrs})  # first: marks an unfinished creation as ours
-        compressors = [BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")]
+        if codec not in CODECS:
+            raise DatasetError(f"unknown store codec {codec!r}; expected one of {sorted(CODECS)}")
+        cname, clevel = CODECS[codec]
+        compressors = [BloscCodec(cname=cname, clevel=clevel, shuffle="shuffle")]
         tri = triangle_size(nx)
         specs = {"lambda_hat": ((0, nx), "f8"), "kernel_tri": ((0, tri), np.dtype(kernel_dtype).str),
                  "lambda_true": ((0, nx), "f8"),
@@ -192,7 +337,7 @@ class KernelStore:
             chunks = (chunk_rows,) + shape[1:]
             group.create_array(name, shape=shape, chunks=chunks, dtype=dtype, compressors=compressors)
         # commit.json last: a store without it is an unfinished creation (see discard_unfinished)
-        atomic_write_json(path / "commit.json", _commit_record(0, 0, {name: [] for name in _ARRAYS}))
+        atomic_write_json(path / "commit.json", _commit_record([], {name: [] for name in _ARRAYS}))
         return cls(path, mode="a")
 
     @staticmethod
@@ -222,72 +367,119 @@ class KernelStore:
 
     def truncate_to_commit(self) -> None:
         """Drop rows past the committed end and the temporary files left by a writer that was killed."""
-        for array in self._arrays.values():
+        chunks = -(-self.rows // self.chunk_rows)
+        for name, array in self._arrays.items():
             if array.shape[0] != self.rows:
                 array.resize((self.rows,) + array.shape[1:])
+            folder = self.path / name / "c"  # chunk files a killed commit wrote before the arrays grew
+            for entry in folder.iterdir() if folder.is_dir() else ():
+                if entry.name.isdigit() and int(entry.name) >= chunks:
+                    shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+        self._tail = None
         for leftover in [*self.path.rglob("*.partial"), *self.path.glob(".commit.json.*.tmp")]:
             with contextlib.suppress(FileNotFoundError):
                 leftover.unlink()
 
-    def _refuse_non_finite(self, values: dict[str, np.ndarray]) -> None:
-        for name in _FLOAT_ARRAYS:
-            rows = values[name].reshape(len(values[name]), -1)
-            with np.errstate(over="ignore", invalid="ignore"):  # a row sum is finite iff its values are (or overflow)
-                suspect = np.flatnonzero(~np.isfinite(rows.sum(axis=1)))
-            bad = np.zeros(len(rows), dtype=bool)
-            bad[suspect] = ~np.isfinite(rows[suspect]).all(axis=1)
-            if bad.any():
-                plants = np.unique(values["plant_id"][bad]).tolist()
-                shown = ", ".join(map(str, plants[:10])) + (f" and {len(plants) - 10} more" if len(plants) > 10 else "")
-                raise DatasetError(f"{self.path}: {name} of plant(s) {shown} is not finite (NaN or inf) in "
-                                   f"{int(bad.sum())} row(s); the batch was not written (check the recipe's plant.lambda and grid "
-                                   "for these plants)")
+    def layout(self) -> ChunkLayout:
+        """What :func:`encode_rows` needs to encode this store's chunks (from its zarr metadata)."""
+        if self._layout is None:
+            from zarr.codecs import BloscCodec, BytesCodec
+
+            arrays = {}
+            for name, array in self._arrays.items():
+                codecs = array.metadata.codecs
+                if (len(codecs) != 2 or not isinstance(codecs[0], BytesCodec) or not isinstance(codecs[1], BloscCodec)
+                        or array.metadata.fill_value != 0 or array.dtype.byteorder == ">"):
+                    raise DatasetError(f"{self.path}: array {name} is not stored as tisim writes stores (little-endian "
+                                       f"bytes, then blosc); it can be read but not appended to")
+                arrays[name] = (array.dtype.str, tuple(array.shape[1:]), codecs[1].to_dict()["configuration"])
+            self._layout = ChunkLayout(str(self.path), self.chunk_rows, arrays)
+        return self._layout
 
     def append_batch(self, data: dict[str, np.ndarray]) -> None:
-        """Write one batch's rows past the committed end, then commit them (with their digests) atomically.
+        """Encode one batch's rows here and commit them (:meth:`commit`).
 
         Rows with a non-finite value are refused (naming their plants) and nothing is written.
         """
         if self.mode == "r":
             raise DatasetError(f"{self.path}: store opened read-only")
-        count = len(data["plant_id"])
-        start, end, size = self.rows, self.rows + count, self.chunk_rows
-        values = {}
-        for name in _ARRAYS:
-            array = self._arrays[name]
-            with np.errstate(over="ignore", invalid="ignore"):  # an overflow to inf is refused just below
-                value = np.ascontiguousarray(data[name], dtype=array.dtype)
-            if value.shape[1:] != array.shape[1:] or value.shape[0] != count:
-                raise DatasetError(f"batch array {name} has shape {value.shape}, expected ({count}, *{array.shape[1:]})")
-            values[name] = value
-        self._refuse_non_finite(values)
-        first = start // size
-        # the committed rows sharing the first chunk (checked), then the new chunk digests, hashed in a
-        # thread (hashlib releases the GIL) while zarr compresses and writes
-        heads = {name: self._read_range(name, first * size, start) for name in _ARRAYS}
-        with ThreadPoolExecutor(1) as pool:
-            hashing = pool.submit(self._new_digests, values, heads, start, end)
-            for name in _ARRAYS if count else ():
-                array = self._arrays[name]
-                array.resize((end,) + array.shape[1:])
-                array[start:end] = values[name]
-            digests = hashing.result()
-        atomic_write_json(self.path / "commit.json", _commit_record(end, self.batches + 1, digests))
-        self.rows, self.batches, self._digests = end, self.batches + 1, digests
+        self.commit([encode_rows(self.layout(), data, self.rows)])
 
-    def _new_digests(self, values: dict, heads: dict, start: int, end: int) -> dict:
-        """The commit record's digests once rows [start, end) (``values``) follow the committed ones."""
-        size = self.chunk_rows
-        first = start // size
-        if end == start:
-            return {name: list(d) for name, d in self._digests.items()}
-        digests = {name: list(d[:first]) for name, d in self._digests.items()}  # the partial chunk is redone
-        for name in _ARRAYS:
-            for chunk in range(first, (end - 1) // size + 1):
-                lo, hi = max(chunk * size, start) - start, min((chunk + 1) * size, end) - start
-                parts = (heads[name], values[name][lo:hi]) if chunk == first else (values[name][lo:hi],)
-                digests[name].append(_digest(*parts))
-        return digests
+    def commit(self, runs: list[EncodedRows]) -> None:
+        """Append ``runs`` (one batch, in row order) past the committed end and commit them as one batch.
+
+        Each worker-encoded chunk's crc32 is checked; the chunks a run shares with the committed rows
+        or with the next run are encoded here.  Chunk files are written whole (temp + rename), then the
+        arrays' shapes, then ``commit.json`` atomically: a writer killed before that leaves the store at
+        its last commit.  A run encoded for another start (rows were dropped before it) is decoded and
+        encoded again here.
+        """
+        if self.mode == "r":
+            raise DatasetError(f"{self.path}: store opened read-only")
+        layout, size = self.layout(), self.chunk_rows
+        if self._tail is None:  # the committed rows of the partial last chunk, read (and checked) once
+            self._tail = {name: self._read_range(name, self.rows // size * size, self.rows) for name in _ARRAYS}
+        end = self.rows
+        digests = {name: list(d[:end // size]) for name, d in self._digests.items()}
+        pending, pending_start = dict(self._tail), end // size * size  # rows not yet in a written chunk
+        files: list[tuple[str, int, bytes]] = []
+
+        def flush(final: bool) -> None:  # the pending rows' whole chunks (and, at the end, the partial one)
+            nonlocal pending, pending_start
+            count = len(pending["plant_id"])
+            while count >= size or (final and count):
+                take = min(size, count)
+                for name in _ARRAYS:
+                    rows = pending[name][:take]
+                    files.append((name, pending_start // size, layout.encode(name, rows)))
+                    digests[name].append(_digest(rows))
+                pending = {name: v[take:] for name, v in pending.items()}
+                pending_start, count = pending_start + take, count - take
+
+        for run in runs:
+            if run.count == 0:
+                continue
+            if run.start != end:
+                values = run.rows(layout)
+                run = EncodedRows(end, run.count, -(-end // size), {name: [] for name in _ARRAYS}, values,
+                                  {name: v[run.count:] for name, v in values.items()})
+            pending = {name: np.concatenate([pending[name], run.head[name]]) for name in _ARRAYS}
+            flush(final=False)
+            if run.chunks["plant_id"]:
+                if len(pending["plant_id"]) or pending_start != run.first_chunk * size:  # pragma: no cover - a bug
+                    raise RuntimeError(f"run at row {run.start}: its chunks do not follow the committed rows")
+                for name in _ARRAYS:
+                    for offset, (data, crc, digest) in enumerate(run.chunks[name]):
+                        if zlib.crc32(data) != crc:
+                            raise DatasetError(f"{self.path}: {name} chunk {run.first_chunk + offset} arrived damaged "
+                                               "from its worker (crc32 mismatch); nothing of the batch was committed; "
+                                               "run the same command again")
+                        files.append((name, run.first_chunk + offset, data))
+                        digests[name].append(digest)
+                pending, pending_start = dict(run.tail), (run.first_chunk + len(run.chunks["plant_id"])) * size
+            end += run.count
+        tail = dict(pending)  # rows [end // size * size, end): the next commit's first chunk starts with them
+        flush(final=True)
+        for name, chunk, data in files:
+            self._write_chunk(name, chunk, data)
+        for array in self._arrays.values():
+            if array.shape[0] != end:
+                array.resize((end,) + array.shape[1:])
+        batch_rows = [*self._batch_rows, end]
+        atomic_write_json(self.path / "commit.json", _commit_record(batch_rows, digests))
+        self.rows, self._batch_rows, self._digests, self._tail = end, batch_rows, digests, tail
+
+    def _write_chunk(self, name: str, chunk: int, data: bytes) -> None:
+        """One chunk file, whole: written beside it, then renamed over it (a kill leaves a .partial)."""
+        array = self._arrays[name]
+        target = self.path / name / array.metadata.encode_chunk_key((chunk,) + (0,) * (array.ndim - 1))
+        if target.parent not in self._known_folders:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            self._known_folders.add(target.parent)
+        temporary = target.with_name(f"{target.name}.{uuid.uuid4().hex}.partial")
+        with open(temporary, "wb") as handle:
+            handle.write(data)
+        os.replace(temporary, target)
 
     # -- reading -------------------------------------------------------------------------
     def _damaged(self, name: str, chunk: int, reason: str) -> DatasetError:

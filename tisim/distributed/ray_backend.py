@@ -123,6 +123,7 @@ def _worker_init(arch: str, precision: str, cpus: float) -> None:
     global _started
     if _started != (arch, precision) or runtime() is None:
         os.environ.setdefault("TI_CPU_MAX_NUM_THREADS", str(max(1, int(cpus))))
+        os.environ.setdefault("TISIM_ENCODE_THREADS", str(max(1, int(cpus))))  # the store encoding's threads
         start_taichi(arch=arch, precision=precision)
         _started = (arch, precision)
 
