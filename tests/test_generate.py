@@ -16,6 +16,7 @@ from tisim.data.generate import generate, resolve_recipe
 from tisim.data.store import DatasetError, KernelStore, _record_digest, pack_triangle, unpack_triangle
 from tisim.data.torch_dataset import KernelTorchDataset
 from tisim.loop.scenario import ScenarioError
+from tisim.testing import reference
 
 TINY = {
     "grid": {"nx": 21, "dt": 1e-4, "t_end": 0.02},
@@ -45,7 +46,10 @@ def test_stored_kernels_and_metadata(tmp_path):
     generate(TINY, tmp_path / "d.zarr")
     store = KernelStore(tmp_path / "d.zarr")
     lambda_hat = store.lambda_hat()
-    np.testing.assert_array_equal(store.kernels(), tisim.solve_kernel(lambda_hat, "second_order"))
+    independent = reference.kernel_numpy(lambda_hat, "second_order")  # numpy's row sweep, not the Taichi solver
+    kernels = store.kernels()
+    assert np.abs(kernels - independent).max() <= 1e-13 * np.abs(independent).max()
+    assert np.all(np.triu(kernels, 1) == 0)
     assert store.attrs["recipe"] == resolve_recipe(TINY)
     assert store.attrs["seed"] == 3 and store.attrs["scheme"] == "second_order"
     assert store.attrs["tisim_version"] == tisim.__version__
@@ -96,7 +100,9 @@ def test_recipe_mismatch_and_corruption_refused(tmp_path):
     store = KernelStore(path)
     with pytest.raises(DatasetError, match=r"kernel_tri rows \d+-\d+: chunk missing or damaged"):
         store.kernels()
-    edited = {**json.loads(commit), "rows": 999, "batch_rows": [*json.loads(commit)["batch_rows"][:-1], 999]}
+    record = json.loads(commit)
+    digests = {name: d + ["0" * 32] * (-(-999 // 16) - len(d)) for name, d in record["digests"].items()}
+    edited = {**record, "rows": 999, "batch_rows": [*record["batch_rows"][:-1], 999], "digests": digests}
     (path / "commit.json").write_text(json.dumps(edited))
     with pytest.raises(DatasetError, match="does not match its own digest"):  # an edit by hand
         KernelStore(path)
@@ -143,13 +149,69 @@ def test_resume_after_kill_gives_the_same_bytes(tmp_path):
     assert _files(tmp_path / "killed.zarr") == _files(tmp_path / "whole.zarr")
 
 
-def test_float32_kernels_halve_the_store(tmp_path):
-    wide = generate(TINY, tmp_path / "f8.zarr")
-    narrow = generate({**TINY, "dataset": {**TINY["dataset"], "kernel_dtype": "float32"}}, tmp_path / "f4.zarr")
+def _folder_bytes(path: Path) -> int:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+
+
+def test_float32_kernels_store_at_most_half_the_kernel_bytes(tmp_path):
+    generate(TINY, tmp_path / "f8.zarr")
+    generate({**TINY, "dataset": {**TINY["dataset"], "kernel_dtype": "float32"}}, tmp_path / "f4.zarr")
     store = KernelStore(tmp_path / "f4.zarr")
     assert store.kernels_packed().dtype == np.float32
-    np.testing.assert_array_equal(store.kernels_packed(),
-                                  pack_triangle(tisim.solve_kernel(store.lambda_hat())).astype(np.float32))
-    assert narrow.bytes_on_disk < 0.8 * wide.bytes_on_disk
+    wide = KernelStore(tmp_path / "f8.zarr").kernels_packed()
+    np.testing.assert_array_equal(store.kernels_packed(), wide.astype(np.float32))  # the float64 kernels, rounded
+    # half the raw bytes, and the rounding drops the low mantissa bits that compress worst
+    assert _folder_bytes(tmp_path / "f4.zarr" / "kernel_tri") <= 0.5 * _folder_bytes(tmp_path / "f8.zarr" / "kernel_tri")
+    np.testing.assert_array_equal(store.lambda_hat(), KernelStore(tmp_path / "f8.zarr").lambda_hat())
     with pytest.raises(ScenarioError, match="kernel_dtype"):
         resolve_recipe({**TINY, "dataset": {"kernel_dtype": "float16"}})
+
+
+def test_every_codec_reads_back_the_same_rows(tmp_path):
+    from tisim.data.store import CODECS
+
+    stores = {}
+    for codec in CODECS:
+        generate({**TINY, "dataset": {**TINY["dataset"], "codec": codec}}, tmp_path / f"{codec}.zarr")
+        stores[codec] = KernelStore(tmp_path / f"{codec}.zarr")
+        assert json.loads((tmp_path / f"{codec}.zarr" / "kernel_tri" / "zarr.json").read_text())["codecs"][1][
+            "configuration"]["cname"] == CODECS[codec][0]
+    first = stores["lz4"]
+    for store in stores.values():
+        np.testing.assert_array_equal(store.kernels_packed(), first.kernels_packed())
+        np.testing.assert_array_equal(store.plant_ids(), first.plant_ids())
+    with pytest.raises(ScenarioError, match="dataset.codec"):
+        resolve_recipe({**TINY, "dataset": {"codec": "gzip"}})
+
+
+_KILLED_IN_COMMIT = """
+import json, os, sys
+calls, limit, real = [0], int(sys.argv[3]), os.replace
+def replace(source, target):  # every file the writer replaces (chunks, zarr.json, commit.json) goes here
+    calls[0] += 1
+    if calls[0] == limit:
+        os._exit(9)  # the writer dies mid-commit, a temporary file written and not renamed
+    real(source, target)
+os.replace = replace
+from tisim.data.generate import generate
+generate(json.loads(sys.argv[1]), sys.argv[2])
+"""
+
+
+@pytest.mark.parametrize("kill_at", [33, 43, 46, 53])  # see the order: chunks, zarr.json, commit.json
+def test_a_writer_killed_mid_commit_loses_nothing(tmp_path, kill_at):
+    """Killed between the chunk files of a commit (one of them rewriting the chunk the committed rows
+    share), or between them and commit.json: the same command continues to the bytes of a whole run."""
+    out = tmp_path / "killed.zarr"
+    child = subprocess.run([sys.executable, "-c", _KILLED_IN_COMMIT, json.dumps(TINY), str(out), str(kill_at)],
+                           env={**os.environ, "TISIM_ARCH": "cpu"}, capture_output=True, text=True)
+    assert child.returncode == 9, child.stderr[-2000:]
+    interrupted = json.loads((out / "commit.json").read_text())["batches"]
+    assert 1 <= interrupted < 4, f"the kill came after batch {interrupted}; the test needs it mid-run"
+    if kill_at in (33, 53):
+        assert list(out.rglob("*.partial")), "the kill should leave a temporary chunk file"
+    report = generate(TINY, out)
+    assert report.new_batches == 4 - interrupted
+    generate(TINY, tmp_path / "whole.zarr")
+    assert not list(out.rglob("*.partial"))
+    assert _files(out) == _files(tmp_path / "whole.zarr")
