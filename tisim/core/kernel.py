@@ -132,12 +132,19 @@ def kernel_next_row(lambda_hat: ti.template(), b, rows: ti.template(), f_off, of
 
     and the two end entries by :func:`kernel_row_ends`.
     """
+    _next_row(lambda_hat, b, rows, f_off, rows, off_prev, off_cur, off_next, i, dx, scheme)
+
+
+@ti.func
+def _next_row(lambda_hat: ti.template(), b, factors: ti.template(), f_off, rows: ti.template(), off_prev, off_cur,
+              off_next, i, dx, scheme: ti.template()):
+    """:func:`kernel_next_row` with the factors in their own buffer (the rows may be a solve's output)."""
     rows[off_next] = 0.0
     left = rows[off_cur]  # k[i, j-1], k[i, j] carried in registers along the row
     middle = rows[off_cur + 1]
     for j in range(1, i):
         right = rows[off_cur + j + 1]
-        rows[off_next + j] = -rows[off_prev + j] + (left + right) * rows[f_off + j]
+        rows[off_next + j] = -rows[off_prev + j] + (left + right) * factors[f_off + j]
         left = middle
         middle = right
     ends = kernel_row_ends(lambda_hat, b, i, rows[off_cur + i], rows[off_cur + i - 1], dx, scheme)
@@ -168,42 +175,64 @@ OUTPUT_DTYPES = {"float64": ti.f64, "float32": ti.f32}
 
 
 @ti.func
+def _row_offset(i, n, triangle: ti.template()):
+    """Where row i starts in one plant's output: packed (i (i+1) / 2) or square (i n)."""
+    return i * (i + 1) // 2 if ti.static(triangle) else i * n
+
+
+@ti.func
 def _emit_row(rows: ti.template(), src, out: ti.template(), out_base, i, n, triangle: ti.template(), out_dtype: ti.template()):
-    """Row i (entries 0..i, at ``rows[src:]``) into plant's output from ``out_base``: packed
-    (row i at i (i+1) / 2) or square (row i at i n, zeros written above the diagonal)."""
-    start = out_base + (i * (i + 1) // 2 if ti.static(triangle) else i * n)
+    """Row i (entries 0..i, at ``rows[src:]``) into the plant's output from ``out_base``, zeros above
+    the diagonal in the square layout."""
+    start = out_base + _row_offset(i, n, triangle)
     for j in range(i + 1):
         out[start + j] = ti.cast(rows[src + j], out_dtype)
+    _zero_above(out, start, i, n, triangle, out_dtype)
+
+
+@ti.func
+def _zero_above(out: ti.template(), start, i, n, triangle: ti.template(), out_dtype: ti.template()):
     if ti.static(not triangle):
         for j in range(i + 1, n):
             out[start + j] = ti.cast(0.0, out_dtype)
 
 
-def _make_solve_kernels(scheme: int, triangle: bool, out_dtype):
+def _make_solve_kernels(scheme: int, triangle: bool, out_dtype, direct: bool):
     """The serial and parallel solve kernels for one scheme, output layout and output dtype.
 
-    Each plant is swept on a rolling buffer (its factors and three rows, 4 N values: in cache
-    whatever N) and every finished row is copied out, so the output is written once, in order,
-    in any layout and dtype, and the whole triangle is never read back.  Only the arrays are
-    arguments (n, dx and the batch come from the shapes, the rest from the closure): Taichi's
-    Python-side argument handling costs about 10 us per argument.
+    ``direct`` (the output in the sweep's precision): each plant's rows are swept in the output
+    itself, row i + 1 from rows i and i - 1 (still in cache), the factors in ``rows``.  Otherwise
+    (a narrower output) each plant is swept on a rolling buffer in ``rows`` (its factors and three
+    rows, 4 N values) and every finished row is rounded into the output.  Either way the output is
+    written once, in order, and only the arrays are arguments (n, dx and the batch come from the
+    shapes, the rest from the closure): Taichi's Python-side argument handling costs about 10 us
+    per argument.
     """
 
     @ti.func
     def one_plant(lambda_hat: ti.template(), rows: ti.template(), out: ti.template(), b, n, dx):
-        size = n * (n + 1) // 2 if ti.static(triangle) else n * n
-        out_base = b * size
+        out_base = b * (n * (n + 1) // 2 if ti.static(triangle) else n * n)
         f_off = b * 4 * n
-        base = f_off + n
         kernel_factors(lambda_hat, b, rows, f_off, n, dx)
-        kernel_first_rows(lambda_hat, b, rows, base, base + n, dx)
-        _emit_row(rows, base, out, out_base, 0, n, triangle, out_dtype)
-        _emit_row(rows, base + n, out, out_base, 1, n, triangle, out_dtype)
-        for i in range(1, n - 1):
-            following = base + ((i + 1) % 3) * n
-            kernel_next_row(lambda_hat, b, rows, f_off, base + ((i - 1) % 3) * n, base + (i % 3) * n, following, i, dx,
-                            scheme)
-            _emit_row(rows, following, out, out_base, i + 1, n, triangle, out_dtype)
+        if ti.static(direct):
+            kernel_first_rows(lambda_hat, b, out, out_base, out_base + _row_offset(1, n, triangle), dx)
+            _zero_above(out, out_base, 0, n, triangle, out_dtype)
+            _zero_above(out, out_base + _row_offset(1, n, triangle), 1, n, triangle, out_dtype)
+            for i in range(1, n - 1):
+                following = out_base + _row_offset(i + 1, n, triangle)
+                _next_row(lambda_hat, b, rows, f_off, out, out_base + _row_offset(i - 1, n, triangle),
+                          out_base + _row_offset(i, n, triangle), following, i, dx, scheme)
+                _zero_above(out, following, i + 1, n, triangle, out_dtype)
+        else:
+            base = f_off + n
+            kernel_first_rows(lambda_hat, b, rows, base, base + n, dx)
+            _emit_row(rows, base, out, out_base, 0, n, triangle, out_dtype)
+            _emit_row(rows, base + n, out, out_base, 1, n, triangle, out_dtype)
+            for i in range(1, n - 1):
+                following = base + ((i + 1) % 3) * n
+                kernel_next_row(lambda_hat, b, rows, f_off, base + ((i - 1) % 3) * n, base + (i % 3) * n, following,
+                                i, dx, scheme)
+                _emit_row(rows, following, out, out_base, i + 1, n, triangle, out_dtype)
 
     def make(serial: bool):
         @ti.kernel
@@ -231,13 +260,14 @@ def _make_solve_kernels(scheme: int, triangle: bool, out_dtype):
     return Variants(make, SOLVE_SERIAL_BELOW)
 
 
-_SOLVE_KERNELS: dict = {}  # (scheme code, triangle, output dtype name) -> Variants, made on first use
+_SOLVE_KERNELS: dict = {}  # (scheme code, triangle, output dtype, sweep dtype) -> Variants, made on first use
 
 
-def _solve_kernels(scheme_id: int, triangle: bool, dtype_name: str) -> Variants:
-    key = (scheme_id, triangle, dtype_name)
+def _solve_kernels(scheme_id: int, triangle: bool, dtype_name: str, sweep_dtype: str = "float64") -> Variants:
+    key = (scheme_id, triangle, dtype_name, sweep_dtype)
     if key not in _SOLVE_KERNELS:
-        _SOLVE_KERNELS[key] = _make_solve_kernels(scheme_id, triangle, OUTPUT_DTYPES[dtype_name])
+        _SOLVE_KERNELS[key] = _make_solve_kernels(scheme_id, triangle, OUTPUT_DTYPES[dtype_name],
+                                                  direct=dtype_name == sweep_dtype)
     return _SOLVE_KERNELS[key]
 
 
@@ -316,8 +346,9 @@ def launch_solve(lambda_hat: np.ndarray, scheme_id: int, *, check: bool = True, 
         out = np.empty((batch, size) if triangle else (batch, n, n), dtype=dtype or lambda_hat.dtype)
     else:
         require_memory(scratch, f"solving {batch} kernel(s) on N = {n}", "solve fewer at once")
-    rows = np.empty(batch * 4 * n, dtype=lambda_hat.dtype)  # per plant: its factors, then three rows
-    _solve_kernels(scheme_id, triangle, out.dtype.name)(batch, lambda_hat, rows, out.reshape(-1))
+    rows = np.empty(batch * 4 * n, dtype=lambda_hat.dtype)  # per plant: its factors (then three rows)
+    _solve_kernels(scheme_id, triangle, out.dtype.name, lambda_hat.dtype.name)(batch, lambda_hat, rows,
+                                                                             out.reshape(-1))
     if check:
         narrowed = out.dtype.itemsize < lambda_hat.itemsize  # a finite value may overflow in the cast
         last = out.reshape(batch, -1) if narrowed else (out[:, size - n:] if triangle else out[:, n - 1, :])
