@@ -40,6 +40,43 @@ def test_deterministic_and_batch_independent(tmp_path):
     first, third = KernelStore(tmp_path / "a.zarr"), KernelStore(tmp_path / "c.zarr")
     np.testing.assert_array_equal(first.lambda_hat(), third.lambda_hat())
     np.testing.assert_array_equal(first.kernels_packed(), third.kernels_packed())
+    # a chunk's bytes depend on its rows alone, not on who encoded it or where the batches ended
+    assert _data_files(tmp_path / "a.zarr") == _data_files(tmp_path / "c.zarr")
+
+
+def _data_files(path: Path) -> dict:
+    """The store's files less the two that name the plan (the recipe in zarr.json, the batch ends)."""
+    files = _files(path)
+    del files["commit.json"], files["zarr.json"]
+    return files
+
+
+def test_aligned_batches_leave_the_writer_no_chunk_to_encode(tmp_path, monkeypatch):
+    """With batches of whole chunks (2 plants x 10 rows = 20 rows a chunk) the tasks encode every chunk
+    and the writer only the last, partial one; the bytes are those of a misaligned plan."""
+    from tisim.data import store as store_module
+
+    encoded_in_commit, commit = [], store_module.KernelStore.commit
+
+    def counting_commit(self, runs):
+        real = store_module.ChunkLayout.encode
+        monkeypatch.setattr(store_module.ChunkLayout, "encode",
+                            lambda layout, name, rows: encoded_in_commit.append((name, len(rows))) or real(layout, name, rows))
+        try:
+            return commit(self, runs)
+        finally:
+            monkeypatch.setattr(store_module.ChunkLayout, "encode", real)
+
+    monkeypatch.setattr(store_module.KernelStore, "commit", counting_commit)
+    aligned = {**TINY, "dataset": {**TINY["dataset"], "chunk_rows": 20}}
+    report = generate(aligned, tmp_path / "aligned.zarr")
+    assert report.batches == 4 and report.rows == 70
+    assert sorted(encoded_in_commit) == sorted((name, 10) for name in ("lambda_hat", "kernel_tri", "lambda_true",
+                                                                        "plant_id", "time"))
+    encoded_in_commit.clear()
+    monkeypatch.undo()
+    generate({**aligned, "dataset": {**aligned["dataset"], "batch_plants": 3}}, tmp_path / "misaligned.zarr")
+    assert _data_files(tmp_path / "aligned.zarr") == _data_files(tmp_path / "misaligned.zarr")
 
 
 def test_stored_kernels_and_metadata(tmp_path):

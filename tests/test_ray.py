@@ -68,6 +68,12 @@ def test_shards_are_contiguous_and_never_one_plant_alone():
     assert [s.tolist() for s in shards] == [[10, 11, 12], [13, 14], [15, 16]]
     assert [len(s) for s in split_plants(np.arange(3), 2)] == [3]
     assert [len(s) for s in split_plants(np.arange(1), 2)] == [1]
+    # aligned: every shard but the last a multiple of align plants (whole store chunks), none of one plant
+    assert [len(s) for s in split_plants(np.arange(200), 2, align=10)] == [100, 100]
+    assert [len(s) for s in split_plants(np.arange(35), 4, align=10)] == [10, 10, 10, 5]
+    assert [len(s) for s in split_plants(np.arange(21), 3, align=10)] == [10, 11]
+    assert [len(s) for s in split_plants(np.arange(7), 4, align=10)] == [7]
+    assert np.concatenate(split_plants(np.arange(35), 4, align=10)).tolist() == list(range(35))
 
 
 @pytest.fixture(scope="class")

@@ -210,14 +210,23 @@ def _plant_bytes(config: dict) -> tuple[int, int]:
     return per_plant, 0
 
 
+def chunk_aligned_plants(config: dict) -> int:
+    """The fewest plants whose rows fill whole store chunks: batches and shards of a multiple of it
+    start on a chunk boundary, so their workers encode every chunk and the writer none."""
+    return config["dataset"]["chunk_rows"] // math.gcd(config["dataset"]["chunk_rows"], rows_per_plant(config))
+
+
 def batch_plants_for(config: dict) -> int:
-    """Plants per batch: fixed, or what the memory budget allows (the loop, then a plant's rows and kernels)."""
+    """Plants per batch: fixed, or what the memory budget allows (the loop, then a plant's rows and kernels),
+    rounded down to a multiple of :func:`chunk_aligned_plants` where one fits."""
     dataset = config["dataset"]
     if dataset["batch_plants"]:
         return dataset["batch_plants"]
     per_plant, once = _plant_bytes(config)
     budget = max(dataset["memory_budget_mb"] * 2**20 - once, per_plant)
-    return max(1, min(config["plant"]["plants"], budget // per_plant))
+    plants = max(1, min(config["plant"]["plants"], budget // per_plant))
+    align = chunk_aligned_plants(config)
+    return plants // align * align if align <= plants < config["plant"]["plants"] else plants
 
 
 def estimate_dataset(config: dict, rows_done: int = 0) -> dict:
@@ -389,14 +398,15 @@ def generate(recipe="seed", out: str | Path = "data/seed.zarr", *, plants: int |
 class LocalExecutor:
     """Runs every batch whole, in this process, one after the other (the default of :func:`generate`).
 
-    An executor's ``map(fn, config, batches)`` yields, for each batch in order, the list of the
+    An executor's ``map(fn, config, batches, align)`` yields, for each batch in order, the list of the
     results of ``fn(config, shard)`` over the shards it split the batch into (here: the batch
-    itself); :class:`tisim.distributed.ray_backend.RayExecutor` runs the shards as Ray tasks.
+    itself; shards of a multiple of ``align`` plants where it can); :class:`tisim.distributed.ray_backend.RayExecutor`
+    runs the shards as Ray tasks.
     """
 
     workers = 1
 
-    def map(self, fn: Callable, config: dict, batches) -> Iterator[list]:
+    def map(self, fn: Callable, config: dict, batches, align: int = 1) -> Iterator[list]:
         for batch in batches:
             yield [fn(config, batch)]
 
@@ -439,7 +449,8 @@ def _fill(store: KernelStore, config: dict, progress, executor=None) -> Generate
             if index == 0 or part is not parts[index - 1]:
                 offset = next(u[2] for u in units if u[0] is part)
                 task = functools.partial(_encode_batch, layout=layout, origin=origins[id(part)], id_offset=offset)
-                yield from executor.map(task, part, [u[1] for u in units if u[0] is part])
+                yield from executor.map(task, part, [u[1] for u in units if u[0] is part],
+                                        align=chunk_aligned_plants(part))
 
     for (_part, indices, offset), shards in zip(units, results(), strict=True):
         committing = time.perf_counter()

@@ -5,7 +5,9 @@
         generate("seed", "data/seed.zarr", executor=RayExecutor(arch="cuda"))
 
 An executor maps ``fn(config, indices)`` over batches of plant indices and yields, batch by batch
-and in order, the list of its shards' results (:class:`tisim.data.generate.LocalExecutor` runs each
+and in order, the list of its shards' results (shards of a multiple of ``align`` plants where the
+batch allows: a generation's shards then start on store chunk boundaries and each worker encodes
+all of its chunks) (:class:`tisim.data.generate.LocalExecutor` runs each
 batch whole in this process).  :class:`RayExecutor` splits each batch into shards (contiguous, at least two plants
 where the batch has two) and runs each shard as a Ray task, keeping about two tasks per worker in
 flight, so the driver commits batch k while the workers run the batches after it.
@@ -102,12 +104,19 @@ def connect(address: str | None = "local", *, num_cpus: int | None = None):
         ray.shutdown()
 
 
-def split_plants(batch: np.ndarray, parts: int, minimum: int = 2) -> list[np.ndarray]:
+def split_plants(batch: np.ndarray, parts: int, minimum: int = 2, align: int = 1) -> list[np.ndarray]:
     """``batch`` in at most ``parts`` contiguous shards of near-equal size, each of at least
-    ``minimum`` plants (one shard where the batch has fewer)."""
+    ``minimum`` plants (one shard where the batch has fewer), every shard but the last a multiple
+    of ``align`` plants (its rows then fill whole store chunks)."""
     batch = np.asarray(batch)
-    parts = max(1, min(parts, len(batch) // minimum))
-    return np.array_split(batch, parts)
+    block = max(align, 1)
+    blocks = -(-len(batch) // block)
+    parts = max(1, min(parts, blocks, len(batch) // minimum))
+    ends = [len(piece) * block for piece in np.array_split(np.arange(blocks), parts)]
+    shards = np.split(batch, np.cumsum(ends)[:-1])
+    if len(shards) > 1 and len(shards[-1]) < minimum:  # a short last block joins the shard before it
+        shards[-2:] = [np.concatenate(shards[-2:])]
+    return shards
 
 
 def _claim(marker: str) -> bool:
@@ -164,11 +173,11 @@ class RayExecutor:
                              f"{resources.get('GPU', 0)} GPUs)")
         return int(slots) if math.isfinite(slots) else 1
 
-    def _shards(self, batch: np.ndarray, workers: int) -> list[np.ndarray]:
+    def _shards(self, batch: np.ndarray, workers: int, align: int) -> list[np.ndarray]:
         parts = math.ceil(len(batch) / self.task_plants) if self.task_plants else workers
-        return split_plants(batch, parts)
+        return split_plants(batch, parts, align=align)
 
-    def map(self, fn: Callable, config: dict, batches: Iterable[np.ndarray]) -> Iterator[list]:
+    def map(self, fn: Callable, config: dict, batches: Iterable[np.ndarray], align: int = 1) -> Iterator[list]:
         ray = _ray()
         global _remote
         if _remote is None:
@@ -185,7 +194,7 @@ class RayExecutor:
                     batch = next(batches, None)
                     if batch is None:
                         break
-                    shards = self._shards(batch, workers)
+                    shards = self._shards(batch, workers, align)
                     refs = [task.remote(fn, config_ref, s, self.arch, self.precision, self.cpus_per_task,
                                         self.kill_marker) for s in shards]
                     pending.append((batch, refs))
