@@ -133,8 +133,8 @@ def test_fast_launcher_gives_taichi_own_results_and_a_fallback_is_reported(monke
     fast = tisim.solve_kernel(lam)
     fast_again = tisim.solve_kernel(lam[::-1].copy())
     assert variants.parallel.fast  # the second call went through the captured path
-    rows, own = np.empty(40 * 4 * 31), np.full(40 * 31 * 31, 7.0)
-    variants.parallel._kernel(lam, rows, own)  # Taichi's own call of the same kernel
+    own = np.full(40 * 31 * 31, 7.0)
+    variants.parallel._kernel(lam, own)  # Taichi's own call of the same kernel
     np.testing.assert_array_equal(own.reshape(40, 31, 31), fast)
     np.testing.assert_array_equal(tisim.solve_kernel(lam[::-1].copy()), fast_again)
 
@@ -142,10 +142,10 @@ def test_fast_launcher_gives_taichi_own_results_and_a_fallback_is_reported(monke
     monkeypatch.setattr(launch, "_impl", None)  # a Taichi without the internals
     out = np.full_like(own, 7.0)
     with pytest.warns(RuntimeWarning, match="fast kernel launcher is off"):
-        fresh(lam, rows, out)
+        fresh(lam, out)
     assert not fresh.fast
     out2 = np.full_like(own, 7.0)
-    fresh(lam, rows, out2)  # the normal path from now on, still right
+    fresh(lam, out2)  # the normal path from now on, still right
     np.testing.assert_array_equal(out2.reshape(40, 31, 31), fast)
 
 

@@ -200,64 +200,87 @@ def _zero_above(out: ti.template(), start, i, n, triangle: ti.template(), out_dt
 def _make_solve_kernels(scheme: int, triangle: bool, out_dtype, direct: bool):
     """The serial and parallel solve kernels for one scheme, output layout and output dtype.
 
-    ``direct`` (the output in the sweep's precision): each plant's rows are swept in the output
-    itself, row i + 1 from rows i and i - 1 (still in cache), the factors in ``rows``.  Otherwise
-    (a narrower output) each plant is swept on a rolling buffer in ``rows`` (its factors and three
-    rows, 4 N values) and every finished row is rounded into the output.  Either way the output is
-    written once, in order, and only the arrays are arguments (n, dx and the batch come from the
-    shapes, the rest from the closure): Taichi's Python-side argument handling costs about 10 us
-    per argument.
+    ``direct`` (the output in the sweep's precision): each plant is swept in the output itself,
+    row i + 1 from rows i and i - 1 (still in cache), the factors parked in the last row's slots
+    (row N - 1 reads factor j just before it overwrites it): the kernel takes two arrays,
+    ``(lambda_hat, out)``.  Otherwise (a narrower output) each plant is swept on a rolling buffer
+    (its factors and three rows, 4 N values) and every finished row is rounded into the output:
+    ``(lambda_hat, rows, out)``.  Either way the output is written once, in order.  Only arrays
+    are arguments (n, dx and the batch come from the shapes, the rest from the closure): each
+    costs microseconds of launch.
     """
 
     @ti.func
-    def one_plant(lambda_hat: ti.template(), rows: ti.template(), out: ti.template(), b, n, dx):
+    def direct_plant(lambda_hat: ti.template(), out: ti.template(), b, n, dx):
+        out_base = b * (n * (n + 1) // 2 if ti.static(triangle) else n * n)
+        f_off = out_base + _row_offset(n - 1, n, triangle)  # the factors, in the last row until it is swept
+        kernel_factors(lambda_hat, b, out, f_off, n, dx)
+        kernel_first_rows(lambda_hat, b, out, out_base, out_base + _row_offset(1, n, triangle), dx)
+        _zero_above(out, out_base, 0, n, triangle, out_dtype)
+        _zero_above(out, out_base + _row_offset(1, n, triangle), 1, n, triangle, out_dtype)
+        for i in range(1, n - 1):
+            following = out_base + _row_offset(i + 1, n, triangle)
+            _next_row(lambda_hat, b, out, f_off, out, out_base + _row_offset(i - 1, n, triangle),
+                      out_base + _row_offset(i, n, triangle), following, i, dx, scheme)
+            _zero_above(out, following, i + 1, n, triangle, out_dtype)
+
+    @ti.func
+    def rolling_plant(lambda_hat: ti.template(), rows: ti.template(), out: ti.template(), b, n, dx):
         out_base = b * (n * (n + 1) // 2 if ti.static(triangle) else n * n)
         f_off = b * 4 * n
+        base = f_off + n
         kernel_factors(lambda_hat, b, rows, f_off, n, dx)
-        if ti.static(direct):
-            kernel_first_rows(lambda_hat, b, out, out_base, out_base + _row_offset(1, n, triangle), dx)
-            _zero_above(out, out_base, 0, n, triangle, out_dtype)
-            _zero_above(out, out_base + _row_offset(1, n, triangle), 1, n, triangle, out_dtype)
-            for i in range(1, n - 1):
-                following = out_base + _row_offset(i + 1, n, triangle)
-                _next_row(lambda_hat, b, rows, f_off, out, out_base + _row_offset(i - 1, n, triangle),
-                          out_base + _row_offset(i, n, triangle), following, i, dx, scheme)
-                _zero_above(out, following, i + 1, n, triangle, out_dtype)
-        else:
-            base = f_off + n
-            kernel_first_rows(lambda_hat, b, rows, base, base + n, dx)
-            _emit_row(rows, base, out, out_base, 0, n, triangle, out_dtype)
-            _emit_row(rows, base + n, out, out_base, 1, n, triangle, out_dtype)
-            for i in range(1, n - 1):
-                following = base + ((i + 1) % 3) * n
-                kernel_next_row(lambda_hat, b, rows, f_off, base + ((i - 1) % 3) * n, base + (i % 3) * n, following,
-                                i, dx, scheme)
-                _emit_row(rows, following, out, out_base, i + 1, n, triangle, out_dtype)
+        kernel_first_rows(lambda_hat, b, rows, base, base + n, dx)
+        _emit_row(rows, base, out, out_base, 0, n, triangle, out_dtype)
+        _emit_row(rows, base + n, out, out_base, 1, n, triangle, out_dtype)
+        for i in range(1, n - 1):
+            following = base + ((i + 1) % 3) * n
+            kernel_next_row(lambda_hat, b, rows, f_off, base + ((i - 1) % 3) * n, base + (i % 3) * n, following,
+                            i, dx, scheme)
+            _emit_row(rows, following, out, out_base, i + 1, n, triangle, out_dtype)
 
-    def make(serial: bool):
+    # Parallel over plants: the outermost loop, spread (see tisim.core.spread) so that Taichi's CPU
+    # pool really uses every core for small batches; one thread sweeps one triangle serially.
+    # ``serial``: the same loop on one thread, for a handful of plants, where the pool's wake-up
+    # (up to ~100 us here) costs more than the sweeps.
+    def make_direct(serial: bool):
         @ti.kernel
-        def solve(lambda_hat: ti.types.ndarray(ndim=2), rows: ti.types.ndarray(ndim=1),
-                  out: ti.types.ndarray(dtype=out_dtype, ndim=1)):
-            # Parallel over plants: the outermost loop, spread (see tisim.core.spread) so that
-            # Taichi's CPU pool really uses every core for small batches; one thread sweeps
-            # one triangle serially.  ``serial``: the same loop on one thread, for a handful
-            # of plants, where the pool's wake-up (up to ~100 us here) costs more than the sweeps.
+        def solve(lambda_hat: ti.types.ndarray(ndim=2), out: ti.types.ndarray(dtype=out_dtype, ndim=1)):
             n = lambda_hat.shape[1]
             dx = 1.0 / (n - 1)
             batch = lambda_hat.shape[0]
             if ti.static(serial):
                 ti.loop_config(serialize=True)
                 for b in range(batch):
-                    one_plant(lambda_hat, rows, out, b, n, dx)
+                    direct_plant(lambda_hat, out, b, n, dx)
             else:
                 spread = spread_factor(batch)
                 for task in range(batch * spread):
                     if task % spread == 0:
-                        one_plant(lambda_hat, rows, out, task // spread, n, dx)
+                        direct_plant(lambda_hat, out, task // spread, n, dx)
 
         return solve
 
-    return Variants(make, SOLVE_SERIAL_BELOW)
+    def make_rolling(serial: bool):
+        @ti.kernel
+        def solve(lambda_hat: ti.types.ndarray(ndim=2), rows: ti.types.ndarray(ndim=1),
+                  out: ti.types.ndarray(dtype=out_dtype, ndim=1)):
+            n = lambda_hat.shape[1]
+            dx = 1.0 / (n - 1)
+            batch = lambda_hat.shape[0]
+            if ti.static(serial):
+                ti.loop_config(serialize=True)
+                for b in range(batch):
+                    rolling_plant(lambda_hat, rows, out, b, n, dx)
+            else:
+                spread = spread_factor(batch)
+                for task in range(batch * spread):
+                    if task % spread == 0:
+                        rolling_plant(lambda_hat, rows, out, task // spread, n, dx)
+
+        return solve
+
+    return Variants(make_direct if direct else make_rolling, SOLVE_SERIAL_BELOW)
 
 
 _SOLVE_KERNELS: dict = {}  # (scheme code, triangle, output dtype, sweep dtype) -> Variants, made on first use
@@ -338,7 +361,9 @@ def launch_solve(lambda_hat: np.ndarray, scheme_id: int, *, check: bool = True, 
         raise SizeError(f"solving {batch} kernel(s) on N = {n} at once needs {batch * size:,} entries, more than the "
                         f"{_MAX_ENTRIES:,} one kernel launch can index; solve at most {_MAX_ENTRIES // max(size, 4 * n):,} "
                         "at a time")
-    scratch = lambda_hat.itemsize * batch * 4 * n
+    name = (out.dtype if out is not None else np.dtype(dtype or lambda_hat.dtype)).name
+    direct = name == lambda_hat.dtype.name  # swept in the output itself, else on rolling rows
+    scratch = 0 if direct else lambda_hat.itemsize * batch * 4 * n
     if out is None:
         require_memory(scratch + np.dtype(dtype or lambda_hat.dtype).itemsize * batch * size, f"solving {batch} kernel(s) on N = {n}",
                        "solve fewer at once, pass triangle=True (half the memory), or use solve_kernel_boundary "
@@ -346,9 +371,11 @@ def launch_solve(lambda_hat: np.ndarray, scheme_id: int, *, check: bool = True, 
         out = np.empty((batch, size) if triangle else (batch, n, n), dtype=dtype or lambda_hat.dtype)
     else:
         require_memory(scratch, f"solving {batch} kernel(s) on N = {n}", "solve fewer at once")
-    rows = np.empty(batch * 4 * n, dtype=lambda_hat.dtype)  # per plant: its factors (then three rows)
-    _solve_kernels(scheme_id, triangle, out.dtype.name, lambda_hat.dtype.name)(batch, lambda_hat, rows,
-                                                                             out.reshape(-1))
+    kernels = _solve_kernels(scheme_id, triangle, name, lambda_hat.dtype.name)
+    if direct:
+        kernels(batch, lambda_hat, out.reshape(-1))
+    else:  # per plant: its factors, then three rows
+        kernels(batch, lambda_hat, np.empty(batch * 4 * n, dtype=lambda_hat.dtype), out.reshape(-1))
     if check:
         narrowed = out.dtype.itemsize < lambda_hat.itemsize  # a finite value may overflow in the cast
         last = out.reshape(batch, -1) if narrowed else (out[:, size - n:] if triangle else out[:, n - 1, :])
