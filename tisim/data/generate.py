@@ -19,8 +19,10 @@ seed's scheme and sums, a pair every 100 steps over T = 0.5: 5000 pairs on the 1
 Each batch of plants is an independent unit of work (its plants draw from their own random
 streams), committed atomically; a killed run started again with the same command continues
 where it stopped and ends with the same bytes an uninterrupted run writes.  The batches may run
-elsewhere (``executor``: Ray tasks, see :mod:`tisim.distributed.ray_backend`); this process plans
-them, holds the lock and commits their rows in order, so the store's bytes do not change.
+elsewhere (``executor``: Ray tasks, see :mod:`tisim.distributed.ray_backend`); each task also
+encodes its rows' chunks with the store's codec and digests them, and this process plans the
+batches, holds the lock and only checks, writes and records what the tasks encoded, in order, so
+the store's bytes do not change (the format and the protocol: docs/formats.md).
 
 Before anything is allocated the run's size is estimated (:func:`estimate_dataset`: pairs,
 bytes on disk, memory per batch) and what does not fit is refused (:class:`tisim.errors.SizeError`).
