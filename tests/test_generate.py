@@ -252,3 +252,23 @@ def test_a_writer_killed_mid_commit_loses_nothing(tmp_path, kill_at):
     generate(TINY, tmp_path / "whole.zarr")
     assert not list(out.rglob("*.partial"))
     assert _files(out) == _files(tmp_path / "whole.zarr")
+
+
+def test_the_writers_chunks_are_the_bytes_zarr_itself_writes(tmp_path):
+    """The writer encodes chunks itself (in the workers): each file must be what zarr writes for the
+    same rows with the same codecs, the last, partial chunk padded as zarr pads it."""
+    import zarr
+
+    generate(TINY, tmp_path / "ours.zarr")
+    ours = zarr.open_group(str(tmp_path / "ours.zarr"), mode="r")
+    theirs = zarr.open_group(str(tmp_path / "zarr.zarr"), mode="w")
+    for name in ("lambda_hat", "kernel_tri", "lambda_true", "plant_id", "time"):
+        array = ours[name]
+        copy = theirs.create_array(name, shape=array.shape, chunks=array.chunks, dtype=array.dtype,
+                                   compressors=array.compressors, fill_value=0)
+        copy[...] = array[...]
+        files = {str(f.relative_to(tmp_path / "ours.zarr" / name)): f.read_bytes()
+                 for f in (tmp_path / "ours.zarr" / name).rglob("*") if f.is_file() and f.name != "zarr.json"}
+        assert len(files) == -(-70 // 16)
+        for key, data in files.items():
+            assert (tmp_path / "zarr.zarr" / name / key).read_bytes() == data, f"{name}/{key}"
