@@ -115,10 +115,10 @@ class TestLocalRay:
         assert _files(tmp_path / "ray.zarr") == _files(tmp_path / "local.zarr")
 
     def test_a_task_error_reaches_the_driver_as_itself(self):
-        from tisim.data.generate import _run_batch
+        from tisim.data.batches import run_batch
 
         with pytest.raises(KeyError, match="dataset"):  # raised in the worker, not retried
-            list(RayExecutor(arch="cpu").map(_run_batch, {}, [np.arange(2)]))
+            list(RayExecutor(arch="cpu").map(run_batch, {}, [np.arange(2)]))
 
     def test_sweep_gives_the_same_table_figures_and_recordings(self, tiny_model, tmp_path):
         from tisim.experiments.sweep import run_sweep

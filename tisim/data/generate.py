@@ -39,7 +39,7 @@ import hashlib
 import json
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,20 +48,15 @@ import numpy as np
 from .._version import __version__
 from ..core.backend import ensure_initialized
 from ..core.files import WriterLock
-from ..core.kernel import solve_kernel
 from ..core.resources import format_bytes, require_disk, require_memory
-from ..errors import NonFiniteError
 from ..loop.closed_loop import loop_memory_per_plant
 from ..loop.scenario import BUILTIN, ScenarioError, load_scenario, resolve, steps_of
-from ..loop.simulate import build_loop
+from .batches import EARLY_DEFAULTS, LocalExecutor, early_steps, encode_batch, rows_per_plant
 from .store import (
     CODECS,
     DEFAULT_CODEC,
-    ChunkLayout,
     DatasetError,
-    EncodedRows,
     KernelStore,
-    encode_rows,
     triangle_size,
 )
 
@@ -76,7 +71,7 @@ DATASET_DEFAULTS = {"sample_every": 100, "samples_per_plant": None, "memory_budg
                     "codec": DEFAULT_CODEC}
 #: Keys left out of the resolved recipe (and so of its fingerprint) at their defaults: recipes
 #: keep the fingerprint they had before these keys existed.
-_OPTIONAL_DEFAULTS = {"early_until": 0.0, "early_every": 10, "codec": DEFAULT_CODEC}
+_OPTIONAL_DEFAULTS = {**EARLY_DEFAULTS, "codec": DEFAULT_CODEC}
 
 RECIPES = {
     "seed": {
@@ -184,22 +179,8 @@ def _check_early(dataset: dict, config: dict) -> None:
         raise ScenarioError(f"dataset.early_every must be an integer in [1, dataset.sample_every], got {every!r}")
 
 
-def early_steps(config: dict) -> list[int]:
-    """The extra sample steps of the early transient: multiples of ``early_every`` below
-    ``early_until`` that are not already regular samples (multiples of ``sample_every``)."""
-    dataset = config["dataset"]
-    until, every = (dataset.get(k, _OPTIONAL_DEFAULTS[k]) for k in ("early_until", "early_every"))
-    end = min(round(until / config["grid"]["dt"]), (dataset["samples_per_plant"] - 1) * dataset["sample_every"])
-    return [s for s in range(every, end, every) if s % dataset["sample_every"]]
-
-
 def _fingerprint(config: dict) -> str:
     return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def rows_per_plant(config: dict) -> int:
-    """Samples of one plant: the regular ones and those of the early transient."""
-    return config["dataset"]["samples_per_plant"] + len(early_steps(config))
 
 
 def _plant_bytes(config: dict) -> tuple[int, int]:
@@ -283,62 +264,6 @@ class GenerateReport:
     commit_s: float = 0.0  # of wall_s, the driver's commits (check, write, record): its own limit
 
 
-def _run_batch(config: dict, indices: np.ndarray) -> tuple[dict, int]:
-    """Run one batch of plants and return its rows (plant-major, time order) and the rows dropped."""
-    dataset = config["dataset"]
-    samples, every = dataset["samples_per_plant"], dataset["sample_every"]
-    loop, lam, _ = build_loop(config, indices=indices, log_every=every, field_plants=len(indices))
-    logs = loop.run((samples - 1) * every)  # samples at steps 0, every, ..., (samples - 1) every
-    lambda_hat, times = logs.lambda_hat[:samples], logs.time[:samples]
-    extra = early_steps(config)
-    if extra:  # the early transient again from the same initial state (deterministic), logged densely
-        early_every = dataset.get("early_every", _OPTIONAL_DEFAULTS["early_every"])
-        early, _, _ = build_loop(config, indices=indices, log_every=early_every, field_plants=len(indices))
-        early_logs = early.run(extra[-1])
-        pick = np.array(extra) // early_every
-        order = np.argsort(np.concatenate([np.arange(samples) * every, extra]), kind="stable")
-        lambda_hat = np.concatenate([lambda_hat, early_logs.lambda_hat[pick]])[order]
-        times = np.concatenate([times, early_logs.time[pick]])[order]
-        samples = len(times)
-    lambda_hat = np.ascontiguousarray(np.swapaxes(lambda_hat, 0, 1))  # (plants, samples, N)
-    nx = config["grid"]["nx"]
-    keep = np.isfinite(lambda_hat).all(axis=2)
-    flat_keep = keep.reshape(-1)
-    kept = lambda_hat.reshape(-1, nx)[flat_keep]
-    scheme, dtype = config["kernel"]["scheme"], dataset["kernel_dtype"]
-    try:  # every kept row in one launch, packed as the store keeps it
-        kernel_tri = solve_kernel(kept, scheme, triangle=True, dtype=dtype) if len(kept) else \
-            np.empty((0, triangle_size(nx)), dtype=dtype)
-    except NonFiniteError:
-        for b in range(len(indices)):  # which plant (only on this error): one at a time
-            try:
-                solve_kernel(lambda_hat[b, keep[b]], scheme, triangle=True, dtype=dtype)
-            except NonFiniteError:
-                raise DatasetError(
-                    f"plant {int(indices[b])}: the FD kernel of its lambda_hat overflows (max |lambda_hat| "
-                    f"{np.abs(lambda_hat[b, keep[b]]).max():.3g}); plants {int(indices[0])}-{int(indices[-1])} were not "
-                    "written; use a smaller plant.lambda") from None
-        raise
-    rows = {
-        "lambda_hat": kept,
-        "kernel_tri": kernel_tri,
-        "lambda_true": np.repeat(lam, samples, axis=0)[flat_keep],
-        "plant_id": np.repeat(indices, samples)[flat_keep].astype(np.int64),
-        "time": np.tile(times, len(indices))[flat_keep],
-    }
-    return rows, int((~flat_keep).sum())
-
-
-def _encode_batch(config: dict, indices: np.ndarray, *, layout: ChunkLayout, origin: int,
-                  id_offset: int) -> tuple[EncodedRows, int]:
-    """A worker's task: run the batch (:func:`_run_batch`) and encode its rows for the store
-    (:func:`tisim.data.store.encode_rows`) at the rows the plan gives them, ``origin + first plant x
-    rows per plant`` (a batch after dropped rows is encoded again by the writer)."""
-    rows, dropped = _run_batch(config, indices)
-    rows["plant_id"] = rows["plant_id"] + id_offset  # ids unique across the parts
-    return encode_rows(layout, rows, origin + int(indices[0]) * rows_per_plant(config)), dropped
-
-
 def _committed_rows(out: Path) -> int:
     try:
         rows = json.loads((out / "commit.json").read_text())["rows"]
@@ -397,22 +322,6 @@ def generate(recipe="seed", out: str | Path = "data/seed.zarr", *, plants: int |
     return report
 
 
-class LocalExecutor:
-    """Runs every batch whole, in this process, one after the other (the default of :func:`generate`).
-
-    An executor's ``map(fn, config, batches, align)`` yields, for each batch in order, the list of the
-    results of ``fn(config, shard)`` over the shards it split the batch into (here: the batch
-    itself; shards of a multiple of ``align`` plants where it can); :class:`tisim.distributed.ray_backend.RayExecutor`
-    runs the shards as Ray tasks.
-    """
-
-    workers = 1
-
-    def map(self, fn: Callable, config: dict, batches, align: int = 1) -> Iterator[list]:
-        for batch in batches:
-            yield [fn(config, batch)]
-
-
 def _check_commit_fits(store: KernelStore, units: list) -> None:
     """Refuse a commit record that does not fit the recipe's batches (more batches, or more rows in one,
     than planned): continuing it would write plants twice or skip them."""
@@ -450,7 +359,7 @@ def _fill(store: KernelStore, config: dict, progress, executor=None) -> Generate
         for index, part in enumerate(parts):
             if index == 0 or part is not parts[index - 1]:
                 offset = next(u[2] for u in units if u[0] is part)
-                task = functools.partial(_encode_batch, layout=layout, origin=origins[id(part)], id_offset=offset)
+                task = functools.partial(encode_batch, layout=layout, origin=origins[id(part)], id_offset=offset)
                 yield from executor.map(task, part, [u[1] for u in units if u[0] is part],
                                         align=chunk_aligned_plants(part))
 

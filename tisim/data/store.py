@@ -18,7 +18,6 @@ digest of its own fields, so an edited record (rows, batches) is refused as well
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import logging
 import math
@@ -26,60 +25,35 @@ import os
 import shutil
 import uuid
 import warnings
-import zlib
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..core.files import atomic_write_json
-from ..errors import TisimError
+from .chunks import (
+    CODECS,
+    DEFAULT_CODEC,
+    FORMAT,
+    ChunkLayout,
+    DatasetError,
+    EncodedRows,
+    _commit_record,
+    _digest,
+    _record_digest,
+    assemble_chunks,
+    encode_rows,
+    pack_triangle,
+    triangle_size,
+    unpack_triangle,
+)
 
 __all__ = ["DatasetError", "KernelStore", "pack_triangle", "unpack_triangle", "triangle_size", "FORMAT", "CODECS",
            "DEFAULT_CODEC", "ChunkLayout", "EncodedRows", "encode_rows"]
 
-FORMAT = "tisim-kernel-dataset/3"
 _OLD_FORMATS = ("tisim-kernel-dataset/1", "tisim-kernel-dataset/2")
-#: Store codecs (blosc, byte shuffle): name -> (blosc cname, clevel).  bench/generate.py measures them
-#: (bytes per pair against pairs per second); lz4 writes 4-5x faster than zstd at level 5 for 3% more bytes.
-CODECS = {"lz4": ("lz4", 5), "zstd1": ("zstd", 1), "zstd3": ("zstd", 3), "zstd5": ("zstd", 5)}
-DEFAULT_CODEC = "lz4"
 _ARRAYS = ("lambda_hat", "kernel_tri", "lambda_true", "plant_id", "time")
-_FLOAT_ARRAYS = ("lambda_hat", "kernel_tri", "lambda_true", "time")
 _SPAN_BYTES = 64 * 2**20  # decoded bytes per zarr read: whole chunks, at least one
 _REGENERATE = "regenerate with the same command after deleting the store"
-
-
-class DatasetError(TisimError):
-    """A store that cannot be read or appended to, with the reason."""
-
-
-def triangle_size(n: int) -> int:
-    return n * (n + 1) // 2
-
-
-def pack_triangle(k: np.ndarray) -> np.ndarray:
-    """(..., N, N) -> (..., N (N+1)/2): the entries j <= i, row by row."""
-    n = k.shape[-1]
-    rows, cols = np.tril_indices(n)
-    return k[..., rows, cols]
-
-
-def unpack_triangle(packed: np.ndarray, n: int) -> np.ndarray:
-    """Inverse of :func:`pack_triangle`; zeros above the diagonal."""
-    rows, cols = np.tril_indices(n)
-    out = np.zeros(packed.shape[:-1] + (n, n), dtype=packed.dtype)
-    out[..., rows, cols] = packed
-    return out
-
-
-def _digest(*parts: np.ndarray) -> str:
-    """sha256 (128 bits, hex) of the rows' bytes, parts in order (C order: as one concatenated array)."""
-    h = hashlib.sha256()
-    for part in parts:
-        h.update(np.ascontiguousarray(part).view(np.uint8).reshape(-1))
-    return h.hexdigest()[:32]
 
 
 class _QuietAsync(logging.Filter):
@@ -98,137 +72,6 @@ def _silence_async_noise() -> None:
         # the sibling reads that a failing chunk leaves unawaited, reported at exit
         warnings.filterwarnings("ignore", message=r"coroutine '.*concurrent_map.*' was never awaited",
                                 category=RuntimeWarning)
-
-
-def _record_digest(record: dict) -> str:
-    """sha256 (128 bits) of a commit record's fields, ``record_digest`` left out: covers the metadata
-    that reads the data (rows, batches, the batch ends, the chunk digests)."""
-    fields = {key: value for key, value in record.items() if key != "record_digest"}
-    return hashlib.sha256(json.dumps(fields, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:32]
-
-
-def _commit_record(batch_rows: list[int], digests: dict) -> dict:
-    rows = batch_rows[-1] if batch_rows else 0
-    record = {"format": FORMAT, "rows": rows, "batches": len(batch_rows), "batch_rows": batch_rows,
-              "digests": digests}
-    return {**record, "record_digest": _record_digest(record)}
-
-
-def _blosc(config: dict):
-    """numcodecs' Blosc for a zarr v3 blosc configuration, built as zarr builds it (same bytes)."""
-    from numcodecs import Blosc
-
-    shuffle = {"noshuffle": 0, "shuffle": 1, "bitshuffle": 2}[config["shuffle"]]
-    return Blosc.from_config({"cname": config["cname"], "clevel": config["clevel"], "shuffle": shuffle,
-                              "blocksize": config["blocksize"], "typesize": config["typesize"]})
-
-
-@dataclass
-class ChunkLayout:
-    """What a worker needs to encode a store's chunks: per array its dtype, row shape and blosc
-    configuration (read from the store's zarr metadata), and the rows per chunk.  Plain data: it
-    pickles to Ray workers."""
-
-    where: str
-    chunk_rows: int
-    arrays: dict  # name -> (dtype str, row shape, blosc configuration)
-    _codecs: dict = field(default_factory=dict, repr=False, compare=False)
-
-    def __getstate__(self) -> dict:
-        return {"where": self.where, "chunk_rows": self.chunk_rows, "arrays": self.arrays, "_codecs": {}}
-
-    def values(self, data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """A batch's arrays in the store's dtypes and shapes (a DatasetError naming the one that is not)."""
-        count = len(data["plant_id"])
-        values = {}
-        for name, (dtype, shape, _) in self.arrays.items():
-            with np.errstate(over="ignore", invalid="ignore"):  # an overflow to inf is refused by encode_rows
-                value = np.ascontiguousarray(data[name], dtype=dtype)
-            if value.shape[1:] != tuple(shape) or value.shape[0] != count:
-                raise DatasetError(f"batch array {name} has shape {value.shape}, expected ({count}, *{tuple(shape)})")
-            values[name] = value
-        return values
-
-    def encode(self, name: str, rows: np.ndarray) -> bytes:
-        """One chunk's bytes as zarr writes them: ``rows`` (at most chunk_rows, the rest padded with zeros)."""
-        if name not in self._codecs:
-            self._codecs[name] = _blosc(self.arrays[name][2])
-        if len(rows) < self.chunk_rows:
-            padded = np.zeros((self.chunk_rows,) + rows.shape[1:], dtype=rows.dtype)
-            padded[:len(rows)] = rows
-            rows = padded
-        return self._codecs[name].encode(np.ascontiguousarray(rows))
-
-
-@dataclass
-class EncodedRows:
-    """A run of rows for a store, encoded for rows ``[start, start + count)``: the chunks wholly inside
-    (``chunks[name]``: (bytes, crc32 of the bytes, digest of the rows) from chunk ``first_chunk`` on), and
-    the rows before and after them (``head``, ``tail``), which share chunks with the neighbouring runs."""
-
-    start: int
-    count: int
-    first_chunk: int
-    chunks: dict
-    head: dict
-    tail: dict
-
-    def rows(self, layout: ChunkLayout) -> dict:
-        """All rows, decoded (used when the run must be committed at another start than it was encoded for)."""
-        out = {}
-        for name, (dtype, shape, config) in layout.arrays.items():
-            codec = _blosc(config)
-            middle = [np.frombuffer(codec.decode(data), dtype=dtype).reshape((layout.chunk_rows, *shape))
-                      for data, _, _ in self.chunks[name]]
-            out[name] = np.concatenate([self.head[name], *middle, self.tail[name]])
-        return out
-
-
-def _threads() -> int:
-    return max(1, int(os.environ.get("TISIM_ENCODE_THREADS", 0)) or os.cpu_count() or 1)
-
-
-def encode_rows(layout: ChunkLayout, data: dict, start: int) -> EncodedRows:
-    """Encode a batch's rows (``data``: array name -> rows) meant for rows ``[start, ...)`` of a store:
-    every chunk wholly inside compressed and digested (on ``TISIM_ENCODE_THREADS`` threads, default
-    every CPU: blosc and hashlib release the GIL).  Non-finite rows are refused (DatasetError)."""
-    values = layout.values(data)
-    count = len(values["plant_id"])
-    _refuse_non_finite(layout.where, values)
-    size = layout.chunk_rows
-    first, last = -(-start // size), (start + count) // size  # chunks [first, last) lie wholly inside
-    if last <= first:
-        return EncodedRows(start, count, first, {name: [] for name in values}, dict(values),
-                           {name: v[count:] for name, v in values.items()})
-    lo, hi = first * size - start, last * size - start
-    jobs = [(name, c) for name in values for c in range(first, last)]
-
-    def encode(job):
-        name, chunk = job
-        rows = values[name][chunk * size - start:(chunk + 1) * size - start]
-        data = layout.encode(name, rows)
-        return data, zlib.crc32(data), _digest(rows)
-
-    with ThreadPoolExecutor(min(_threads(), len(jobs))) as pool:
-        encoded = list(pool.map(encode, jobs))
-    chunks = {name: encoded[i * (last - first):(i + 1) * (last - first)] for i, name in enumerate(values)}
-    return EncodedRows(start, count, first, chunks, {name: v[:lo] for name, v in values.items()},
-                       {name: v[hi:] for name, v in values.items()})
-
-
-def _refuse_non_finite(where: str, values: dict[str, np.ndarray]) -> None:
-    for name in _FLOAT_ARRAYS:
-        rows = values[name].reshape(len(values[name]), -1)
-        with np.errstate(over="ignore", invalid="ignore"):  # a row sum is finite iff its values are (or overflow)
-            suspect = np.flatnonzero(~np.isfinite(rows.sum(axis=1)))
-        bad = np.zeros(len(rows), dtype=bool)
-        bad[suspect] = ~np.isfinite(rows[suspect]).all(axis=1)
-        if bad.any():
-            plants = np.unique(values["plant_id"][bad]).tolist()
-            shown = ", ".join(map(str, plants[:10])) + (f" and {len(plants) - 10} more" if len(plants) > 10 else "")
-            raise DatasetError(f"{where}: {name} of plant(s) {shown} is not finite (NaN or inf) in "
-                               f"{int(bad.sum())} row(s); the batch was not written (check the recipe's plant.lambda and grid "
-                               "for these plants)")
 
 
 class KernelStore:
@@ -419,47 +262,8 @@ class KernelStore:
         layout, size = self.layout(), self.chunk_rows
         if self._tail is None:  # the committed rows of the partial last chunk, read (and checked) once
             self._tail = {name: self._read_range(name, self.rows // size * size, self.rows) for name in _ARRAYS}
-        end = self.rows
-        digests = {name: list(d[:end // size]) for name, d in self._digests.items()}
-        pending, pending_start = dict(self._tail), end // size * size  # rows not yet in a written chunk
-        files: list[tuple[str, int, bytes]] = []
-
-        def flush(final: bool) -> None:  # the pending rows' whole chunks (and, at the end, the partial one)
-            nonlocal pending, pending_start
-            count = len(pending["plant_id"])
-            while count >= size or (final and count):
-                take = min(size, count)
-                for name in _ARRAYS:
-                    rows = pending[name][:take]
-                    files.append((name, pending_start // size, layout.encode(name, rows)))
-                    digests[name].append(_digest(rows))
-                pending = {name: v[take:] for name, v in pending.items()}
-                pending_start, count = pending_start + take, count - take
-
-        for run in runs:
-            if run.count == 0:
-                continue
-            if run.start != end:
-                values = run.rows(layout)
-                run = EncodedRows(end, run.count, -(-end // size), {name: [] for name in _ARRAYS}, values,
-                                  {name: v[run.count:] for name, v in values.items()})
-            pending = {name: np.concatenate([pending[name], run.head[name]]) for name in _ARRAYS}
-            flush(final=False)
-            if run.chunks["plant_id"]:
-                if len(pending["plant_id"]) or pending_start != run.first_chunk * size:  # pragma: no cover - a bug
-                    raise RuntimeError(f"run at row {run.start}: its chunks do not follow the committed rows")
-                for name in _ARRAYS:
-                    for offset, (data, crc, digest) in enumerate(run.chunks[name]):
-                        if zlib.crc32(data) != crc:
-                            raise DatasetError(f"{self.path}: {name} chunk {run.first_chunk + offset} arrived damaged "
-                                               "from its worker (crc32 mismatch); nothing of the batch was committed; "
-                                               "run the same command again")
-                        files.append((name, run.first_chunk + offset, data))
-                        digests[name].append(digest)
-                pending, pending_start = dict(run.tail), (run.first_chunk + len(run.chunks["plant_id"])) * size
-            end += run.count
-        tail = dict(pending)  # rows [end // size * size, end): the next commit's first chunk starts with them
-        flush(final=True)
+        committed = {name: list(d[:self.rows // size]) for name, d in self._digests.items()}
+        files, digests, tail, end = assemble_chunks(layout, self._tail, self.rows, runs, committed)
         for name, chunk, data in files:
             self._write_chunk(name, chunk, data)
         for array in self._arrays.values():
