@@ -138,6 +138,27 @@ def test_an_edited_commit_record_is_refused_before_anything_is_written(store_cop
         KernelStore(store_copy)
 
 
+def test_a_chunk_damaged_on_its_way_from_the_worker_is_refused(tmp_path):
+    """The writer checks each worker-encoded chunk's crc32 before it commits: a changed byte is refused,
+    nothing is committed, and the store reads as before."""
+    from tisim.data.store import encode_rows
+
+    store = KernelStore.create(tmp_path / "s.zarr", nx=5, attrs={}, chunk_rows=4)
+    batch = {"lambda_hat": np.ones((8, 5)), "kernel_tri": np.ones((8, 15)), "lambda_true": np.ones((8, 5)),
+             "plant_id": np.repeat([0, 1], 4), "time": np.arange(8.0)}
+    store.append_batch(batch)
+    run = encode_rows(store.layout(), {**batch, "plant_id": np.repeat([2, 3], 4)}, store.rows)
+    data, crc, digest = run.chunks["kernel_tri"][1]
+    run.chunks["kernel_tri"][1] = (data[:-1] + bytes([data[-1] ^ 1]), crc, digest)
+    with pytest.raises(DatasetError, match=r"kernel_tri chunk 3 arrived damaged from its worker \(crc32 mismatch\)"):
+        store.commit([run])
+    again = KernelStore(tmp_path / "s.zarr", mode="a")
+    assert again.rows == 8 and again.batches == 1
+    again.truncate_to_commit()
+    again.verify()
+    np.testing.assert_array_equal(again.plant_ids(), batch["plant_id"])
+
+
 def test_non_finite_rows_are_never_written(tmp_path):
     store = KernelStore.create(tmp_path / "s.zarr", nx=5, attrs={}, chunk_rows=4)
     batch = {"lambda_hat": np.ones((6, 5)), "kernel_tri": np.ones((6, 15)), "lambda_true": np.ones((6, 5)),

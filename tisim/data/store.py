@@ -25,6 +25,7 @@ import os
 import shutil
 import uuid
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +41,9 @@ from .chunks import (
     _commit_record,
     _digest,
     _record_digest,
+    _threads,
     assemble_chunks,
+    check_crc,
     encode_rows,
     pack_triangle,
     triangle_size,
@@ -251,7 +254,7 @@ class KernelStore:
     def commit(self, runs: list[EncodedRows]) -> None:
         """Append ``runs`` (one batch, in row order) past the committed end and commit them as one batch.
 
-        Each worker-encoded chunk's crc32 is checked; the chunks a run shares with the committed rows
+        Each worker-encoded chunk's crc32 is checked as it is written; the chunks a run shares with the committed rows
         or with the next run are encoded here.  Chunk files are written whole (temp + rename), then the
         arrays' shapes, then ``commit.json`` atomically: a writer killed before that leaves the store at
         its last commit.  A run encoded for another start (rows were dropped before it) is decoded and
@@ -264,8 +267,8 @@ class KernelStore:
             self._tail = {name: self._read_range(name, self.rows // size * size, self.rows) for name in _ARRAYS}
         committed = {name: list(d[:self.rows // size]) for name, d in self._digests.items()}
         files, digests, tail, end = assemble_chunks(layout, self._tail, self.rows, runs, committed)
-        for name, chunk, data in files:
-            self._write_chunk(name, chunk, data)
+        with ThreadPoolExecutor(_threads()) as pool:  # crc32 and writes release the GIL
+            list(pool.map(lambda file: self._write_chunk(layout, *file), files))
         for array in self._arrays.values():
             if array.shape[0] != end:
                 array.resize((end,) + array.shape[1:])
@@ -273,8 +276,10 @@ class KernelStore:
         atomic_write_json(self.path / "commit.json", _commit_record(batch_rows, digests))
         self.rows, self._batch_rows, self._digests, self._tail = end, batch_rows, digests, tail
 
-    def _write_chunk(self, name: str, chunk: int, data: bytes) -> None:
-        """One chunk file, whole: written beside it, then renamed over it (a kill leaves a .partial)."""
+    def _write_chunk(self, layout: ChunkLayout, name: str, chunk: int, data: bytes, crc: int | None) -> None:
+        """One chunk file (its crc32 checked), whole: written beside it, then renamed over it (a kill
+        leaves a .partial)."""
+        check_crc(layout, name, chunk, data, crc)
         array = self._arrays[name]
         target = self.path / name / array.metadata.encode_chunk_key((chunk,) + (0,) * (array.ndim - 1))
         if target.parent not in self._known_folders:
