@@ -298,8 +298,11 @@ def solve_kernel(lambda_hat, scheme: str = "second_order", *, triangle: bool = F
     code = scheme_code(scheme)
     lambda_hat, batched = checks.as_profile_batch(lambda_hat, "lambda_hat", runtime.dtype)
     batch, n = lambda_hat.shape
-    target, name = _output(out, dtype, batch, n, triangle, batched, runtime.dtype)
-    k = launch_solve(lambda_hat, code, triangle=triangle, out=target, dtype=name)
+    if out is None and dtype is None:  # the common call: nothing to check
+        k = launch_solve(lambda_hat, code, triangle=triangle)
+    else:
+        target, name = _output(out, dtype, batch, n, triangle, batched, runtime.dtype)
+        k = launch_solve(lambda_hat, code, triangle=triangle, out=target, dtype=name)
     if out is not None:
         return out
     return k if batched else k[0]
