@@ -144,6 +144,13 @@ class EncodedRows:
         return out
 
 
+def check_crc(layout: ChunkLayout, name: str, chunk: int, data: bytes, crc: int | None) -> None:
+    """Refuse a worker's chunk whose bytes do not have the crc32 it was sent with."""
+    if crc is not None and zlib.crc32(data) != crc:
+        raise DatasetError(f"{layout.where}: {name} chunk {chunk} arrived damaged from its worker (crc32 mismatch); "
+                           "the batch was not committed; run the same command again")
+
+
 def _threads() -> int:
     return max(1, int(os.environ.get("TISIM_ENCODE_THREADS", 0)) or os.cpu_count() or 1)
 
@@ -195,13 +202,14 @@ def assemble_chunks(layout: ChunkLayout, tail: dict, end: int, runs: list[Encode
                     digests: dict) -> tuple[list, dict, dict, int]:
     """The chunk files of ``runs`` (in row order) appended after ``end`` committed rows, whose partial
     last chunk holds ``tail``: ``(files, digests, tail after, end after)``, ``files`` as (array, chunk,
-    bytes), ``digests`` (the committed whole chunks' digests) extended.  Each worker-encoded chunk's
-    crc32 is checked; the chunks a run shares with its neighbours (or the committed rows) are encoded
-    here; a run encoded for another start (rows were dropped before it) is decoded and encoded again.
+    bytes, crc32 from the worker or None), ``digests`` (the committed whole chunks' digests) extended.
+    The chunks a run shares with its neighbours (or the committed rows) are encoded here; a run
+    encoded for another start (rows were dropped before it) is decoded and encoded again.  A worker's
+    chunk never holds committed rows, so writing it before every crc32 is checked risks nothing.
     """
     size, names = layout.chunk_rows, list(layout.arrays)
     pending, pending_start = dict(tail), end // size * size  # rows not yet in a chunk file
-    files: list[tuple[str, int, bytes]] = []
+    files: list[tuple[str, int, bytes, int | None]] = []
 
     def flush(final: bool) -> None:  # the pending rows' whole chunks (and, at the end, the partial one)
         nonlocal pending, pending_start
@@ -210,7 +218,7 @@ def assemble_chunks(layout: ChunkLayout, tail: dict, end: int, runs: list[Encode
             take = min(size, count)
             for name in names:
                 rows = pending[name][:take]
-                files.append((name, pending_start // size, layout.encode(name, rows)))
+                files.append((name, pending_start // size, layout.encode(name, rows), None))
                 digests[name].append(_digest(rows))
             pending = {name: v[take:] for name, v in pending.items()}
             pending_start, count = pending_start + take, count - take
@@ -229,11 +237,7 @@ def assemble_chunks(layout: ChunkLayout, tail: dict, end: int, runs: list[Encode
                 raise RuntimeError(f"run at row {run.start}: its chunks do not follow the committed rows")
             for name in names:
                 for offset, (data, crc, digest) in enumerate(run.chunks[name]):
-                    if zlib.crc32(data) != crc:
-                        raise DatasetError(f"{layout.where}: {name} chunk {run.first_chunk + offset} arrived damaged "
-                                           "from its worker (crc32 mismatch); nothing of the batch was committed; "
-                                           "run the same command again")
-                    files.append((name, run.first_chunk + offset, data))
+                    files.append((name, run.first_chunk + offset, data, crc))
                     digests[name].append(digest)
             pending, pending_start = dict(run.tail), (run.first_chunk + len(run.chunks["plant_id"])) * size
         end += run.count
