@@ -68,7 +68,7 @@ SOLVE_SERIAL_BELOW = 32
 OUTPUT_DTYPES = {"float64": ti.f64, "float32": ti.f32}
 
 
-def _make_solve_kernels(scheme: int, triangle: bool, out_dtype, direct: bool):
+def _make_solve_kernels(scheme: int, triangle: bool, out_dtype, direct: bool, zeros: bool):
     """The serial and parallel solve kernels for one scheme, output layout and output dtype.
 
     ``direct`` (the output in the sweep's precision): each plant is swept in the output itself,
@@ -87,13 +87,13 @@ def _make_solve_kernels(scheme: int, triangle: bool, out_dtype, direct: bool):
         f_off = out_base + row_offset(n - 1, n, triangle)  # the factors, in the last row until it is swept
         kernel_factors(lambda_hat, b, out, f_off, n, dx)
         kernel_first_rows(lambda_hat, b, out, out_base, out_base + row_offset(1, n, triangle), dx)
-        zero_above(out, out_base, 0, n, triangle, out_dtype)
-        zero_above(out, out_base + row_offset(1, n, triangle), 1, n, triangle, out_dtype)
+        zero_above(out, out_base, 0, n, zeros, out_dtype)
+        zero_above(out, out_base + row_offset(1, n, triangle), 1, n, zeros, out_dtype)
         for i in range(1, n - 1):
             following = out_base + row_offset(i + 1, n, triangle)
             next_row_into(lambda_hat, b, out, f_off, out, out_base + row_offset(i - 1, n, triangle),
                       out_base + row_offset(i, n, triangle), following, i, dx, scheme)
-            zero_above(out, following, i + 1, n, triangle, out_dtype)
+            zero_above(out, following, i + 1, n, zeros, out_dtype)
 
     @ti.func
     def rolling_plant(lambda_hat: ti.template(), rows: ti.template(), out: ti.template(), b, n, dx):
@@ -102,13 +102,13 @@ def _make_solve_kernels(scheme: int, triangle: bool, out_dtype, direct: bool):
         base = f_off + n
         kernel_factors(lambda_hat, b, rows, f_off, n, dx)
         kernel_first_rows(lambda_hat, b, rows, base, base + n, dx)
-        emit_row(rows, base, out, out_base, 0, n, triangle, out_dtype)
-        emit_row(rows, base + n, out, out_base, 1, n, triangle, out_dtype)
+        emit_row(rows, base, out, out_base, 0, n, triangle, zeros, out_dtype)
+        emit_row(rows, base + n, out, out_base, 1, n, triangle, zeros, out_dtype)
         for i in range(1, n - 1):
             following = base + ((i + 1) % 3) * n
             kernel_next_row(lambda_hat, b, rows, f_off, base + ((i - 1) % 3) * n, base + (i % 3) * n, following,
                             i, dx, scheme)
-            emit_row(rows, following, out, out_base, i + 1, n, triangle, out_dtype)
+            emit_row(rows, following, out, out_base, i + 1, n, triangle, zeros, out_dtype)
 
     # Parallel over plants: the outermost loop, spread (see tisim.core.spread) so that Taichi's CPU
     # pool really uses every core for small batches; one thread sweeps one triangle serially.
@@ -157,11 +157,14 @@ def _make_solve_kernels(scheme: int, triangle: bool, out_dtype, direct: bool):
 _SOLVE_KERNELS: dict = {}  # (scheme code, triangle, output dtype, sweep dtype) -> Variants, made on first use
 
 
-def _solve_kernels(scheme_id: int, triangle: bool, dtype_name: str, sweep_dtype: str = "float64") -> Variants:
-    key = (scheme_id, triangle, dtype_name, sweep_dtype)
+def _solve_kernels(scheme_id: int, triangle: bool, dtype_name: str, sweep_dtype: str = "float64",
+                   zeros: bool = True) -> Variants:
+    """The kernels for a scheme, layout and output dtype; ``zeros``: write the square layout's zeros
+    above the diagonal (False for an output made zeroed, whose pages the OS zeroes as they are touched)."""
+    key = (scheme_id, triangle, dtype_name, sweep_dtype, zeros and not triangle)
     if key not in _SOLVE_KERNELS:
         _SOLVE_KERNELS[key] = _make_solve_kernels(scheme_id, triangle, OUTPUT_DTYPES[dtype_name],
-                                                  direct=dtype_name == sweep_dtype)
+                                                  direct=dtype_name == sweep_dtype, zeros=key[-1])
     return _SOLVE_KERNELS[key]
 
 
@@ -222,10 +225,12 @@ def launch_solve(lambda_hat: np.ndarray, scheme_id: int, *, check: bool = True, 
         require_memory(scratch + np.dtype(dtype or lambda_hat.dtype).itemsize * batch * size, f"solving {batch} kernel(s) on N = {n}",
                        "solve fewer at once, pass triangle=True (half the memory), or use solve_kernel_boundary "
                        "for k(1, y) alone")
-        out = np.empty((batch, size) if triangle else (batch, n, n), dtype=dtype or lambda_hat.dtype)
+        make = np.empty if triangle else np.zeros  # calloc: zero pages, the kernel writes the triangle alone
+        out, zeros = make((batch, size) if triangle else (batch, n, n), dtype=dtype or lambda_hat.dtype), False
     else:
+        zeros = not triangle
         require_memory(scratch, f"solving {batch} kernel(s) on N = {n}", "solve fewer at once")
-    kernels = _solve_kernels(scheme_id, triangle, name, lambda_hat.dtype.name)
+    kernels = _solve_kernels(scheme_id, triangle, name, lambda_hat.dtype.name, zeros)
     if direct:
         kernels(batch, lambda_hat, out.reshape(-1))
     else:  # per plant: its factors, then three rows

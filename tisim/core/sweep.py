@@ -159,17 +159,19 @@ def row_offset(i, n, triangle: ti.template()):
 
 
 @ti.func
-def emit_row(rows: ti.template(), src, out: ti.template(), out_base, i, n, triangle: ti.template(), out_dtype: ti.template()):
-    """Row i (entries 0..i, at ``rows[src:]``) into the plant's output from ``out_base``, zeros above
-    the diagonal in the square layout."""
+def emit_row(rows: ti.template(), src, out: ti.template(), out_base, i, n, triangle: ti.template(), zeros: ti.template(),
+             out_dtype: ti.template()):
+    """Row i (entries 0..i, at ``rows[src:]``) into the plant's output from ``out_base`` (then, with
+    ``zeros``, the square layout's zeros above the diagonal)."""
     start = out_base + row_offset(i, n, triangle)
     for j in range(i + 1):
         out[start + j] = ti.cast(rows[src + j], out_dtype)
-    zero_above(out, start, i, n, triangle, out_dtype)
+    zero_above(out, start, i, n, zeros, out_dtype)
 
 
 @ti.func
-def zero_above(out: ti.template(), start, i, n, triangle: ti.template(), out_dtype: ti.template()):
-    if ti.static(not triangle):
+def zero_above(out: ti.template(), start, i, n, zeros: ti.template(), out_dtype: ti.template()):
+    """With ``zeros`` (a square output not zeroed before): zeros in row i past its diagonal."""
+    if ti.static(zeros):
         for j in range(i + 1, n):
             out[start + j] = ti.cast(0.0, out_dtype)
