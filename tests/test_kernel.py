@@ -129,22 +129,22 @@ def test_fast_launcher_gives_taichi_own_results_and_a_fallback_is_reported(monke
     from tisim.core.kernel import SCHEMES, _solve_kernels
 
     lam = tisim.families.chebyshev(31, np.linspace(8.5, 9.5, 40))  # parallel variant (B >= 32)
-    variants = _solve_kernels(SCHEMES["second_order"], False, "float64")
+    variants = _solve_kernels(SCHEMES["second_order"], False, "float64", "float64", zeros=False)  # solve_kernel's
     fast = tisim.solve_kernel(lam)
     fast_again = tisim.solve_kernel(lam[::-1].copy())
     assert variants.parallel.fast  # the second call went through the captured path
-    own = np.full(40 * 31 * 31, 7.0)
+    own = np.zeros(40 * 31 * 31)  # as solve_kernel makes it: zeroed, the kernel writes the triangle
     variants.parallel._kernel(lam, own)  # Taichi's own call of the same kernel
     np.testing.assert_array_equal(own.reshape(40, 31, 31), fast)
     np.testing.assert_array_equal(tisim.solve_kernel(lam[::-1].copy()), fast_again)
 
     fresh = launch.Launcher(variants.parallel._kernel)
     monkeypatch.setattr(launch, "_impl", None)  # a Taichi without the internals
-    out = np.full_like(own, 7.0)
+    out = np.zeros_like(own)
     with pytest.warns(RuntimeWarning, match="fast kernel launcher is off"):
         fresh(lam, out)
     assert not fresh.fast
-    out2 = np.full_like(own, 7.0)
+    out2 = np.zeros_like(own)
     fresh(lam, out2)  # the normal path from now on, still right
     np.testing.assert_array_equal(out2.reshape(40, 31, 31), fast)
 
