@@ -129,7 +129,7 @@ def test_fast_launcher_gives_taichi_own_results_and_a_fallback_is_reported(monke
     from tisim.core.kernel import SCHEMES, _solve_kernels
 
     lam = tisim.families.chebyshev(31, np.linspace(8.5, 9.5, 40))  # parallel variant (B >= 32)
-    variants = _solve_kernels(SCHEMES["second_order"], False, "float64", "float64", zeros=False)  # solve_kernel's
+    variants = _solve_kernels(SCHEMES["second_order"], False, np.dtype(np.float64), np.dtype(np.float64), zeros=False)  # solve_kernel's
     fast = tisim.solve_kernel(lam)
     fast_again = tisim.solve_kernel(lam[::-1].copy())
     assert variants.parallel.fast  # the second call went through the captured path

@@ -18,7 +18,6 @@ loop, on a rolling three-row buffer.
 """
 
 
-import math
 
 import numpy as np
 import taichi as ti
@@ -157,14 +156,15 @@ def _make_solve_kernels(scheme: int, triangle: bool, out_dtype, direct: bool, ze
 _SOLVE_KERNELS: dict = {}  # (scheme code, triangle, output dtype, sweep dtype) -> Variants, made on first use
 
 
-def _solve_kernels(scheme_id: int, triangle: bool, dtype_name: str, sweep_dtype: str = "float64",
-                   zeros: bool = True) -> Variants:
-    """The kernels for a scheme, layout and output dtype; ``zeros``: write the square layout's zeros
-    above the diagonal (False for an output made zeroed, whose pages the OS zeroes as they are touched)."""
-    key = (scheme_id, triangle, dtype_name, sweep_dtype, zeros and not triangle)
+def _solve_kernels(scheme_id: int, triangle: bool, out_dtype, sweep_dtype=np.float64, zeros: bool = True) -> Variants:
+    """The kernels for a scheme, layout and output dtype (numpy dtypes or their names); ``zeros``: write
+    the square layout's zeros above the diagonal (False for an output made zeroed, whose pages the OS
+    zeroes as they are touched)."""
+    key = (scheme_id, triangle, out_dtype, sweep_dtype, zeros and not triangle)
     if key not in _SOLVE_KERNELS:
-        _SOLVE_KERNELS[key] = _make_solve_kernels(scheme_id, triangle, OUTPUT_DTYPES[dtype_name],
-                                                  direct=dtype_name == sweep_dtype, zeros=key[-1])
+        out_dtype, sweep_dtype = np.dtype(out_dtype), np.dtype(sweep_dtype)
+        _SOLVE_KERNELS[key] = _make_solve_kernels(scheme_id, triangle, OUTPUT_DTYPES[out_dtype.name],
+                                                  direct=out_dtype == sweep_dtype, zeros=key[-1])
     return _SOLVE_KERNELS[key]
 
 
@@ -218,19 +218,20 @@ def launch_solve(lambda_hat: np.ndarray, scheme_id: int, *, check: bool = True, 
         raise SizeError(f"solving {batch} kernel(s) on N = {n} at once needs {batch * size:,} entries, more than the "
                         f"{_MAX_ENTRIES:,} one kernel launch can index; solve at most {_MAX_ENTRIES // max(size, 4 * n):,} "
                         "at a time")
-    name = (out.dtype if out is not None else np.dtype(dtype or lambda_hat.dtype)).name
-    direct = name == lambda_hat.dtype.name  # swept in the output itself, else on rolling rows
+    # numpy dtypes compared, not their names: dtype.name is computed in Python, 1-2 us a read
+    out_dtype = out.dtype if out is not None else (np.dtype(dtype) if dtype is not None else lambda_hat.dtype)
+    direct = out_dtype == lambda_hat.dtype  # swept in the output itself, else on rolling rows
     scratch = 0 if direct else lambda_hat.itemsize * batch * 4 * n
     if out is None:
-        require_memory(scratch + np.dtype(dtype or lambda_hat.dtype).itemsize * batch * size, f"solving {batch} kernel(s) on N = {n}",
+        require_memory(scratch + out_dtype.itemsize * batch * size, f"solving {batch} kernel(s) on N = {n}",
                        "solve fewer at once, pass triangle=True (half the memory), or use solve_kernel_boundary "
                        "for k(1, y) alone")
         make = np.empty if triangle else np.zeros  # calloc: zero pages, the kernel writes the triangle alone
-        out, zeros = make((batch, size) if triangle else (batch, n, n), dtype=dtype or lambda_hat.dtype), False
+        out, zeros = make((batch, size) if triangle else (batch, n, n), dtype=out_dtype), False
     else:
         zeros = not triangle
         require_memory(scratch, f"solving {batch} kernel(s) on N = {n}", "solve fewer at once")
-    kernels = _solve_kernels(scheme_id, triangle, name, lambda_hat.dtype.name, zeros)
+    kernels = _solve_kernels(scheme_id, triangle, out_dtype, lambda_hat.dtype, zeros)
     if direct:
         kernels(batch, lambda_hat, out.reshape(-1))
     else:  # per plant: its factors, then three rows
@@ -245,13 +246,9 @@ def launch_solve(lambda_hat: np.ndarray, scheme_id: int, *, check: bool = True, 
 def _check_finite(lambda_hat: np.ndarray, last_rows: np.ndarray) -> None:
     """Refuse an overflowed sweep.  The last row suffices: a non-finite entry at (i, j) reaches
     row i+1 at j-1 and j+1 (and row i+2 at j), so its cone always reaches row N-1."""
-    with np.errstate(over="ignore", invalid="ignore"):
-        total = float(last_rows.sum())
-    if not math.isfinite(total):
-        bad = np.flatnonzero(~np.isfinite(last_rows).all(axis=1))
-        if not bad.size:  # the finite values' sum overflowed, nothing else
-            return
-        plant = int(bad[0])
+    finite = np.isfinite(last_rows)  # (no np.errstate around a sum: entering one costs microseconds)
+    if not finite.all():
+        plant = int(np.flatnonzero(~finite.all(axis=1))[0])
         raise NonFiniteError(f"the gain kernel overflows for lambda_hat of plant {plant} (max |lambda_hat|"
                              f" {np.abs(lambda_hat[plant]).max():.3g}): the kernel grows like exp(sqrt(lambda)),"
                              f" beyond float range here; use a smaller |lambda_hat|")
