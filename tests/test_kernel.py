@@ -185,8 +185,9 @@ def test_bad_out_and_dtype_refused():
         tisim.solve_kernel(lam, out=np.empty((3, 21, 21), dtype=np.int64))
     with pytest.raises(ValueError, match="out has dtype float64, expected float32"):
         tisim.solve_kernel(lam, out=np.empty((3, 21, 21)), dtype="float32")
-    with pytest.raises(ValueError, match="dtype must be one of"):
-        tisim.solve_kernel(lam, dtype="float16")
+    for dtype in ("float16", "bogus", np.int32):
+        with pytest.raises(ValueError, match="dtype must be one of"):
+            tisim.solve_kernel(lam, dtype=dtype)
 
 
 def test_float32_output_that_overflows_is_refused():

@@ -254,22 +254,30 @@ def _check_finite(lambda_hat: np.ndarray, last_rows: np.ndarray) -> None:
                              f" beyond float range here; use a smaller |lambda_hat|")
 
 
-def _output(out, dtype, batch: int, n: int, triangle: bool, batched: bool, precision) -> tuple[np.ndarray | None, str]:
-    """``out`` checked against the solve's shape and ``dtype`` (None: out's, else the backend's precision)."""
+_NUMPY_OUTPUT_DTYPES = tuple(np.dtype(name) for name in OUTPUT_DTYPES)
+
+
+def _output(out, dtype, batch: int, n: int, triangle: bool, batched: bool, precision) -> tuple[np.ndarray | None, np.dtype]:
+    """``out`` checked against the solve's shape and ``dtype`` (None: out's, else the backend's precision).
+    numpy dtypes are compared as objects (``dtype.name`` is computed in Python, 1-2 us a read)."""
+    want = None
     if dtype is not None:
-        name = np.dtype(dtype).name if isinstance(dtype, (str, type, np.dtype)) else str(dtype)
-        if name not in OUTPUT_DTYPES:
+        try:
+            want = np.dtype(dtype)
+        except TypeError:
+            want = None
+        if want is None or want not in _NUMPY_OUTPUT_DTYPES:  # (np.dtype == None is True: None is float64)
             raise InputError(f"dtype must be one of {sorted(OUTPUT_DTYPES)}, got {dtype!r}")
     if out is None:
-        return None, name if dtype is not None else np.dtype(precision).name
+        return None, want if want is not None else np.dtype(precision)
     shape = ((batch,) if batched else ()) + ((n * (n + 1) // 2,) if triangle else (n, n))
     if not isinstance(out, np.ndarray) or out.shape != shape or not out.flags.c_contiguous or not out.flags.writeable:
         found = f"shape {out.shape}" if isinstance(out, np.ndarray) else type(out).__name__
         raise InputError(f"out must be a writeable C-contiguous numpy array of shape {shape}"
                          f"{' (the packed triangle)' if triangle else ''}, got {found}")
-    if out.dtype.name not in OUTPUT_DTYPES or (dtype is not None and out.dtype.name != name):
-        raise InputError(f"out has dtype {out.dtype}, expected {name if dtype is not None else 'float64 or float32'}")
-    return out.reshape((batch,) + shape[-1 if triangle else -2:]), out.dtype.name
+    if out.dtype not in _NUMPY_OUTPUT_DTYPES or (want is not None and out.dtype != want):
+        raise InputError(f"out has dtype {out.dtype}, expected {want if want is not None else 'float64 or float32'}")
+    return out.reshape((batch,) + shape[-1 if triangle else -2:]), out.dtype
 
 
 def solve_kernel(lambda_hat, scheme: str = "second_order", *, triangle: bool = False, out: np.ndarray | None = None,
@@ -303,8 +311,8 @@ def solve_kernel(lambda_hat, scheme: str = "second_order", *, triangle: bool = F
     if out is None and dtype is None:  # the common call: nothing to check
         k = launch_solve(lambda_hat, code, triangle=triangle)
     else:
-        target, name = _output(out, dtype, batch, n, triangle, batched, runtime.dtype)
-        k = launch_solve(lambda_hat, code, triangle=triangle, out=target, dtype=name)
+        target, want = _output(out, dtype, batch, n, triangle, batched, runtime.dtype)
+        k = launch_solve(lambda_hat, code, triangle=triangle, out=target, dtype=want)
     if out is not None:
         return out
     return k if batched else k[0]
