@@ -211,6 +211,8 @@ DATASET: dict[str, Option] = {o.key: o for o in [
     Option("dataset.batch_plants", "int", 0, INT32_MAX, feeds=_KERNEL_I32),
     Option("dataset.chunk_rows", "int", 1, INT32_MAX),
     Option("dataset.kernel_dtype", "choice", choices=("float64", "float32")),
+    # the store's codecs (tisim.data.chunks.CODECS; core imports no data: tests/test_generate.py checks they agree)
+    Option("dataset.codec", "choice", choices=("lz4", "zstd1", "zstd3", "zstd5")),
     Option("dataset.early_until", "float", 0.0),
     Option("dataset.early_every", "int", 1, INT32_MAX, feeds=_KERNEL_I32,
            applies=lambda c: c["dataset"]["early_until"] > 0, when="dataset.early_until > 0"),

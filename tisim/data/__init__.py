@@ -9,6 +9,7 @@ from ..core.lazy import lazy_exports
 
 _EXPORTS = {
     "KernelStore": "store", "DatasetError": "store", "pack_triangle": "store", "unpack_triangle": "store",
+    "triangle_size": "store", "FORMAT": "store", "CODECS": "store",
     "RECIPES": "generate", "resolve_recipe": "generate", "GenerateReport": "generate",
     "KernelTorchDataset": "torch_dataset",
 }
