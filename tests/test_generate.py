@@ -272,3 +272,10 @@ def test_the_writers_chunks_are_the_bytes_zarr_itself_writes(tmp_path):
         assert len(files) == -(-70 // 16)
         for key, data in files.items():
             assert (tmp_path / "zarr.zarr" / name / key).read_bytes() == data, f"{name}/{key}"
+
+
+def test_the_schema_offers_exactly_the_stores_codecs():
+    from tisim.core.options import DATASET
+    from tisim.data.chunks import CODECS
+
+    assert set(DATASET["dataset.codec"].choices) == set(CODECS)
