@@ -106,8 +106,8 @@ def markdown(report: dict) -> str:
     lines += [f"| {r['precision']} | {r['batch']} | {1e6 * r['full_s'] / r['batch']:.3g} |"
               f" {1e6 * r['boundary_s'] / r['batch']:.3g} | {r['full_gcell_s']:.3g} |" for r in report["solve"]]
     lines += ["", "## DeepONet forward (torch f32) beside the Taichi sweep (f32), per kernel, N = 101", "",
-              "| B | torch device | taichi us | deeponet seed us | deeponet light us |", "|---|---|---|---|---|"]
-    lines += [f"| {r['batch']} | {r['device']} | {1e6 * r['taichi_s']:.3g} | {1e6 * r['deeponet_seed_s']:.3g} |"
+              "| B | torch device | taichi us | deeponet paper us | deeponet light us |", "|---|---|---|---|---|"]
+    lines += [f"| {r['batch']} | {r['device']} | {1e6 * r['taichi_s']:.3g} | {1e6 * r['deeponet_paper_s']:.3g} |"
               f" {1e6 * r['deeponet_light_s']:.3g} |" for r in report["operator"]]
     return "\n".join(lines) + "\n"
 

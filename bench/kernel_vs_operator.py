@@ -33,10 +33,10 @@ def main() -> None:
     rows = kernel_timing_table(budget_s=0.1 if args.quick else 0.3,
                                spacings=(0.05, 0.01) if args.quick else (0.05, 0.01, 0.005))
     print("Per-kernel time in us (Taichi CPU f64; DeepONet torch f32 on", rows[0]["device"], ")")
-    print_table(["dx", "N", "B", "python loop", "numpy", "taichi", "deeponet seed", "deeponet light",
+    print_table(["dx", "N", "B", "python loop", "numpy", "taichi", "deeponet paper", "deeponet light",
                  "taichi / deeponet-light"],
                 [[r["dx"], r["nx"], r["batch"], _us(r["python_loop_s"]), _us(r["numpy_s"]), _us(r["taichi_s"]),
-                  _us(r["deeponet_seed_s"]), _us(r["deeponet_light_s"]), r["taichi_s"] / r["deeponet_light_s"]]
+                  _us(r["deeponet_paper_s"]), _us(r["deeponet_light_s"]), r["taichi_s"] / r["deeponet_light_s"]]
                  for r in rows])
     whole = {}
     if args.model:

@@ -1,17 +1,19 @@
 """The FNO and the model registry: shapes, gradients, every parameter used, the truncated DFT equals
-rfft2, resolution transfer, and a bitwise save/load round trip through safetensors."""
+rfft2, resolution transfer for both kinds, a bitwise save/load round trip through load_operator,
+and the operators table's figures recomputed."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
+import numpy as np
 import pytest
 import torch
-from safetensors.torch import load_file
 
 from tisim.neural.fno import FNO, FNOArchitecture, SpectralConv2d
-from tisim.neural.operator import ARCHITECTURES, Architecture, DeepONet, OperatorError, save_operator
-from tisim.neural.registry import architecture_from_dict, build_model
+from tisim.neural.operator import ARCHITECTURES, DeepONet, OperatorError, load_operator, save_operator
+from tisim.neural.registry import architecture_from_dict, named_architecture
 
 SMALL = FNOArchitecture(width=6, modes=4, layers=2)
 
@@ -40,74 +42,105 @@ def test_truncated_dft_equals_rfft2():
     assert torch.allclose(layer(v), reference, atol=1e-6)
 
 
-def test_resolution_transfer_runs_on_other_grids_and_matches_on_its_own():
-    model = FNO(21, SMALL).eval()
-    lam = torch.randn(2, 21)
+def _trained_like(model, nx, seed=0):
+    """Normalisation buffers from random 'training data' (a per-point output scale), so they matter."""
+    generator = torch.Generator().manual_seed(seed)
+    triangle = nx * (nx + 1) // 2
+    model.set_normalisation(torch.randn(30, nx, generator=generator) * 3 + 20,
+                            torch.randn(30, triangle, generator=generator) * torch.linspace(0.1, 3, triangle) + 2)
+    return model.eval()
+
+
+def test_resolution_transfer_is_the_own_grid_forward_pass_there():
+    fno = _trained_like(FNO(21, SMALL), 21)
+    deeponet = _trained_like(DeepONet(21, ARCHITECTURES["accurate"]), 21)
+    lam = torch.randn(2, 21) * 3 + 20
     with torch.no_grad():
-        assert torch.allclose(model.forward_grid(lam), model(lam), atol=1e-6)
-        for n in (11, 41):
-            out = model.forward_grid(torch.randn(2, n))
-            assert out.shape == (2, n, n) and torch.isfinite(out).all()
-    from tisim.experiments.operators import deeponet_on_grid
+        for model in (fno, deeponet):
+            assert torch.equal(model.forward_grid(lam), model(lam))
+            for n in (11, 41):
+                out = model.forward_grid(torch.randn(2, n))
+                assert out.shape == (2, n, n) and torch.isfinite(out).all() and torch.all(torch.triu(out, 1) == 0)
+        # a DeepONet on the grid of 11 points (every other point of 21): its branch reads lambda_hat
+        # interpolated to its 21 sensors, its trunk the points it also has on 21, so the kernel on 11
+        # is the 21-point kernel of the interpolated lambda_hat, at every other point
+        coarse = lam[:, ::2]
+        fine = torch.nn.functional.interpolate(coarse[:, None], size=21, mode="linear", align_corners=True)[:, 0]
+        expected = deeponet(fine)[:, ::2, ::2]
+        assert torch.allclose(deeponet.forward_grid(coarse), expected, rtol=1e-5, atol=1e-5)
 
-    deeponet = DeepONet(21, ARCHITECTURES["accurate"])
-    deeponet.set_normalisation(torch.randn(30, 21) * 3 + 20, torch.randn(30, 231) * torch.linspace(0.1, 3, 231))
+
+@pytest.mark.parametrize("kind", ["deeponet", "fno"])
+def test_transfer_resamples_the_output_normalisation_bilinearly(kind):
+    """With every weight zero the network's normalised output is 0 (the DeepONet's merge, the
+    FNO's projection), so a kernel on another grid is the output mean resampled: checked against
+    scipy's bilinear interpolation of the mean field, reflected across the diagonal."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    model = _trained_like(FNO(13, SMALL) if kind == "fno" else DeepONet(13, ARCHITECTURES["accurate"]), 13)
     with torch.no_grad():
-        deeponet.eval()
-        assert torch.allclose(deeponet_on_grid(deeponet, lam, 21), deeponet.forward_packed(lam), atol=1e-5)
-        # on the grid of 11 points (every other point of 21) the trunk sees the same points
-        rows, cols = torch.tril_indices(21, 21)
-        on_11 = deeponet_on_grid(deeponet, lam[:, ::2], 11)
-        coarse = torch.zeros(2, 21, 21)
-        coarse[:, rows, cols] = deeponet_on_grid(deeponet, lam[:, ::2].repeat_interleave(2, 1)[:, :21], 21)
-        assert on_11.shape == (2, 66) and torch.isfinite(on_11).all()
+        for parameter in model.parameters():
+            parameter.zero_()
+        out = model.forward_grid(torch.randn(1, 25))[0].numpy()
+    rows, cols = np.tril_indices(13)
+    square = np.zeros((13, 13))
+    square[rows, cols] = square[cols, rows] = model.output_mean.numpy()
+    x = np.linspace(0, 1, 13)
+    y = np.linspace(0, 1, 25)
+    reference = RegularGridInterpolator((x, x), square)(np.stack(np.meshgrid(y, y, indexing="ij"), -1))
+    np.testing.assert_allclose(out, np.tril(reference), rtol=1e-5, atol=1e-5)
 
 
-def test_save_and_rebuild_is_bitwise(tmp_path):
-    model = FNO(13, SMALL)
-    model.set_normalisation(torch.randn(40, 13) * 5 + 20, torch.randn(40, 13 * 14 // 2))
+def test_save_and_load_operator_round_trip_is_bitwise(tmp_path):
+    model = _trained_like(FNO(13, SMALL), 13)
     save_operator(model, tmp_path, metadata={"config": "fno"})
     info = json.loads((tmp_path / "model.json").read_text())
-    assert info["architecture"]["kind"] == "fno"
-    rebuilt = build_model(info["nx"], info["architecture"])  # what load_operator does for any kind
-    rebuilt.load_state_dict(load_file(str(tmp_path / "model.safetensors")))
-    for (name, a), (_, b) in zip(model.state_dict().items(), rebuilt.state_dict().items(), strict=True):
+    assert info["format"] == "tisim-operator/3" and info["kind"] == "fno" and info["architecture"]["kind"] == "fno"
+    loaded = load_operator(tmp_path, device=torch.device("cpu"))
+    assert loaded.kind == "fno" and loaded.nx == 13 and loaded.model.architecture == SMALL
+    for (name, a), (_, b) in zip(model.state_dict().items(), loaded.model.state_dict().items(), strict=True):
         assert torch.equal(a, b), name
-    lam = torch.randn(4, 13)
+    lam = torch.randn(4, 13) * 3 + 20
     with torch.no_grad():
-        assert torch.equal(model.eval()(lam), rebuilt.eval()(lam))
+        expected = model(lam)
+        assert torch.equal(expected, loaded.model(lam))
+    np.testing.assert_array_equal(loaded.kernel_function()(lam.numpy()), expected.double().numpy())
     assert not list(tmp_path.glob("*.pt")) and not list(tmp_path.glob("*.pkl"))  # weights in safetensors only
 
 
-def test_registry_reads_old_checkpoints_and_refuses_unknown_kinds():
-    old = {"branch": "mlp", "branch_widths": [32], "trunk_widths": [32], "basis": 16, "activation": "tanh"}
-    assert architecture_from_dict(old) == Architecture(branch_widths=(32,), trunk_widths=(32,), basis=16,
-                                                       activation="tanh")
-    with pytest.raises(OperatorError, match="unknown model kind"):
-        architecture_from_dict({"kind": "transformer"})
-    with pytest.raises(OperatorError, match="unknown fno architecture fields"):
-        architecture_from_dict({"kind": "fno", "depth": 3})
+def test_registry_refuses_unknown_kinds_and_fields():
+    fields = {**dataclasses.asdict(SMALL)}
+    assert architecture_from_dict(fields, 13) == SMALL
+    with pytest.raises(OperatorError, match="unknown model kind 'transformer'"):
+        architecture_from_dict({**fields, "kind": "transformer"}, 13)
+    with pytest.raises(OperatorError, match="unknown key architecture.depth for kind 'fno'"):
+        architecture_from_dict({**fields, "depth": 3}, 13)
+    with pytest.raises(OperatorError, match="architecture 'seed' is now called 'paper'"):
+        named_architecture("seed")
 
 
 def test_operators_table_runs_both_kinds_across_grids(tmp_path):
     import tisim
+    from tisim.data.store import KernelStore
     from tisim.experiments.operators import run_operators
 
     tisim.init(arch="cpu")
     for name, model in (("d", DeepONet(11, ARCHITECTURES["tiny"])), ("f", FNO(11, SMALL))):
-        save_operator(model, tmp_path / name, metadata={})
+        save_operator(_trained_like(model, 11), tmp_path / name, metadata={})
     report = run_operators({"d": tmp_path / "d", "f": tmp_path / "f"}, tmp_path / "out", grids=(7, 11, 21), plants=1,
                            t_end=0.004, log=lambda *_: None)
     assert len(report["rows"]) == 2 * 3 * 3
-    assert all(r["mean"] >= 0 and r["us_per_kernel_b256"] > 0 for r in report["rows"])
-    assert "| f | 11 | 21 | constant |" in (tmp_path / "out" / "report.md").read_text()
-
-
-def test_pointwise_model_loads_into_a_scalar_built_deeponet_exactly():
-    model = DeepONet(11, ARCHITECTURES["accurate"])
-    model.set_normalisation(torch.randn(30, 11) * 3 + 5, torch.randn(30, 66) * torch.linspace(0.1, 3, 66))
-    rebuilt = DeepONet(11, Architecture())  # a loader that ignores architecture.normalisation
-    rebuilt.load_state_dict(model.state_dict())
-    lam = torch.randn(4, 11)
-    with torch.no_grad():
-        assert torch.equal(model.eval()(lam), rebuilt.eval()(lam))
+    # two rows recomputed in numpy from the test store and the model's own kernels on that grid
+    for name, nx in (("f", 21), ("d", 7)):
+        row = next(r for r in report["rows"] if r["model"] == name and r["nx"] == nx and r["family"] == "constant")
+        store = KernelStore(tmp_path / "out" / "data" / f"constant-{nx}.zarr")
+        model = load_operator(tmp_path / name, device=torch.device("cpu")).model
+        with torch.no_grad():
+            k_hat = model.forward_grid(torch.as_tensor(store.lambda_hat(), dtype=torch.float32)).double().numpy()
+        rows, cols = np.tril_indices(nx)
+        k = store.kernels_packed()
+        errors = np.linalg.norm(k_hat[:, rows, cols] - k, axis=1) / np.linalg.norm(k, axis=1)
+        assert row["mean"] == pytest.approx(errors.mean(), rel=1e-4) and row["max"] == pytest.approx(errors.max(), rel=1e-4)
+        assert row["sup"] == pytest.approx(np.abs(k_hat[:, rows, cols] - k).max(), rel=1e-4)
+    assert "| f | 11 | 21 | constant |" in (
+        tmp_path / "out" / "report.md").read_text()

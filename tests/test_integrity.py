@@ -248,7 +248,7 @@ def test_non_finite_weights_refused(model_dir):
     data = save(state)
     (model_dir / "model.safetensors").write_bytes(data)
     info = json.loads((model_dir / "model.json").read_text())
-    (model_dir / "model.json").write_text(json.dumps({**info, "weights_sha256": hashlib.sha256(data).hexdigest()}))
+    (model_dir / "model.json").write_text(json.dumps(_signed({**info, "weights_sha256": hashlib.sha256(data).hexdigest()})))
     with pytest.raises(OperatorError, match="weight trunk.0.weight is not finite"):
         load_operator(model_dir)
     from tisim.neural.operator import ARCHITECTURES, DeepONet, save_operator
@@ -259,6 +259,13 @@ def test_non_finite_weights_refused(model_dir):
     with pytest.raises(OperatorError, match="weight bias is not finite.*not saved"):
         save_operator(model, model_dir.parent / "nan", metadata={})
     assert not (model_dir.parent / "nan").exists()
+
+
+def _signed(info: dict) -> dict:
+    """model.json with its json_sha256 recomputed: a writer that wrote a bad field consistently."""
+    from tisim.neural.operator import json_digest
+
+    return {**info, "json_sha256": json_digest(info)}
 
 
 def _set(info: dict, key: str, value):
@@ -281,6 +288,12 @@ def _set(info: dict, key: str, value):
     ("format", ..., "unknown format None"),
     ("architecture.activation", "swish", "architecture.activation must be one of"),
     ("architecture.branch", "transformer", "architecture.branch must be one of"),
+    ("architecture.branch", "seed", "architecture.branch 'seed' is now called 'conv'"),
+    ("architecture.normalisation", "per-point", "architecture.normalisation must be one of"),
+    ("kind", "fno", "unknown key architecture.basis for kind 'fno'|architecture.kind 'deeponet' is not"),
+    ("kind", "transformer", "unknown model kind 'transformer'"),
+    ("kind", ..., "key kind missing"),
+    ("json_sha256", ..., "key json_sha256 missing"),
     ("nx", 101.7, "nx must be an integer >= 3, got 101.7"),
     ("nx", 2, "nx must be an integer >= 3"),
     ("nx", "21", "nx must be an integer"),
@@ -302,7 +315,8 @@ def test_each_bad_model_json_field_refused(model_dir, key, value, named):
     from tisim.neural.operator import OperatorError, load_operator
 
     info = json.loads((model_dir / "model.json").read_text())
-    (model_dir / "model.json").write_text(json.dumps(_set(info, key, value)))
+    changed = _set(info, key, value)
+    (model_dir / "model.json").write_text(json.dumps(changed if key == "json_sha256" else _signed(changed)))
     with pytest.raises(OperatorError, match=f"model.json: {named}"):
         load_operator(model_dir)
 
@@ -312,7 +326,7 @@ def test_a_model_too_large_for_memory_refused_before_building(model_dir):
 
     info = json.loads((model_dir / "model.json").read_text())
     info["architecture"]["basis"] = 10**9
-    (model_dir / "model.json").write_text(json.dumps(info))
+    (model_dir / "model.json").write_text(json.dumps(_signed(info)))
     started = time.perf_counter()
     with pytest.raises(OperatorError, match=r"basis 1000000000.*parameters and needs about .* to load, more than "
                                             r"half of the .* available"):
@@ -334,7 +348,7 @@ def test_not_a_model_directory_refused(tmp_path, model_dir):
         load_operator(model_dir)
 
 
-@pytest.mark.parametrize(("name", "nx"), [("tiny", 21), ("light", 21), ("seed", 31)])
+@pytest.mark.parametrize(("name", "nx"), [("tiny", 21), ("light", 21), ("paper", 31)])
 def test_parameter_estimate_is_exact(name, nx):
     pytest.importorskip("torch")
     from tisim.neural.operator import ARCHITECTURES, DeepONet, parameter_count

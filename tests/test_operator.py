@@ -30,9 +30,9 @@ def tiny_model(tmp_path_factory):
     return root, metrics
 
 
-@pytest.mark.parametrize("name", ["tiny", "light", "seed"])
+@pytest.mark.parametrize("name", ["tiny", "light", "paper"])
 def test_shapes_backward_and_every_parameter_used(name):
-    nx = 21 if name != "seed" else 31
+    nx = 21 if name != "paper" else 31
     model = DeepONet(nx, ARCHITECTURES[name])
     lam = torch.randn(3, nx)
     out = model(lam)
@@ -43,8 +43,8 @@ def test_shapes_backward_and_every_parameter_used(name):
     assert unused == []
 
 
-def test_seed_architecture_size():
-    assert abs(sum(p.numel() for p in DeepONet(101, ARCHITECTURES["seed"]).parameters()) - 18.8e6) < 0.1e6
+def test_paper_architecture_size():
+    assert abs(sum(p.numel() for p in DeepONet(101, ARCHITECTURES["paper"]).parameters()) - 18.8e6) < 0.1e6
 
 
 def test_trunk_is_cached_in_eval_mode():
@@ -66,14 +66,15 @@ def test_training_lowers_the_loss_and_checkpoint_round_trips(tiny_model):
     history = metrics["history"]
     assert history[-1]["train_loss"] < 0.5 * history[0]["train_loss"]
     loaded = load_operator(root / "model", nx=21, device=torch.device("cpu"))
-    model = DeepONet(21, ARCHITECTURES["tiny"])
-    from safetensors.torch import load_file
-
-    state = load_file(str(root / "model" / "model.safetensors"))
-    for key, value in loaded.model.state_dict().items():
-        assert torch.equal(value.cpu(), state[key]), key
-    model.load_state_dict(state)
     info = json.loads((root / "model" / "model.json").read_text())
+    # the loaded model is the trained one: its test figures are the ones the trainer measured on the
+    # model in memory before saving it (a loader that dropped a buffer or rebuilt another
+    # architecture would give others)
+    from tisim.data.store import KernelStore
+    from tisim.neural.training import TrainingData, evaluate
+
+    split = TrainingData(KernelStore(root / "tiny.zarr"), test_fraction=0.1, seed=0)
+    assert evaluate(loaded.model, split.test_lambda_hat, split.test_kernels) == metrics["test"]
     assert info["nx"] == 21 and info["config"] == "tiny" and "data_fingerprint" in info
     from tisim.data.store import KernelStore
 
@@ -107,7 +108,11 @@ def test_wrong_grid_and_damaged_files_refused(tiny_model, tmp_path):
     broken.mkdir()
     (broken / "model.json").write_text((root / "model" / "model.json").read_text())
     (broken / "model.safetensors").write_bytes(b"\x00" * 64)
-    with pytest.raises(OperatorError, match="cannot be loaded"):
+    with pytest.raises(OperatorError, match="model.safetensors is 64 bytes, but model.json's architecture holds"):
+        load_operator(broken)
+    size = (root / "model" / "model.safetensors").stat().st_size
+    (broken / "model.safetensors").write_bytes(b"\x00" * size)  # the right size, other bytes
+    with pytest.raises(OperatorError, match="model.safetensors cannot be loaded: its sha256 does not match"):
         load_operator(broken)
     (broken / "model.json").write_text("{")
     with pytest.raises(OperatorError, match="damaged"):

@@ -233,12 +233,23 @@ def generate(recipe, out_path, plants, assignments, arch, precision, ray_address
                f" {report.wall_s:.2f} s, {report.pairs_per_s:.0f} pairs/s, {report.bytes_on_disk / 2**20:.1f} MiB on disk")
 
 
+class _RenamedChoice(click.Choice):
+    """A choice whose old names are refused with the new one (tisim.neural.registry.RENAMED)."""
+
+    renamed = {"seed": "paper"}
+
+    def convert(self, value, param, ctx):
+        if value in self.renamed:
+            self.fail(f"{value!r} is now called {self.renamed[value]!r}", param, ctx)
+        return super().convert(value, param, ctx)
+
+
 @main.command()
 @click.option("--data", "data_path", type=click.Path(exists=True, file_okay=False), required=True,
               help="A dataset store written by tisim generate.")
-@click.option("--config", "config_name", type=click.Choice(["seed", "light", "tiny", "accurate", "fno", "fno-tiny"]),
-              default="light",
-              show_default=True, help="Architecture and optimiser plan.")
+@click.option("--config", "config_name",
+              type=_RenamedChoice(["accurate", "light", "paper", "tiny", "fno", "fno-tiny"]), default="accurate",
+              show_default=True, help="Architecture and training plan (a fixed number of epochs).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Model directory.")
 @click.option("--epochs", type=click.IntRange(min=1), default=None, help="Override the plan's number of epochs.")
 @click.option("--max-minutes", type=click.FloatRange(min=0, min_open=True), default=None,
@@ -246,7 +257,7 @@ def generate(recipe, out_path, plants, assignments, arch, precision, ray_address
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
 @_arch
 def train(data_path, config_name, out_dir, epochs, max_minutes, seed, arch):
-    """Train a DeepONet on DATA; resumes from OUT/train_state.pt if present."""
+    """Train a neural operator (DeepONet or FNO) on DATA; resumes from OUT/train_state.pt if present."""
     from .neural.training import train as run_train
 
     check_writable(out_dir, "--out")
@@ -262,6 +273,9 @@ def train(data_path, config_name, out_dir, epochs, max_minutes, seed, arch):
 
     click.echo(f"{metrics['epochs_done']} epochs in {metrics['train_seconds']:.1f} s; test rel. L2 mean {pct('mean')},"
                f" median {pct('median')}, p90 {pct('p90')}, max {pct('max')}; model in {out_dir}")
+    if metrics["cut_short"]:
+        click.echo(f"--max-minutes stopped training after {metrics['epochs_done']} of {metrics['epochs_planned']} "
+                   "epochs: run the same command again to finish it", err=True)
 
 
 @main.group()
@@ -275,10 +289,10 @@ def experiment() -> None:
               help="Folder for report.md, report.json, the dataset and the model.")
 @click.option("--recordings", "recordings_dir", type=click.Path(file_okay=False), default=None,
               help="Folder for the .rrd recordings (default recordings/, or OUT when --out is given).")
-@click.option("--config", "config_name", type=click.Choice(["light", "seed"]), default="light", show_default=True,
-              help="DeepONet configuration to train.")
-@click.option("--max-train-minutes", type=click.FloatRange(min=0, min_open=True), default=8.0, show_default=True,
-              help="Stop training after the epoch that passes this; run again to continue it.")
+@click.option("--config", "config_name", type=_RenamedChoice(["accurate", "light", "paper"]), default="accurate",
+              show_default=True, help="Training plan: a fixed number of epochs, so the same weights on every run.")
+@click.option("--max-train-minutes", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Stop training after the epoch that passes this (the report says so); run again to continue it.")
 @_arch
 def experiment_seed(quick, out_dir, recordings_dir, config_name, max_train_minutes, arch):
     """Reproduce the paper's experiment end to end and write a report beside the paper's figures."""

@@ -87,6 +87,10 @@ def _broad_part(lam: dict, plants: int, seed: int, **plant) -> dict:
 #: ``broad`` (issue 12): the seed's loop and kernels on plants well beyond its family, so that a model
 #: trained on it meets unseen plants of every family; about 20000 pairs (a pair every 1000 steps over
 #: T = 0.5, and every 50 steps through the early transient t < 0.01)
+# the seed recipe with the early transient sampled too (every 10 steps through t < 0.02, where
+# lambda_hat moves fastest): the main job's training data (issue 19)
+RECIPES["seed-early"] = {**copy.deepcopy(RECIPES["seed"]),
+                         "dataset": {"sample_every": 100, "early_until": 0.02, "early_every": 10}}
 RECIPES["broad"] = {
     "parts": [
         _broad_part({"family": "chebyshev", "amplitude": 25.0, "offset": 25.0}, 80, 100, g_range=[2.0, 14.0]),

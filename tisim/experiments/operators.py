@@ -4,9 +4,10 @@ plants it never saw, at N = 51, 101 and 201 (resolution transfer), with the forw
 ``run_operators({"deeponet": DIR, "fno": DIR}, out)`` writes ``operators.json`` and ``report.md``.
 For every grid and family the test pairs come from the FD adaptive loop run at that grid
 (the recipe's scheme and sums, unseen plant seeds), sampled through the early transient
-and after it; the FD kernel of the loop's lambda_hat is the reference.  A DeepONet reads
-lambda_hat at its own sensors (linear interpolation) and evaluates its trunk at the new
-grid's points; an FNO runs on the new grid itself (:meth:`tisim.neural.fno.FNO.forward_grid`).
+and after it; the FD kernel of the loop's lambda_hat is the reference.  Models load through
+:func:`tisim.neural.operator.load_operator` and run on each grid through
+:meth:`tisim.neural.base.TriangleModel.packed_on_grid` (a DeepONet reads lambda_hat at its own
+sensors and evaluates its trunk at the new grid's points; an FNO runs on the new grid itself).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from ..data.generate import RECIPES, generate
 from ..data.store import KernelStore
 from ._report import fmt
 
-__all__ = ["run_operators", "FAMILIES", "load_model", "deeponet_on_grid"]
+__all__ = ["run_operators", "FAMILIES"]
 
 #: never-seen plants of each family (seeds no recipe uses); the sweep's Chebyshev range
 FAMILIES = {
@@ -45,49 +46,6 @@ def _test_store(root: Path, family: str, nx: int, plants: int, t_end: float) -> 
     return KernelStore(generate(recipe, root / f"{family}-{nx}.zarr").path)
 
 
-def load_model(directory: str | Path):
-    """A model directory of any kind (DeepONet or FNO), on the CPU, in eval mode: model.json's
-    architecture through :func:`tisim.neural.operator.build_model`, the weights from safetensors."""
-    from safetensors.torch import load_file
-
-    from ..neural.registry import build_model
-
-    info = json.loads((Path(directory) / "model.json").read_text())
-    model = build_model(int(info["nx"]), info["architecture"])
-    model.load_state_dict(load_file(str(Path(directory) / "model.safetensors")))
-    return model.eval()
-
-
-def deeponet_on_grid(model, lambda_hat, nx: int):
-    """A DeepONet's packed kernels on another grid of ``nx`` points: the branch reads ``lambda_hat``
-    (B, nx) interpolated linearly to the model's own sensors, the trunk is evaluated at the new grid's
-    triangle points, and the output normalisation (per point of the training grid) is resampled
-    bilinearly to them."""
-    import torch
-
-    from ..neural.fno import resample_line, resample_packed
-
-    rows, cols = torch.tril_indices(nx, nx, device=lambda_hat.device)
-    x = torch.linspace(0.0, 1.0, nx, device=lambda_hat.device)
-    sensors = resample_line(lambda_hat, model.nx)
-    coefficients = model.branch((sensors - model.input_mean) / model.input_std)
-    packed = coefficients @ model.trunk_activation(model.trunk(torch.stack([x[rows], x[cols]], -1))).T + model.bias
-    std = model.output_std.expand_as(model.output_mean)
-    return packed * resample_packed(std, model.nx, nx) + resample_packed(model.output_mean, model.nx, nx)
-
-
-def _predict(model, lambda_hat, nx: int):
-    """Packed kernels (B, nx (nx+1)/2) of a model on the grid of nx points."""
-    import torch
-
-    rows, cols = torch.tril_indices(nx, nx)
-    if nx == model.nx:
-        return model.forward_packed(lambda_hat)
-    if model.architecture.kind == "fno":
-        return model.forward_grid(lambda_hat)[:, rows, cols]
-    return deeponet_on_grid(model, lambda_hat, nx)
-
-
 def _errors(model, store: KernelStore) -> dict:
     import torch
 
@@ -98,7 +56,7 @@ def _errors(model, store: KernelStore) -> dict:
     relative, sup = [], []
     with torch.inference_mode():
         for i in range(0, len(lam), 64):
-            k_hat = _predict(model, lam[i:i + 64], store.nx)
+            k_hat = model.packed_on_grid(lam[i:i + 64])
             relative.append(relative_triangle_error(k_hat, k[i:i + 64]))
             sup.append((k_hat - k[i:i + 64]).abs().amax(-1))
     values, sups = torch.cat(relative).numpy().astype(np.float64), torch.cat(sup).numpy()
@@ -112,10 +70,10 @@ def _timing(model, nx: int, batch: int, budget_s: float = 0.3) -> float:
 
     lam = torch.full((batch, nx), 25.0)
     with torch.inference_mode():
-        _predict(model, lam, nx)
+        model.packed_on_grid(lam)
         calls, started = 0, time.perf_counter()
         while calls < 3 or time.perf_counter() - started < budget_s:
-            _predict(model, lam, nx)
+            model.packed_on_grid(lam)
             calls += 1
     return (time.perf_counter() - started) / calls / batch
 
@@ -125,7 +83,11 @@ def run_operators(models: dict, out_dir: str | Path = "runs/operators", *, grids
     """The architecture x grid x family table for ``models`` (name -> model directory); see the module."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    loaded = {name: load_model(directory) for name, directory in models.items()}
+    import torch
+
+    from ..neural.operator import load_operator
+
+    loaded = {name: load_operator(directory, device=torch.device("cpu")).model for name, directory in models.items()}
     rows = []
     for nx in grids:
         for family in FAMILIES:

@@ -1,10 +1,14 @@
 """The paper's seed experiment, end to end.
 
 ``run_seed_experiment`` (``tisim experiment seed``): the open loop, the adaptive loop with the
-FD kernel, the ``seed`` dataset, training (default CPU configuration ``light``), the adaptive
-loop with the neural kernel on the unseen g = 9 plant, and the kernel timing table; Rerun
-recordings of each loop and ``report.md`` / ``report.json`` that put each figure beside the
-paper's.  Every step is resumable: the dataset and the training continue where they stopped.
+FD kernel, the dataset (the ``seed-early`` recipe for the default configuration ``accurate``:
+the paper's ``seed`` plants with the early transient sampled too; ``seed`` for ``light`` and
+``paper``), training for the plan's fixed number of epochs (one pinned torch thread: the same
+weights on every run on this machine, idle or loaded), the adaptive loop with the neural kernel
+on the unseen g = 9 plant, the margin, and the kernel timing table; Rerun recordings of each
+loop and ``report.md`` / ``report.json`` that put each figure beside the paper's.  Every step is
+resumable: the dataset and the training continue where they stopped.  ``max_train_minutes``
+stops training early (the report says so, and its neural figures are not the plan's model's).
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import numpy as np
 
 from ..core.files import atomic_write_text, check_writable
 from ..data.generate import generate
+from ..errors import InputError
 from ..loop.simulate import simulate
 from ..neural.training import train
 from ..viz.recording import record_simulation
@@ -73,18 +78,24 @@ def _fd_loop(quick: bool):
                  "max_lambda_hat": float(np.nanmax(run.logs.lambda_hat))}
 
 
-def _dataset(out: Path, quick: bool):
+#: the dataset recipe each configuration trains on
+RECIPE_OF = {"accurate": "seed-early", "light": "seed", "paper": "seed"}
+
+
+def _dataset(out: Path, quick: bool, recipe: str):
     overrides = {"plant": {"plants": 4}, "grid": {"t_end": 0.05}, "dataset": {"sample_every": 10}} if quick else {}
-    data = generate("seed", out / ("data/seed-quick.zarr" if quick else "data/seed.zarr"), overrides=overrides)
-    return data, {"path": str(data.path), "pairs": data.rows, "wall_s": data.wall_s,
+    data = generate(recipe, out / (f"data/{recipe}-quick.zarr" if quick else f"data/{recipe}.zarr"), overrides=overrides)
+    return data, {"recipe": recipe, "path": str(data.path), "pairs": data.rows, "wall_s": data.wall_s,
                   "reused": data.new_batches == 0,  # made by an earlier run of the same recipe
                   "bytes_per_pair": data.bytes_on_disk / max(data.rows, 1)}
 
 
-def _training(data_path: Path, model_dir: Path, name: str, quick: bool, max_minutes: float) -> dict:
+def _training(data_path: Path, model_dir: Path, name: str, quick: bool, max_minutes: float | None) -> dict:
     metrics = train(data_path, name, model_dir, epochs=3 if quick else None, max_minutes=None if quick else max_minutes)
+    info = json.loads((model_dir / "model.json").read_text())
     return {"name": name, "model": str(model_dir), "epochs_done": metrics["epochs_done"],
             "epochs_planned": metrics["epochs_planned"], "train_s": metrics["train_seconds"],
+            "cut_short": metrics["cut_short"], "threads": metrics["threads"], "weights_sha256": info["weights_sha256"],
             "epochs_this_run": metrics["epochs_this_call"], "test": metrics["test"], "train": metrics["train"]}
 
 
@@ -111,14 +122,16 @@ def _margin(model_dir: Path, out: Path, quick: bool) -> dict:
             for family, e in result["families"].items()}
 
 
-def run_seed_experiment(out_dir: str | Path = "runs/seed", *, quick: bool = False, config: str = "light",
-                        recordings_dir: str | Path | None = None, max_train_minutes: float = 8.0,
+def run_seed_experiment(out_dir: str | Path = "runs/seed", *, quick: bool = False, config: str = "accurate",
+                        recordings_dir: str | Path | None = None, max_train_minutes: float | None = None,
                         log=print) -> dict:
     """Run the seed experiment end to end; returns the report (also written to out_dir)."""
     out = Path(out_dir)
     recordings = Path(recordings_dir) if recordings_dir is not None else Path("recordings")
     for folder, what in ((out, "--out"), (recordings, "--recordings")):
         check_writable(folder, what)
+    if config not in RECIPE_OF:
+        raise InputError(f"config must be one of {sorted(RECIPE_OF)}, got {config!r}")
     clock, record_s = _Clock(), 0.0
     report: dict = {"quick": quick, "config": config}
     name = "tiny" if quick else config
@@ -131,10 +144,12 @@ def run_seed_experiment(out_dir: str | Path = "runs/seed", *, quick: bool = Fals
     run, report["fd"] = _fd_loop(quick)
     clock.lap("fd_s")
     record_s += record_simulation(run, recordings / "seed-fd.rrd")["record_s"]
-    log("3/7 dataset (recipe 'seed': 10 plants, g ~ U(8.5, 9.5), a pair every 100 steps)")
-    data, report["dataset"] = _dataset(out, quick)
+    recipe = RECIPE_OF[config]
+    log(f"3/7 dataset (recipe '{recipe}': 10 plants, g ~ U(8.5, 9.5), a pair every 100 steps"
+        + (", and every 10 through t < 0.02)" if recipe == "seed-early" else ")"))
+    data, report["dataset"] = _dataset(out, quick, recipe)
     clock.lap("dataset_s")
-    log(f"4/7 training the DeepONet ('{name}')")
+    log(f"4/7 training the DeepONet ('{name}', a fixed number of epochs)")
     model_dir = out / "models" / ("tiny-quick" if quick else config)
     report["training"] = _training(data.path, model_dir, name, quick, max_train_minutes)
     clock.lap("train_s")
@@ -176,9 +191,9 @@ def _markdown(report: dict) -> str:
         f"| neural loop ||u|| at t = {n['t_end']} | {fmt(n['final_u_l2'])} | regulated to 0 |",
         f"| neural kernel rel. L2 along the g = 9 path (mean / max) | {n['kernel_rel_l2_mean']:.3%} / {n['kernel_rel_l2_max']:.3%} | under 3% |",
         f"| test split rel. L2 (mean / median / max) | {fmt(test.get('mean'), '.3%')} / {fmt(test.get('median'), '.3%')} / {fmt(test.get('max'), '.3%')} | under 3% |",
-        f"| dataset: {d['pairs']} pairs | {'reused from an earlier run' if d.get('reused') else format(d['wall_s'], '.1f') + ' s'}"
+        f"| dataset ({d['recipe']}): {d['pairs']} pairs | {'reused from an earlier run' if d.get('reused') else format(d['wall_s'], '.1f') + ' s'}"
         " | over 1 hour (GPU) |",
-        f"| training ({tr['name']}, {tr['epochs_done']}/{tr['epochs_planned']} epochs"
+        f"| training ({tr['name']}, {tr['epochs_done']}/{tr['epochs_planned']} epochs, {tr['threads']} torch thread(s)"
         f"{'' if tr.get('epochs_this_run', tr['epochs_done']) == tr['epochs_done'] else ', ' + str(tr['epochs_this_run']) + ' in this run'})"
         f" | {tr['train_s']:.0f} s | |",
         f"| whole adaptive run, FD kernel | {f['wall_s']:.2f} s ({f['t_end']} s simulated) | 297 s |",
@@ -187,13 +202,18 @@ def _markdown(report: dict) -> str:
         + " / ".join(f"{m['safety_factor']:.3g} ({m['plants']} plants)" for m in report["margin"].values())
         + " | Theorem 2: eps* underflows for lambda_bar = 50 |",
         "",
+        f"Weights sha256 {tr['weights_sha256'][:16]}... (the same on every run of this command on this machine).",
+        *([f"**Training was cut short by --max-train-minutes after {tr['epochs_done']} of {tr['epochs_planned']} "
+           "epochs: the neural figures above are not the plan's model's. Run the same command again to finish "
+           "training.**"] if tr["cut_short"] else []),
+        "",
         "## Kernel timing (per kernel, us)",
         "",
-        "| dx | N | B | python loop | numpy | taichi | deeponet seed | deeponet light |",
+        "| dx | N | B | python loop | numpy | taichi | deeponet paper | deeponet light |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in report["kernel_timing"]:
-        cells = [r["python_loop_s"], r["numpy_s"], r["taichi_s"], r["deeponet_seed_s"], r["deeponet_light_s"]]
+        cells = [r["python_loop_s"], r["numpy_s"], r["taichi_s"], r["deeponet_paper_s"], r["deeponet_light_s"]]
         lines.append(f"| {r['dx']} | {r['nx']} | {r['batch']} | " + " | ".join(fmt(None if c is None else c * 1e6, ".3g") for c in cells) + " |")
     lines += ["", "## Timings (s)", "", "| step | s |", "|---|---|"]
     lines += [f"| {k} | {v:.2f} |" for k, v in t.items()]

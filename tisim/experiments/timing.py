@@ -36,7 +36,7 @@ def best_time(fn, *, budget_s: float = 0.3, min_repeats: int = 3, max_repeats: i
     return best
 
 
-def kernel_timing_table(*, spacings=(0.05, 0.01, 0.005), batches=(1, 256), architectures=("seed", "light"),
+def kernel_timing_table(*, spacings=(0.05, 0.01, 0.005), batches=(1, 256), architectures=("paper", "light"),
                         budget_s: float = 0.3, python_max_nx: int = 201) -> list[dict]:
     """One row per (dx, batch): seconds per kernel for each method (None where skipped)."""
     import torch

@@ -25,9 +25,9 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-__all__ = ["FNOArchitecture", "FNO", "resample_line", "resample_square", "resample_packed", "set_normalisation"]
+from .base import ACTIVATIONS, NORMALISATIONS, FieldChecker, OperatorError, TriangleModel, set_normalisation
 
-_ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU, "tanh": nn.Tanh, "silu": nn.SiLU}
+__all__ = ["FNOArchitecture", "FNO", "SpectralConv2d", "parameter_count", "state_size", "check_architecture"]
 
 
 @dataclass(frozen=True)
@@ -41,34 +41,6 @@ class FNOArchitecture:
     pad_fraction: float = 0.1
     normalisation: str = "pointwise"  # of the output; the input is normalised by scalars (grid-free)
     kind: str = "fno"
-
-
-def resample_line(values: torch.Tensor, n: int) -> torch.Tensor:
-    """(B, m) samples on x_j = j/(m-1) -> (B, n) on x_j = j/(n-1), linear interpolation."""
-    if values.shape[-1] == n:
-        return values
-    return nn.functional.interpolate(values[:, None], size=n, mode="linear", align_corners=True)[:, 0]
-
-
-def resample_square(values: torch.Tensor, n: int) -> torch.Tensor:
-    """(B, C, m, m) on the grid x_j = j/(m-1) -> (B, C, n, n), bilinear."""
-    if values.shape[-1] == n:
-        return values
-    return nn.functional.interpolate(values, size=(n, n), mode="bilinear", align_corners=True)
-
-
-def resample_packed(packed: torch.Tensor, n_from: int, n_to: int) -> torch.Tensor:
-    """A packed triangle field (T,) of grid n_from -> the packed triangle of grid n_to, bilinearly
-    (the square filled by reflection across the diagonal first, so the diagonal sees no zeros)."""
-    if n_from == n_to:
-        return packed
-    rows, cols = torch.tril_indices(n_from, n_from, device=packed.device)
-    square = packed.new_zeros(n_from, n_from)
-    square[rows, cols] = packed
-    square[cols, rows] = packed
-    fine = resample_square(square[None, None], n_to)[0, 0]
-    rows, cols = torch.tril_indices(n_to, n_to, device=packed.device)
-    return fine[rows, cols]
 
 
 def _dft(n: int, frequencies: torch.Tensor, device) -> torch.Tensor:
@@ -137,43 +109,25 @@ class Pointwise(nn.Module):
             v.shape[0], v.shape[2], v.shape[3], -1).movedim(-1, 1)
 
 
-class TriangleModel(nn.Module):
-    """A model whose own output is the normalised packed triangle (``forward_normalised``); this base
-    gives both kinds (DeepONet, FNO) the physical-unit outputs from the buffers ``output_mean``,
-    ``output_std``, ``tri_rows``, ``tri_cols`` and ``nx``."""
-
-    def forward_packed(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        """Packed triangles (B, N (N+1)/2) in physical units (row by row, as in the dataset store)."""
-        return self.forward_normalised(lambda_hat) * self.output_std + self.output_mean
-
-    def forward(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        """Kernels (B, N, N) in physical units, zero above the diagonal."""
-        packed = self.forward_packed(lambda_hat)
-        out = packed.new_zeros(packed.shape[0], self.nx, self.nx)
-        out[:, self.tri_rows, self.tri_cols] = packed
-        return out
-
-
 class FNO(TriangleModel):
     """lambda_hat (B, N) -> kernel (B, N, N) on x_j = j/(N-1); the interface of
-    :class:`tisim.neural.operator.DeepONet` (forward_normalised / forward_packed / forward,
-    set_normalisation, tri_rows / tri_cols, nx, architecture)."""
+    :class:`tisim.neural.deeponet.DeepONet` (:class:`tisim.neural.base.TriangleModel`)."""
 
     def __init__(self, nx: int, architecture: FNOArchitecture) -> None:
         super().__init__()
-        if architecture.activation not in _ACTIVATIONS:
-            raise ValueError(f"unknown activation {architecture.activation!r}; expected {sorted(_ACTIVATIONS)}")
-        if architecture.normalisation not in ("scalar", "pointwise"):
-            raise ValueError(f"unknown normalisation {architecture.normalisation!r}")
+        if architecture.activation not in ACTIVATIONS:
+            raise OperatorError(f"unknown activation {architecture.activation!r}; expected {sorted(ACTIVATIONS)}")
+        if architecture.normalisation not in NORMALISATIONS:
+            raise OperatorError(f"unknown normalisation {architecture.normalisation!r}")
         if min(architecture.width, architecture.modes, architecture.layers) < 1:
-            raise ValueError("width, modes and layers must be >= 1")
+            raise OperatorError("width, modes and layers must be >= 1")
         self.nx, self.architecture = nx, architecture
         width = architecture.width
         self.lift = Pointwise(5, width)
         self.spectral = nn.ModuleList(SpectralConv2d(width, architecture.modes) for _ in range(architecture.layers))
         self.pointwise = nn.ModuleList(Pointwise(width, width) for _ in range(architecture.layers))
-        self.activation = _ACTIVATIONS[architecture.activation]()
-        self.project = nn.Sequential(Pointwise(width, 2 * width), _ACTIVATIONS[architecture.activation](),
+        self.activation = ACTIVATIONS[architecture.activation]()
+        self.project = nn.Sequential(Pointwise(width, 2 * width), ACTIVATIONS[architecture.activation](),
                                      Pointwise(2 * width, 1))
         rows, cols = torch.tril_indices(nx, nx)
         self.register_buffer("tri_rows", rows, persistent=False)
@@ -211,16 +165,11 @@ class FNO(TriangleModel):
         """Normalised packed triangles (B, N (N+1)/2)."""
         return self._square(lambda_hat)[:, self.tri_rows, self.tri_cols]
 
-    def forward_grid(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        """Kernels (B, n, n) on the grid of ``lambda_hat``'s own n points (any n: resolution transfer)."""
+    def normalised_on_grid(self, lambda_hat: torch.Tensor) -> torch.Tensor:
+        """Normalised packed triangles on the grid of lambda_hat's own n points (the network is grid-free)."""
         n = lambda_hat.shape[-1]
         rows, cols = torch.tril_indices(n, n, device=lambda_hat.device)
-        mean = resample_packed(self.output_mean, self.nx, n)
-        std = resample_packed(self.output_std.expand_as(self.output_mean), self.nx, n)
-        packed = self._square(lambda_hat)[:, rows, cols] * std + mean
-        out = packed.new_zeros(packed.shape[0], n, n)
-        out[:, rows, cols] = packed
-        return out
+        return self._square(lambda_hat)[:, rows, cols]
 
     def set_normalisation(self, lambda_hat: torch.Tensor, packed_kernels: torch.Tensor) -> None:
         """Input mean/std (scalars: the lifted input is grid-free), output mean per point, output std
@@ -228,22 +177,38 @@ class FNO(TriangleModel):
         set_normalisation(self, lambda_hat, packed_kernels, pointwise_input=False,
                           pointwise_output=self.architecture.normalisation == "pointwise")
 
+    def inference_bytes_per_sample(self, n: int) -> int:
+        side = n + max(1, round(self.architecture.pad_fraction * n))
+        return 4 * side * side * (5 + 10 * self.architecture.width)
 
-def set_normalisation(model: nn.Module, lambda_hat: torch.Tensor, packed_kernels: torch.Tensor, *,
-                      pointwise_input: bool, pointwise_output: bool) -> None:
-    """A DeepONet's or FNO's normalisation buffers from its training pairs: input mean/std per sensor
-    or scalar, output mean per triangle point, output std per point or scalar.  A point that never
-    varies (k(x, 0) = 0) gets std 1e-6 of the largest, so its normalised target stays 0."""
-    mean = packed_kernels.mean(dim=0)
-    if pointwise_input:
-        model.input_mean.copy_(lambda_hat.mean(dim=0))
-        model.input_std.copy_(lambda_hat.std(dim=0).clamp_min(1e-6 * float(lambda_hat.std()) + 1e-12))
-    else:
-        model.input_mean.copy_(lambda_hat.mean())
-        model.input_std.copy_(lambda_hat.std().clamp_min(1e-6))
-    if pointwise_output:
-        std = packed_kernels.std(dim=0)
-        model.output_std.copy_(std.clamp_min(1e-6 * float(std.max()) + 1e-12))
-    else:
-        model.output_std.copy_((packed_kernels - mean).std().clamp_min(1e-6))
-    model.output_mean.copy_(mean)
+
+def parameter_count(nx: int, architecture: FNOArchitecture) -> int:
+    """The number of parameters of ``FNO(nx, architecture)`` (any nx), without building it."""
+    w, m, layers = architecture.width, architecture.modes, architecture.layers
+    return (5 * w + w) + layers * (w * w * 2 * m * m * 2 + w * w + w) + (2 * w * w + 2 * w) + (2 * w + 1)
+
+
+def state_size(nx: int, architecture: FNOArchitecture) -> int:
+    """Numbers in the saved state (parameters and normalisation buffers), without building the model."""
+    triangle = nx * (nx + 1) // 2
+    return parameter_count(nx, architecture) + 2 + triangle + (triangle if architecture.normalisation == "pointwise"
+                                                               else 1)
+
+
+def load_bytes(nx: int, architecture: FNOArchitecture) -> int:
+    """Memory to load the model: the state twice (file and model), the triangle indices and one layer's
+    Fourier bases."""
+    return 8 * state_size(nx, architecture) + 16 * (nx * (nx + 1) // 2) + 64 * nx * architecture.modes
+
+
+def check_architecture(fields, nx: int, where: str) -> FNOArchitecture:
+    """The architecture of a model.json ``architecture`` object (``kind = "fno"``), every field checked."""
+    check = FieldChecker(fields, set(FNOArchitecture.__dataclass_fields__), where, "fno")
+    return FNOArchitecture(width=check.positive_int("width"), modes=check.positive_int("modes"),
+                           layers=check.positive_int("layers"), activation=check.choice("activation", ACTIVATIONS),
+                           pad_fraction=check.fraction("pad_fraction"),
+                           normalisation=check.choice("normalisation", NORMALISATIONS))
+
+
+def describe(architecture: FNOArchitecture) -> str:
+    return f"width {architecture.width}, modes {architecture.modes}, layers {architecture.layers}"

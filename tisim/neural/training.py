@@ -14,6 +14,7 @@ import json
 import math
 import time
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
@@ -23,22 +24,28 @@ import torch
 from ..core.files import WriterLock
 from ..data.store import KernelStore, triangle_size
 from ..data.torch_dataset import ChunkShuffleSampler, KernelTorchDataset
+from .base import OperatorError, TriangleModel
 from .checkpoint import Checkpoint, TrainingError
-from .operator import ARCHITECTURES, DeepONet, default_device, save_operator
-from .registry import build_model
+from .operator import default_device, save_operator
+from .registry import RENAMED, build_model, named_architecture
 
-__all__ = ["TrainingPlan", "PLANS", "LOSSES", "BudgetCosine", "mse_loss", "relative_l2_loss", "TrainingData", "Checkpoint", "Trainer", "TrainingError", "train",
-           "evaluate", "relative_triangle_error", "split_by_plant"]
+__all__ = ["TrainingPlan", "PLANS", "RENAMED", "LOSSES", "BudgetCosine", "mse_loss", "relative_l2_loss", "TrainingData", "Checkpoint", "Trainer", "TrainingError", "train",
+           "evaluate", "relative_triangle_error", "split_by_plant", "pinned_threads"]
 
 
 @dataclass(frozen=True)
 class TrainingPlan:
-    """Optimiser settings of a configuration (docs/math.md, section 5, for ``seed``).
+    """Optimiser settings of a configuration (docs/math.md, section 5, for ``paper``).
 
     ``loss``: ``"mse"`` (normalised outputs, the seed's) or ``"relative_l2"`` (per-sample relative L2
     on the triangle, physical units: the metric itself).  ``schedule``: ``"step"`` (StepLR) or
-    ``"cosine"`` (:class:`BudgetCosine`, down to ``final_lr_fraction``), refitted to ``budget_minutes``
-    after every epoch.  ``architecture``: the :data:`ARCHITECTURES` entry (default: the plan's name).
+    ``"cosine"`` (:class:`BudgetCosine`, down to ``final_lr_fraction`` over ``epochs``).  Every plan
+    is a fixed amount of work (epochs of optimiser steps), so the same command ends with the same
+    weights on a loaded machine; ``budget_minutes`` (off in every plan, an ablation's override)
+    instead refits the cosine's horizon to a wall-clock budget after every epoch.  ``threads``:
+    torch's intra-op threads while training, pinned (the weights depend on the count; one
+    thread is also the fastest on a shared machine).  ``architecture``: the
+    :data:`tisim.neural.registry.ARCHITECTURES` entry (default: the plan's name).
     """
 
     epochs: int
@@ -55,20 +62,19 @@ class TrainingPlan:
     points_per_step: int | None = None  # DeepONet: train each step on this many random triangle points
     samples_per_epoch: int | None = None  # an epoch of this many shuffled rows (default: all of them)
     lambda_hat_bound: float | None = None  # train and test on rows with max |lambda_hat| <= this only
+    threads: int = 1
 
 
 PLANS = {
-    "seed": TrainingPlan(epochs=500, step_size=50),
+    "paper": TrainingPlan(epochs=500, step_size=50),
     "light": TrainingPlan(epochs=150, batch_size=50, step_size=40, weight_decay=0.0),
     "tiny": TrainingPlan(epochs=5, batch_size=32, step_size=2),
-    # issue 12: light's size with per-point normalisation, the relative L2 loss and a cosine fitted
-    # to a 9-minute CPU budget (train on a store with the early transient: dataset.early_until)
+    # issue 12: light's size with per-point normalisation, the relative L2 loss, a cosine over the
+    # epochs and 600 random triangle points per step (the main job's, on the seed-early recipe)
     "accurate": TrainingPlan(epochs=400, batch_size=64, learning_rate=2e-3, weight_decay=0.0, loss="relative_l2",
-                             schedule="cosine", budget_minutes=9.0, points_per_step=600,
-                             lambda_hat_bound=100.0),
-    "fno": TrainingPlan(epochs=400, batch_size=16, learning_rate=3e-3, weight_decay=0.0, loss="relative_l2",
-                        schedule="cosine", budget_minutes=9.0, samples_per_epoch=512,
-                        lambda_hat_bound=100.0),
+                             schedule="cosine", points_per_step=600, lambda_hat_bound=100.0),
+    "fno": TrainingPlan(epochs=60, batch_size=16, learning_rate=3e-3, weight_decay=0.0, loss="relative_l2",
+                        schedule="cosine", samples_per_epoch=512, lambda_hat_bound=100.0),
     "fno-tiny": TrainingPlan(epochs=3, batch_size=8, learning_rate=3e-3, weight_decay=0.0, loss="relative_l2",
                              schedule="cosine"),
 }
@@ -185,7 +191,7 @@ class Trainer:
     restored at construction and saved after every epoch.
     """
 
-    def __init__(self, model: DeepONet, data: TrainingData, optimizer: torch.optim.Optimizer,
+    def __init__(self, model: TriangleModel, data: TrainingData, optimizer: torch.optim.Optimizer,
                  scheduler: torch.optim.lr_scheduler.LRScheduler, *, batch_size: int, seed: int = 0,
                  device: torch.device | None = None, checkpoint: Checkpoint | None = None,
                  loss: LossFunction = mse_loss, points_per_step: int | None = None,
@@ -250,7 +256,7 @@ class Trainer:
         return self.history
 
 
-def evaluate(model: DeepONet, lambda_hat: torch.Tensor, kernels: torch.Tensor, batch: int = 500) -> dict:
+def evaluate(model: TriangleModel, lambda_hat: torch.Tensor, kernels: torch.Tensor, batch: int = 500) -> dict:
     """Per-sample errors on the triangle (``kernels`` packed): the relative L2 error's mean, median,
     p90 and max, and the sup-norm error max |k - k_hat| (its max and its max relative to max |k|)."""
     model.eval()
@@ -281,6 +287,8 @@ def training_range(data: TrainingData) -> dict:
 
 
 def _plan(config: str, overrides: dict | None) -> TrainingPlan:
+    if config in RENAMED:
+        raise TrainingError(f"configuration {config!r} is now called {RENAMED[config]!r}")
     if config not in PLANS:
         raise TrainingError(f"unknown configuration {config!r}; expected one of {sorted(PLANS)}")
     plan = PLANS[config]
@@ -292,8 +300,12 @@ def _plan(config: str, overrides: dict | None) -> TrainingPlan:
         raise TrainingError(f"unknown loss {plan.loss!r}; expected one of {sorted(LOSSES)}")
     if plan.schedule not in ("step", "cosine"):
         raise TrainingError(f"unknown schedule {plan.schedule!r}; expected 'step' or 'cosine'")
-    if (plan.architecture or config) not in ARCHITECTURES:
-        raise TrainingError(f"unknown architecture {plan.architecture!r}; expected one of {sorted(ARCHITECTURES)}")
+    try:
+        named_architecture(plan.architecture or config)
+    except OperatorError as error:
+        raise TrainingError(str(error)) from None
+    if isinstance(plan.threads, bool) or not isinstance(plan.threads, int) or plan.threads < 1:
+        raise TrainingError(f"threads must be an integer >= 1, got {plan.threads!r}")
     return plan
 
 
@@ -323,6 +335,18 @@ def _fit_to_budget(trainer: Trainer, plan: TrainingPlan, epochs: int, progress, 
             return horizon
 
 
+@contextmanager
+def pinned_threads(count: int) -> Iterator[None]:
+    """torch's intra-op thread count set to ``count`` inside, restored after: with the count fixed,
+    training does the same floating-point operations in the same order whatever the load."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None = None, seed: int = 0,
           test_fraction: float = 0.1, device: torch.device | None = None, max_minutes: float | None = None,
           in_memory_limit_bytes: float = 2 * 2**30, plan_overrides: dict | None = None,
@@ -342,11 +366,11 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
     store = KernelStore(data)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    with WriterLock(out / "writer.lock", f"model directory {out}"):
+    with WriterLock(out / "writer.lock", f"model directory {out}"), pinned_threads(plan.threads):
         torch.manual_seed(seed)
         split = TrainingData(store, test_fraction=test_fraction, seed=seed, in_memory_limit_bytes=in_memory_limit_bytes,
                              lambda_hat_bound=plan.lambda_hat_bound)
-        model = build_model(store.nx, ARCHITECTURES[plan.architecture or config])
+        model = build_model(store.nx, named_architecture(plan.architecture or config))
         model.set_normalisation(split.train_lambda_hat, split.train_kernels)
         model.to(device)
         optimizer = torch.optim.Adam(model.parameters(), lr=plan.learning_rate, weight_decay=plan.weight_decay)
@@ -367,7 +391,8 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
         metrics = {"train": evaluate(model, split.train_lambda_hat[::every], split.train_kernels[::every]),
                    "test": evaluate(model, split.test_lambda_hat, split.test_kernels) if len(split.test_rows) else None,
                    "epochs_done": trainer.epoch, "epochs_planned": epochs, "epochs_this_call": trainer.epoch - start,
-                   "dropped_rows": split.dropped_rows,
+                   # stopped by max_minutes before the planned work was done: not the plan's model yet
+                   "cut_short": trainer.epoch < epochs, "threads": plan.threads, "dropped_rows": split.dropped_rows,
                    # every epoch's time, over the calls that made them (a resumed run counts the earlier ones too)
                    "train_seconds": sum(h.get("seconds", 0.0) for h in history), "history": history}
         save_operator(model, out, metadata={"config": config, "data": str(data), "data_fingerprint": store.fingerprint(),

@@ -1,0 +1,165 @@
+"""What every operator kind shares: the error type, the activations, the physical-unit outputs on the
+training grid and on any other grid (:class:`TriangleModel`), the normalisation statistics, the
+resampling helpers, and the checks of model.json's architecture fields.
+
+A kind (:mod:`tisim.neural.deeponet`, :mod:`tisim.neural.fno`) implements two methods of its
+own: ``forward_normalised(lambda_hat)`` (the network's output on its own grid, the packed
+normalised triangle) and ``normalised_on_grid(lambda_hat)`` (the same on the grid of
+lambda_hat's own n points); everything in physical units is derived here, once.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from ..errors import TisimError
+
+__all__ = ["OperatorError", "ACTIVATIONS", "NORMALISATIONS", "TriangleModel", "resample_line", "resample_square",
+           "resample_packed", "set_normalisation", "FieldChecker"]
+
+ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU, "tanh": nn.Tanh, "silu": nn.SiLU, "sigmoid": nn.Sigmoid}
+NORMALISATIONS = ("scalar", "pointwise")
+
+
+class OperatorError(TisimError):
+    """A model that cannot be used (wrong grid, damaged, unknown architecture)."""
+
+
+def resample_line(values: torch.Tensor, n: int) -> torch.Tensor:
+    """(B, m) samples on x_j = j/(m-1) -> (B, n) on x_j = j/(n-1), linear interpolation."""
+    if values.shape[-1] == n:
+        return values
+    return nn.functional.interpolate(values[:, None], size=n, mode="linear", align_corners=True)[:, 0]
+
+
+def resample_square(values: torch.Tensor, n: int) -> torch.Tensor:
+    """(B, C, m, m) on the grid x_j = j/(m-1) -> (B, C, n, n), bilinear."""
+    if values.shape[-1] == n:
+        return values
+    return nn.functional.interpolate(values, size=(n, n), mode="bilinear", align_corners=True)
+
+
+def resample_packed(packed: torch.Tensor, n_from: int, n_to: int) -> torch.Tensor:
+    """A packed triangle field (T,) of grid n_from -> the packed triangle of grid n_to, bilinearly
+    (the square filled by reflection across the diagonal first, so the diagonal sees no zeros)."""
+    if n_from == n_to:
+        return packed
+    rows, cols = torch.tril_indices(n_from, n_from, device=packed.device)
+    square = packed.new_zeros(n_from, n_from)
+    square[rows, cols] = packed
+    square[cols, rows] = packed
+    fine = resample_square(square[None, None], n_to)[0, 0]
+    rows, cols = torch.tril_indices(n_to, n_to, device=packed.device)
+    return fine[rows, cols]
+
+
+class TriangleModel(nn.Module):
+    """A model whose own output is the normalised packed triangle; this base gives every kind the
+    physical-unit outputs from the buffers ``output_mean``, ``output_std``, ``tri_rows``,
+    ``tri_cols`` and ``nx``, on its own grid and on any other."""
+
+    nx: int
+
+    def forward_packed(self, lambda_hat: torch.Tensor) -> torch.Tensor:
+        """Packed triangles (B, N (N+1)/2) in physical units (row by row, as in the dataset store)."""
+        return self.forward_normalised(lambda_hat) * self.output_std + self.output_mean
+
+    def forward(self, lambda_hat: torch.Tensor) -> torch.Tensor:
+        """Kernels (B, N, N) in physical units, zero above the diagonal."""
+        packed = self.forward_packed(lambda_hat)
+        out = packed.new_zeros(packed.shape[0], self.nx, self.nx)
+        out[:, self.tri_rows, self.tri_cols] = packed
+        return out
+
+    def packed_on_grid(self, lambda_hat: torch.Tensor) -> torch.Tensor:
+        """Packed triangles (B, n (n+1)/2) in physical units on the grid of ``lambda_hat``'s own n
+        points (resolution transfer; on the model's grid exactly :meth:`forward_packed`).  The output
+        normalisation, per point of the training grid, is resampled bilinearly to the new points."""
+        n = lambda_hat.shape[-1]
+        if n == self.nx:
+            return self.forward_packed(lambda_hat)
+        mean = resample_packed(self.output_mean, self.nx, n)
+        std = resample_packed(self.output_std.expand_as(self.output_mean), self.nx, n)
+        return self.normalised_on_grid(lambda_hat) * std + mean
+
+    def forward_grid(self, lambda_hat: torch.Tensor) -> torch.Tensor:
+        """Kernels (B, n, n) on the grid of ``lambda_hat``'s own n points, zero above the diagonal."""
+        n = lambda_hat.shape[-1]
+        rows, cols = torch.tril_indices(n, n, device=lambda_hat.device)
+        packed = self.packed_on_grid(lambda_hat)
+        out = packed.new_zeros(packed.shape[0], n, n)
+        out[:, rows, cols] = packed
+        return out
+
+    def inference_bytes_per_sample(self, n: int) -> int:
+        """About how many bytes one sample's forward pass holds at once on a grid of n points."""
+        raise NotImplementedError
+
+
+def set_normalisation(model: nn.Module, lambda_hat: torch.Tensor, packed_kernels: torch.Tensor, *,
+                      pointwise_input: bool, pointwise_output: bool) -> None:
+    """A model's normalisation buffers from its training pairs: input mean/std per sensor or scalar,
+    output mean per triangle point, output std per point or scalar.  A point that never varies
+    (k(x, 0) = 0) gets std 1e-6 of the largest, so its normalised target stays 0."""
+    mean = packed_kernels.mean(dim=0)
+    if pointwise_input:
+        model.input_mean.copy_(lambda_hat.mean(dim=0))
+        model.input_std.copy_(lambda_hat.std(dim=0).clamp_min(1e-6 * float(lambda_hat.std()) + 1e-12))
+    else:
+        model.input_mean.copy_(lambda_hat.mean())
+        model.input_std.copy_(lambda_hat.std().clamp_min(1e-6))
+    if pointwise_output:
+        std = packed_kernels.std(dim=0)
+        model.output_std.copy_(std.clamp_min(1e-6 * float(std.max()) + 1e-12))
+    else:
+        model.output_std.copy_((packed_kernels - mean).std().clamp_min(1e-6))
+    model.output_mean.copy_(mean)
+
+
+class FieldChecker:
+    """Checks of one model.json ``architecture`` object: every error one line naming the file and the
+    key (``architecture.width``) and saying the file is damaged."""
+
+    def __init__(self, fields, expected: set[str], where: str, kind: str) -> None:
+        self.where = where
+        if not isinstance(fields, dict):
+            raise OperatorError(f"{where}: architecture must be an object with the keys {sorted(expected)}, "
+                                f"got {fields!r}")
+        missing, unknown = sorted(expected - set(fields)), sorted(set(fields) - expected)
+        if missing:
+            raise OperatorError(f"{where}: key architecture.{missing[0]} missing; the file is damaged")
+        if unknown:
+            raise OperatorError(f"{where}: unknown key architecture.{unknown[0]} for kind {kind!r}; "
+                                f"expected {sorted(expected)}")
+        self.fields = fields
+
+    def fail(self, key: str, what: str):
+        raise OperatorError(f"{self.where}: architecture.{key} must be {what}, got {self.fields[key]!r}; "
+                            "the file is damaged")
+
+    def positive_int(self, key: str, value=None) -> int:
+        value = self.fields[key] if value is None else value
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise OperatorError(f"{self.where}: architecture.{key} must be a positive integer, got {value!r}; "
+                                "the file is damaged")
+        return value
+
+    def widths(self, key: str) -> tuple[int, ...]:
+        if not isinstance(self.fields[key], list):
+            self.fail(key, "a list of positive integers")
+        return tuple(self.positive_int(key, w) for w in self.fields[key])
+
+    def choice(self, key: str, choices) -> str:
+        if not isinstance(self.fields[key], str) or self.fields[key] not in choices:
+            self.fail(key, f"one of {sorted(choices)}")
+        return self.fields[key]
+
+    def fraction(self, key: str) -> float:
+        value = self.fields[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+                or not 0 <= value <= 1:
+            self.fail(key, "a number in [0, 1]")
+        return float(value)

@@ -1,0 +1,198 @@
+"""DeepONet gain-kernel operator in torch (Cartesian-product form).
+
+    G(lambda_hat)(x_i, y_j) = sum_p branch_p(lambda_hat) trunk_p(x_i, y_j) + bias
+
+Outputs are restricted to the triangle j <= i: the trunk is evaluated at the N (N+1)/2
+triangle points only (half the work of the full grid), once, and cached outside training
+(:meth:`DeepONet.trunk_basis`).  Inputs and outputs are normalised with statistics stored with
+the weights.  On another grid (:meth:`DeepONet.normalised_on_grid`) the branch reads
+lambda_hat interpolated linearly to the model's own sensors and the trunk is evaluated at the
+new grid's triangle points: the same merge, at other points.
+
+Branches: ``"mlp"``, or ``"conv"`` (the paper's: a linear layer to an N x N image and two
+stride-2 5x5 convolutions; docs/math.md, section 5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from .base import (
+    ACTIVATIONS,
+    NORMALISATIONS,
+    FieldChecker,
+    OperatorError,
+    TriangleModel,
+    resample_line,
+    set_normalisation,
+)
+
+__all__ = ["Architecture", "DeepONet", "parameter_count", "state_size", "check_architecture", "BRANCHES"]
+
+BRANCHES = ("mlp", "conv")
+#: names an older tisim wrote, and what they are called now
+RENAMED_BRANCHES = {"seed": "conv"}
+
+
+@dataclass(frozen=True)
+class Architecture:
+    """Everything needed to rebuild a :class:`DeepONet` (recorded in model.json, ``kind = "deeponet"``)."""
+
+    branch: str = "mlp"  # "mlp" or "conv" (the paper's convolutional branch)
+    branch_widths: tuple = (256, 256)
+    trunk_widths: tuple = (128, 128)
+    basis: int = 128
+    activation: str = "gelu"
+    normalisation: str = "scalar"  # or "pointwise": a mean and std per sensor and per triangle point
+    kind: str = "deeponet"
+
+
+def _mlp(widths: list[int], activation: str) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(widths[:-1], widths[1:], strict=True)):
+        layers.append(nn.Linear(a, b))
+        if i < len(widths) - 2:
+            layers.append(ACTIVATIONS[activation]())
+    return nn.Sequential(*layers)
+
+
+def _conv_side(nx: int) -> int:
+    """The side of the conv branch's feature map after its two stride-2 5x5 convolutions."""
+    return ((nx - 5) // 2 + 1 - 5) // 2 + 1
+
+
+class DeepONet(TriangleModel):
+    """lambda_hat (B, N) -> kernel (B, N, N) on the grid x_j = j/(N-1)."""
+
+    def __init__(self, nx: int, architecture: Architecture) -> None:
+        super().__init__()
+        if architecture.activation not in ACTIVATIONS:
+            raise OperatorError(f"unknown activation {architecture.activation!r}; expected {sorted(ACTIVATIONS)}")
+        if architecture.normalisation not in NORMALISATIONS:
+            raise OperatorError(f"unknown normalisation {architecture.normalisation!r}; expected 'scalar' or 'pointwise'")
+        self.nx, self.architecture = nx, architecture
+        act = ACTIVATIONS[architecture.activation]
+        if architecture.branch == "conv":
+            side = _conv_side(nx)
+            self.branch = nn.Sequential(
+                nn.Linear(nx, nx * nx), nn.Unflatten(1, (1, nx, nx)),
+                nn.Conv2d(1, 16, 5, stride=2), act(), nn.Conv2d(16, 32, 5, stride=2), act(), nn.Flatten(),
+                nn.Linear(32 * side * side, architecture.branch_widths[0]), act(),
+                nn.Linear(architecture.branch_widths[0], architecture.basis),
+            )
+        elif architecture.branch == "mlp":
+            self.branch = _mlp([nx, *architecture.branch_widths, architecture.basis], architecture.activation)
+        else:
+            raise OperatorError(f"unknown branch {architecture.branch!r}; expected one of {list(BRANCHES)}")
+        self.trunk = _mlp([2, *architecture.trunk_widths, architecture.basis], architecture.activation)
+        self.trunk_activation = act()
+        self.bias = nn.Parameter(torch.zeros(()))
+        rows, cols = torch.tril_indices(nx, nx)
+        x = torch.linspace(0.0, 1.0, nx)
+        self.register_buffer("tri_rows", rows, persistent=False)
+        self.register_buffer("tri_cols", cols, persistent=False)
+        self.register_buffer("tri_points", torch.stack([x[rows], x[cols]], dim=-1), persistent=False)
+        pointwise = architecture.normalisation == "pointwise"
+        self.register_buffer("input_mean", torch.zeros(nx if pointwise else ()))
+        self.register_buffer("input_std", torch.ones(nx if pointwise else ()))
+        self.register_buffer("output_mean", torch.zeros(rows.numel()))
+        self.register_buffer("output_std", torch.ones(rows.numel() if pointwise else ()))
+        self._cached_trunk = None
+
+    def _trunk_at(self, points: torch.Tensor) -> torch.Tensor:
+        """The trunk's basis at ``points`` (P, 2), transposed: (p, P)."""
+        return self.trunk_activation(self.trunk(points)).T
+
+    def _merge(self, lambda_hat: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
+        """The Cartesian-product merge ``sum_p branch_p trunk_p + bias``: one matrix product."""
+        return self.branch((lambda_hat - self.input_mean) / self.input_std) @ basis + self.bias
+
+    def trunk_basis(self) -> torch.Tensor:
+        """Trunk outputs at the triangle points, transposed: (p, N (N+1)/2); cached outside training."""
+        if self.training or self._cached_trunk is None or self._cached_trunk.device != self.tri_points.device:
+            basis = self._trunk_at(self.tri_points)
+            if self.training:
+                return basis
+            self._cached_trunk = basis.detach().contiguous()
+        return self._cached_trunk
+
+    def train(self, mode: bool = True):
+        self._cached_trunk = None
+        return super().train(mode)
+
+    def forward_normalised(self, lambda_hat: torch.Tensor, points: torch.Tensor | None = None) -> torch.Tensor:
+        """The network's own output: the normalised, packed triangle (B, N (N+1)/2), or its entries
+        ``points`` only (training on random points: the trunk and merge cost that fraction)."""
+        return self._merge(lambda_hat, self.trunk_basis() if points is None else self._trunk_at(self.tri_points[points]))
+
+    def normalised_on_grid(self, lambda_hat: torch.Tensor) -> torch.Tensor:
+        """The normalised packed triangle on the grid of lambda_hat's own n points: the branch reads
+        lambda_hat interpolated to the model's sensors, the trunk the new grid's triangle points."""
+        n = lambda_hat.shape[-1]
+        rows, cols = torch.tril_indices(n, n, device=lambda_hat.device)
+        x = torch.linspace(0.0, 1.0, n, device=lambda_hat.device, dtype=lambda_hat.dtype)
+        return self._merge(resample_line(lambda_hat, self.nx), self._trunk_at(torch.stack([x[rows], x[cols]], -1)))
+
+    def set_normalisation(self, lambda_hat: torch.Tensor, packed_kernels: torch.Tensor) -> None:
+        """Input mean/std, output mean (per triangle point) and std from training data: scalars, or
+        per sensor / per point with ``normalisation = "pointwise"``."""
+        pointwise = self.architecture.normalisation == "pointwise"
+        set_normalisation(self, lambda_hat, packed_kernels, pointwise_input=pointwise, pointwise_output=pointwise)
+
+    def inference_bytes_per_sample(self, n: int) -> int:
+        a = self.architecture
+        branch = self.nx * self.nx + 32 * 16 * 16 * _conv_side(self.nx) ** 2 if a.branch == "conv" else 0
+        return 4 * (4 * n * (n + 1) // 2 + 2 * sum(a.branch_widths) + a.basis + branch + 2 * self.nx)
+
+
+def parameter_count(nx: int, architecture: Architecture) -> int:
+    """The number of parameters of ``DeepONet(nx, architecture)``, without building it."""
+    def mlp(widths):
+        return sum(a * b + b for a, b in zip(widths[:-1], widths[1:], strict=True))
+
+    basis = architecture.basis
+    if architecture.branch == "conv":
+        width, side = architecture.branch_widths[0], _conv_side(nx)
+        branch = (nx * nx * nx + nx * nx + (16 * 25 + 16) + (32 * 16 * 25 + 32)
+                  + 32 * side * side * width + width + width * basis + basis)
+    else:
+        branch = mlp([nx, *architecture.branch_widths, basis])
+    return branch + mlp([2, *architecture.trunk_widths, basis]) + 1
+
+
+def state_size(nx: int, architecture: Architecture) -> int:
+    """Numbers in the saved state (parameters and normalisation buffers), without building the model."""
+    triangle = nx * (nx + 1) // 2
+    sensors = nx if architecture.normalisation == "pointwise" else 1
+    return parameter_count(nx, architecture) + 2 * sensors + triangle + (triangle if sensors > 1 else 1)
+
+
+def load_bytes(nx: int, architecture: Architecture) -> int:
+    """Memory to load the model: the state twice (file and model) and the triangle buffers."""
+    return 8 * state_size(nx, architecture) + 48 * (nx * (nx + 1) // 2)
+
+
+def check_architecture(fields, nx: int, where: str) -> Architecture:
+    """The architecture of a model.json ``architecture`` object, every field checked."""
+    check = FieldChecker(fields, set(Architecture.__dataclass_fields__), where, "deeponet")
+    branch = fields["branch"]
+    if branch in RENAMED_BRANCHES:
+        raise OperatorError(f"{where}: architecture.branch {branch!r} is now called {RENAMED_BRANCHES[branch]!r}; "
+                            "convert the model (python -m tisim.neural.convert DIR)")
+    branch = check.choice("branch", BRANCHES)
+    widths = {key: check.widths(key) for key in ("branch_widths", "trunk_widths")}
+    architecture = Architecture(branch=branch, basis=check.positive_int("basis"),
+                                activation=check.choice("activation", ACTIVATIONS),
+                                normalisation=check.choice("normalisation", NORMALISATIONS), **widths)
+    if branch == "conv" and (not widths["branch_widths"] or _conv_side(nx) < 1):
+        raise OperatorError(f"{where}: the conv branch needs one branch width and nx >= 13 "
+                            f"(got {list(widths['branch_widths'])}, nx = {nx})")
+    return architecture
+
+
+def describe(architecture: Architecture) -> str:
+    return (f"basis {architecture.basis}, branch {list(architecture.branch_widths)}, "
+            f"trunk {list(architecture.trunk_widths)}")
