@@ -110,8 +110,9 @@ def test_wrong_grid_and_damaged_files_refused(tiny_model, tmp_path):
     (broken / "model.safetensors").write_bytes(b"\x00" * 64)
     with pytest.raises(OperatorError, match="model.safetensors is 64 bytes, but model.json's architecture holds"):
         load_operator(broken)
-    size = (root / "model" / "model.safetensors").stat().st_size
-    (broken / "model.safetensors").write_bytes(b"\x00" * size)  # the right size, other bytes
+    data = bytearray((root / "model" / "model.safetensors").read_bytes())
+    data[-1] ^= 0x01  # the right size and header, one bit of the last weight flipped
+    (broken / "model.safetensors").write_bytes(bytes(data))
     with pytest.raises(OperatorError, match="model.safetensors cannot be loaded: its sha256 does not match"):
         load_operator(broken)
     (broken / "model.json").write_text("{")

@@ -44,7 +44,7 @@ CONVERT = "python -m tisim.neural.convert {directory}"
 #: a model may take at most this share of the memory available now
 _MEMORY_SHARE = 0.5
 _MAX_JSON_BYTES = 64 * 2**20
-_MAX_HEADER_BYTES = 2**20  # safetensors' JSON header: a few hundred bytes a tensor
+_MAX_HEADER_BYTES = 2**20  # safetensors' JSON header (a hundred bytes a tensor), after its 8-byte length
 #: the memory one batched forward pass of the loop's plug-in may hold
 _INFERENCE_BYTES = 256 * 2**20
 
@@ -113,11 +113,11 @@ def regular_file_size(path: Path, what: str) -> int:
     return status.st_size
 
 
-def read_bounded(path: Path, limit: int) -> bytes:
-    """At most ``limit`` bytes of ``path`` (a file that grew past them is refused)."""
+def read_bounded(path: Path, limit: int, *, whole: bool = True) -> bytes:
+    """At most ``limit`` bytes of ``path``; with ``whole``, a file that grew past them is refused."""
     try:
         with path.open("rb") as handle:
-            data = handle.read(limit + 1)
+            data = handle.read(limit + 1 if whole else limit)
     except OSError as error:
         raise OperatorError(f"{path} cannot be read ({error.strerror or error})") from None
     if len(data) > limit:
@@ -194,10 +194,12 @@ def _read_weights(directory: Path, digest: str, numbers: int) -> dict:
     from safetensors.torch import load
 
     path = directory / "model.safetensors"
-    size, expected = regular_file_size(path, "model.safetensors"), 8 + 4 * numbers
-    if not expected < size <= expected + _MAX_HEADER_BYTES:
+    size = regular_file_size(path, "model.safetensors")
+    header = int.from_bytes(read_bounded(path, 8, whole=False), "little") if size >= 8 else -1
+    expected = 8 + header + 4 * numbers
+    if not 0 < header <= _MAX_HEADER_BYTES or size != expected:
         raise OperatorError(f"{path} is {size:,} bytes, but model.json's architecture holds {numbers:,} float32 "
-                            f"numbers (about {expected:,} bytes); the file is damaged or was replaced")
+                            f"numbers (with its header, {expected:,} bytes); the file is damaged or was replaced")
     data = read_bounded(path, size)
     if hashlib.sha256(data).hexdigest() != digest:
         raise OperatorError(f"{path} cannot be loaded: its sha256 does not match model.json (the file is damaged or "
