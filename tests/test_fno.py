@@ -140,7 +140,9 @@ def test_operators_table_runs_both_kinds_across_grids(tmp_path):
         rows, cols = np.tril_indices(nx)
         k = store.kernels_packed()
         errors = np.linalg.norm(k_hat[:, rows, cols] - k, axis=1) / np.linalg.norm(k, axis=1)
-        assert row["mean"] == pytest.approx(errors.mean(), rel=1e-4) and row["max"] == pytest.approx(errors.max(), rel=1e-4)
+        assert row["count"] == len(errors) > 10 and np.ptp(errors) > 1e-4 * errors.max()  # errors that differ
+        assert row["mean"] == pytest.approx(errors.mean(), rel=2e-6) and row["max"] == pytest.approx(errors.max(), rel=2e-6)
+        assert row["median"] == pytest.approx(np.median(errors), rel=2e-6)
         assert row["sup"] == pytest.approx(np.abs(k_hat[:, rows, cols] - k).max(), rel=1e-4)
     assert "| f | 11 | 21 | constant |" in (
         tmp_path / "out" / "report.md").read_text()

@@ -164,7 +164,7 @@ def test_renamed_plan_and_architecture_say_the_new_name(tmp_path):
 
 
 TINY = {
-    "grid": {"nx": 15, "dt": 1e-4, "t_end": 0.02},
+    "grid": {"nx": 41, "dt": 1e-4, "t_end": 0.02},
     "plant": {"lambda": {"family": "chebyshev", "amplitude": 25.0, "offset": 25.0}, "plants": 4,
               "g_range": [8.5, 9.5], "seed": 5},
     "kernel": {"scheme": "seed", "quadrature": "seed"},
@@ -178,7 +178,7 @@ def test_training_gives_the_same_weights_with_the_cpu_busy(tmp_path):
     for by the caller (the plan pins its own count)."""
     tisim.init(arch="cpu")
     generate(TINY, tmp_path / "d.zarr")
-    plan = {"batch_size": 16, "points_per_step": 50}
+    plan = {}  # batch 64 x 600 points: large enough that torch splits the loss's sums across threads
     train(tmp_path / "d.zarr", "accurate", tmp_path / "quiet", epochs=3, plan_overrides=plan)
     spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     before = torch.get_num_threads()

@@ -88,9 +88,17 @@ def _broad_part(lam: dict, plants: int, seed: int, **plant) -> dict:
 #: trained on it meets unseen plants of every family; about 20000 pairs (a pair every 1000 steps over
 #: T = 0.5, and every 50 steps through the early transient t < 0.01)
 # the seed recipe with the early transient sampled too (every 10 steps through t < 0.02, where
-# lambda_hat moves fastest): the main job's training data (issue 19)
+# lambda_hat moves fastest; issue 19)
 RECIPES["seed-early"] = {**copy.deepcopy(RECIPES["seed"]),
                          "dataset": {"sample_every": 100, "early_until": 0.02, "early_every": 10}}
+# the seed plants beside a few wider Chebyshev and random smooth ones (the neural loop leaves the
+# seed plants' one-parameter family of paths), sampled half as often: about seed-early's pairs
+RECIPES["seed-mixed"] = {
+    "parts": [copy.deepcopy({k: v for k, v in RECIPES["seed"].items() if k != "dataset"}),
+              _broad_part({"family": "chebyshev", "amplitude": 25.0, "offset": 25.0}, 5, 110, g_range=[8.0, 10.0]),
+              _broad_part({"family": "random_smooth", "modes": 8, "bound": 50.0, "mean": 25.0}, 5, 111)],
+    "dataset": {"sample_every": 200, "early_until": 0.02, "early_every": 20},
+}
 RECIPES["broad"] = {
     "parts": [
         _broad_part({"family": "chebyshev", "amplitude": 25.0, "offset": 25.0}, 80, 100, g_range=[2.0, 14.0]),
