@@ -3,6 +3,8 @@
     python bench/operators.py ablation --seed-data S.zarr --early-data E.zarr --minutes 2 --out runs/ablation
     python bench/operators.py path --model DIR             # g = 9 path error of a seed model
     python bench/operators.py table --model deeponet=DIR --model fno=DIR --out runs/operators
+    python bench/operators.py table --truth second_order --grids 51,101,201,401 --model deeponet=DIR ...
+                                                           # the resolution table (second-order models)
 
 The ablation trains each variant for the same wall-clock budget on this machine (shared CPU:
 timings are inflated and vary with the load; the epochs each variant got are in the table).
@@ -73,6 +75,9 @@ def main() -> None:
     t.add_argument("--model", action="append", required=True, help="NAME=DIR, repeatable")
     t.add_argument("--out", default="runs/operators")
     t.add_argument("--plants", type=int, default=8)
+    t.add_argument("--truth", choices=("seed", "second_order"), default="seed",
+                   help="reference kernel of each grid (second_order for models trained on a *-second-order recipe)")
+    t.add_argument("--grids", default="51,101,201", help="comma-separated N")
     args = parser.parse_args()
     tisim.init(arch="cpu")
     if args.command == "ablation":
@@ -84,7 +89,8 @@ def main() -> None:
     else:
         from tisim.experiments.operators import run_operators
 
-        report = run_operators(dict(m.split("=", 1) for m in args.model), args.out, plants=args.plants)
+        report = run_operators(dict(m.split("=", 1) for m in args.model), args.out, plants=args.plants,
+                               truth=args.truth, grids=tuple(int(n) for n in args.grids.split(",")))
         print((Path(args.out) / "report.md").read_text())
         del report
 

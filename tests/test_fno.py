@@ -146,3 +146,17 @@ def test_operators_table_runs_both_kinds_across_grids(tmp_path):
         assert row["sup"] == pytest.approx(np.abs(k_hat[:, rows, cols] - k).max(), rel=1e-4)
     assert "| f | 11 | 21 | constant |" in (
         tmp_path / "out" / "report.md").read_text()
+
+
+def test_second_order_truth_stores_second_order_kernels(tmp_path):
+    import tisim
+    from tisim.experiments.operators import _test_store  # the table's own test data
+    from tisim.testing import reference
+
+    tisim.init(arch="cpu")
+    store = _test_store(tmp_path, "chebyshev", 9, 1, 0.004, truth="second_order")
+    lambda_hat = store.lambda_hat()
+    rows, cols = np.tril_indices(9)
+    for row in (0, len(lambda_hat) - 1):  # an independent numpy solver of the second-order scheme
+        expected = reference.kernel_numpy(lambda_hat[row][None], "second_order")[0][rows, cols]
+        np.testing.assert_allclose(store.kernels_packed()[row], expected, rtol=1e-10, atol=1e-12)

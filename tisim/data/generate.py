@@ -91,14 +91,6 @@ def _broad_part(lam: dict, plants: int, seed: int, **plant) -> dict:
 # lambda_hat moves fastest; issue 19)
 RECIPES["seed-early"] = {**copy.deepcopy(RECIPES["seed"]),
                          "dataset": {"sample_every": 100, "early_until": 0.02, "early_every": 10}}
-# the seed plants beside a few wider Chebyshev and random smooth ones (the neural loop leaves the
-# seed plants' one-parameter family of paths), sampled half as often: about seed-early's pairs
-RECIPES["seed-mixed"] = {
-    "parts": [copy.deepcopy({k: v for k, v in RECIPES["seed"].items() if k != "dataset"}),
-              _broad_part({"family": "chebyshev", "amplitude": 25.0, "offset": 25.0}, 5, 110, g_range=[8.0, 10.0]),
-              _broad_part({"family": "random_smooth", "modes": 8, "bound": 50.0, "mean": 25.0}, 5, 111)],
-    "dataset": {"sample_every": 200, "early_until": 0.02, "early_every": 20},
-}
 RECIPES["broad"] = {
     "parts": [
         _broad_part({"family": "chebyshev", "amplitude": 25.0, "offset": 25.0}, 80, 100, g_range=[2.0, 14.0]),
@@ -109,6 +101,14 @@ RECIPES["broad"] = {
     "dataset": {"sample_every": 1000, "early_until": 0.01, "early_every": 50},
 }
 
+# Second-order truth (issue 19): the same plants and sampling, the kernel (stored and in the loop)
+# from the second-order scheme with trapezoid sums, 0.08% from the converged kernel at N = 101
+# where the seed scheme is several percent off (docs/operators.md): models whose accuracy can
+# be measured across grids.
+_SECOND_ORDER = {"scheme": "second_order", "quadrature": "trapezoid"}
+RECIPES["seed-early-second-order"] = {**copy.deepcopy(RECIPES["seed-early"]), "kernel": dict(_SECOND_ORDER)}
+RECIPES["broad-second-order"] = {**copy.deepcopy(RECIPES["broad"]),
+                                 "parts": [{**part, "kernel": dict(_SECOND_ORDER)} for part in RECIPES["broad"]["parts"]]}
 
 def resolve_recipe(source, *, plants: int | None = None, overrides: dict | None = None) -> dict:
     """A recipe with every default filled in (see :func:`_resolve_single`); a recipe with ``parts``

@@ -24,7 +24,7 @@ from ..data.generate import RECIPES, generate
 from ..data.store import KernelStore
 from ._report import fmt
 
-__all__ = ["run_operators", "FAMILIES"]
+__all__ = ["run_operators", "FAMILIES", "TRUTHS"]
 
 #: never-seen plants of each family (seeds no recipe uses); the sweep's Chebyshev range
 FAMILIES = {
@@ -35,15 +35,23 @@ FAMILIES = {
 }
 
 
-def _test_store(root: Path, family: str, nx: int, plants: int, t_end: float) -> KernelStore:
-    """Pairs every T/20 and every 100 steps through t < T/50 from the FD loops of ``plants`` unseen plants."""
+#: the reference kernel of each grid: the seed's scheme and sums, or the second-order scheme
+TRUTHS = {"seed": {"scheme": "seed", "quadrature": "seed"},
+          "second_order": {"scheme": "second_order", "quadrature": "trapezoid"}}
+
+
+def _test_store(root: Path, family: str, nx: int, plants: int, t_end: float, truth: str = "seed") -> KernelStore:
+    """Pairs every T/20 and every 100 steps through t < T/50 from the FD loops of ``plants`` unseen plants,
+    the loop and the stored kernels from the scheme ``truth``."""
     recipe = copy.deepcopy(RECIPES["broad"]["parts"][0])
+    recipe["kernel"] = {**recipe.get("kernel", {}), **TRUTHS[truth]}
     recipe["plant"] = {**FAMILIES[family], "plants": plants}
     recipe["grid"] = {"nx": nx, "dt": 1e-5, "t_end": t_end}
     steps = round(t_end / 1e-5)
     recipe["dataset"] = {"sample_every": max(1, steps // 20), "early_until": t_end / 50,
                          "early_every": max(1, min(100, steps // 200)), "chunk_rows": 256}
-    return KernelStore(generate(recipe, root / f"{family}-{nx}.zarr").path)
+    name = f"{family}-{nx}.zarr" if truth == "seed" else f"{family}-{nx}-{truth}.zarr"
+    return KernelStore(generate(recipe, root / name).path)
 
 
 def _errors(model, store: KernelStore) -> dict:
@@ -79,8 +87,12 @@ def _timing(model, nx: int, batch: int, budget_s: float = 0.3) -> float:
 
 
 def run_operators(models: dict, out_dir: str | Path = "runs/operators", *, grids=(51, 101, 201), plants: int = 8,
-                  t_end: float = 0.5, log=print) -> dict:
-    """The architecture x grid x family table for ``models`` (name -> model directory); see the module."""
+                  t_end: float = 0.5, truth: str = "seed", log=print) -> dict:
+    """The architecture x grid x family table for ``models`` (name -> model directory); see the module.
+    ``truth``: the reference kernel (:data:`TRUTHS`): ``"second_order"`` for models trained on a
+    second-order recipe (their accuracy across grids), ``"seed"`` for the paper's scheme."""
+    if truth not in TRUTHS:
+        raise ValueError(f"truth must be one of {sorted(TRUTHS)}, got {truth!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     import torch
@@ -92,7 +104,7 @@ def run_operators(models: dict, out_dir: str | Path = "runs/operators", *, grids
     for nx in grids:
         for family in FAMILIES:
             log(f"operators: {family} plants at N = {nx}")
-            store = _test_store(out / "data", family, nx, plants, t_end)
+            store = _test_store(out / "data", family, nx, plants, t_end, truth)
             for name, model in loaded.items():
                 rows.append({"model": name, "kind": model.architecture.kind, "trained_nx": model.nx, "nx": nx,
                              "family": family, **_errors(model, store)})
@@ -102,7 +114,7 @@ def run_operators(models: dict, out_dir: str | Path = "runs/operators", *, grids
                 if row["model"] == name and row["nx"] == nx:
                     row.update(us_per_kernel_b1=1e6 * b1, us_per_kernel_b256=1e6 * b256)
     report = {"models": {k: str(v) for k, v in models.items()}, "grids": list(grids), "plants_per_family": plants,
-              "t_end": t_end,
+              "t_end": t_end, "truth": truth,
               "rows": rows}
     atomic_write_text(out / "operators.json", json.dumps(report, indent=2))
     atomic_write_text(out / "report.md", _markdown(report))
@@ -112,7 +124,8 @@ def run_operators(models: dict, out_dir: str | Path = "runs/operators", *, grids
 def _markdown(report: dict) -> str:
     lines = ["# Architectures x grids x families", "",
              f"{report['plants_per_family']} unseen plants per family, lambda_hat along each one's FD adaptive loop "
-             "(early transient and after); relative L2 on the triangle and sup-norm error vs the FD kernel at that grid;"
+             f"(early transient and after); relative L2 on the triangle and sup-norm error vs the FD kernel "
+             f"({report.get('truth', 'seed')} scheme) at that grid;"
              " forward pass per kernel on this machine's CPU (shared; timings inflated)", "",
              "| model | trained N | N | family | mean | median | p90 | max | sup | us/kernel B=1 | us/kernel B=256 |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
