@@ -76,8 +76,10 @@ def test_plans_train_and_load(store, tmp_path, config):
     plan = {"budget_minutes": 10.0}
     stopped = train(store, config, tmp_path / config, epochs=3, plan_overrides=plan, max_minutes=1e-9)
     assert stopped["epochs_done"] == 1 and stopped["epochs_planned"] == 3  # stopped by max_minutes, not finished
+    assert stopped["cut_short"] is True
     metrics = train(store, config, tmp_path / config, epochs=3, plan_overrides=plan)  # resumes from the checkpoint
     assert metrics["epochs_done"] == 3 and metrics["epochs_this_call"] == 2 and np.isfinite(metrics["test"]["mean"])
+    assert metrics["cut_short"] is False
     assert metrics["test"]["sup"] >= 0 and metrics["test"]["p90"] <= metrics["test"]["max"]
     if config == "accurate":  # DeepONets load through load_operator, their per-point buffers as saved
         assert load_operator(tmp_path / config).model.output_std.shape == (15 * 16 // 2,)

@@ -1,6 +1,6 @@
-"""Train the DeepONet from a script: the same as ``tisim train`` (see ``tisim train --help``).
+"""Train a neural operator from a script: the same as ``tisim train`` (see ``tisim train --help``).
 
-    python training/train.py --data data/seed.zarr --config light --out models/light
+    python training/train.py --data data/seed-early.zarr --config accurate --out models/accurate
 """
 
 import sys
