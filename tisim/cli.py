@@ -234,13 +234,11 @@ def generate(recipe, out_path, plants, assignments, arch, precision, ray_address
 
 
 class _RenamedChoice(click.Choice):
-    """A choice whose old names are refused with the new one (tisim.neural.registry.RENAMED)."""
-
-    renamed = {"seed": "paper"}
+    """A choice whose old names (tisim.neural.registry.RENAMED) are refused with the new one."""
 
     def convert(self, value, param, ctx):
-        if value in self.renamed:
-            self.fail(f"{value!r} is now called {self.renamed[value]!r}", param, ctx)
+        if value == "seed":
+            self.fail("'seed' is now called 'paper'", param, ctx)
         return super().convert(value, param, ctx)
 
 
