@@ -308,7 +308,7 @@ def experiment_seed(quick, out_dir, recordings_dir, config_name, max_train_minut
 
 @experiment.command("sweep")
 @click.option("--model", "model_dir", type=click.Path(exists=True, file_okay=False), required=True,
-              help="A model trained for N = 101 (tisim experiment seed writes runs/seed/models/light).")
+              help="A model trained for N = 101 (tisim experiment seed writes runs/seed/models/accurate).")
 @click.option("--plants", type=click.IntRange(min=1), default=1000, show_default=True)
 @click.option("--t-end", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True)
 @click.option("--neural-update-every", type=click.IntRange(min=1), default=10, show_default=True,
@@ -333,7 +333,7 @@ def experiment_sweep(model_dir, plants, t_end, neural_update_every, out_dir, arc
 
 
 @experiment.command("margin")
-@click.option("--model", "model_dir", type=click.Path(exists=True, file_okay=False), default="runs/seed/models/light",
+@click.option("--model", "model_dir", type=click.Path(exists=True, file_okay=False), default="runs/seed/models/accurate",
               show_default=True, help="A model trained for N = 101 (tisim experiment seed writes this one).")
 @click.option("--plants", type=click.IntRange(min=2), default=64, show_default=True,
               help="Unseen plants, half Chebyshev (g ~ U(8.5, 9.5)), half random smooth.")
