@@ -104,7 +104,14 @@ def test_save_and_load_operator_round_trip_is_bitwise(tmp_path):
     with torch.no_grad():
         expected = model(lam)
         assert torch.equal(expected, loaded.model(lam))
-    np.testing.assert_array_equal(loaded.kernel_function()(lam.numpy()), expected.double().numpy())
+    function = loaded.kernel_function()
+    np.testing.assert_array_equal(function(lam.numpy()), expected.double().numpy())
+    function.chunk = 3  # a batch in chunks (4 = 3 + 1) writes every plant's rows
+    out = np.full((4, 13, 13), 7.0)
+    function.into(lam.numpy(), out)
+    lower = np.tril(np.ones((13, 13), dtype=bool))
+    np.testing.assert_allclose(out[:, lower], expected.double().numpy()[:, lower], rtol=1e-6, atol=1e-6)
+    assert (out[:, ~lower] == 7.0).all()
     assert not list(tmp_path.glob("*.pt")) and not list(tmp_path.glob("*.pkl"))  # weights in safetensors only
 
 
