@@ -11,6 +11,8 @@ lambda_hat's own n points); everything in physical units is derived here, once.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import torch
 from torch import nn
@@ -18,10 +20,22 @@ from torch import nn
 from ..errors import TisimError
 
 __all__ = ["OperatorError", "ACTIVATIONS", "NORMALISATIONS", "TriangleModel", "resample_line", "resample_square",
-           "resample_packed", "set_normalisation", "FieldChecker"]
+           "resample_packed", "set_normalisation", "FieldChecker", "pinned_threads"]
 
 ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU, "tanh": nn.Tanh, "silu": nn.SiLU, "sigmoid": nn.Sigmoid}
 NORMALISATIONS = ("scalar", "pointwise")
+
+
+@contextmanager
+def pinned_threads(count: int) -> Iterator[None]:
+    """torch's intra-op thread count set to ``count`` inside, restored after: with the count fixed,
+    training does the same floating-point operations in the same order whatever the load."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 class OperatorError(TisimError):

@@ -30,7 +30,7 @@ import torch
 from ..core import backend
 from ..core.files import atomic_write_bytes, atomic_write_json
 from ..core.resources import available_memory_bytes, format_bytes
-from .base import OperatorError, TriangleModel
+from .base import OperatorError, TriangleModel, pinned_threads
 from .deeponet import Architecture, DeepONet, parameter_count
 from .registry import ARCHITECTURES, kind_of
 
@@ -252,7 +252,9 @@ class NeuralKernels:
 
     :meth:`into` writes the triangle into a caller's array instead (the closed loop's own
     kernel buffer): no (B, N, N) temporaries, which at B = 500 cost 3x the forward pass.  The
-    batch runs in chunks that keep one forward pass under 256 MiB (an FNO's grid-sized channels).
+    batch runs in chunks that keep one forward pass under 256 MiB (an FNO's grid-sized channels),
+    on one torch thread on the CPU: beside the Taichi loop's threads, two torch threads made the
+    g = 9 neural loop 15x slower (3.3 s against 47-58 s for 5000 steps, 2 cores).
     """
 
     def __init__(self, model: TriangleModel, device: torch.device) -> None:
@@ -279,7 +281,7 @@ class NeuralKernels:
             raise ValueError(f"out must be a writable C-contiguous float64/float32 array of shape "
                              f"({len(lambda_hat)}, {n}, {n}), got {out.dtype} {out.shape}")
         target = torch.from_numpy(out).view(len(lambda_hat), n * n)  # shares out's memory
-        with torch.inference_mode():
+        with torch.inference_mode(), pinned_threads(1 if self.device.type == "cpu" else torch.get_num_threads()):
             for start in range(0, len(lambda_hat), self.chunk):
                 batch = torch.as_tensor(lambda_hat[start:start + self.chunk], dtype=self.dtype, device=self.device)
                 packed = self.model.forward_packed(batch).to(target.dtype).cpu()

@@ -14,7 +14,6 @@ import json
 import math
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
@@ -24,7 +23,7 @@ import torch
 from ..core.files import WriterLock
 from ..data.store import KernelStore, triangle_size
 from ..data.torch_dataset import ChunkShuffleSampler, KernelTorchDataset
-from .base import OperatorError, TriangleModel
+from .base import OperatorError, TriangleModel, pinned_threads
 from .checkpoint import Checkpoint, TrainingError
 from .operator import default_device, save_operator
 from .registry import RENAMED, build_model, named_architecture
@@ -333,18 +332,6 @@ def _fit_to_budget(trainer: Trainer, plan: TrainingPlan, epochs: int, progress, 
                 trainer.checkpoint.save(trainer)
         if max_minutes is not None and time.perf_counter() - started > 60 * max_minutes:
             return horizon
-
-
-@contextmanager
-def pinned_threads(count: int) -> Iterator[None]:
-    """torch's intra-op thread count set to ``count`` inside, restored after: with the count fixed,
-    training does the same floating-point operations in the same order whatever the load."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(count)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None = None, seed: int = 0,
