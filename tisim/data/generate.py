@@ -97,6 +97,10 @@ def _broad_part(lam: dict, plants: int, seed: int, **plant) -> dict:
 #: ``broad`` (issue 12): the seed's loop and kernels on plants well beyond its family, so that a model
 #: trained on it meets unseen plants of every family; about 20000 pairs (a pair every 1000 steps over
 #: T = 0.5, and every 50 steps through the early transient t < 0.01)
+# the seed recipe with the early transient sampled too (every 10 steps through t < 0.02, where
+# lambda_hat moves fastest; issue 19)
+RECIPES["seed-early"] = {**copy.deepcopy(RECIPES["seed"]),
+                         "dataset": {"sample_every": 100, "early_until": 0.02, "early_every": 10}}
 RECIPES["broad"] = {
     "parts": [
         _broad_part({"family": "chebyshev", "amplitude": 25.0, "offset": 25.0}, 80, 100, g_range=[2.0, 14.0]),
@@ -107,6 +111,14 @@ RECIPES["broad"] = {
     "dataset": {"sample_every": 1000, "early_until": 0.01, "early_every": 50},
 }
 
+# Second-order truth (issue 19): the same plants and sampling, the kernel (stored and in the loop)
+# from the second-order scheme with trapezoid sums, 0.08% from the converged kernel at N = 101
+# where the seed scheme is several percent off (docs/operators.md): models whose accuracy can
+# be measured across grids.
+_SECOND_ORDER = {"scheme": "second_order", "quadrature": "trapezoid"}
+RECIPES["seed-early-second-order"] = {**copy.deepcopy(RECIPES["seed-early"]), "kernel": dict(_SECOND_ORDER)}
+RECIPES["broad-second-order"] = {**copy.deepcopy(RECIPES["broad"]),
+                                 "parts": [{**part, "kernel": dict(_SECOND_ORDER)} for part in RECIPES["broad"]["parts"]]}
 
 def resolve_recipe(source, *, plants: int | None = None, overrides: dict | None = None) -> dict:
     """A recipe with every default filled in (see :func:`_resolve_single`); a recipe with ``parts``
