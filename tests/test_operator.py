@@ -203,3 +203,22 @@ def test_streaming_training_from_the_store(tiny_model, tmp_path):
     history = metrics["history"]
     assert history[-1]["train_loss"] < 0.5 * history[0]["train_loss"]
     assert metrics["test"]["count"] > 0
+
+
+@pytest.mark.parametrize("name", ["tiny", "fno-tiny"])
+def test_a_plants_neural_kernel_does_not_depend_on_the_batch_it_shares(name):
+    """Ray shards and local batches give the same bits: each row of any batch size equals that row
+    inside a batch of 64 (a CPU matrix product changes code path with the row count)."""
+
+    from tisim.neural.operator import NeuralKernels
+    from tisim.neural.registry import ARCHITECTURES, build_model
+
+    torch.manual_seed(3)
+    model = build_model(21, ARCHITECTURES[name]).eval()
+    function = NeuralKernels(model, torch.device("cpu"))
+    lambda_hat = np.random.default_rng(0).uniform(-20, 20, (64, 21))
+    whole = function(lambda_hat)
+    for size in (1, 2, 3, 5, 7, 9, 13):
+        for start in (0, 64 - size):
+            np.testing.assert_array_equal(function(lambda_hat[start:start + size]), whole[start:start + size],
+                                          err_msg=f"batch of {size} from row {start}")

@@ -46,6 +46,13 @@ CONVERT = "python -m tisim.neural.convert {directory}"
 _MEMORY_SHARE = 0.5
 _MAX_JSON_BYTES = 64 * 2**20
 _MAX_HEADER_BYTES = 2**20  # safetensors' JSON header (a hundred bytes a tensor), after its 8-byte length
+#: The loop's plug-in evaluates whole blocks of this many rows (the last one padded).  A CPU matrix
+#: product takes another code path for row counts that are not a multiple of the SIMD width (on an
+#: AVX2 machine f64 rows 1-3, 5, 7, 9, ... give other bits than the same rows inside a batch of
+#: 1024), so without the padding a plant's kernel would depend on how many plants share its batch
+#: (a Ray shard of 2 against a local batch of 4).  Cost: B = 1 evaluates 8 rows (about 2.2x the
+#: forward pass of one row for `accurate`, N = 101).
+ROW_BLOCK = 8
 #: the memory one batched forward pass of the loop's plug-in may hold
 _INFERENCE_BYTES = 256 * 2**20
 
@@ -263,7 +270,8 @@ class NeuralKernels:
         self.dtype = next(model.parameters()).dtype
         n = model.nx
         self._flat_index = (model.tri_rows * n + model.tri_cols).cpu()  # row-major positions of the triangle
-        self.chunk = max(1, _INFERENCE_BYTES // model.inference_bytes_per_sample(n))
+        rows = max(1, _INFERENCE_BYTES // model.inference_bytes_per_sample(n))
+        self.chunk = max(ROW_BLOCK, rows - rows % ROW_BLOCK)
 
     def __call__(self, lambda_hat: np.ndarray) -> np.ndarray:
         lambda_hat = np.asarray(lambda_hat)
@@ -284,8 +292,12 @@ class NeuralKernels:
         target = torch.from_numpy(out).view(len(lambda_hat), n * n)  # shares out's memory
         with torch.inference_mode(), pinned_threads(1 if self.device.type == "cpu" else torch.get_num_threads()):
             for start in range(0, len(lambda_hat), self.chunk):
-                batch = torch.as_tensor(lambda_hat[start:start + self.chunk], dtype=self.dtype, device=self.device)
-                packed = self.model.forward_packed(batch).to(target.dtype).cpu()
+                rows = lambda_hat[start:start + self.chunk]
+                short = -len(rows) % ROW_BLOCK  # pad to whole blocks: a plant's kernel is the same in any batch
+                if short:
+                    rows = np.concatenate([rows, np.repeat(rows[-1:], short, axis=0)])
+                batch = torch.as_tensor(rows, dtype=self.dtype, device=self.device)
+                packed = self.model.forward_packed(batch)[:len(rows) - short].to(target.dtype).cpu()
                 target[start:start + self.chunk].index_copy_(1, self._flat_index, packed)
         return out
 
