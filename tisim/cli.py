@@ -50,17 +50,14 @@ def SchemaParam(key: str, **changes) -> _Checked:  # noqa: N802 (a click type)
 
 def _overrides(assignments: tuple[str, ...]) -> dict:
     merged: dict = {}
-    for text in assignments:
-        section, key, value = parse_assignment(text)
+    for section, key, value in map(parse_assignment, assignments):
         merged.setdefault(section, {})[key] = value
     return merged
 
 
 class _Progress:
-    """A tqdm bar on a terminal, nothing in scripts and CI (tqdm's disable=None).
-
-    Made on the first report (when the total is known); ``with`` closes it.
-    """
+    """A tqdm bar on a terminal, nothing in scripts and CI (tqdm's disable=None); made on the first
+    report (when the total is known); ``with`` closes it."""
 
     def __init__(self, unit: str, desc: str) -> None:
         self.unit, self.desc, self.bar = unit, desc, None
@@ -241,9 +238,7 @@ def generate(recipe, out_path, plants, assignments, arch, precision, ray_address
                f" {report.wall_s:.2f} s, {report.pairs_per_s:.0f} pairs/s, {report.bytes_on_disk / 2**20:.1f} MiB on disk")
 
 
-class _RenamedChoice(click.Choice):
-    """A choice whose old names (tisim.neural.registry.RENAMED) are refused with the new one."""
-
+class _RenamedChoice(click.Choice):  # the old name (tisim.neural.registry.RENAMED) refused with the new one
     def convert(self, value, param, ctx):
         if value == "seed":
             self.fail("'seed' is now called 'paper'", param, ctx)

@@ -312,7 +312,7 @@ def generate(recipe="seed", out: str | Path = "data/seed.zarr", *, plants: int |
 def _check_commit_fits(store: KernelStore, units: list) -> None:
     """Refuse a commit record that does not fit the recipe's batches (more batches, or more rows in one,
     than planned): continuing it would write plants twice or skip them."""
-    planned, ends = 0, store._batch_rows
+    planned, ends = 0, store.batch_rows
     if len(ends) > len(units):
         raise DatasetError(f"{store.path / 'commit.json'} records {len(ends)} batches but the recipe has {len(units)}; "
                            "the store does not belong to this recipe; choose another --out or remove it")

@@ -133,6 +133,11 @@ class KernelStore:
         """Batches committed (each a run of rows; ``commit.json``'s ``batch_rows`` holds where each ends)."""
         return len(self._batch_rows)
 
+    @property
+    def batch_rows(self) -> tuple[int, ...]:
+        """The row where each committed batch ends (the commit record's ``batch_rows``)."""
+        return tuple(self._batch_rows)
+
     def _read_commit(self) -> tuple[int, list[int], dict]:
         where = f"{self.path / 'commit.json'}"
         try:
