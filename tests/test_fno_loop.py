@@ -20,6 +20,7 @@ from tisim.env import ReactionDiffusionVectorEnv
 from tisim.experiments import margin
 from tisim.experiments.sweep import run_sweep, sweep_families
 from tisim.neural.fno import FNO, FNOArchitecture
+from tisim.neural.operator import ROW_BLOCK
 from tisim.neural.training import train
 
 TINY = {
@@ -49,9 +50,12 @@ def _by_hand(model_dir):
     model.load_state_dict(load_file(str(model_dir / "model.safetensors")))
     model.eval()
 
-    def kernels(lambda_hat):
+    def kernels(lambda_hat):  # in whole blocks of ROW_BLOCK rows, as the plug-in evaluates (same bits)
+        lambda_hat = np.asarray(lambda_hat)
+        short = -len(lambda_hat) % ROW_BLOCK
+        padded = np.concatenate([lambda_hat, np.repeat(lambda_hat[-1:], short, axis=0)])
         with torch.no_grad():
-            return model(torch.as_tensor(np.asarray(lambda_hat), dtype=torch.float32)).double().numpy()
+            return model(torch.as_tensor(padded, dtype=torch.float32)).double().numpy()[:len(lambda_hat)]
 
     return kernels
 
