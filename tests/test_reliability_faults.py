@@ -74,7 +74,7 @@ def test_a_model_load_inside_any_command_gets_the_model_remedy(tmp_path, monkeyp
     def no_memory(directory):
         raise MemoryError()
 
-    monkeypatch.setattr(operator, "_read_info", no_memory)
+    monkeypatch.setattr(operator, "read_info", no_memory)
     with pytest.raises(MemoryError) as caught:
         operator.load_operator(tmp_path)
     assert "while loading the model" in describe(caught.value, "simulate")
@@ -239,8 +239,8 @@ def _open_model(tmp_path, monkeypatch):
     from tisim.neural.operator import load_operator
 
     (tmp_path / "model.json").write_text("{}")
-    real = Path.read_text
-    monkeypatch.setattr(Path, "read_text", lambda self, *a, **k: _denied() if self.name == "model.json"
+    real = Path.open  # the loader reads model.json through Path.open, bounded by its size
+    monkeypatch.setattr(Path, "open", lambda self, *a, **k: _denied() if self.name == "model.json"
                         else real(self, *a, **k))
     load_operator(tmp_path)
 

@@ -145,8 +145,9 @@ def read_info(directory: Path) -> dict:
     size = regular_file_size(path, "model.json")
     if size > _MAX_JSON_BYTES:
         raise OperatorError(f"{path} is {format_bytes(size)}, not a model.json (at most {format_bytes(_MAX_JSON_BYTES)})")
+    data = read_bounded(path, size)  # its own errors name the file (a TisimError is a ValueError)
     try:
-        info = json.loads(read_bounded(path, size))
+        info = json.loads(data)
     except (UnicodeDecodeError, ValueError) as error:
         raise OperatorError(f"{path} is damaged ({type(error).__name__}: {error})") from None
     if not isinstance(info, dict):
