@@ -46,8 +46,9 @@ def _test_store(root: Path, family: str, nx: int, plants: int, t_end: float, tru
     recipe = copy.deepcopy(RECIPES["broad"]["parts"][0])
     recipe["kernel"] = {**recipe.get("kernel", {}), **TRUTHS[truth]}
     recipe["plant"] = {**FAMILIES[family], "plants": plants}
-    recipe["grid"] = {"nx": nx, "dt": 1e-5, "t_end": t_end}
-    steps = round(t_end / 1e-5)
+    dt = min(1e-5, 0.4 / (nx - 1) ** 2)  # 1e-5 through N = 201; within the FTCS bound dx^2/2 beyond
+    recipe["grid"] = {"nx": nx, "dt": dt, "t_end": t_end}
+    steps = round(t_end / dt)
     recipe["dataset"] = {"sample_every": max(1, steps // 20), "early_until": t_end / 50,
                          "early_every": max(1, min(100, steps // 200)), "chunk_rows": 256}
     name = f"{family}-{nx}.zarr" if truth == "seed" else f"{family}-{nx}-{truth}.zarr"
