@@ -17,7 +17,6 @@ digest of its own fields, so an edited record (rows, batches) is refused as well
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import math
@@ -30,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.files import atomic_write_json
+from ..core.files import atomic_write_json, sweep_temporaries
 from ..errors import environment_fault
 from .chunks import (
     CODECS,
@@ -228,9 +227,9 @@ class KernelStore:
                 if entry.name.isdigit() and int(entry.name) >= chunks:
                     shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
         self._tail = None
-        for leftover in [*self.path.rglob("*.partial"), *self.path.glob(".commit.json.*.tmp")]:
-            with contextlib.suppress(FileNotFoundError):
-                leftover.unlink()
+        for leftover in self.path.rglob("*.partial"):  # the chunk writer's temporaries (no fsync, no flock)
+            leftover.unlink(missing_ok=True)
+        sweep_temporaries(self.path / "commit.json")  # the atomic writer's: the one sweeper
 
     def layout(self) -> ChunkLayout:
         """What :func:`encode_rows` needs to encode this store's chunks (from its zarr metadata)."""
