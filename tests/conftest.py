@@ -13,6 +13,14 @@ def _taichi_cpu_f64():
     yield
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _sb3_logs_in_a_temporary_folder(tmp_path_factory):
+    """stable-baselines3 makes a folder /tmp/SB3-<time> on every ``learn()`` unless SB3_LOGDIR says
+    where; the suite's go under pytest's own temporary directory instead of piling up in /tmp."""
+    os.environ.setdefault("SB3_LOGDIR", str(tmp_path_factory.mktemp("sb3")))
+    yield
+
+
 #: The backend the suite runs on: ``TISIM_ARCH=cuda pytest`` runs it on Taichi's CUDA backend.
 ARCH = os.environ.get("TISIM_ARCH", "cpu")
 

@@ -49,6 +49,25 @@ def test_pointwise_normalisation_makes_every_varying_point_unit_variance():
     assert model.input_std.shape == (7,)
 
 
+def test_a_sensor_that_barely_moves_does_not_amplify_its_noise():
+    """lambda_hat(0) never moves in the seed's loop (u(0) = 0): its own std is ~1e-5.  Its input std is
+    floored at a fraction of the overall one, so a change of 1e-3 there moves the branch's input by
+    far less than 1, and the sensors that do move keep their own std."""
+    from tisim.neural.base import INPUT_STD_FLOOR
+
+    model = DeepONet(7, ARCHITECTURES["accurate"])
+    generator = torch.Generator().manual_seed(3)
+    lam = torch.randn(200, 7, generator=generator) * torch.tensor([1e-5, 0.01, 5, 10, 10, 10, 10]) + 25
+    model.set_normalisation(lam, torch.rand(200, 28, generator=generator))
+    overall = float(lam.std())
+    assert torch.allclose(model.input_std[:2], torch.full((2,), INPUT_STD_FLOOR * overall), rtol=1e-5)
+    assert torch.allclose(model.input_std[3:], lam.std(dim=0)[3:], rtol=1e-6)
+    moved = lam[:1].clone()
+    moved[0, 0] += 1e-3
+    shift = ((moved - model.input_mean) / model.input_std - (lam[:1] - model.input_mean) / model.input_std).abs()
+    assert float(shift.max()) < 1e-3
+
+
 def test_budget_cosine_decays_to_its_floor_over_the_horizon():
     optimizer = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
     scheduler = BudgetCosine(optimizer, horizon=10, final_fraction=0.01)

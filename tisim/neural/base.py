@@ -113,15 +113,26 @@ class TriangleModel(nn.Module):
         raise NotImplementedError
 
 
+#: A sensor's input std is at least this fraction of lambda_hat's overall std (issue 19).  Where the
+#: estimate barely moves in the training data (x = 0, where u = 0 and the update law is zero; the
+#: sensors next to it) its own std is 1e-5 to 1e-1, and dividing by it turned a change of 1e-4 in
+#: lambda_hat, such as a loop with another time step gives, into a change of order 10 at the
+#: branch's input: the model's sup-norm error on the FD path of the seed's loop at dt = 4e-5 was 7%
+#: against 0.6% at dt = 1e-5.  With the floor it is 1.3% against 0.7%, and the neural loop, whose
+#: estimate drifts off the training paths by about as much, follows its own path at 0.3% mean.
+INPUT_STD_FLOOR = 0.3
+
+
 def set_normalisation(model: nn.Module, lambda_hat: torch.Tensor, packed_kernels: torch.Tensor, *,
                       pointwise_input: bool, pointwise_output: bool) -> None:
-    """A model's normalisation buffers from its training pairs: input mean/std per sensor or scalar,
-    output mean per triangle point, output std per point or scalar.  A point that never varies
-    (k(x, 0) = 0) gets std 1e-6 of the largest, so its normalised target stays 0."""
+    """A model's normalisation buffers from its training pairs: input mean/std per sensor (each std
+    at least :data:`INPUT_STD_FLOOR` of the overall one) or scalar, output mean per triangle point,
+    output std per point or scalar.  An output point that never varies (k(x, 0) = 0) gets std 1e-6
+    of the largest, so its normalised target stays 0."""
     mean = packed_kernels.mean(dim=0)
     if pointwise_input:
         model.input_mean.copy_(lambda_hat.mean(dim=0))
-        model.input_std.copy_(lambda_hat.std(dim=0).clamp_min(1e-6 * float(lambda_hat.std()) + 1e-12))
+        model.input_std.copy_(lambda_hat.std(dim=0).clamp_min(INPUT_STD_FLOOR * float(lambda_hat.std()) + 1e-12))
     else:
         model.input_mean.copy_(lambda_hat.mean())
         model.input_std.copy_(lambda_hat.std().clamp_min(1e-6))
