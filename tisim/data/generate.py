@@ -101,6 +101,26 @@ def _broad_part(lam: dict, plants: int, seed: int, **plant) -> dict:
 # lambda_hat moves fastest; issue 19)
 RECIPES["seed-early"] = {**copy.deepcopy(RECIPES["seed"]),
                          "dataset": {"sample_every": 100, "early_until": 0.02, "early_every": 10}}
+
+def _seed_part(plants: int, seed: int, **changes) -> dict:
+    """The seed's loop and plants (Chebyshev, g in [8.5, 9.5]) with ``changes`` to its sections."""
+    part = copy.deepcopy(RECIPES["seed"])
+    del part["dataset"]
+    part["plant"] = {**part["plant"], "plants": plants, "seed": seed, **changes.pop("plant", {})}
+    return {**part, **changes}
+
+
+#: ``seed-varied`` (issue 19; the main job's data): the seed's 10 plants and loop, and 14 more plants
+#: whose loop differs (adaptation gain 35 and 70, u0 14 and 28), sampled every 200 steps and every 20
+#: through t < 0.02.  A neural loop's estimate drifts off the paths the seed's loop traces (its kernel
+#: error feeds back through the control); the other loops trace paths beside them, so the model has
+#: seen the neighbourhood the neural loop moves in.  8160 pairs: about the cost of ``seed-early``.
+RECIPES["seed-varied"] = {
+    "parts": [_seed_part(10, 0),
+              _seed_part(4, 200, adaptation={"gain": 35.0}), _seed_part(4, 201, adaptation={"gain": 70.0}),
+              _seed_part(3, 202, plant={"u0": 14.0}), _seed_part(3, 203, plant={"u0": 28.0})],
+    "dataset": {"sample_every": 200, "early_until": 0.02, "early_every": 20},
+}
 RECIPES["broad"] = {
     "parts": [
         _broad_part({"family": "chebyshev", "amplitude": 25.0, "offset": 25.0}, 80, 100, g_range=[2.0, 14.0]),

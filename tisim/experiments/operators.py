@@ -63,28 +63,33 @@ def _errors(model, store: KernelStore) -> dict:
     lam = torch.as_tensor(store.lambda_hat(), dtype=torch.float32)
     k = torch.as_tensor(store.kernels_packed(), dtype=torch.float32)
     relative, sup = [], []
+    step = min(64, model.rows_per_pass(lam.shape[-1]))
     with torch.inference_mode():
-        for i in range(0, len(lam), 64):
-            k_hat = model.packed_on_grid(lam[i:i + 64])
-            relative.append(relative_triangle_error(k_hat, k[i:i + 64]))
-            sup.append((k_hat - k[i:i + 64]).abs().amax(-1))
+        for i in range(0, len(lam), step):
+            k_hat = model.packed_on_grid(lam[i:i + step])
+            relative.append(relative_triangle_error(k_hat, k[i:i + step]))
+            sup.append((k_hat - k[i:i + step]).abs().amax(-1))
     values, sups = torch.cat(relative).numpy().astype(np.float64), torch.cat(sup).numpy()
     return {"mean": float(values.mean()), "median": float(np.median(values)), "p90": float(np.quantile(values, 0.9)),
             "max": float(values.max()), "sup": float(sups.max()), "count": int(values.size)}
 
 
 def _timing(model, nx: int, batch: int, budget_s: float = 0.3) -> float:
-    """Seconds per kernel of one forward pass of ``batch`` kernels on the grid of nx points."""
+    """Seconds per kernel of the forward pass of ``batch`` kernels on the grid of nx points (in passes
+    of at most :meth:`~tisim.neural.base.TriangleModel.rows_per_pass` kernels, as the loop runs them)."""
     import torch
 
-    lam = torch.full((batch, nx), 25.0)
+    step = min(batch, model.rows_per_pass(nx))
+    lam = torch.full((step, nx), 25.0)
+    passes = -(-batch // step)
     with torch.inference_mode():
         model.packed_on_grid(lam)
         calls, started = 0, time.perf_counter()
         while calls < 3 or time.perf_counter() - started < budget_s:
-            model.packed_on_grid(lam)
+            for _ in range(passes):
+                model.packed_on_grid(lam)
             calls += 1
-    return (time.perf_counter() - started) / calls / batch
+    return (time.perf_counter() - started) / calls / (passes * step)
 
 
 def run_operators(models: dict, out_dir: str | Path = "runs/operators", *, grids=(51, 101, 201), plants: int = 8,

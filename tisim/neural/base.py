@@ -70,6 +70,10 @@ def resample_packed(packed: torch.Tensor, n_from: int, n_to: int) -> torch.Tenso
     return fine[rows, cols]
 
 
+#: the memory one batched forward pass may hold (the loop's plug-in, the operators table)
+INFERENCE_BYTES = 256 * 2**20
+
+
 class TriangleModel(nn.Module):
     """A model whose own output is the normalised packed triangle; this base gives every kind the
     physical-unit outputs from the buffers ``output_mean``, ``output_std``, ``tri_rows``,
@@ -112,15 +116,20 @@ class TriangleModel(nn.Module):
         """About how many bytes one sample's forward pass holds at once on a grid of n points."""
         raise NotImplementedError
 
+    def rows_per_pass(self, n: int, budget_bytes: int = INFERENCE_BYTES) -> int:
+        """How many samples one forward pass on a grid of n points may take within ``budget_bytes``
+        (an FNO at N = 401 holds about 100 MB a sample: 256 at once would need 25 GB)."""
+        return max(1, budget_bytes // self.inference_bytes_per_sample(n))
 
-#: A sensor's input std is at least this fraction of lambda_hat's overall std (issue 19).  Where the
-#: estimate barely moves in the training data (x = 0, where u = 0 and the update law is zero; the
-#: sensors next to it) its own std is 1e-5 to 1e-1, and dividing by it turned a change of 1e-4 in
-#: lambda_hat, such as a loop with another time step gives, into a change of order 10 at the
-#: branch's input: the model's sup-norm error on the FD path of the seed's loop at dt = 4e-5 was 7%
-#: against 0.6% at dt = 1e-5.  With the floor it is 1.3% against 0.7%, and the neural loop, whose
-#: estimate drifts off the training paths by about as much, follows its own path at 0.3% mean.
-INPUT_STD_FLOOR = 0.3
+
+#: A sensor's input std is at least this fraction of lambda_hat's overall std (issue 19): a mean per
+#: sensor and, in effect, one std for all.  Where the estimate barely moves in the training data
+#: (x = 0, where u = 0 and the update law is zero; the sensors next to it) its own std is 1e-5 to
+#: 1e-1, and dividing by it turned a change of 1e-4 in lambda_hat, such as a loop with another time
+#: step gives, into a change of order 10 at the branch's input.  The `accurate` model on seed-early,
+#: sup-norm error along the FD path of the seed's loop at dt = 1e-5 / 4e-5: no floor 0.6% / 7.1%;
+#: floor 0.1: 0.8% / 1.2%; 0.3: 0.7% / 1.3%; 1.0: 0.6% / 0.9%.
+INPUT_STD_FLOOR = 1.0
 
 
 def set_normalisation(model: nn.Module, lambda_hat: torch.Tensor, packed_kernels: torch.Tensor, *,

@@ -53,8 +53,6 @@ _MAX_HEADER_BYTES = 2**20  # safetensors' JSON header (a hundred bytes a tensor)
 #: (a Ray shard of 2 against a local batch of 4).  Cost: B = 1 evaluates 8 rows (about 2.2x the
 #: forward pass of one row for `accurate`, N = 101).
 ROW_BLOCK = 8
-#: the memory one batched forward pass of the loop's plug-in may hold
-_INFERENCE_BYTES = 256 * 2**20
 
 
 def default_device() -> torch.device:
@@ -271,7 +269,7 @@ class NeuralKernels:
         self.dtype = next(model.parameters()).dtype
         n = model.nx
         self._flat_index = (model.tri_rows * n + model.tri_cols).cpu()  # row-major positions of the triangle
-        rows = max(1, _INFERENCE_BYTES // model.inference_bytes_per_sample(n))
+        rows = model.rows_per_pass(n)
         self.chunk = max(ROW_BLOCK, rows - rows % ROW_BLOCK)
 
     def __call__(self, lambda_hat: np.ndarray) -> np.ndarray:
