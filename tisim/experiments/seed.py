@@ -1,9 +1,9 @@
 """The paper's seed experiment, end to end.
 
 ``run_seed_experiment`` (``tisim experiment seed``): the open loop, the adaptive loop with the
-FD kernel, the dataset (the ``seed-early`` recipe for the default configuration ``accurate``:
-the paper's ``seed`` plants with the early transient sampled too; ``seed`` for ``light`` and
-``paper``), training for the plan's fixed number of epochs (one pinned torch thread: the same
+FD kernel, the dataset (the ``seed-varied`` recipe for the default configuration ``accurate``:
+the paper's ``seed`` plants and loop, plants whose loop has another adaptation gain or u0 beside
+them, the early transient sampled too; ``seed`` for ``light`` and ``paper``), training for the plan's fixed number of epochs (one pinned torch thread: the same
 weights on every run on this machine, idle or loaded), the adaptive loop with the neural kernel
 on the unseen g = 9 plant, the margin, and the kernel timing table; Rerun recordings of each
 loop and ``report.md`` / ``report.json`` that put each figure beside the paper's.  Every step is
@@ -79,12 +79,18 @@ def _fd_loop(quick: bool):
 
 
 #: the dataset recipe each configuration trains on
-RECIPE_OF = {"accurate": "seed-early", "light": "seed", "paper": "seed"}
+RECIPE_OF = {"accurate": "seed-varied", "light": "seed", "paper": "seed"}
+#: what each of those recipes holds (the log line of step 3)
+RECIPE_TEXT = {"seed": "10 plants, g ~ U(8.5, 9.5), a pair every 100 steps",
+               "seed-varied": "the seed's 10 plants and loop, and 14 plants whose loop has adaptation gain 35 or 70 "
+                              "or u0 14 or 28; a pair every 200 steps and every 20 through t < 0.02"}
 
 
 def _dataset(out: Path, quick: bool, recipe: str):
-    overrides = {"plant": {"plants": 4}, "grid": {"t_end": 0.05}, "dataset": {"sample_every": 10}} if quick else {}
-    data = generate(recipe, out / (f"data/{recipe}-quick.zarr" if quick else f"data/{recipe}.zarr"), overrides=overrides)
+    # quick: about 4 plants (a recipe with parts keeps at least one of each part), to t = 0.05
+    overrides = {"grid": {"t_end": 0.05}, "dataset": {"sample_every": 10, "early_until": 0.002, "early_every": 5}} if quick else {}
+    data = generate(recipe, out / (f"data/{recipe}-quick.zarr" if quick else f"data/{recipe}.zarr"),
+                    plants=4 if quick else None, overrides=overrides)
     return data, {"recipe": recipe, "path": str(data.path), "pairs": data.rows, "wall_s": data.wall_s,
                   "reused": data.new_batches == 0,  # made by an earlier run of the same recipe
                   "bytes_per_pair": data.bytes_on_disk / max(data.rows, 1)}
@@ -145,8 +151,7 @@ def run_seed_experiment(out_dir: str | Path = "runs/seed", *, quick: bool = Fals
     clock.lap("fd_s")
     record_s += record_simulation(run, recordings / "seed-fd.rrd")["record_s"]
     recipe = RECIPE_OF[config]
-    log(f"3/7 dataset (recipe '{recipe}': 10 plants, g ~ U(8.5, 9.5), a pair every 100 steps"
-        + (", and every 10 through t < 0.02)" if recipe == "seed-early" else ")"))
+    log(f"3/7 dataset (recipe '{recipe}': {RECIPE_TEXT[recipe]})")
     data, report["dataset"] = _dataset(out, quick, recipe)
     clock.lap("dataset_s")
     log(f"4/7 training the DeepONet ('{name}', a fixed number of epochs)")
