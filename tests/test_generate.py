@@ -279,3 +279,23 @@ def test_the_schema_offers_exactly_the_stores_codecs():
     from tisim.data.chunks import CODECS
 
     assert set(DATASET["dataset.codec"].choices) == set(CODECS)
+
+
+def test_seed_varied_parts_run_their_own_loops(tmp_path):
+    """The main job's recipe: each part's loop setting reaches its plants.  Early on lambda_hat moves
+    at a rate proportional to the adaptation gain (the update law is linear in it, and u hardly
+    depends on the plant yet).  u0 hardly matters this early: the update is normalised by
+    1 + ||w_hat||^2, so a larger u0 moves it only once ||w_hat|| is of order 1, late in the run."""
+    store = KernelStore(generate("seed-varied", tmp_path / "v.zarr", plants=5,
+                                 overrides={"grid": {"t_end": 0.002},
+                                            "dataset": {"sample_every": 50, "early_until": 0.001, "early_every": 10}}).path)
+    ids, times = store.plant_ids(), store.times()
+    last = times == times.max()
+    moved = {int(p): float(np.abs(store.lambda_hat(np.flatnonzero(last & (ids == p)))[0] - 25.0).mean())
+             for p in np.unique(ids)}
+    # plant ids in part order: the seed's loop (2 plants at this scale), gain 35, gain 70, u0 14, u0 28
+    assert sorted(moved) == [0, 1, 2, 3, 4, 5]
+    assert moved[3] / moved[2] == pytest.approx(2.0, rel=0.05)
+    for plant in (0, 1, 4, 5):  # gain 50
+        assert moved[plant] / moved[2] == pytest.approx(50 / 35, rel=0.05)
+    assert [part["plant"]["u0"] for part in resolve_recipe("seed-varied")["parts"]] == [20.0, 20.0, 20.0, 14.0, 28.0]

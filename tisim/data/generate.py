@@ -113,8 +113,10 @@ def _seed_part(plants: int, seed: int, **changes) -> dict:
 #: ``seed-varied`` (issue 19; the main job's data): the seed's 10 plants and loop, and 14 more plants
 #: whose loop differs (adaptation gain 35 and 70, u0 14 and 28), sampled every 200 steps and every 20
 #: through t < 0.02.  A neural loop's estimate drifts off the paths the seed's loop traces (its kernel
-#: error feeds back through the control); the other loops trace paths beside them, so the model has
-#: seen the neighbourhood the neural loop moves in.  7644 pairs: about the cost of ``seed-early``.
+#: error feeds back through the control); the other gains trace paths beside them, so the model has
+#: seen the neighbourhood the neural loop moves in.  The update law is normalised by
+#: 1 + ||w_hat||^2, so u0 changes the path only late, once u has decayed; those parts add plants
+#: (other g) more than other paths.  7644 pairs: about the cost of ``seed-early``.
 RECIPES["seed-varied"] = {
     "parts": [_seed_part(10, 0),
               _seed_part(4, 200, adaptation={"gain": 35.0}), _seed_part(4, 201, adaptation={"gain": 70.0}),
