@@ -142,3 +142,27 @@ def test_env_adaptive_neural_with_the_fno(fno_model):
         b = by_hand.step(np.zeros((2, 1)))[0]
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(env.lambda_hat, by_hand.lambda_hat)
+
+
+def test_the_range_flag_has_a_tolerance_of_the_models_input_std(fno_model):
+    """The loop flags a plant whose estimate leaves the training range by more than RANGE_TOLERANCE
+    of the model's input std, not by the 1e-4 an unseen plant's first steps give."""
+    from tisim.loop.closed_loop import ClosedLoop
+    from tisim.neural.operator import RANGE_TOLERANCE, load_operator
+
+    loaded = load_operator(fno_model, nx=21)
+    std = float(loaded.model.input_std)
+    lam = tisim.families.chebyshev(21, np.array([9.0]))
+    grid = tisim.Grid(21, dt=1e-4)
+    path = ClosedLoop(grid, lam, log_every=1, field_plants=1).run(200).lambda_hat[:, 0]
+
+    def flagged(below_max: float) -> bool:  # the recorded range ends below_max under the path's maximum
+        loaded.info = {**loaded.info, "lambda_hat_range": {"min": path.min(axis=0).tolist(),
+                                                           "max": np.maximum(path.max(axis=0) - below_max,
+                                                                              path.min(axis=0)).tolist()}}
+        return bool(ClosedLoop(grid, lam, backend="neural", kernel_function=tisim.solve_kernel, log_every=10,
+                               lambda_hat_range=loaded.flagged_range()).run(200).out_of_range[0])
+
+    assert not flagged(1e-4)
+    assert not flagged(0.9 * RANGE_TOLERANCE * std)
+    assert flagged(1.1 * RANGE_TOLERANCE * std)

@@ -81,8 +81,7 @@ def build_loop(config: dict, kernel_function: Callable | None = None, *, indices
 
         loaded = load_operator(kernel["model"], nx=grid.nx)
         kernel_function = loaded.kernel_function()
-        bounds = loaded.info.get("lambda_hat_range")  # recorded by the trainer
-        training_range = (bounds["min"], bounds["max"]) if bounds else None
+        training_range = loaded.flagged_range()  # recorded by the trainer, with a tolerance
     loop = ClosedLoop(
         grid, lam,
         lambda_hat0=np.asarray(adaptation["lambda_hat0"], dtype=np.float64),

@@ -53,6 +53,9 @@ _MAX_HEADER_BYTES = 2**20  # safetensors' JSON header (a hundred bytes a tensor)
 #: (a Ray shard of 2 against a local batch of 4).  Cost: B = 1 evaluates 8 rows (about 2.2x the
 #: forward pass of one row for `accurate`, N = 101).
 ROW_BLOCK = 8
+#: How far beyond its training range, in the model's input std at a sensor, an estimate may go
+#: before the loop flags the plant (:meth:`LoadedOperator.flagged_range`).
+RANGE_TOLERANCE = 0.05
 
 
 def default_device() -> torch.device:
@@ -248,6 +251,19 @@ class LoadedOperator:
     def lambda_hat_range(self) -> dict | None:
         """``{"min": [...], "max": [...]}`` per grid point: the lambda_hat the model was trained on."""
         return self.info.get("lambda_hat_range")
+
+    def flagged_range(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(low, high), each (N,): outside it the loop flags a plant (``out_of_range``).  The training
+        range widened by :data:`RANGE_TOLERANCE` of the model's input std at each sensor: the unseen
+        g = 9 plant's estimate rises 2e-4 above the seed-varied data's maximum at x = 0.97 in its first
+        steps (the training plants' only fall there), which flagged the main job's own neural loop at
+        t = 1e-5 for a change the model's input does not see (1e-5 of its std)."""
+        bounds = self.lambda_hat_range
+        if not bounds:
+            return None
+        std = self.model.input_std.detach().to("cpu", torch.float64).numpy()
+        margin = RANGE_TOLERANCE * np.broadcast_to(std, (self.nx,))
+        return np.asarray(bounds["min"], dtype=np.float64) - margin, np.asarray(bounds["max"], dtype=np.float64) + margin
 
     def kernel_function(self) -> NeuralKernels:
         """The closed loop's plug-in: numpy lambda_hat (B, N) -> numpy kernels (B, N, N), on the model's device."""
