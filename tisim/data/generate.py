@@ -90,8 +90,12 @@ RECIPES = {
 }
 
 
-def _broad_part(lam: dict, plants: int, seed: int, **plant) -> dict:
-    return {**copy.deepcopy(BUILTIN["seed"]), "plant": {"lambda": lam, "plants": plants, "seed": seed, **plant}}
+def _part(lam: dict, plants: int, seed: int, *, adaptation: dict | None = None, **plant) -> dict:
+    """One part of a recipe with parts: the seed's loop and kernels (its ``adaptation`` changed where
+    given) on ``plants`` plants of the family ``lam``, with the ``plant`` keys given."""
+    part = {**copy.deepcopy(BUILTIN["seed"]), "plant": {"lambda": copy.deepcopy(lam), "plants": plants, "seed": seed,
+                                                           **plant}}
+    return {**part, "adaptation": adaptation} if adaptation else part
 
 
 #: ``broad`` (issue 12): the seed's loop and kernels on plants well beyond its family, so that a model
@@ -102,14 +106,7 @@ def _broad_part(lam: dict, plants: int, seed: int, **plant) -> dict:
 RECIPES["seed-early"] = {**copy.deepcopy(RECIPES["seed"]),
                          "dataset": {"sample_every": 100, "early_until": 0.02, "early_every": 10}}
 
-def _seed_part(plants: int, seed: int, **changes) -> dict:
-    """The seed's loop and plants (Chebyshev, g in [8.5, 9.5]) with ``changes`` to its sections."""
-    part = copy.deepcopy(RECIPES["seed"])
-    del part["dataset"]
-    part["plant"] = {**part["plant"], "plants": plants, "seed": seed, **changes.pop("plant", {})}
-    return {**part, **changes}
-
-
+_SEED_LAMBDA, _SEED_G = RECIPES["seed"]["plant"]["lambda"], RECIPES["seed"]["plant"]["g_range"]
 #: ``seed-varied`` (issue 19; the main job's data): the seed's 10 plants and loop, and 14 more plants
 #: whose loop differs (adaptation gain 35 and 70, u0 14 and 28), sampled every 200 steps and every 20
 #: through t < 0.02.  A neural loop's estimate drifts off the paths the seed's loop traces (its kernel
@@ -118,17 +115,19 @@ def _seed_part(plants: int, seed: int, **changes) -> dict:
 #: 1 + ||w_hat||^2, so u0 changes the path only late, once u has decayed; those parts add plants
 #: (other g) more than other paths.  7644 pairs: about the cost of ``seed-early``.
 RECIPES["seed-varied"] = {
-    "parts": [_seed_part(10, 0),
-              _seed_part(4, 200, adaptation={"gain": 35.0}), _seed_part(4, 201, adaptation={"gain": 70.0}),
-              _seed_part(3, 202, plant={"u0": 14.0}), _seed_part(3, 203, plant={"u0": 28.0})],
+    "parts": [_part(_SEED_LAMBDA, 10, 0, g_range=_SEED_G),
+              _part(_SEED_LAMBDA, 4, 200, g_range=_SEED_G, adaptation={"gain": 35.0}),
+              _part(_SEED_LAMBDA, 4, 201, g_range=_SEED_G, adaptation={"gain": 70.0}),
+              _part(_SEED_LAMBDA, 3, 202, g_range=_SEED_G, u0=14.0),
+              _part(_SEED_LAMBDA, 3, 203, g_range=_SEED_G, u0=28.0)],
     "dataset": {"sample_every": 200, "early_until": 0.02, "early_every": 20},
 }
 RECIPES["broad"] = {
     "parts": [
-        _broad_part({"family": "chebyshev", "amplitude": 25.0, "offset": 25.0}, 80, 100, g_range=[2.0, 14.0]),
-        _broad_part({"family": "random_smooth", "modes": 8, "bound": 50.0, "mean": 25.0}, 140, 101),
-        _broad_part({"family": "random_smooth", "modes": 8, "bound": 50.0, "mean": 0.0}, 40, 102),
-        _broad_part({"family": "constant", "c": 25.0}, 40, 103, c_range=[-20.0, 50.0]),
+        _part({"family": "chebyshev", "amplitude": 25.0, "offset": 25.0}, 80, 100, g_range=[2.0, 14.0]),
+        _part({"family": "random_smooth", "modes": 8, "bound": 50.0, "mean": 25.0}, 140, 101),
+        _part({"family": "random_smooth", "modes": 8, "bound": 50.0, "mean": 0.0}, 40, 102),
+        _part({"family": "constant", "c": 25.0}, 40, 103, c_range=[-20.0, 50.0]),
     ],
     "dataset": {"sample_every": 1000, "early_until": 0.01, "early_every": 50},
 }

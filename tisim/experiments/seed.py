@@ -3,8 +3,8 @@
 ``run_seed_experiment`` (``tisim experiment seed``): the open loop, the adaptive loop with the
 FD kernel, the dataset (the ``seed-varied`` recipe for the default configuration ``accurate``:
 the paper's ``seed`` plants and loop, plants whose loop has another adaptation gain or u0 beside
-them, the early transient sampled too; ``seed`` for ``light`` and ``paper``), training for the plan's fixed number of epochs (one pinned torch thread: the same
-weights on every run on this machine, idle or loaded), the adaptive loop with the neural kernel
+them, the early transient sampled too; ``seed`` for ``light`` and ``paper``), training for the
+plan's fixed number of epochs (one pinned torch thread: the same weights on every run on this machine, idle or loaded), the adaptive loop with the neural kernel
 on the unseen g = 9 plant, the margin, and the kernel timing table; Rerun recordings of each
 loop and ``report.md`` / ``report.json`` that put each figure beside the paper's.  Every step is
 resumable: the dataset and the training continue where they stopped.  ``max_train_minutes``
@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.files import atomic_write_text, check_writable
-from ..data.generate import generate
+from ..data.generate import generate, resolve_recipe
 from ..errors import InputError
 from ..loop.simulate import simulate
 from ..neural.training import train
@@ -80,10 +80,16 @@ def _fd_loop(quick: bool):
 
 #: the dataset recipe each configuration trains on
 RECIPE_OF = {"accurate": "seed-varied", "light": "seed", "paper": "seed"}
-#: what each of those recipes holds (the log line of step 3)
-RECIPE_TEXT = {"seed": "10 plants, g ~ U(8.5, 9.5), a pair every 100 steps",
-               "seed-varied": "the seed's 10 plants and loop, and 14 plants whose loop has adaptation gain 35 or 70 "
-                              "or u0 14 or 28; a pair every 200 steps and every 20 through t < 0.02"}
+
+
+def _recipe_text(recipe: str) -> str:
+    """What a recipe holds, read off its resolved form (the log line of step 3)."""
+    config = resolve_recipe(recipe)
+    sampling = config["dataset"]
+    loops = f" in {len(config['parts'])} loops" if "parts" in config else ""
+    early = (f" and every {sampling['early_every']} through t < {sampling['early_until']:g}"
+             if sampling.get("early_until") else "")
+    return f"{config['plant']['plants']} plants{loops}, a pair every {sampling['sample_every']} steps{early}"
 
 
 def _dataset(out: Path, quick: bool, recipe: str):
@@ -151,7 +157,7 @@ def run_seed_experiment(out_dir: str | Path = "runs/seed", *, quick: bool = Fals
     clock.lap("fd_s")
     record_s += record_simulation(run, recordings / "seed-fd.rrd")["record_s"]
     recipe = RECIPE_OF[config]
-    log(f"3/7 dataset (recipe '{recipe}': {RECIPE_TEXT[recipe]})")
+    log(f"3/7 dataset (recipe '{recipe}': {_recipe_text(recipe)})")
     data, report["dataset"] = _dataset(out, quick, recipe)
     clock.lap("dataset_s")
     log(f"4/7 training the DeepONet ('{name}', a fixed number of epochs)")

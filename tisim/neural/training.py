@@ -71,7 +71,7 @@ PLANS = {
     "light": TrainingPlan(epochs=150, batch_size=50, step_size=40, weight_decay=0.0),
     "tiny": TrainingPlan(epochs=5, batch_size=32, step_size=2),
     # issue 12: light's size with per-point normalisation, the relative L2 loss, a cosine over the
-    # epochs and 600 random triangle points per step (the main job's, on the seed-early recipe)
+    # epochs and 600 random triangle points per step (the main job's, on the seed-varied recipe)
     "accurate": TrainingPlan(epochs=400, batch_size=64, learning_rate=2e-3, weight_decay=0.0, loss="relative_l2",
                              schedule="cosine", points_per_step=600, lambda_hat_bound=100.0),
     "fno": TrainingPlan(epochs=60, batch_size=16, learning_rate=3e-3, weight_decay=0.0, loss="relative_l2",
