@@ -13,7 +13,7 @@ from functools import cached_property
 
 import numpy as np
 
-__all__ = ["Grid", "max_stable_dt"]
+__all__ = ["Grid", "max_stable_dt", "max_upwind_dt", "DT_BOUNDS"]
 
 
 def max_stable_dt(nx: int, lambda_min: float = 0.0) -> float:
@@ -30,17 +30,31 @@ def max_stable_dt(nx: int, lambda_min: float = 0.0) -> float:
     return 2.0 * dx * dx / (4.0 - lam * dx * dx)
 
 
+def max_upwind_dt(nx: int, lambda_min: float = 0.0) -> float:
+    """Largest dt for which explicit first-order upwind transport on ``nx`` points is stable: the CFL
+    bound dt <= dx at unit speed (the recirculation term beta u(0) is a physical source, not a limit)."""
+    return 1.0 / (nx - 1)
+
+
+#: Each plant class's explicit stability bound (its scheme's name in the message): one line per class.
+DT_BOUNDS = {
+    "reaction_diffusion": (max_stable_dt, "explicit (FTCS)"),
+    "transport": (max_upwind_dt, "upwind CFL"),
+}
+
+
 @dataclass(frozen=True)
 class Grid:
     """``nx`` grid points on [0, 1] and (optionally) the time step ``dt``.
 
     Good values: ``Grid(nx=101, dt=1e-5)`` (the seed's; ``dx^2/2 = 5e-5``).
-    ``dt`` above the explicit stability bound is refused here, with the bound in
-    the message, so no run ever starts into NaNs.
+    ``dt`` above the explicit stability bound of the plant class ``pde`` (:data:`DT_BOUNDS`) is
+    refused here, with the bound in the message, so no run ever starts into NaNs.
     """
 
     nx: int
     dt: float | None = None
+    pde: str = "reaction_diffusion"
 
     def __post_init__(self) -> None:
         if isinstance(self.nx, bool) or not isinstance(self.nx, (int, np.integer)):
@@ -48,6 +62,8 @@ class Grid:
         if self.nx < 3:
             raise ValueError(f"nx must be >= 3 (both boundaries and one interior point), got {self.nx}")
         object.__setattr__(self, "nx", int(self.nx))
+        if not isinstance(self.pde, str) or self.pde not in DT_BOUNDS:
+            raise ValueError(f"pde must be one of {list(DT_BOUNDS)}, got {self.pde!r}")
         if self.dt is not None:
             dt = float(self.dt)
             if not math.isfinite(dt) or dt <= 0:
@@ -65,8 +81,8 @@ class Grid:
         return np.linspace(0.0, 1.0, self.nx)
 
     def max_stable_dt(self, lambda_min: float = 0.0) -> float:
-        """See :func:`max_stable_dt`."""
-        return max_stable_dt(self.nx, lambda_min)
+        """The class's bound (:func:`max_stable_dt` for reaction-diffusion, :func:`max_upwind_dt` for transport)."""
+        return DT_BOUNDS[self.pde][0](self.nx, lambda_min)
 
     def check_dt(self, lambda_min: float = 0.0) -> None:
         """Raise ``ValueError`` unless ``dt`` is stable for a reaction term >= ``lambda_min``."""
@@ -74,9 +90,10 @@ class Grid:
             raise ValueError("this Grid has no dt; build it as Grid(nx, dt=...) to step a plant")
         bound = self.max_stable_dt(lambda_min)
         if self.dt > bound:
+            detail = f", min lambda = {min(lambda_min, 0.0):.6g}" if self.pde == "reaction_diffusion" else ""
             raise ValueError(
-                f"dt = {self.dt:.6g} is above the explicit (FTCS) stability bound for nx = {self.nx}"
-                f" (dx = {self.dx:.6g}, min lambda = {min(lambda_min, 0.0):.6g}): the largest stable"
+                f"dt = {self.dt:.6g} is above the {DT_BOUNDS[self.pde][1]} stability bound for nx = {self.nx}"
+                f" (dx = {self.dx:.6g}{detail}): the largest stable"
                 f" dt is {bound:.6g}. Use dt <= {bound:.6g} or fewer grid points."
             )
 

@@ -23,9 +23,8 @@ import numpy as np
 from ..core import checks
 from ..core.backend import ensure_initialized
 from ..core.grid import Grid
-from ..core.kernel import scheme_code, solve_kernel
-from ..core.metrics import triangle_rel_l2
-from ..core.transforms import quadrature_code
+from ..errors import InputError
+from .plants import DEFAULT_PLANT, PlantClass, plant_class
 from .sources import BACKENDS, FdSweep, KernelSource, Perturbation, Perturbed, source_of
 from .state import LoopLogs, LoopState, RunState, loop_memory_per_plant
 from .step import SCALARS
@@ -35,24 +34,32 @@ __all__ = ["BACKENDS", "SCALARS", "ClosedLoop", "LoopLogs", "LoopState", "Pertur
 
 KernelFunction = Callable[[np.ndarray], np.ndarray]
 
+#: The arguments that say which kernel source to build; with ``source=`` given they must stay unset.
+_SOURCE_ARGUMENTS = ("backend", "update_every", "kernel_function", "store_kernels", "lambda_hat_range")
+
 
 class ClosedLoop:
     """B adaptive closed loops built once from the physics and the grid, then run.
 
     Args:
-        grid: :class:`Grid` with dt (checked against the stability bound of ``lam``).
-        lam: true reaction coefficients, (N,) or (B, N).
-        lambda_hat0: initial estimates, a number, (N,) or (B, N).
+        grid: :class:`Grid` with dt (checked against the plant class's stability bound for ``lam``).
+        lam: the plants' true coefficients, (N,) or (B, N): lambda (reaction-diffusion) or beta (transport).
+        lambda_hat0: initial estimates of the coefficient, a number, (N,) or (B, N).
         u0: initial states, a number, (N,) or (B, N).
         gain: adaptation gain (the paper's gamma), > 0.
         lambda_bar: projection bound (None: no projection, the seed's choice).
-        backend: one of :data:`BACKENDS` (mapped to a kernel source by
+        plant: the plant class (:data:`tisim.loop.plants.PLANTS`): "reaction_diffusion" (default) or
+            "transport".
+        backend: one of :data:`BACKENDS` (default "fd"; mapped to a kernel source by
             :func:`tisim.loop.sources.source_of`); for "neural" pass ``kernel_function``.
         source: a :class:`tisim.loop.sources.KernelSource` instead of ``backend`` (``FdSweep(every)``,
-            ``Fixed("frozen")``, ``Supplied(fn, every)``, ``Open()``, ``Perturbed(FdSweep(), eps, shape)``).
-        scheme, quadrature: kernel scheme and quadrature rule (see :mod:`tisim.core.kernel`,
-            :mod:`tisim.core.transforms`).
-        update_every: steps between kernel updates (fd and neural).
+            ``Fixed("frozen")``, ``Supplied(fn, every)``, ``Open()``, ``Perturbed(FdSweep(), eps, shape)``);
+            the arguments that build a source (backend, update_every, kernel_function, store_kernels,
+            lambda_hat_range) are refused beside it.
+        scheme, quadrature: the class's kernel rule and quadrature (reaction-diffusion: see
+            :mod:`tisim.core.kernel`, :mod:`tisim.core.transforms`; transport: "first_order" |
+            "trapezoid" for both, :mod:`tisim.core.transport`); default the class's second-order ones.
+        update_every: steps between kernel updates (fd and neural; default 1).
         log_every: steps between log entries.
         field_plants: how many plants (the first ones) get u and lambda_hat logged (default min(B, 64)).
         divergence_bound: max |u| above which a plant is stopped and flagged.
@@ -67,16 +74,21 @@ class ClosedLoop:
     """
 
     def __init__(self, grid: Grid, lam, *, lambda_hat0=25.0, u0=20.0, gain: float = 50.0,
-                 lambda_bar: float | None = None, backend: str = "fd", scheme: str = "second_order",
-                 quadrature: str = "trapezoid", update_every: int = 1, log_every: int = 100,
+                 lambda_bar: float | None = None, backend: str | None = None, scheme: str | None = None,
+                 quadrature: str | None = None, update_every: int | None = None, log_every: int = 100,
                  field_plants: int | None = None, divergence_bound: float = 1e8,
-                 kernel_function: KernelFunction | None = None, store_kernels: bool = False,
+                 kernel_function: KernelFunction | None = None, store_kernels: bool | None = None,
                  perturbation: Perturbation | None = None, lambda_hat_range=None,
-                 source: KernelSource | None = None) -> None:
+                 source: KernelSource | None = None, plant: str | PlantClass = DEFAULT_PLANT) -> None:
         runtime = ensure_initialized()
         self.dtype = runtime.dtype
+        self.plant = plant_class(plant)
+        if not isinstance(grid, Grid):
+            raise InputError(f"grid must be a tisim.Grid, got {type(grid).__name__}")
         if grid.dt is None:
             raise ValueError("the closed loop needs a Grid with dt")
+        if grid.pde != self.plant.name:  # the grid's dt bound is its class's
+            grid = Grid(grid.nx, dt=grid.dt, pde=self.plant.name)
         self.grid = grid
         n = grid.nx
         self.lam, _ = checks.as_profile_batch(lam, "lambda", self.dtype, nx=n)
@@ -98,13 +110,26 @@ class ClosedLoop:
             if np.abs(self.lambda_hat0).max() > lambda_bar:
                 raise ValueError(f"|lambda_hat0| reaches {np.abs(self.lambda_hat0).max():.4g}, above lambda_bar = {lambda_bar}")
         self.lambda_bar = None if lambda_bar is None else float(lambda_bar)
-        self.scheme, self.quadrature = scheme, quadrature
-        self.scheme_id, self.quadrature_id = scheme_code(scheme), quadrature_code(quadrature)
+        self.scheme = self.plant.default_scheme if scheme is None else scheme
+        self.quadrature = self.plant.default_quadrature if quadrature is None else quadrature
+        self.scheme_id = self.plant.scheme_code(self.scheme)
+        self.quadrature_id = self.plant.quadrature_code(self.quadrature)
+        self.step_parts = self.plant.step(self.scheme_id, self.quadrature_id)
+        given = {"backend": backend, "update_every": update_every, "kernel_function": kernel_function,
+                 "store_kernels": store_kernels, "lambda_hat_range": lambda_hat_range}
         if source is None:
-            source = source_of(backend, update_every=update_every, kernel_function=kernel_function,
-                               lambda_hat_range=lambda_hat_range, store_kernels=store_kernels)
+            update_every = 1 if update_every is None else update_every
+            source = source_of("fd" if backend is None else backend, update_every=update_every,
+                               kernel_function=kernel_function, lambda_hat_range=lambda_hat_range,
+                               store_kernels=bool(store_kernels))
         elif not isinstance(source, KernelSource):
-            raise ValueError(f"source must be a KernelSource, got {type(source).__name__}")
+            raise InputError(f"source must be a KernelSource, got {type(source).__name__}")
+        else:
+            unused = [name for name in _SOURCE_ARGUMENTS if given[name] is not None]
+            if unused:
+                raise InputError(f"{unused[0]} has no effect beside source= ({source!r} says how the kernel is"
+                                 f" made); remove {unused[0]}, or build the source with it")
+            update_every = source.every
         self.source = source
         for name, value in (("update_every", update_every), ("log_every", log_every)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
@@ -118,7 +143,7 @@ class ClosedLoop:
         self.divergence_bound = float(divergence_bound)
         if perturbation is not None:
             self.perturbation = perturbation
-        self.source.check(batch, n)
+        self.source.check(batch, n, self.plant.kernel_shape(n))
 
     def _broadcast(self, value, name, batch):
         array = checks.as_real_array(value, name, self.dtype)
@@ -156,14 +181,15 @@ class ClosedLoop:
         if not isinstance(base, FdSweep):
             raise ValueError(f"a kernel perturbation needs the fd backend, not {base.name!r}")
         perturbed = Perturbed(base, value.eps, value.fields, relative=value.relative)
-        perturbed.check(self.batch, self.grid.nx)
+        perturbed.check(self.batch, self.grid.nx, self.plant.kernel_shape(self.grid.nx))
         self.source = perturbed
 
     def memory_per_plant_bytes(self, steps: int) -> int:
         """State, lane fields, stored kernels and logs of one plant for a run of ``steps`` steps."""
         itemsize = np.dtype(self.dtype).itemsize
-        return loop_memory_per_plant(self.grid.nx, steps // self.log_every + 1,
-                                     stored_bytes=self.source.memory_per_plant(self.grid.nx, itemsize),
+        return loop_memory_per_plant(self.grid.nx, steps // self.log_every + 1, components=self.plant.components,
+                                     stored_bytes=self.source.memory_per_plant(self.plant.cells(self.grid.nx),
+                                                                               itemsize),
                                      field_fraction=self.field_plants / self.batch, itemsize=itemsize)
 
     def run(self, steps: int, *, progress: Callable[[int], None] | None = None,
@@ -207,16 +233,16 @@ class ClosedLoop:
         return LoopState(self, **layout)
 
     def backend_kernels(self, lambda_hat: np.ndarray, plants: np.ndarray) -> np.ndarray:
-        """The kernels (len(plants), N, N) the source uses when the estimates of ``plants`` are ``lambda_hat``."""
+        """The kernels (len(plants), *kernel_shape) the source uses when the estimates of ``plants`` are ``lambda_hat``."""
         return self.source.kernels(self, lambda_hat, np.asarray(plants))
 
     def _kernel_errors(self, logs: LoopLogs) -> np.ndarray:
-        """Relative L2 error on the triangle of the source's kernel against FD, at the log times (field plants)."""
+        """Relative L2 error of the source's kernel against the class's solver, at the log times (field plants)."""
         errors = np.full((len(logs.time), self.field_plants), np.nan)
         for entry in range(len(logs.time)):
             lambda_hat = logs.lambda_hat[entry]
             ok = np.flatnonzero(np.isfinite(lambda_hat).all(axis=1))
             if len(ok):
-                errors[entry, ok] = triangle_rel_l2(self.backend_kernels(lambda_hat[ok], ok),
-                                                    solve_kernel(lambda_hat[ok], self.scheme))
+                errors[entry, ok] = self.plant.kernel_error(self.backend_kernels(lambda_hat[ok], ok),
+                                                            self.plant.solve(lambda_hat[ok], self.scheme))
         return errors

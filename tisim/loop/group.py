@@ -3,8 +3,8 @@
 :mod:`tisim.loop.step` holds the step's functions on groups of plants; this module allocates
 their fields (grown on demand, shared by every loop of a precision and layout), builds the
 chunk kernel around them (parallel over groups, each thread running its group through every
-step of the chunk) and compiles one per (scheme, quadrature, kernel mode, precision, lanes,
-layout): :class:`ChunkKernel`.
+step of the chunk) and compiles one per (plant class and its scheme and quadrature, kernel source mode, precision,
+lanes, layout): :class:`ChunkKernel`.
 """
 
 import numpy as np
@@ -14,9 +14,18 @@ from ..core import backend
 from ..core.launch import Variants
 from ..core.resources import require_memory
 from ..core.spread import spread_factor
-from .step import COMPONENTS, KERNEL_MODES, PERTURBED, GroupLayout, advance_group
-
-_C = len(COMPONENTS)
+from .passes import BEHAVIOURS
+from .step import (
+    ChunkArrays,
+    EnvArrays,
+    GroupLayout,
+    LogArrays,
+    Parts,
+    StateArrays,
+    StoredArrays,
+    advance_group,
+    read_params,
+)
 
 __all__ = ["ChunkKernel", "group_lanes", "lane_field", "field_memory_per_plant"]
 
@@ -32,19 +41,20 @@ def group_lanes(precision: str, arch: str, batch: int) -> int:
     return 8 if precision == "f64" else 16
 
 
-def field_memory_per_plant(nx: int, *, kernel_components: int = 0, itemsize: int = 8) -> int:
+def field_memory_per_plant(nx: int, components: int, *, stored_cells: int = 0, itemsize: int = 8) -> int:
     """Bytes of lane fields one plant takes (before rounding up to whole groups and field sizes):
-    the step's node vectors and, where the kernel is stored, its N^2 cells (twice when perturbed)."""
-    return (_C * nx + kernel_components * nx * nx) * itemsize
+    the step's ``components`` node vectors and, where the kernel is stored, its cells (each of the
+    ``stored_cells`` counted once per stored array)."""
+    return (components * nx + stored_cells) * itemsize
 
 
 _FIELDS: dict = {}  # (generation, kind, precision, lanes, gpu, components) -> (field, capacity, tree)
-_KERNELS: dict = {}  # (generation, scheme, quadrature, mode, precision, lanes, gpu, capacities) -> Variants
+_KERNELS: dict = {}  # (generation, plant step, mode, precision, lanes, gpu, capacities, outputs) -> (Variants, step)
 
 
 def lane_field(kind: str, precision: str, lanes: int, size: int, components: int, gpu: bool = False):
-    """The lane field ``kind`` ("nodes": the :data:`tisim.loop.step.COMPONENTS` of groups x N
-    nodes; "kernels": stored kernels, groups x N^2 cells) of this precision and width, grown
+    """The lane field ``kind`` ("nodes": a plant class's lane components of groups x N
+    nodes; "kernels": stored kernels, groups x cells) of this precision and width, grown
     (never shrunk) to hold ``size`` rows of ``components`` vectors.
 
     Indexed ``[row, component]``.  Two nested dense levels, so that the address of a row is
@@ -71,7 +81,7 @@ def lane_field(kind: str, precision: str, lanes: int, size: int, components: int
                    f"the loop's {kind} field ({capacity} rows of {lanes} plants)", "run fewer plants at once")
     if entry is not None:
         entry[2].destroy()
-        for stale in [k for k in _KERNELS if k[0] == generation and k[4:7] == (precision, lanes, gpu)]:
+        for stale in [k for k in _KERNELS if k[0] == generation and k[3:6] == (precision, lanes, gpu)]:
             del _KERNELS[stale]
     builder = ti.FieldsBuilder()
     field = ti.types.vector(lanes, ti.f64 if precision == "f64" else ti.f32).field()
@@ -83,87 +93,113 @@ def lane_field(kind: str, precision: str, lanes: int, size: int, components: int
     return field, capacity
 
 
-def _make_kernel(scheme: int, quadrature: int, mode: int, lay: GroupLayout) -> Variants:
-    """The chunk kernel on ``lay`` (serial for a single group on the CPU, else parallel over groups)."""
+def _make_kernel(parts: Parts, stores: int, outputs: bool) -> Variants:
+    """The chunk kernel of ``parts`` (serial for a single group on the CPU, else parallel over groups),
+    taking the arrays its source and the environment need and no others."""
 
     def make(serial: bool):
-        @ti.kernel
-        def run(u: ti.types.ndarray(ndim=2), lam: ti.types.ndarray(ndim=2), lambda_hat: ti.types.ndarray(ndim=2),
-                kernels: ti.types.ndarray(ndim=3), phi: ti.types.ndarray(ndim=3), perturb: ti.types.ndarray(ndim=2),
-                fparams: ti.types.ndarray(ndim=1), iparams: ti.types.ndarray(ndim=1),
-                status: ti.types.ndarray(ndim=1), log_scalars: ti.types.ndarray(ndim=1),
-                log_u: ti.types.ndarray(ndim=1), log_lambda_hat: ti.types.ndarray(ndim=1),
-                inputs: ti.types.ndarray(ndim=1), obs: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                reward: ti.types.ndarray(ndim=1), done: ti.types.ndarray(dtype=ti.u8, ndim=1),
-                sensors: ti.types.ndarray(dtype=ti.i32, ndim=1), env_params: ti.types.ndarray(ndim=1)):
+        @ti.func
+        def chunk(floats: ti.template(), ints: ti.template(), arrays: ti.template()):
             # Parallel over groups, each thread running its group through every step of the chunk
             # (spread on the CPU: tisim.core.spread); one group runs serialised.
-            batch, n = u.shape[0], u.shape[1]
-            dx = 1.0 / (n - 1)
-            groups = (batch + lay.lanes - 1) // lay.lanes
+            params = read_params(floats, ints)
+            batch = arrays.state.u.shape[0]
+            groups = (batch + parts.layout.lanes - 1) // parts.layout.lanes
             if ti.static(serial):
                 ti.loop_config(serialize=True)
                 for g in range(groups):
-                    advance_group(lay, g, n, dx, fparams, iparams, u, lam, lambda_hat, kernels, phi, perturb, status,
-                                  log_scalars, log_u, log_lambda_hat, inputs, (obs, reward, done, sensors, env_params),
-                                  batch, groups, scheme, quadrature, mode)
+                    advance_group(parts, g, groups, params, arrays, batch)
             else:
                 spread = spread_factor(groups)
                 for task in range(groups * spread):
                     if task % spread == 0:
-                        advance_group(lay, task // spread, n, dx, fparams, iparams, u, lam, lambda_hat, kernels, phi,
-                                      perturb, status, log_scalars, log_u, log_lambda_hat, inputs,
-                                      (obs, reward, done, sensors, env_params), batch, groups, scheme, quadrature, mode)
+                        advance_group(parts, task // spread, groups, params, arrays, batch)
 
+        A1, A2 = ti.types.ndarray(ndim=1), ti.types.ndarray(ndim=2)
+        F32, U8, I32 = ti.types.ndarray(dtype=ti.f32, ndim=2), ti.types.ndarray(dtype=ti.u8, ndim=1), \
+            ti.types.ndarray(dtype=ti.i32, ndim=1)
+        if stores == 0 and not outputs:
+            @ti.kernel
+            def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, floats: A1,
+                    ints: I32, scalars: A1, log_u: A1, log_estimate: A1):
+                chunk(floats, ints, ti.static(ChunkArrays(
+                    StateArrays(u, coefficient, estimate, stopped, stopped_at, inputs),
+                    LogArrays(scalars, log_u, log_estimate))))
+        elif stores == 0:
+            @ti.kernel
+            def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, floats: A1,
+                    ints: I32, scalars: A1, log_u: A1, log_estimate: A1, obs: F32, reward: A1, done: U8,
+                    sensors: I32, env_params: A1):
+                chunk(floats, ints, ti.static(ChunkArrays(
+                    StateArrays(u, coefficient, estimate, stopped, stopped_at, inputs),
+                    LogArrays(scalars, log_u, log_estimate), None,
+                    EnvArrays(obs, reward, done, sensors, env_params))))
+        elif stores == 1 and not outputs:
+            @ti.kernel
+            def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, floats: A1,
+                    ints: I32, scalars: A1, log_u: A1, log_estimate: A1, kernels: A2):
+                chunk(floats, ints, ti.static(ChunkArrays(
+                    StateArrays(u, coefficient, estimate, stopped, stopped_at, inputs),
+                    LogArrays(scalars, log_u, log_estimate), StoredArrays(kernels))))
+        elif stores == 1:
+            @ti.kernel
+            def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, floats: A1,
+                    ints: I32, scalars: A1, log_u: A1, log_estimate: A1, kernels: A2, obs: F32, reward: A1,
+                    done: U8, sensors: I32, env_params: A1):
+                chunk(floats, ints, ti.static(ChunkArrays(
+                    StateArrays(u, coefficient, estimate, stopped, stopped_at, inputs),
+                    LogArrays(scalars, log_u, log_estimate), StoredArrays(kernels),
+                    EnvArrays(obs, reward, done, sensors, env_params))))
+        else:
+            @ti.kernel
+            def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, floats: A1,
+                    ints: I32, scalars: A1, log_u: A1, log_estimate: A1, kernels: A2, phi: A2, perturb: A2):
+                chunk(floats, ints, ti.static(ChunkArrays(
+                    StateArrays(u, coefficient, estimate, stopped, stopped_at, inputs),
+                    LogArrays(scalars, log_u, log_estimate), StoredArrays(kernels, phi, perturb))))
         return run
 
     return Variants(make, 2)
 
 
 class ChunkKernel:
-    """The chunk kernel for one (scheme, quadrature, kernel mode), called as
-    ``kernel(batch, u, lam, lambda_hat, kernels, phi, perturb, fparams, iparams, status, log_scalars,
-    log_u, log_lambda_hat, inputs[, obs, reward, done, sensors, env_params])`` (the last five for a
-    kernel built with ``outputs=True``: the environment's, :func:`tisim.loop.step.env_outputs`) (``kernels``, ``phi`` (B, N, N) and ``perturb`` (B, 2) are
-    read only by the modes that store or perturb a kernel; pass (1, 1, 1) / (1, 2) arrays
-    otherwise).  The lane fields and the compiled kernel are looked up at each call, so a field
-    grown for a larger loop in between is picked up.  ``layout``: "gpu" or "cpu" forces that
-    layout on any arch (the tests run CUDA's on the CPU); ``lanes`` forces the plants per group;
-    defaults: the arch's own (:func:`group_lanes`)."""
+    """The chunk kernel for one plant class's step parts (``plant``, :meth:`tisim.loop.plants.PlantClass.step`)
+    and one kernel source mode (:data:`tisim.loop.passes.BEHAVIOURS`), called as
+    ``kernel(batch, *arrays)`` with the arrays in the order of the :class:`~tisim.loop.step.StateArrays`
+    (u, coefficient, estimate, stopped, stopped_at, inputs), the parameters (floats, ints), the
+    :class:`~tisim.loop.step.LogArrays`, then the source's :class:`~tisim.loop.step.StoredArrays`
+    (none; the kernels (B, cells); or the kernels, phi and (eps, relative) (B, 2)) and, for a kernel
+    built with ``outputs=True``, the environment's :class:`~tisim.loop.step.EnvArrays`.  The lane
+    fields and the compiled kernel are looked up at each call, so a field grown for a larger loop in
+    between is picked up.  ``layout``: "gpu" or "cpu" forces that layout on any arch (the tests run
+    CUDA's on the CPU); ``lanes`` forces the plants per group; defaults: the arch's own
+    (:func:`group_lanes`)."""
 
-    def __init__(self, scheme: int, quadrature: int, mode: int, layout=None, lanes=None, outputs: bool = False) -> None:
+    def __init__(self, plant, components: int, mode: str, layout=None, lanes=None, outputs: bool = False) -> None:
         if layout not in (None, "cpu", "gpu"):
             raise ValueError(f"layout must be 'cpu', 'gpu' or None, got {layout!r}")
-        if not 0 <= mode < len(KERNEL_MODES):
-            raise ValueError(f"mode must be one of {list(range(len(KERNEL_MODES)))}, got {mode!r}")
-        self.scheme, self.quadrature, self.mode, self.layout, self.lanes = scheme, quadrature, mode, layout, lanes
+        if mode not in BEHAVIOURS:
+            raise ValueError(f"mode must be one of {list(BEHAVIOURS)}, got {mode!r}")
+        self.plant, self.components, self.mode, self.layout, self.lanes = plant, components, mode, layout, lanes
+        self.source = BEHAVIOURS[mode]
         self.outputs = bool(outputs)
 
-    def __call__(self, batch, u, lam, lambda_hat, kernels, phi, perturb, fparams, iparams, status, log_scalars,
-                 log_u, log_lambda_hat, inputs, *outputs) -> None:
+    def __call__(self, batch, cells, *arrays) -> None:
         runtime = backend.ensure_initialized()
         gpu = runtime.arch == "cuda" if self.layout is None else self.layout == "gpu"
         width = self.lanes or group_lanes(runtime.precision, "cuda" if gpu else "cpu", batch)
         groups = -(-batch // width)
-        n = u.shape[1]
-        field, capacity = lane_field("nodes", runtime.precision, width, groups * n, _C, gpu)
+        n = arrays[0].shape[1]
+        field, capacity = lane_field("nodes", runtime.precision, width, groups * n, self.components, gpu)
         stored, kernel_capacity = None, 0
-        if self.mode in _STORING:
-            if kernels.shape != (batch, n, n):
-                raise ValueError(f"a stored-kernel mode needs kernels of shape {(batch, n, n)}, got {kernels.shape}")
-            components = 2 if self.mode == PERTURBED else 1
-            stored, kernel_capacity = lane_field("kernels", runtime.precision, width, groups * n * n, components, gpu)
-        key = (backend.generation(), self.scheme, self.quadrature, self.mode, runtime.precision, width, gpu, capacity,
+        stores = self.source.stores
+        if stores:
+            stored, kernel_capacity = lane_field("kernels", runtime.precision, width, groups * cells, stores, gpu)
+        key = (backend.generation(), id(self.plant), self.mode, runtime.precision, width, gpu, capacity,
                kernel_capacity, self.outputs)
         kernel = _KERNELS.get(key)
         if kernel is None:
-            lay = GroupLayout(field, stored, width, runtime.precision, gpu, self.outputs)
-            kernel = _KERNELS[key] = _make_kernel(self.scheme, self.quadrature, self.mode, lay)
-        if self.outputs != bool(outputs):
-            raise ValueError("a kernel built with outputs=True takes (obs, reward, done, sensors, env_params), and only it")
-        kernel(groups, u, lam, lambda_hat, kernels, phi, perturb, fparams, iparams, status, log_scalars, log_u,
-               log_lambda_hat, inputs, *(outputs or _NO_OUTPUTS))
-
-
-_NO_OUTPUTS = (np.zeros((1, 1), np.float32), np.zeros(1), np.zeros(1, np.uint8), np.zeros(1, np.int32), np.zeros(3))
-_STORING = tuple(KERNEL_MODES.index(name) for name in ("periodic", "read", "perturbed"))
+            layout = GroupLayout(field, stored, width, runtime.precision, gpu, self.outputs)
+            kernel = _KERNELS[key] = (_make_kernel(Parts(layout, self.plant, self.source), stores, self.outputs),
+                                      self.plant)
+        kernel[0](groups, *arrays)

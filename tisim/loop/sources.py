@@ -8,7 +8,7 @@
     Perturbed(source, eps, shape)   an FdSweep's kernel, perturbed after every sweep (the margin experiment)
 
 Each source answers what the step and the run need: the step's compile-time kernel mode
-(:data:`tisim.loop.step.KERNEL_MODES`), whether the estimate adapts and the controller acts, the
+(:data:`tisim.loop.passes.BEHAVIOURS`), whether the estimate adapts and the controller acts, the
 refresh period, what it stores per plant (the memory estimate), the kernels it would use for
 given estimates (the reference error, the recordings), and the host's part (solving a fixed
 kernel at a reset, calling a supplied function).  :func:`source_of` is the one place the
@@ -23,9 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.kernel import launch_solve, solve_kernel
 from ..errors import InputError
-from .step import ABSENT, PERIODIC, PERTURBED, READ, SWEPT
 
 __all__ = ["BACKENDS", "KernelSource", "FdSweep", "Fixed", "Supplied", "Open", "Perturbed", "Perturbation",
            "source_of", "stored_memory_per_plant"]
@@ -41,17 +39,18 @@ def _period(every) -> int:
     return int(every)
 
 
-def stored_memory_per_plant(nx: int, components: int, itemsize: int = 8) -> int:
-    """Bytes a stored kernel takes per plant: the host's (N, N) arrays and the lane field's cells,
-    ``components`` of each (1: the kernel; 2: and a perturbed loop's phi), plus eps and the flag."""
-    return components * 2 * nx * nx * itemsize + (2 * itemsize if components == 2 else 0)
+def stored_memory_per_plant(cells: int, components: int, itemsize: int = 8) -> int:
+    """Bytes a stored kernel takes per plant: the host's arrays and the lane field's cells (``cells``
+    values each: N^2 for a kernel on the triangle, N for one of one variable), ``components`` of each
+    (1: the kernel; 2: and a perturbed loop's phi), plus eps and the flag."""
+    return components * 2 * cells * itemsize + (2 * itemsize if components == 2 else 0)
 
 
 class KernelSource:
     """What every source answers (the defaults: a source that stores nothing and has no host part)."""
 
     name = ""  #: the scenario's kernel.backend name
-    mode = SWEPT  #: the step's compile-time kernel mode
+    mode = "swept"  #: the step's compile-time kernel mode (:data:`tisim.loop.passes.BEHAVIOURS`)
     every = 1  #: steps between kernel updates
     adapts = True  #: the update law runs (lambda_hat changes)
     controls = True  #: the control law runs (U from k(1, .))
@@ -62,17 +61,17 @@ class KernelSource:
     def stored(self) -> bool:
         return self.components > 0
 
-    def memory_per_plant(self, nx: int, itemsize: int = 8) -> int:
-        """Bytes of stored kernels per plant (0 for a source that stores none)."""
-        return stored_memory_per_plant(nx, self.components, itemsize) if self.components else 0
+    def memory_per_plant(self, cells: int, itemsize: int = 8) -> int:
+        """Bytes of stored kernels per plant of ``cells`` values (0 for a source that stores none)."""
+        return stored_memory_per_plant(cells, self.components, itemsize) if self.components else 0
 
     def initial_lambda_hat(self, lambda_hat0: np.ndarray, lam: np.ndarray) -> np.ndarray:
         """The estimate a (re)started plant runs with."""
         return lambda_hat0
 
     def kernels(self, loop, lambda_hat: np.ndarray, plants: np.ndarray) -> np.ndarray:
-        """The kernels (len(plants), N, N) this source uses when the estimates of ``plants`` are ``lambda_hat``."""
-        return solve_kernel(lambda_hat, loop.scheme)
+        """The kernels (len(plants), *kernel_shape) this source uses when the estimates of ``plants`` are ``lambda_hat``."""
+        return loop.plant.solve(lambda_hat, loop.scheme)
 
     def prepare(self, loop, run, plants: np.ndarray, step: int) -> None:
         """The stored kernels of the (re)started ``plants`` at ``step``, where the step would not make them."""
@@ -80,21 +79,21 @@ class KernelSource:
     def refresh(self, loop, run, step: int) -> None:
         """The host's kernel update at ``step`` (sources with :attr:`refreshes_on_host`)."""
 
-    def check(self, batch: int, nx: int) -> None:
-        """Refuse a source that does not fit B plants on N nodes."""
+    def check(self, batch: int, nx: int, kernel_shape: tuple = ()) -> None:
+        """Refuse a source that does not fit B plants on N nodes with kernels of ``kernel_shape`` each."""
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(every={self.every})"
 
 
 def _solve_into(loop, run, plants: np.ndarray, step: int) -> None:
-    """The FD kernels of the plants' current estimates into the run's stored kernels; a plant whose
-    kernel overflows is stopped and flagged (kernel_failed)."""
+    """The class's solver's kernels of the plants' current estimates into the run's stored kernels; a
+    plant whose kernel overflows is stopped and flagged (kernel_failed)."""
     if not plants.size:
         return
-    run.kernels[plants] = launch_solve(np.ascontiguousarray(run.lambda_hat[plants]), loop.scheme_id, check=False)
+    run.kernels[plants] = loop.plant.solve_fast(np.ascontiguousarray(run.lambda_hat[plants]), loop.scheme_id)
     bad = np.zeros(run.batch, dtype=bool)
-    bad[plants] = ~np.isfinite(run.kernels[plants, -1, :]).all(axis=1)
+    bad[plants] = ~np.isfinite(run.kernels[plants].reshape(len(plants), -1)).all(axis=1)
     run.stop_failed(bad, step, loop.source.name)
 
 
@@ -107,8 +106,8 @@ class FdSweep(KernelSource):
 
     def __init__(self, every: int = 1, *, store: bool = False) -> None:
         self.every = _period(every)
-        self.mode = PERIODIC if store or self.every > 1 else SWEPT
-        self.components = 1 if self.mode == PERIODIC else 0
+        self.mode = "periodic" if store or self.every > 1 else "swept"
+        self.components = 1 if self.mode == "periodic" else 0
 
     def prepare(self, loop, run, plants, step):
         if self.components and step % self.every:  # mid-period: the step reads before it sweeps again
@@ -119,7 +118,7 @@ class Fixed(KernelSource):
     """One kernel per plant, solved once (and at each reset): ``"frozen"``, the kernel of
     lambda_hat(0), no adaptation; ``"exact"``, the kernel of the true lambda (lambda_hat = lambda)."""
 
-    mode = READ
+    mode = "read"
     adapts = False
     components = 1
 
@@ -132,7 +131,7 @@ class Fixed(KernelSource):
         return lam if self.name == "exact" else lambda_hat0
 
     def kernels(self, loop, lambda_hat, plants):
-        return solve_kernel((loop.lam if self.name == "exact" else loop.lambda_hat0)[plants], loop.scheme)
+        return loop.plant.solve((loop.lam if self.name == "exact" else loop.lambda_hat0)[plants], loop.scheme)
 
     def prepare(self, loop, run, plants, step):
         _solve_into(loop, run, plants, step)
@@ -150,7 +149,7 @@ class Supplied(KernelSource):
     the model was trained on; a plant whose estimate leaves it at a refresh is flagged (out_of_range)."""
 
     name = "neural"
-    mode = READ
+    mode = "read"
     components = 1
     refreshes_on_host = True
 
@@ -158,6 +157,7 @@ class Supplied(KernelSource):
         if not callable(fn):
             raise InputError("backend 'neural' needs kernel_function (lambda_hat (B, N) -> kernels (B, N, N))")
         self.fn, self.every = fn, _period(every)
+        self.kernel_shape: tuple = ()  # set by check(): (N, N) or (N,)
         self.lambda_hat_range = None
         if lambda_hat_range is not None:
             low, high = (np.asarray(v, dtype=np.float64) for v in lambda_hat_range)
@@ -165,7 +165,8 @@ class Supplied(KernelSource):
                 raise InputError("lambda_hat_range must be finite (low, high) with low <= high")
             self.lambda_hat_range = (low, high)
 
-    def check(self, batch, nx):
+    def check(self, batch, nx, kernel_shape=()):
+        self.kernel_shape = tuple(kernel_shape) or (nx, nx)
         if self.lambda_hat_range is not None:
             self.lambda_hat_range = tuple(np.broadcast_to(v, (nx,)) for v in self.lambda_hat_range)
 
@@ -176,7 +177,7 @@ class Supplied(KernelSource):
             writer(lambda_hat, out)
             return out
         kernels = np.asarray(self.fn(lambda_hat))
-        expected = (lambda_hat.shape[0], lambda_hat.shape[1], lambda_hat.shape[1])
+        expected = (lambda_hat.shape[0], *self.kernel_shape)
         if kernels.shape != expected:
             raise ValueError(f"kernel_function returned shape {kernels.shape}, expected {expected}")
         if out is not None:
@@ -208,12 +209,12 @@ class Open(KernelSource):
     """No kernel: U = 0 plus the boundary input (the step runs FTCS only)."""
 
     name = "open"
-    mode = ABSENT
+    mode = "absent"
     adapts = False
     controls = False
 
     def kernels(self, loop, lambda_hat, plants):
-        return np.zeros((len(plants), loop.grid.nx, loop.grid.nx))
+        return np.zeros((len(plants), *loop.plant.kernel_shape(loop.grid.nx)))
 
     def __repr__(self) -> str:
         return "Open()"
@@ -239,7 +240,7 @@ class Perturbed(KernelSource):
     it, so eps = 0 gives the fd loop's bits."""
 
     name = "fd"
-    mode = PERTURBED
+    mode = "perturbed"
     components = 2
 
     def __init__(self, source: KernelSource, eps, shape=None, relative=None) -> None:
@@ -252,12 +253,13 @@ class Perturbed(KernelSource):
         if not np.isfinite(self.eps).all():
             raise InputError("perturbation.eps must be finite")
 
-    def check(self, batch, nx):
+    def check(self, batch, nx, kernel_shape=()):
+        kernel_shape = tuple(kernel_shape) or (nx, nx)
         self.eps = np.broadcast_to(self.eps, (batch,)).copy()
         self.relative = np.broadcast_to(self.relative, (batch,)).copy()
         if self.shape is not None:
-            if self.shape.shape != (batch, nx, nx) or not np.isfinite(self.shape).all():
-                raise InputError(f"perturbation.fields must be finite with shape {(batch, nx, nx)},"
+            if self.shape.shape != (batch, *kernel_shape) or not np.isfinite(self.shape).all():
+                raise InputError(f"perturbation.fields must be finite with shape {(batch, *kernel_shape)},"
                                  f" got {self.shape.shape}")
         elif not self.relative.all():
             raise InputError("perturbation.fields is needed where relative is false")
@@ -267,12 +269,15 @@ class Perturbed(KernelSource):
         return Perturbation(eps=self.eps, relative=self.relative, fields=self.shape)
 
     def kernels(self, loop, lambda_hat, plants):
-        k = solve_kernel(lambda_hat, loop.scheme)
-        sup = np.abs(np.tril(k)).max(axis=(1, 2), keepdims=True)
-        eps, relative = self.eps[plants, None, None], self.relative[plants, None, None]
+        mask = loop.plant.cell_mask(loop.grid.nx)  # the cells the step reads (the triangle, or every node)
+        k = loop.plant.solve(lambda_hat, loop.scheme) * mask
+        axes = tuple(range(1, k.ndim))
+        index = (slice(None),) + (None,) * (k.ndim - 1)
+        sup = np.abs(k).max(axis=axes, keepdims=True)
+        eps, relative = self.eps[plants][index], self.relative[plants][index]
         phi = k / np.where(sup > 0, sup, 1.0) if self.shape is None else \
-            np.where(relative, k / np.where(sup > 0, sup, 1.0), np.tril(self.shape[plants]))
-        return np.tril(k + eps * sup * phi)
+            np.where(relative, k / np.where(sup > 0, sup, 1.0), self.shape[plants] * mask)
+        return (k + eps * sup * phi) * mask
 
     def prepare(self, loop, run, plants, step):
         if step % self.every:  # mid-period: the unperturbed kernel until the next sweep

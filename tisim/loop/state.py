@@ -11,24 +11,48 @@ import numpy as np
 from ..core import checks
 from .group import ChunkKernel, field_memory_per_plant
 from .sources import warn_failed
-from .step import FLOAT_PARAMS, INT_PARAMS, SCALARS
+from .step import FLOAT_FIELDS, INT_FIELDS, SCALARS
 
 if TYPE_CHECKING:
     from .closed_loop import ClosedLoop
 
-__all__ = ["LoopLogs", "RunState", "LoopState", "loop_memory_per_plant"]
+__all__ = ["LoopLogs", "RunState", "LoopState", "StepParameters", "loop_memory_per_plant"]
 
 
-def loop_memory_per_plant(nx: int, log_entries: int, *, stored: bool = False, field_fraction: float = 1.0,
-                          itemsize: int = 8, stored_bytes: int | None = None) -> int:
-    """Bytes one plant needs in the loop: state and copies (4N), its lane-field share, the stored
-    kernels (``stored_bytes``, from the source's :meth:`~tisim.loop.sources.KernelSource.memory_per_plant`;
-    ``stored=True`` alone counts one kernel) and its logs (the SCALARS per entry, plus u and
-    lambda_hat for the field plants)."""
+def loop_memory_per_plant(nx: int, log_entries: int, *, components: int = 8, stored: bool = False,
+                          field_fraction: float = 1.0, itemsize: int = 8, stored_bytes: int | None = None) -> int:
+    """Bytes one plant needs in the loop: state and copies (4N), its lane-field share (``components``
+    vectors a node: the plant class's), the stored kernels (``stored_bytes``, from the source's
+    :meth:`~tisim.loop.sources.KernelSource.memory_per_plant`; ``stored=True`` alone counts one
+    N x N kernel) and its logs (the SCALARS per entry, plus u and the estimate for the field plants)."""
     if stored_bytes is None:
         stored_bytes = 2 * nx * nx * itemsize if stored else 0
     logs = log_entries * (len(SCALARS) + 2 * nx * field_fraction)
-    return int(itemsize * (4 * nx + logs) + field_memory_per_plant(nx, itemsize=itemsize) + stored_bytes)
+    return int(itemsize * (4 * nx + logs) + field_memory_per_plant(nx, components, itemsize=itemsize) + stored_bytes)
+
+
+class StepParameters:
+    """The step's scalars by name (:data:`tisim.loop.step.FLOAT_FIELDS` and ``INT_FIELDS``), kept in the
+    two arrays the chunk kernel reads (``floats`` in the run's precision, ``ints`` int32)."""
+
+    def __init__(self, dtype, **values) -> None:
+        self.floats = np.zeros(len(FLOAT_FIELDS), dtype=dtype)
+        self.ints = np.zeros(len(INT_FIELDS), dtype=np.int32)
+        self.set(**values)
+
+    def set(self, **values) -> None:
+        for name, value in values.items():
+            if name in FLOAT_FIELDS:
+                self.floats[FLOAT_FIELDS.index(name)] = value
+            elif name in INT_FIELDS:
+                self.ints[INT_FIELDS.index(name)] = value
+            else:
+                raise KeyError(f"no step parameter {name!r}; expected one of {FLOAT_FIELDS + INT_FIELDS}")
+
+    def __getitem__(self, name: str):
+        if name in FLOAT_FIELDS:
+            return self.floats[FLOAT_FIELDS.index(name)]
+        return self.ints[INT_FIELDS.index(name)]
 
 
 @dataclass
@@ -60,62 +84,69 @@ class RunState:
 
     def __init__(self, loop: ClosedLoop, steps: int, *, layout: str | None = None, lanes: int | None = None,
                  outputs: bool = False) -> None:
-        batch, n, dtype, source = loop.batch, loop.grid.nx, loop.dtype, loop.source
+        batch, n, dtype, source, plant = loop.batch, loop.grid.nx, loop.dtype, loop.source, loop.plant
         self.batch, self.nx, self.field_plants, self.log_every = batch, n, loop.field_plants, loop.log_every
         self.entries = steps // loop.log_every + 1
         self.u = loop.u0.copy()
         self.lambda_hat = np.array(source.initial_lambda_hat(loop.lambda_hat0, loop.lam), dtype=dtype)  # a copy
         self.lam = loop.lam
-        shape = (batch, n, n) if source.stored else (1, 1, 1)
-        self.kernels = np.zeros(shape, dtype=dtype)
-        perturbed = source.components == 2
-        self.phi = np.zeros(shape if perturbed else (1, 1, 1), dtype=dtype)
-        self.perturb = np.zeros((batch if perturbed else 1, 2), dtype=dtype)
-        if perturbed:  # eps, the relative flag, phi per plant
+        self.cells = plant.cells(n)
+        # the stored kernels (B, *kernel_shape) of a storing source, and phi and (eps, relative) of a perturbed one
+        self.kernels = np.zeros((batch, *plant.kernel_shape(n)), dtype=dtype) if source.stored else None
+        self.phi = self.perturb = None
+        if source.components == 2:
+            self.phi = np.zeros_like(self.kernels)
+            self.perturb = np.zeros((batch, 2), dtype=dtype)
             self.perturb[:, 0], self.perturb[:, 1] = source.eps, source.relative
             if source.shape is not None:
                 self.phi[:] = source.shape
         self.log_scalars = np.full(self.entries * batch * len(SCALARS), np.nan, dtype=dtype)
         self.log_u = np.full(max(self.entries * loop.field_plants * n, 1), np.nan, dtype=dtype)
         self.log_lambda_hat = np.full_like(self.log_u, np.nan)
-        self.status = np.zeros(2 * batch, dtype=np.int32)  # (stopped, step) per plant
-        self.inputs = np.zeros(batch, dtype=dtype)  # boundary input per plant (used when iparams' inputs = 1)
+        self.stopped_flags = np.zeros(batch, dtype=np.int32)  # 1: the plant stopped
+        self.stopped_at = np.zeros(batch, dtype=np.int32)  # the step it stopped at
+        self.inputs = np.zeros(batch, dtype=dtype)  # boundary input per plant (used when the inputs flag is set)
         self.kernel_failed = np.zeros(batch, dtype=bool)
         self.out_of_range_step = np.full(batch, -1, dtype=np.int64)
         bar = loop.lambda_bar if loop.lambda_bar is not None else np.finfo(dtype).max  # no projection
-        floats = {"dt": loop.grid.dt, "gain": loop.gain, "lambda_bar": bar, "divergence_bound": loop.divergence_bound}
-        self.fparams = np.array([floats[name] for name in FLOAT_PARAMS], dtype=dtype)
-        ints = {"log_every": loop.log_every, "adapt": int(source.adapts), "control": int(source.controls),
-                "field_plants": loop.field_plants, "update_every": source.every}
-        self.iparams = np.array([ints.get(name, 0) for name in INT_PARAMS], dtype=np.int32)
-        self.kernel = ChunkKernel(loop.scheme_id, loop.quadrature_id, source.mode, layout=layout, lanes=lanes,
+        self.params = StepParameters(dtype, dt=loop.grid.dt, gain=loop.gain, estimate_bound=bar,
+                                     divergence_bound=loop.divergence_bound, log_every=loop.log_every,
+                                     adapt=int(source.adapts), control=int(source.controls),
+                                     field_plants=loop.field_plants, update_every=source.every, logging=1)
+        self.kernel = ChunkKernel(loop.step_parts, plant.components, source.mode, layout=layout, lanes=lanes,
                                   outputs=outputs)
+        stored = () if self.kernels is None else (self.kernels.reshape(batch, -1),)
+        if self.phi is not None:
+            stored += (self.phi.reshape(batch, -1), self.perturb)
+        self._arrays = (self.u, self.lam, self.lambda_hat, self.stopped_flags, self.stopped_at, self.inputs,
+                        self.params.floats, self.params.ints, self.log_scalars, self.log_u, self.log_lambda_hat,
+                        *stored)
 
     @property
     def stopped(self) -> np.ndarray:
         """(B,) bool: the stopped plants (diverged or kernel failed)."""
-        return self.status[0::2] == 1
+        return self.stopped_flags == 1
 
     def set_chunk(self, n0: int, n1: int, *, final: bool) -> None:
-        for name, value in (("n0", n0), ("n1", n1), ("final", int(final))):
-            self.iparams[INT_PARAMS.index(name)] = value
+        self.params.set(n0=n0, n1=n1, final=int(final))
 
     def launch(self, lam: np.ndarray | None = None, outputs: tuple = ()) -> None:
         """One launch of the chunk kernel over the steps :meth:`set_chunk` set (``lam``: the true
-        lambda, default the loop's; ``outputs``: the environment's arrays, for a state built with them)."""
-        self.kernel(self.batch, self.u, self.lam if lam is None else lam, self.lambda_hat, self.kernels, self.phi,
-                    self.perturb, self.fparams, self.iparams, self.status, self.log_scalars, self.log_u,
-                    self.log_lambda_hat, self.inputs, *outputs)
+        coefficient, default the loop's; ``outputs``: the environment's arrays, for a state built with them)."""
+        arrays = self._arrays if lam is None else (self._arrays[0], lam, *self._arrays[2:])
+        if self.kernel.outputs != bool(outputs):
+            raise ValueError("a kernel built with outputs=True takes (obs, reward, done, sensors, env_params), and only it")
+        self.kernel(self.batch, self.cells, *arrays, *outputs)
 
     def stop_failed(self, bad: np.ndarray, step: int, name: str) -> None:
         """Stop and flag the plants ``bad`` whose kernel is not finite; the others go on."""
         if not bad.any():
             return
         plants = np.flatnonzero(bad)
-        self.status[2 * plants] = 1
-        self.status[2 * plants + 1] = step
+        self.stopped_flags[plants] = 1
+        self.stopped_at[plants] = step
         self.kernel_failed[plants] = True
-        if self.kernels.shape[0] == self.batch:
+        if self.kernels is not None:
             self.kernels[plants] = 0.0  # finite, unused: the kernel skips stopped plants
         warn_failed(name, plants, step)
 
@@ -128,11 +159,11 @@ class RunState:
             u=self.log_u[:fields].reshape(entries, self.field_plants, self.nx),
             lambda_hat=self.log_lambda_hat[:fields].reshape(entries, self.field_plants, self.nx),
             diverged=stopped & ~self.kernel_failed,
-            diverged_time=np.where(stopped & ~self.kernel_failed, self.status[1::2] * dt, np.nan),
+            diverged_time=np.where(stopped & ~self.kernel_failed, self.stopped_at * dt, np.nan),
             final_u=self.u,
             final_lambda_hat=self.lambda_hat,
             kernel_failed=self.kernel_failed,
-            kernel_failed_time=np.where(self.kernel_failed, self.status[1::2] * dt, np.nan),
+            kernel_failed_time=np.where(self.kernel_failed, self.stopped_at * dt, np.nan),
             out_of_range=self.out_of_range_step >= 0,
             out_of_range_time=np.where(self.out_of_range_step >= 0, self.out_of_range_step * dt, np.nan),
         )
@@ -158,8 +189,7 @@ class LoopState:
     def __init__(self, loop: ClosedLoop, **layout) -> None:
         self.loop = loop
         self._run = run = RunState(loop, 0, **layout)
-        for name in ("no_logs", "inputs"):
-            run.iparams[INT_PARAMS.index(name)] = 1
+        run.params.set(logging=0, inputs=1)
         self.u, self.lambda_hat, self.inputs = run.u, run.lambda_hat, run.inputs
         self.lam = loop.lam.copy()
         self.step = 0
@@ -210,8 +240,8 @@ class LoopState:
             self.lam[plants] = values
         self.u[plants] = loop.u0[plants]
         self.lambda_hat[plants] = source.initial_lambda_hat(loop.lambda_hat0[plants], self.lam[plants])
-        run.status[2 * plants] = 0
-        run.status[2 * plants + 1] = 0
+        run.stopped_flags[plants] = 0
+        run.stopped_at[plants] = 0
         run.kernel_failed[plants] = False
         source.prepare(loop, run, plants, self.step)
         self._refresh = self._refresh or source.refreshes_on_host
