@@ -1,4 +1,5 @@
-"""tisim: adaptive boundary control of reaction-diffusion PDEs with neural-operator gain kernels.
+"""tisim: adaptive boundary control of PDEs with neural-operator gain kernels, for two plant classes:
+reaction-diffusion (u_t = u_xx + lambda(x) u) and transport with recirculation (u_t = u_x + beta(x) u(0, t)).
 
 Numerics run in Taichi; :func:`init` picks the backend (nothing starts Taichi at import).
 """
@@ -16,7 +17,9 @@ from .core.grid import Grid, max_stable_dt  # noqa: E402
 from .core.kernel import SCHEMES, solve_kernel, solve_kernel_boundary  # noqa: E402
 from .core.plant import PlantStepper  # noqa: E402
 from .core.transforms import QUADRATURES, adjoint_integral, backstepping_transform  # noqa: E402
+from .core.transport import solve_transport_kernel  # noqa: E402
 from .loop.closed_loop import BACKENDS, ClosedLoop  # noqa: E402
+from .loop.plants import PLANT_NAMES  # noqa: E402
 from .loop.simulate import SimulationResult, simulate  # noqa: E402
 from .testing import validation  # noqa: E402
 
@@ -26,6 +29,8 @@ __all__ = [
     "max_stable_dt",
     "solve_kernel",
     "solve_kernel_boundary",
+    "solve_transport_kernel",
+    "PLANT_NAMES",
     "SCHEMES",
     "QUADRATURES",
     "PlantStepper",

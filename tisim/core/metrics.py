@@ -19,3 +19,11 @@ def triangle_rel_l2(k: np.ndarray, k_ref: np.ndarray) -> np.ndarray:
     ref = np.where(mask, k_ref, 0.0)
     return np.sqrt((diff**2).sum(axis=(-2, -1)) / (ref**2).sum(axis=(-2, -1)))
 
+
+
+def rel_l2(k: np.ndarray, k_ref: np.ndarray) -> np.ndarray:
+    """Per-sample relative L2 error of kernels of one variable, shape (..., N) -> (...)."""
+    k, k_ref = np.asarray(k, dtype=np.float64), np.asarray(k_ref, dtype=np.float64)
+    num = np.sqrt(((k - k_ref) ** 2).sum(axis=-1))
+    den = np.sqrt((k_ref**2).sum(axis=-1))
+    return num / np.where(den > 0, den, 1.0)

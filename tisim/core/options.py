@@ -169,6 +169,7 @@ SCENARIO: dict[str, Option] = {o.key: o for o in [
     Option("grid.dt", "float", 0.0, low_open=True),
     Option("grid.t_end", "float", 0.0, low_open=True),
     Option("plant.plants", "int", 1, INT32_MAX, feeds=_KERNEL_I32),
+    Option("plant.pde", "choice"),
     Option("plant.seed", "int", 0, INT64_MAX, feeds="seeds are kept as 64-bit integers"),
     Option("plant.g_range", "range", none_ok=True, applies=_family("chebyshev"),
            when="plant.lambda.family = 'chebyshev'"),

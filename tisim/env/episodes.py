@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core import families
+from ..loop.simulate import draw_plant
 
 __all__ = ["episode_stream", "draw_lambda", "episode_lambdas"]
 
@@ -24,20 +24,9 @@ def episode_stream(seed: int, slot: int, episode: int) -> np.random.Generator:
 
 
 def draw_lambda(config: dict, rng: np.random.Generator) -> np.ndarray:
-    """One plant's true lambda (N,) from a resolved scenario's family and ranges, drawn from ``rng``
-    (the same draws, in the same order, as :func:`tisim.loop.simulate.build_plants`)."""
-    nx, plant = config["grid"]["nx"], config["plant"]
-    spec, family = plant["lambda"], plant["lambda"]["family"]
-    if family == "chebyshev":
-        g = families.uniform(rng, *plant["g_range"], 1)[0] if plant["g_range"] is not None else spec.get("g", 9.0)
-        return families.chebyshev(nx, g, amplitude=spec.get("amplitude", 25.0), offset=spec.get("offset", 25.0))
-    if family == "constant":
-        c = families.uniform(rng, *plant["c_range"], 1)[0] if plant["c_range"] is not None else spec.get("c", 25.0)
-        return families.constant(nx, c)
-    if family == "random_smooth":
-        options = {k: spec[k] for k in ("modes", "bound", "mean", "decay") if k in spec}
-        return families.random_smooth(rng, nx, 1, **options)[0]
-    return np.asarray(spec["values"], dtype=np.float64)
+    """One plant's true coefficient (N,) drawn from ``rng``: :func:`tisim.loop.simulate.draw_plant`
+    (the one plant-drawing function, so a first episode *is* simulate's plant)."""
+    return draw_plant(config, rng)[0]
 
 
 def episode_lambdas(config: dict, seeds: np.ndarray, slots: np.ndarray, episodes: np.ndarray) -> np.ndarray:

@@ -7,7 +7,6 @@ step of the chunk) and compiles one per (plant class and its scheme and quadratu
 lanes, layout): :class:`ChunkKernel`.
 """
 
-import numpy as np
 import taichi as ti
 
 from ..core import backend
@@ -25,6 +24,7 @@ from .step import (
     StoredArrays,
     advance_group,
     read_params,
+    step_params,
 )
 
 __all__ = ["ChunkKernel", "group_lanes", "lane_field", "field_memory_per_plant"]
@@ -97,12 +97,14 @@ def _make_kernel(parts: Parts, stores: int, outputs: bool) -> Variants:
     """The chunk kernel of ``parts`` (serial for a single group on the CPU, else parallel over groups),
     taking the arrays its source and the environment need and no others."""
 
+    kind = step_params()
+
     def make(serial: bool):
         @ti.func
         def chunk(floats: ti.template(), ints: ti.template(), arrays: ti.template()):
             # Parallel over groups, each thread running its group through every step of the chunk
             # (spread on the CPU: tisim.core.spread); one group runs serialised.
-            params = read_params(floats, ints)
+            params = read_params(kind, floats, ints)
             batch = arrays.state.u.shape[0]
             groups = (batch + parts.layout.lanes - 1) // parts.layout.lanes
             if ti.static(serial):

@@ -121,12 +121,7 @@ class Perturbed(_Behaviour):
 class Absent(_Behaviour):
     """No kernel: U = 0 plus the boundary input."""
 
-    kernel = False
-
-    @ti.func
-    def kernel_pass(self, layout: ti.template(), plant: ti.template(), at, n, dx, step, every, transforms, eps,
-                    relative):
-        return 0, layout.vec(0.0), layout.vec(0.0)
+    kernel = False  #: the step skips the kernel pass and the update law
 
 
 #: The behaviours by mode name (a source's ``mode``); one instance each (compile-time constants).

@@ -21,6 +21,8 @@ class PlantClass:
     default_scheme = ""
     default_quadrature = ""
     components = 0  #: lane vectors per node (the lane field's width)
+    #: the scenario's defaults for this class (sections of keys), under the user's values
+    scenario_defaults: dict = {}
 
     def kernel_shape(self, nx: int) -> tuple[int, ...]:
         """One plant's kernel: (N, N) on the triangle, or (N,) for a kernel of one variable."""

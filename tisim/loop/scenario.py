@@ -8,7 +8,9 @@ Schema (every key optional; the defaults are the seed's values)::
     t_end = 0.5         # final time, a whole number of steps
 
     [plant]
+    pde = "reaction_diffusion"  # the plant class: reaction_diffusion | transport (its defaults below)
     lambda = { family = "chebyshev", g = 9.0, amplitude = 25.0, offset = 25.0 }
+                        # the plant's coefficient: lambda(x) (reaction-diffusion) or beta(x) (transport)
                         # family "chebyshev" (g, amplitude, offset), "constant" (c),
                         # "random_smooth" (modes, bound, mean, decay) or "array" (values = [...])
     u0 = 20.0           # initial state: a number or a list of nx values
@@ -24,8 +26,8 @@ Schema (every key optional; the defaults are the seed's values)::
 
     [kernel]
     backend = "fd"      # fd | frozen | exact | open | neural
-    scheme = "second_order"   # second_order | seed
-    quadrature = "trapezoid"  # trapezoid | seed
+    scheme = "second_order"   # reaction_diffusion: second_order | seed; transport: trapezoid | first_order
+    quadrature = "trapezoid"  # reaction_diffusion: trapezoid | seed; transport: trapezoid | first_order
     update_every = 1    # steps between kernel updates (fd, neural)
     model = "models/seed"     # neural: the model directory
     reference = false   # also compute the FD kernel at log times and log the kernel error
@@ -35,8 +37,13 @@ Schema (every key optional; the defaults are the seed's values)::
     field_plants = 64   # plants whose u and lambda_hat fields are logged (default min(plants, 64))
     divergence_bound = 1e8    # max |u| above which a plant is stopped and flagged
 
-Built-in scenarios: ``seed`` (docs/math.md, section 4: seed scheme and sums, T = 0.5) and
-``seed-T1`` (the same to T = 1).
+With ``pde = "transport"`` the defaults are the transport benchmark's (:data:`CLASS_DEFAULTS`, from
+the class: nx = 101, dt = 5e-4, t_end = 30, beta = 5 cos(3 arccos x), u0 = 1, beta_hat0 = 1, gain 1,
+lambda_bar 10, the trapezoid rule and quadrature); a key the user sets wins over them.
+
+Built-in scenarios: ``seed`` (docs/math.md, section 4: seed scheme and sums, T = 0.5), ``seed-T1``
+(the same to T = 1), ``transport`` (the adaptive transport benchmark, docs/math.md, section 7) and
+``transport-gym`` (PDEControlGym's TransportPDE1D plant with the exact kernel).
 """
 
 from __future__ import annotations
@@ -50,12 +57,11 @@ import numpy as np
 import tomllib
 
 from ..core.grid import Grid
-from ..core.kernel import SCHEMES
 from ..core.options import SCENARIO, check_steps
 from ..core.paths import Kind, classify
-from ..core.transforms import QUADRATURES
 from ..errors import InputError
 from .closed_loop import BACKENDS
+from .plants import DEFAULT_PLANT, PLANT_NAMES, plant_class
 
 __all__ = ["DEFAULTS", "BUILTIN", "load_scenario", "resolve", "parse_assignment", "steps_of", "ScenarioError"]
 
@@ -70,6 +76,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "lambda": {"family": "chebyshev", "g": 9.0, "amplitude": 25.0, "offset": 25.0},
         "u0": 20.0,
         "plants": 1,
+        "pde": DEFAULT_PLANT,
         "g_range": None,
         "c_range": None,
         "seed": 0,
@@ -83,6 +90,10 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 BUILTIN: dict[str, dict[str, dict[str, Any]]] = {
     "seed": {"grid": {"t_end": 0.5}, "kernel": {"scheme": "seed", "quadrature": "seed"}},
     "seed-T1": {"grid": {"t_end": 1.0}, "kernel": {"scheme": "seed", "quadrature": "seed"}},
+    "transport": {"plant": {"pde": "transport"}},
+    "transport-gym": {"plant": {"pde": "transport", "lambda": {"family": "chebyshev", "g": 7.35}, "u0": 5.0},
+                      "grid": {"dt": 1e-4, "t_end": 5.0}, "kernel": {"backend": "exact", "scheme": "first_order",
+                                                                       "quadrature": "first_order"}},
 }
 
 _FAMILY_KEYS = {
@@ -152,6 +163,18 @@ def _merge(base: dict, update: dict, where: str = "") -> None:
                 base[section][key] = value
 
 
+def _pde_of(raw: dict, overrides: dict | None) -> str:
+    """The plant class a scenario (and its overrides) names, checked: its defaults are merged first."""
+    pde = DEFAULT_PLANT
+    for update in (raw, overrides or {}):
+        section = update.get("plant") if isinstance(update, dict) else None
+        if isinstance(section, dict) and "pde" in section:
+            pde = section["pde"]
+    if not isinstance(pde, str) or pde not in PLANT_NAMES:
+        raise ScenarioError(f"plant.pde must be one of {list(PLANT_NAMES)}, got {pde!r}")
+    return pde
+
+
 def load_scenario(source: str | Path | dict) -> dict:
     """The unresolved scenario: a built-in name, a TOML file path, or a dict of sections."""
     if isinstance(source, dict):
@@ -198,6 +221,8 @@ def resolve(source: str | Path | dict, *, plants: int | None = None, overrides: 
     raw = load_scenario(source)
     if not isinstance(raw, dict):
         raise ScenarioError(f"a scenario must be a table of sections, got {type(raw).__name__}")
+    pde = _pde_of(raw, overrides)
+    _merge(config, plant_class(pde).scenario_defaults)  # the class's own defaults, under the user's values
     _merge(config, raw)
     given = _user_keys(raw)
     if overrides:
@@ -215,10 +240,12 @@ def resolve(source: str | Path | dict, *, plants: int | None = None, overrides: 
     except InputError as error:
         raise ScenarioError(str(error)) from None
     try:  # one place checks stability and whole steps: the Grid
-        Grid(grid["nx"], dt=grid["dt"]).steps_for(grid["t_end"])
+        Grid(grid["nx"], dt=grid["dt"], pde=pde).steps_for(grid["t_end"])
     except ValueError as error:
         key = "grid.t_end" if "whole number" in str(error) else "grid.dt"
         raise ScenarioError(f"{key}: {error}") from None
+    plant["pde"] = _check("plant.pde", plant["pde"], choices=PLANT_NAMES)
+    pde = plant_class(plant["pde"])
     lam = plant["lambda"]
     if not isinstance(lam, dict) or lam.get("family") not in _FAMILY_KEYS:
         raise ScenarioError(f"plant.lambda.family must be one of {sorted(_FAMILY_KEYS)}, got {lam!r}")
@@ -238,7 +265,7 @@ def resolve(source: str | Path | dict, *, plants: int | None = None, overrides: 
     adaptation["gain"] = _check("adaptation.gain", adaptation["gain"])
     adaptation["lambda_hat0"] = _profile(adaptation["lambda_hat0"], "adaptation.lambda_hat0", grid["nx"])
     adaptation["lambda_bar"] = _check("adaptation.lambda_bar", adaptation["lambda_bar"])
-    for key, options in (("backend", BACKENDS), ("scheme", SCHEMES), ("quadrature", QUADRATURES)):
+    for key, options in (("backend", BACKENDS), ("scheme", pde.schemes), ("quadrature", pde.quadratures)):
         kernel[key] = _check(f"kernel.{key}", kernel[key], choices=tuple(options))
     kernel["update_every"] = _check("kernel.update_every", kernel["update_every"])
     kernel["model"] = _check("kernel.model", None if kernel["model"] is None else str(kernel["model"])
@@ -259,4 +286,5 @@ def resolve(source: str | Path | dict, *, plants: int | None = None, overrides: 
 
 def steps_of(config: dict) -> int:
     """The number of time steps of a resolved scenario."""
-    return Grid(config["grid"]["nx"], dt=config["grid"]["dt"]).steps_for(config["grid"]["t_end"])
+    grid = config["grid"]
+    return Grid(grid["nx"], dt=grid["dt"], pde=config["plant"].get("pde", DEFAULT_PLANT)).steps_for(grid["t_end"])

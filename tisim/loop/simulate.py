@@ -23,11 +23,12 @@ from ..core.paths import require
 from ..core.resources import require_memory
 from ..errors import InputError
 from .closed_loop import SCALARS, ClosedLoop, LoopLogs
+from .plants import DEFAULT_PLANT, plant_class
 from .scenario import resolve, steps_of
 from .sources import source_of
 from .state import loop_memory_per_plant
 
-__all__ = ["simulate", "SimulationResult", "build_plants", "build_loop", "l2_norm", "memory_estimate", "check_memory"]
+__all__ = ["simulate", "SimulationResult", "draw_plant", "build_plants", "build_loop", "l2_norm", "memory_estimate", "check_memory"]
 
 
 def l2_norm(f: np.ndarray) -> np.ndarray:
@@ -36,40 +37,47 @@ def l2_norm(f: np.ndarray) -> np.ndarray:
     return np.sqrt(np.sum(np.asarray(f, dtype=np.float64) ** 2, axis=-1) / (n - 1))
 
 
-def build_plants(config: dict, indices=None) -> tuple[np.ndarray, dict]:
-    """True lambda of a resolved scenario for plants ``indices`` (default all), and the drawn parameters.
-
-    Plant b draws its parameters from its own stream ``default_rng([seed, b])``, so a plant
-    is the same whatever batch it is run in (simulate, or generate in batches).
-    """
+def draw_plant(config: dict, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+    """One plant's true coefficient (N,) (lambda, or beta for transport) from a resolved scenario's family
+    and ranges, drawn from ``rng``, and the parameters it drew (``{"g": ...}``, ``{"c": ...}`` or none):
+    the one place a plant is drawn (:func:`build_plants`, and each episode of the environment)."""
     nx, plant = config["grid"]["nx"], config["plant"]
     spec, family = plant["lambda"], plant["lambda"]["family"]
-    indices = np.arange(plant["plants"]) if indices is None else np.asarray(indices)
-    streams = [np.random.default_rng([plant["seed"], int(b)]) for b in indices]
     if family == "chebyshev":
-        if plant["g_range"] is not None:
-            g = np.array([families.uniform(rng, *plant["g_range"], 1)[0] for rng in streams])
-        else:
-            g = np.full(len(indices), spec.get("g", 9.0))
-        lam = families.chebyshev(nx, g, amplitude=spec.get("amplitude", 25.0), offset=spec.get("offset", 25.0))
-        return lam, {"g": g.tolist()}
+        g = families.uniform(rng, *plant["g_range"], 1)[0] if plant["g_range"] is not None else spec.get("g", 9.0)
+        return families.chebyshev(nx, g, amplitude=spec.get("amplitude", 25.0), offset=spec.get("offset", 25.0)), \
+            {"g": float(g)}
     if family == "constant":
-        if plant["c_range"] is not None:
-            c = np.array([families.uniform(rng, *plant["c_range"], 1)[0] for rng in streams])
-        else:
-            c = np.full(len(indices), spec.get("c", 25.0))
-        return families.constant(nx, c), {"c": c.tolist()}
+        c = families.uniform(rng, *plant["c_range"], 1)[0] if plant["c_range"] is not None else spec.get("c", 25.0)
+        return families.constant(nx, c), {"c": float(c)}
     if family == "random_smooth":
         options = {k: spec[k] for k in ("modes", "bound", "mean", "decay") if k in spec}
-        return np.concatenate([families.random_smooth(rng, nx, 1, **options) for rng in streams]), {}
-    values = np.asarray(spec["values"], dtype=np.float64)
-    return np.repeat(values[None, :], len(indices), axis=0), {}
+        return families.random_smooth(rng, nx, 1, **options)[0], {}
+    return np.asarray(spec["values"], dtype=np.float64), {}
+
+
+def build_plants(config: dict, indices=None) -> tuple[np.ndarray, dict]:
+    """True coefficients (B, N) of a resolved scenario for plants ``indices`` (default all), and the drawn
+    parameters (``{"g": [...]}``, ``{"c": [...]}`` or ``{}``).
+
+    Plant b draws its parameters from its own stream ``default_rng([seed, b])`` (:func:`draw_plant`), so
+    a plant is the same whatever batch it is run in (simulate, or generate in batches).
+    """
+    plant = config["plant"]
+    indices = np.arange(plant["plants"]) if indices is None else np.asarray(indices)
+    drawn = [draw_plant(config, np.random.default_rng([plant["seed"], int(b)])) for b in indices]
+    if not drawn:
+        return np.zeros((0, config["grid"]["nx"])), {}
+    names = drawn[0][1].keys()
+    return np.stack([values for values, _ in drawn]), {name: [p[name] for _, p in drawn] for name in names}
 
 
 def build_loop(config: dict, kernel_function: Callable | None = None, *, indices=None,
                log_every: int | None = None, field_plants: int | None = None) -> tuple[ClosedLoop, np.ndarray, dict]:
-    """The :class:`ClosedLoop` of a resolved scenario for plants ``indices`` (with their lambda and parameters)."""
-    grid = Grid(config["grid"]["nx"], dt=config["grid"]["dt"])
+    """The :class:`ClosedLoop` of a resolved scenario for plants ``indices`` (with their coefficient and
+    parameters): its kernel source made from ``kernel.backend`` by :func:`~tisim.loop.sources.source_of`."""
+    pde = config["plant"]["pde"]
+    grid = Grid(config["grid"]["nx"], dt=config["grid"]["dt"], pde=pde)
     lam, parameters = build_plants(config, indices)
     kernel, output, adaptation = config["kernel"], config["output"], config["adaptation"]
     training_range = None
@@ -79,22 +87,21 @@ def build_loop(config: dict, kernel_function: Callable | None = None, *, indices
     if kernel["backend"] == "neural" and kernel_function is None:
         from ..neural.operator import load_operator  # torch only when asked for
 
-        loaded = load_operator(kernel["model"], nx=grid.nx)
+        loaded = load_operator(kernel["model"], nx=grid.nx, pde=pde)
         kernel_function = loaded.kernel_function()
         training_range = loaded.flagged_range()  # recorded by the trainer, with a tolerance
+    source = source_of(kernel["backend"], update_every=kernel["update_every"], kernel_function=kernel_function,
+                       lambda_hat_range=training_range)
     loop = ClosedLoop(
-        grid, lam,
+        grid, lam, plant=pde, source=source,
         lambda_hat0=np.asarray(adaptation["lambda_hat0"], dtype=np.float64),
         u0=np.asarray(config["plant"]["u0"], dtype=np.float64),
         gain=adaptation["gain"], lambda_bar=adaptation["lambda_bar"],
-        backend=kernel["backend"], scheme=kernel["scheme"], quadrature=kernel["quadrature"],
-        update_every=kernel["update_every"], log_every=log_every or output["log_every"],
+        scheme=kernel["scheme"], quadrature=kernel["quadrature"], log_every=log_every or output["log_every"],
         # output.field_plants is an upper bound: a smaller batch (--plants 2) logs all of its plants
         field_plants=min(output["field_plants"], len(lam)) if field_plants is None and output["field_plants"] is not None
         else field_plants,
         divergence_bound=output["divergence_bound"],
-        kernel_function=kernel_function,
-        lambda_hat_range=training_range,
     )
     return loop, lam, parameters
 
@@ -107,8 +114,9 @@ def memory_estimate(config: dict, *, plants: int | None = None) -> int:
     field = min(plants, 64) if output["field_plants"] is None else min(output["field_plants"], plants)
     entries = steps_of(config) // output["log_every"] + 1
     source = source_of(kernel["backend"], update_every=kernel["update_every"], estimate=True)
-    per_plant = loop_memory_per_plant(nx, entries, stored_bytes=source.memory_per_plant(nx),
-                                      field_fraction=field / plants)
+    pde = plant_class(config["plant"].get("pde", DEFAULT_PLANT))
+    per_plant = loop_memory_per_plant(nx, entries, components=pde.components,
+                                      stored_bytes=source.memory_per_plant(pde.cells(nx)), field_fraction=field / plants)
     transient = 3 * field * nx * nx * 8 if kernel["reference"] else 0  # FD and backend kernels at one log time
     return plants * (per_plant + 4 * nx * 8) + transient  # plus lambda, lambda_hat0, u0 and the final copies
 

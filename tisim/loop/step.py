@@ -34,7 +34,7 @@ from .layout import GroupLayout, cell, group_at, node, plant_of
 from .plain import env_outputs
 
 __all__ = ["SCALARS", "PARAMETER_FIELDS", "FLOAT_FIELDS", "INT_FIELDS", "StateArrays", "LogArrays", "StoredArrays",
-           "EnvArrays", "ChunkArrays", "Parts", "GroupLayout", "advance_group", "StepParams", "DIRECT_STEPS_BELOW"]
+           "EnvArrays", "ChunkArrays", "Parts", "GroupLayout", "advance_group", "step_params", "DIRECT_STEPS_BELOW"]
 
 #: Logged scalar series, in column order; the log functions write each by its index here.
 SCALARS = ("U", "u_l2", "u_max", "lambda_err_l2", "w_hat_l2", "lyapunov")
@@ -114,14 +114,23 @@ class EnvArrays(NamedTuple):
     env_params: object
 
 
-#: The struct type of the step's scalars (``float``: the backend's precision, resolved at compile time).
-StepParams = ti.types.struct(**{name: float for name in FLOAT_FIELDS}, **{name: ti.i32 for name in INT_FIELDS})
+_PARAMS: dict = {}
+
+
+def step_params():
+    """The struct type of the step's scalars, its real fields in the backend's precision (made when a
+    kernel compiles: ``float`` in a struct type is fixed when the type is made, not when it is used)."""
+    real = ti.lang.impl.get_runtime().default_fp
+    if real not in _PARAMS:
+        _PARAMS[real] = ti.types.struct(**{name: real for name in FLOAT_FIELDS}, **{name: ti.i32 for name in INT_FIELDS})
+    return _PARAMS[real]
 
 
 @ti.func
-def read_params(floats: ti.template(), ints: ti.template()):
-    """The step's scalars from the host's two arrays, as one struct with named fields."""
-    return StepParams(dt=floats[0], gain=floats[1], estimate_bound=floats[2], divergence_bound=floats[3], n0=ints[0],
+def read_params(kind: ti.template(), floats: ti.template(), ints: ti.template()):
+    """The step's scalars from the host's two arrays, as one struct (of type ``kind``, :func:`step_params`)
+    with named fields."""
+    return kind(dt=floats[0], gain=floats[1], estimate_bound=floats[2], divergence_bound=floats[3], n0=ints[0],
                 n1=ints[1], log_every=ints[2], update_every=ints[3], final=ints[4], adapt=ints[5], control=ints[6],
                 field_plants=ints[7], logging=ints[8], inputs=ints[9])
 
@@ -284,8 +293,11 @@ def advance_lanes(parts: ti.template(), at, n, params, arrays: ti.template(), ba
         if alive > 0:
             due = logging and step % params.log_every == 0
             advancing = step < params.n1
-            gains, w_end, w_norm = source.kernel_pass(layout, plant, at, n, dx, step, params.update_every,
-                                                      due or (params.adapt != 0 and advancing), eps, relative)
+            gains, w_end, w_norm = 0, layout.vec(0.0), layout.vec(0.0)
+            if ti.static(source.kernel):
+                transforms = due or (params.adapt != 0 and advancing)
+                gains, w_end, w_norm = source.kernel_pass(layout, plant, at, n, dx, step, params.update_every,
+                                                          transforms, eps, relative)
             if due:
                 log_state(parts, at, step // params.log_every, n, dx, params, arrays, batch)
             if advancing:

@@ -317,8 +317,11 @@ class NeuralKernels:
         return out
 
 
-def load_operator(directory: str | Path, *, nx: int | None = None, device: torch.device | None = None) -> LoadedOperator:
-    """Load a model directory of any kind; ``nx`` given and different from the model's grid is refused.
+def load_operator(directory: str | Path, *, nx: int | None = None, device: torch.device | None = None,
+                  pde: str | None = None) -> LoadedOperator:
+    """Load a model directory of any kind; ``nx`` given and different from the model's grid is refused,
+    and so is ``pde`` given and different from the plant class the model was trained for (model.json's
+    ``pde``; a directory without one is a reaction-diffusion model).
 
     Everything is checked before the model is built (see the module docstring): an
     :class:`OperatorError` names the file and the key.
@@ -326,6 +329,10 @@ def load_operator(directory: str | Path, *, nx: int | None = None, device: torch
     directory = Path(directory)
     info = read_info(directory)
     kind, model_nx, architecture = check_info(info, f"{directory / 'model.json'}", directory)
+    trained_for = info.get("pde", "reaction_diffusion")
+    if pde is not None and pde != trained_for:
+        raise OperatorError(f"{directory} is a model of the {trained_for} plant class, but the loop's plant is"
+                            f" {pde} (plant.pde); train one for this class (tisim train on a {pde} store)")
     if nx is not None and nx != model_nx:
         raise OperatorError(f"{directory} is a model for nx = {model_nx}, but the grid has nx = {nx}; "
                             "train one for this grid (tisim train)")

@@ -1,0 +1,137 @@
+"""The transport plant class on the one loop: against the independent numpy loop, bit for bit across
+batches and layouts, every kernel source, f32, the benchmark plants regulated."""
+
+import numpy as np
+import pytest
+from conftest import ARCH
+
+import tisim
+from tisim import ClosedLoop, Grid
+from tisim.loop.sources import FdSweep, Fixed, Open, Perturbed, Supplied
+from tisim.testing import transport_reference as reference
+
+NX = 21
+
+
+def chebyshev_beta(nx, gamma, amplitude=5.0):
+    gamma = np.atleast_1d(np.asarray(gamma, dtype=np.float64))
+    return amplitude * np.cos(gamma[:, None] * np.arccos(np.linspace(0.0, 1.0, nx)))
+
+
+def transport_loop(beta, *, dt=2e-3, rule="trapezoid", **options):
+    nx = beta.shape[-1]
+    options.setdefault("lambda_hat0", 1.0)
+    options.setdefault("u0", 1.0)
+    options.setdefault("gain", 1.0)
+    return ClosedLoop(Grid(nx, dt=dt, pde="transport"), beta, plant="transport", scheme=rule, quadrature=rule,
+                      **options)
+
+
+@pytest.mark.parametrize("rule", ["first_order", "trapezoid"])
+@pytest.mark.parametrize("source", ["open", "exact", "frozen", "fd"])
+def test_matches_the_independent_numpy_loop(rule, source):
+    """Final state, estimate and the logged ||u|| against tisim.testing.transport_reference (no shared code)."""
+    steps, dt = 400, 2e-3
+    beta = chebyshev_beta(NX, [2.7, 3.0, 3.2])
+    u0 = 1.0 + 0.5 * np.sin(3.0 * np.linspace(0.0, 1.0, NX))
+    backend = {"fd": "fd"}.get(source, source)
+    loop = transport_loop(beta, dt=dt, rule=rule, u0=u0, gain=2.0, lambda_bar=10.0, backend=backend, log_every=100)
+    logs = loop.run(steps, chunk_steps=70)
+    ref = reference.transport_loop_numpy(beta, dt, steps, u0=u0, source=source, rule=rule, gain=2.0, beta_hat0=1.0,
+                                         beta_bar=10.0, log_every=100)
+    np.testing.assert_allclose(logs.final_u, ref["u"], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(logs.final_lambda_hat, ref["beta_hat"] if source == "fd" else
+                               (beta if source == "exact" else np.ones_like(beta)), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(logs.series("u_l2"), ref["u_norm"], rtol=1e-10)
+    if source == "fd":
+        np.testing.assert_allclose(logs.series("lyapunov"), ref["lyapunov"], rtol=1e-9)
+        np.testing.assert_allclose(logs.series("w_hat_l2"), ref["w_norm"], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(logs.series("lambda_err_l2"), ref["beta_err"], rtol=1e-9, atol=1e-12)
+
+
+def test_a_plant_gives_the_same_bits_alone_in_any_batch_and_layout():
+    beta = chebyshev_beta(NX, np.linspace(2.7, 3.2, 11))
+    together = transport_loop(beta, backend="fd", log_every=50).run(300)
+    for layout in ({}, {"layout": "gpu"}, {"lanes": 4}):
+        alone = transport_loop(beta[5:6], backend="fd", log_every=50).run(300, **layout)
+        assert np.array_equal(alone.final_u[0], together.final_u[5])
+        assert np.array_equal(alone.final_lambda_hat[0], together.final_lambda_hat[5])
+        assert np.array_equal(alone.scalars[:, 0], together.scalars[:, 5])
+
+
+def test_the_loops_kernel_is_the_solvers_bit_for_bit():
+    """periodic fd (sweep into the stored kernel, read in between) equals fd every step at update_every = 1,
+    and a stored (supplied) kernel equal to the solver's gives the fd loop's bits."""
+    beta = chebyshev_beta(NX, [2.8, 3.1])
+    swept = transport_loop(beta, backend="fd").run(200)
+    stored = transport_loop(beta, source=FdSweep(1, store=True)).run(200)
+    assert np.array_equal(swept.final_u, stored.final_u)
+    solver = lambda beta_hat: tisim.solve_transport_kernel(beta_hat, "trapezoid")  # noqa: E731
+    supplied = transport_loop(beta, source=Supplied(solver)).run(200)
+    assert np.array_equal(swept.final_u, supplied.final_u)
+    assert np.array_equal(swept.final_lambda_hat, supplied.final_lambda_hat)
+
+
+def test_perturbed_kernel_with_eps_zero_is_the_fd_loop_and_eps_moves_it():
+    beta = chebyshev_beta(NX, [2.8, 3.1])
+    fd = transport_loop(beta, backend="fd").run(200)
+    zero = transport_loop(beta, source=Perturbed(FdSweep(), eps=0.0)).run(200)
+    assert np.array_equal(fd.final_u, zero.final_u)
+    moved = transport_loop(beta, source=Perturbed(FdSweep(), eps=0.05)).run(200)
+    assert not np.array_equal(fd.final_u, moved.final_u)
+    loop = transport_loop(beta, source=Perturbed(FdSweep(), eps=0.05))
+    kernels = loop.backend_kernels(np.ones((2, NX)), np.arange(2))
+    np.testing.assert_allclose(kernels, 1.05 * tisim.solve_transport_kernel(np.ones((2, NX)), "trapezoid"))
+
+
+def test_open_loop_is_pure_transport_when_beta_is_zero():
+    """beta = 0, U = 0: u(x, t) = u0(x + t) (zero past the inlet); first-order upwind converges at rate ~1."""
+    errors = []
+    for nx in (41, 81, 161):
+        x = np.linspace(0.0, 1.0, nx)
+        u0 = np.exp(-40.0 * (x - 0.6) ** 2)
+        dt = 0.5 / (nx - 1)
+        steps = round(0.3 / dt)
+        logs = ClosedLoop(Grid(nx, dt=dt, pde="transport"), np.zeros(nx), plant="transport", lambda_hat0=0.0, u0=u0,
+                          gain=1.0, source=Open(), log_every=steps).run(steps)
+        exact = np.exp(-40.0 * (x + 0.3 - 0.6) ** 2) * (x + 0.3 <= 1.0)
+        errors.append(np.sqrt(np.mean((logs.final_u[0] - exact) ** 2)))
+    rates = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
+    assert np.all((rates > 0.7) & (rates < 1.2)), (errors, rates)
+
+
+def test_gym_plant_with_the_exact_kernel_is_regulated_while_the_open_loop_grows():
+    """PDEControlGym's TransportPDE1D settings (dx = 0.01, dt = 1e-4, beta = 5 cos(7.35 arccos x), u0 = 5)."""
+    beta = chebyshev_beta(101, 7.35)
+    kwargs = dict(dt=1e-4, rule="first_order", u0=5.0, log_every=10000)
+    exact = transport_loop(beta, backend="exact", **kwargs).run(50000)
+    opened = transport_loop(beta, backend="open", **kwargs).run(30000)
+    u = exact.series("u_l2")[:, 0]
+    assert u[-1] < 0.01 * u[0]
+    np.testing.assert_allclose(opened.series("u_l2")[1:, 0], [3.77, 11.82, 30.03], rtol=2e-3)
+
+
+def test_f32_follows_f64(reinit):
+    beta = chebyshev_beta(NX, [2.9])
+    f64 = transport_loop(beta, backend="fd").run(300)
+    reinit(arch=ARCH, precision="f32")
+    f32 = transport_loop(beta, backend="fd").run(300)
+    assert f32.final_u.dtype == np.float32
+    np.testing.assert_allclose(f32.final_u, f64.final_u, rtol=2e-4, atol=2e-5)
+
+
+def test_a_diverging_plant_stops_alone():
+    beta = chebyshev_beta(NX, [3.0, 3.0])
+    loop = transport_loop(beta, backend="fd", gain=1.0, u0=np.stack([np.ones(NX), np.full(NX, 1e7)]),
+                          divergence_bound=1e6, log_every=10)
+    logs = loop.run(100)
+    assert logs.diverged.tolist() == [False, True]
+    assert np.isfinite(logs.final_u[0]).all() and logs.diverged_time[1] == pytest.approx(2e-3)
+
+
+def test_source_arguments_beside_source_are_refused():
+    beta = chebyshev_beta(NX, [3.0])
+    for extra in ({"backend": "fd"}, {"update_every": 2}, {"store_kernels": True}, {"kernel_function": np.zeros},
+                  {"lambda_hat_range": (np.zeros(NX), np.ones(NX))}):
+        with pytest.raises(tisim.errors.InputError, match=f"{next(iter(extra))} has no effect beside source="):
+            transport_loop(beta, source=Fixed("exact"), **extra)
