@@ -15,6 +15,7 @@ import tisim
 from tisim.core.backend import runtime
 from tisim.loop import group
 from tisim.loop.closed_loop import ClosedLoop, Perturbation
+from tisim.loop.plants import plant_class
 from tisim.loop.scenario import resolve
 from tisim.loop.simulate import build_loop, l2_norm
 from tisim.testing import reference
@@ -131,10 +132,11 @@ def test_the_lane_field_grows_and_old_loops_still_run():
     small = _loop(9, 5, "seed", "seed")
     before = small.run(50)
     width = group.group_lanes(runtime().precision, runtime().arch, 5)
-    nodes = group.lane_field("nodes", runtime().precision, width, 1, len(group.COMPONENTS))[1]
+    components = plant_class("reaction_diffusion").components
+    nodes = group.lane_field("nodes", runtime().precision, width, 1, components)[1]
     big = _loop(9, width * (nodes // 9) + width, "seed", "seed")  # one group more than the field holds
     grown = big.run(20)
-    assert group.lane_field("nodes", runtime().precision, width, 1, len(group.COMPONENTS))[1] > nodes
+    assert group.lane_field("nodes", runtime().precision, width, 1, components)[1] > nodes
     first = ClosedLoop(big.grid, big.lam[:5], lambda_hat0=25.0, u0=big.u0[:5], gain=50.0, scheme="seed",
                        quadrature="seed", log_every=25).run(20)  # its first plants, alone in the old field
     np.testing.assert_array_equal(grown.final_u[:5], first.final_u)
@@ -154,7 +156,9 @@ def test_plants_per_group():
     assert group.group_lanes("f64", "cpu", 1) == 1  # a plant alone: no idle lanes
     assert group.group_lanes("f64", "cuda", 1000) == 1  # one plant per thread
     with pytest.raises(ValueError, match="layout"):
-        group.ChunkKernel(0, 0, 0, layout="vector")
+        group.ChunkKernel(None, 8, "swept", layout="vector")
+    with pytest.raises(ValueError, match="mode"):
+        group.ChunkKernel(None, 8, "sideways")
 
 
 def test_persistent_stepping_with_boundary_inputs_is_the_same_in_every_layout():

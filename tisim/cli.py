@@ -1,8 +1,8 @@
 """The ``tisim`` command line.  Every command is a thin layer over the Python API.
 
-A user's mistake or an environment fault (a bad key or path, a damaged or unwritable file, a full
-disk, too little memory, Ctrl-C or SIGTERM, exit 143) ends in one line, ``Error: ...`` (tisim.errors),
-and a non-zero exit; ``--debug`` (or ``TISIM_DEBUG=1``) shows the traceback instead, for bug reports.
+A user's mistake or an environment fault (a bad key or path, a damaged or unwritable file, a full disk, too little
+memory, Ctrl-C or SIGTERM, exit 143) ends in one line, ``Error: ...`` (tisim.errors), and a non-zero exit;
+``--debug`` (or ``TISIM_DEBUG=1``) shows the traceback instead, for bug reports.
 """
 
 from __future__ import annotations
@@ -334,20 +334,22 @@ def experiment_sweep(model_dir, plants, t_end, neural_update_every, out_dir, arc
 
 
 @experiment.command("margin")
-@click.option("--model", "model_dir", type=PathParam("input folder"), default="runs/seed/models/accurate",
-              show_default=True, help="A model trained for N = 101 (tisim experiment seed writes this one).")
+@click.option("--model", "model_dir", type=PathParam("input folder"), default=None,
+              help="A model for N = 101 and this class [default: runs/seed/models/accurate for"
+                   " reaction_diffusion; none for transport: the uniform and smooth shapes alone].")
+@click.option("--pde", type=click.Choice(["reaction_diffusion", "transport"]), default="reaction_diffusion", show_default=True)
 @click.option("--plants", type=SchemaParam("--plants", low=2), default=64, show_default=True,
-              help="Unseen plants, half Chebyshev (g ~ U(8.5, 9.5)), half random smooth.")
-@click.option("--rounds", type=SchemaParam("--rounds"), default=2, show_default=True,
-              help="Geometric bisections after the eps grid round.")
+              help="Unseen plants, half Chebyshev (g ~ U(8.5, 9.5); transport U(2.7, 3.2)), half random smooth.")
+@click.option("--rounds", type=SchemaParam("--rounds"), default=2, show_default=True, help="Bisections after the eps grid.")
 @click.option("--out", "out_dir", type=PathParam("output folder"), default="runs/margin", show_default=True)
 @_arch
-def experiment_margin(model_dir, plants, rounds, out_dir, arch):
+def experiment_margin(model_dir, pde, plants, rounds, out_dir, arch):
     """The measured stability margin: eps_crit per plant for perturbed kernels, beside the model's error and eps*."""
     from .experiments.margin import run_margin
 
+    model_dir = "runs/seed/models/accurate" if model_dir is None and pde == "reaction_diffusion" else model_dir  # seed's
     _start(arch)
-    run_margin(model_dir, out_dir, plants=plants, rounds=rounds, log=lambda m: click.echo(m, err=True))
+    run_margin(model_dir, out_dir, plants=plants, rounds=rounds, pde=pde, log=lambda m: click.echo(m, err=True))
     click.echo((Path(out_dir) / "report.md").read_text())
 
 
@@ -379,8 +381,7 @@ def kernel(lambda_spec, nx, scheme, arch, precision):
     _start(arch, precision)
     k = tisim.solve_kernel(_lambda_of(lambda_spec, nx), scheme=scheme)
     row = k[-1]
-    click.echo(json.dumps({"nx": nx, "scheme": scheme, "k_1_1": float(k[-1, -1]),
-                           "max_abs_k": float(np.abs(k).max()),
+    click.echo(json.dumps({"nx": nx, "scheme": scheme, "k_1_1": float(k[-1, -1]), "max_abs_k": float(np.abs(k).max()),
                            "argmax_y_on_x1": float(np.argmax(np.abs(row)) / (nx - 1)),
                            "k_1_y_every_10": [round(float(v), 4) for v in row[:: max(1, (nx - 1) // 10)]]},
                           indent=2, allow_nan=False))

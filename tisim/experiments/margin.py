@@ -20,6 +20,13 @@ Per family the report gives the eps_crit distribution (p10 / p50 / p90), the mod
 sup-norm eps (max over the plant's FD trajectory of ||k_model - k_fd||_inf / ||k_fd||_inf), the
 safety factor eps_crit / model eps (the smallest over the plants, and the median), and Theorem
 2's eps* (absolute, and relative to ||k_fd||_inf).
+
+Either plant class (``pde``): reaction-diffusion runs the seed's loop to T = 1 on Chebyshev
+(g ~ U(8.5, 9.5)) and random smooth lambda; transport runs its benchmark loop (the class's scenario
+defaults) to its T on Chebyshev beta (gamma ~ U(2.7, 3.2)) and random smooth beta, its smooth shape
+phi(x) = sin(pi x / 2).  Theorem 2's eps* is the reaction-diffusion paper's; tisim has no a-priori
+bound for the transport class, and its report says so.  Without a model (``model_dir=None``) the
+uniform and smooth shapes run alone.
 """
 
 from __future__ import annotations
@@ -32,9 +39,9 @@ import numpy as np
 
 from .. import theory
 from ..core.files import atomic_write_text, check_writable
-from ..core.kernel import solve_kernel
 from ..errors import InputError
 from ..loop.closed_loop import Perturbation
+from ..loop.plants import DEFAULT_PLANT, plant_class
 from ..loop.scenario import resolve, steps_of
 from ..loop.simulate import SimulationResult, build_loop, l2_norm, simulate
 from ._report import fmt, quantiles
@@ -46,20 +53,34 @@ SHAPES = ("uniform", "smooth", "model")
 GRID = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
 
 
-def margin_scenario(family: str, plants: int, *, nx: int = 101, dt: float = 4e-5) -> dict:
-    """The seed's loop (seed scheme and sums, gain 50, lambda_hat(0) = 25, u0 = 20) to T = 1 for unseen plants."""
+def margin_scenario(family: str, plants: int, *, nx: int = 101, dt: float | None = None,
+                    pde: str = DEFAULT_PLANT) -> dict:
+    """Unseen plants of ``family`` on the class's margin loop: reaction-diffusion, the seed's loop (seed
+    scheme and sums, gain 50, lambda_hat(0) = 25, u0 = 20, dt = 4e-5) to T = 1; transport, the
+    benchmark loop of the class's scenario defaults (dt = 5e-4)."""
+    if pde == "transport":
+        beta = ({"family": "chebyshev", "amplitude": 5.0, "offset": 0.0} if family == "chebyshev"
+                else {"family": "random_smooth", "modes": 6, "bound": 5.0, "mean": 0.0})
+        plant = {"pde": pde, "lambda": beta, "plants": plants, "seed": 41 if family == "chebyshev" else 42}
+        if family == "chebyshev":
+            plant["g_range"] = [2.7, 3.2]
+        grid = {"nx": nx, "dt": 5e-4 if dt is None else dt}
+        return {"grid": grid, "plant": plant, "kernel": {"backend": "fd"}, "output": {"log_every": 2000,
+                                                                                    "field_plants": plants}}
     lam = ({"family": "chebyshev", "amplitude": 25.0, "offset": 25.0} if family == "chebyshev"
            else {"family": "random_smooth", "modes": 8, "bound": 50.0, "mean": 25.0})
     plant = {"lambda": lam, "plants": plants, "seed": 31 if family == "chebyshev" else 32}
     if family == "chebyshev":
         plant["g_range"] = [8.5, 9.5]
-    return {"grid": {"nx": nx, "dt": dt, "t_end": 1.0}, "plant": plant,
+    return {"grid": {"nx": nx, "dt": 4e-5 if dt is None else dt, "t_end": 1.0}, "plant": plant,
             "kernel": {"backend": "fd", "scheme": "seed", "quadrature": "seed"},
             "output": {"log_every": 500, "field_plants": plants}}
 
 
-def _smooth_shape(nx: int) -> np.ndarray:
+def _smooth_shape(nx: int, pde: str = DEFAULT_PLANT) -> np.ndarray:
     x = np.linspace(0.0, 1.0, nx)
+    if pde == "transport":
+        return np.sin(0.5 * np.pi * x)
     return np.tril(x[:, None] * np.cos(0.5 * np.pi * x[None, :]))
 
 
@@ -68,18 +89,21 @@ def _model_errors(model, config: dict):
     direction (k_model - k_fd) / sup at its worst point."""
     run = simulate(config)
     plants, nx = config["plant"]["plants"], config["grid"]["nx"]
+    pde = plant_class(config["plant"]["pde"])
+    mask = pde.cell_mask(nx)
     eps = np.zeros(plants)
-    directions = np.zeros((plants, nx, nx))
+    directions = np.zeros((plants, *pde.kernel_shape(nx)))
     for b in range(plants):
         path = run.logs.lambda_hat[:, b]
         path = path[np.isfinite(path).all(axis=1)]
-        k_fd = solve_kernel(path, config["kernel"]["scheme"])
-        diff = model(path) - k_fd
-        sup = np.abs(np.tril(diff)).max(axis=(1, 2))
-        relative = sup / np.abs(k_fd).max(axis=(1, 2))
+        k_fd = pde.solve(path, config["kernel"]["scheme"])
+        diff = (model(path) - k_fd) * mask
+        axes = tuple(range(1, diff.ndim))
+        sup = np.abs(diff).max(axis=axes)
+        relative = sup / np.abs(k_fd).max(axis=axes)
         worst = int(np.argmax(relative))
         eps[b] = relative[worst]
-        directions[b] = np.tril(diff[worst]) / max(sup[worst], 1e-300)
+        directions[b] = diff[worst] / max(sup[worst], 1e-300)
     return run, eps, directions
 
 
@@ -123,62 +147,86 @@ def _bisect(config: dict, fields_of: dict[str, np.ndarray], rounds: int, log, sh
     return crit
 
 
-def run_margin(model_dir: str | Path, out_dir: str | Path = "runs/margin", *, plants: int = 64, rounds: int = 2,
-               nx: int = 101, dt: float = 4e-5, shapes=SHAPES, recordings_dir: str | Path | None = None,
-               log=print) -> dict:
-    """Measure eps_crit per plant and shape for two unseen families; write ``report.md`` / ``report.json``.
+def run_margin(model_dir: str | Path | None, out_dir: str | Path = "runs/margin", *, plants: int = 64,
+               rounds: int = 2, nx: int = 101, dt: float | None = None, shapes=SHAPES,
+               recordings_dir: str | Path | None = None, pde: str = DEFAULT_PLANT, log=print) -> dict:
+    """Measure eps_crit per plant and shape for two unseen families of the plant class ``pde``; write
+    ``report.md`` / ``report.json``.  ``model_dir=None``: the uniform and smooth shapes only (no model).
 
-    Costs (len(GRID) + rounds) x len(shapes) x plants closed-loop runs to T = 1 (about 6 minutes for
-    64 plants on 2 cores), all of a round in one batch.
+    Costs (len(GRID) + rounds) x len(shapes) x plants closed-loop runs (reaction-diffusion to T = 1:
+    about 6 minutes for 64 plants on 2 cores), all of a round in one batch.
     """
+    pde = plant_class(pde).name
+    if model_dir is None:
+        shapes = tuple(s for s in shapes if s != "model")
     unknown = set(shapes) - set(SHAPES)
-    if unknown or "model" not in shapes:
-        raise InputError(f"shapes must include 'model' and be among {SHAPES}, got {list(shapes)}")
+    if unknown or not shapes or (model_dir is not None and "model" not in shapes):
+        raise InputError(f"shapes must be among {SHAPES} and include 'model' with a model, got {list(shapes)}")
     if plants < 2:
         raise InputError(f"--plants must be at least 2 (one per family), got {plants}")
-    from ..neural.operator import load_operator
     from ..viz.recording import record_simulation
 
     out = check_writable(out_dir, "--out")
     recordings = Path(recordings_dir) if recordings_dir is not None else out
-    model = load_operator(model_dir, nx=nx).kernel_function()
+    model = None
+    if model_dir is not None:
+        from ..neural.operator import load_operator
+
+        model = load_operator(model_dir, nx=nx, pde=pde).kernel_function()
     started = time.perf_counter()
-    report: dict = {"plants": plants, "nx": nx, "dt": dt, "t_end": 1.0, "model": str(model_dir), "grid": list(GRID),
-                    "rounds": rounds, "families": {}}
+    first = resolve(margin_scenario("chebyshev", 1, nx=nx, dt=dt, pde=pde))
+    report: dict = {"pde": pde, "plants": plants, "nx": nx, "dt": first["grid"]["dt"],
+                    "t_end": first["grid"]["t_end"], "model": None if model_dir is None else str(model_dir),
+                    "grid": list(GRID), "rounds": rounds, "families": {}}
     for family in ("chebyshev", "random_smooth"):
         count = plants - plants // 2 if family == "chebyshev" else plants // 2
-        config = resolve(margin_scenario(family, count, nx=nx, dt=dt))
-        log(f"margin: {family}, {count} plants: the model's error along each FD trajectory")
-        fd_run, model_eps, directions = _model_errors(model, config)
-        uniform = np.zeros((count, nx, nx))
-        fields = {"uniform": uniform, "smooth": np.repeat(_smooth_shape(nx)[None], count, axis=0), "model": directions}
+        config = resolve(margin_scenario(family, count, nx=nx, dt=dt, pde=pde))
+        shape = plant_class(pde).kernel_shape(nx)
+        if model is not None:
+            log(f"margin: {family}, {count} plants: the model's error along each FD trajectory")
+            fd_run, model_eps, directions = _model_errors(model, config)
+        else:
+            fd_run, model_eps, directions = simulate(config), None, None
+        fields = {"uniform": np.zeros((count, *shape)), "smooth": np.repeat(_smooth_shape(nx, pde)[None], count, 0),
+                  "model": directions}
         crit = _bisect(config, fields, rounds, log, shapes)
-        report["families"][family] = _family_entry(config, crit, model_eps, fd_run)
+        report["families"][family] = entry = _family_entry(config, crit, model_eps, fd_run)
+        if model is None:
+            continue
         worst = int(np.argmin(crit["model"] / np.maximum(model_eps, 1e-300)))
-        report["families"][family]["worst_plant"] = worst
-        _record_worst(config, worst, float(crit["model"][worst]), directions[worst], recordings / f"margin-{family}-worst.rrd",
-                      record_simulation)
+        entry["worst_plant"] = worst
+        _record_worst(config, worst, float(crit["model"][worst]), directions[worst],
+                      recordings / f"margin-{family}-worst.rrd", record_simulation)
     report["wall_s"] = time.perf_counter() - started
     atomic_write_text(out / "report.json", json.dumps(report, indent=2, allow_nan=False))
     atomic_write_text(out / "report.md", _markdown(report))
     return report
 
 
-def _family_entry(config: dict, crit: dict, model_eps: np.ndarray, fd_run) -> dict:
-    lambda_bar = 50.0  # the families' bound |lambda| <= 50 (the seed's loop has no projection)
-    star = theory.eps_star(lambda_bar)
-    max_lambda_hat = float(np.nanmax(np.abs(fd_run.logs.lambda_hat)))
-    k_scale = float(np.median([np.abs(solve_kernel(fd_run.logs.lambda_hat[-1, b], config["kernel"]["scheme"])).max()
-                               for b in range(config["plant"]["plants"]) if np.isfinite(fd_run.logs.lambda_hat[-1, b]).all()]))
-    ratio = crit["model"] / np.maximum(model_eps, 1e-300)
+def _family_entry(config: dict, crit: dict, model_eps: np.ndarray | None, fd_run) -> dict:
+    """A family's figures; Theorem 2's eps* for reaction-diffusion, none for transport (tisim has no
+    a-priori bound for that class)."""
+    pde = plant_class(config["plant"]["pde"])
+    last = fd_run.logs.lambda_hat[-1]
+    k_scale = float(np.median([np.abs(pde.solve(last[b], config["kernel"]["scheme"])).max()
+                               for b in range(config["plant"]["plants"]) if np.isfinite(last[b]).all()]))
     shapes = {name: {"eps_crit": quantiles(crit[name]), "censored_fraction": float(crit[name + "_censored"].mean())}
               for name in SHAPES if name in crit}
-    return {"plants": int(config["plant"]["plants"]), "eps_crit": shapes["model"]["eps_crit"], "shapes": shapes,
-            "model_sup_eps": {"p50": float(np.median(model_eps)), "max": float(model_eps.max())},
-            "safety_factor": float(ratio.min()), "safety_factor_p50": float(np.median(ratio)),
-            "eps_star": star.value, "eps_star_log10": star.log10, "eps_star_underflow": star.underflow,
-            "eps_star_relative": star.value / k_scale if k_scale else None, "lambda_bar": lambda_bar,
-            "max_lambda_hat": max_lambda_hat, "kernel_sup_median": k_scale}
+    entry = {"plants": int(config["plant"]["plants"]), "eps_crit": shapes.get("model", shapes["uniform"])["eps_crit"],
+             "shapes": shapes, "max_lambda_hat": float(np.nanmax(np.abs(fd_run.logs.lambda_hat))),
+             "kernel_sup_median": k_scale, "eps_star": None, "eps_star_log10": None, "eps_star_underflow": None,
+             "eps_star_relative": None, "lambda_bar": None, "model_sup_eps": None, "safety_factor": None,
+             "safety_factor_p50": None}
+    if pde.name == "reaction_diffusion":
+        lambda_bar = 50.0  # the families' bound |lambda| <= 50 (the seed's loop has no projection)
+        star = theory.eps_star(lambda_bar)
+        entry.update(eps_star=star.value, eps_star_log10=star.log10, eps_star_underflow=star.underflow,
+                     eps_star_relative=star.value / k_scale if k_scale else None, lambda_bar=lambda_bar)
+    if model_eps is not None:
+        ratio = crit["model"] / np.maximum(model_eps, 1e-300)
+        entry.update(model_sup_eps={"p50": float(np.median(model_eps)), "max": float(model_eps.max())},
+                     safety_factor=float(ratio.min()), safety_factor_p50=float(np.median(ratio)))
+    return entry
 
 
 def _record_worst(config: dict, plant: int, eps: float, direction: np.ndarray, path: Path, record) -> None:
@@ -190,13 +238,21 @@ def _record_worst(config: dict, plant: int, eps: float, direction: np.ndarray, p
     record(SimulationResult(config=config, logs=logs, lam=lam, x=loop.grid.x, summary=summary, loop=loop), path)
 
 
+def _bound_cell(entry: dict) -> str:
+    if entry["eps_star_log10"] is None:
+        return "none (no a-priori bound for this class)"
+    return f"10^{entry['eps_star_log10']:.4g}" + (" (underflows)" if entry["eps_star_underflow"] else "")
+
+
 def _markdown(report: dict) -> str:
-    lines = ["# tisim margin", "",
-             f"{report['plants']} unseen plants, N = {report['nx']}, dt = {report['dt']}, T = 1; regulated: final ||u||"
-             " below 1% of the initial. eps is relative to ||k_fd||_inf; eps_crit the largest that regulates"
-             f" (grid {report['grid']}, then {report['rounds']} geometric bisections).", "",
+    transport = report.get("pde") == "transport"
+    bound = "Theorem 2 eps* (lambda_bar = 50)" if not transport else "a-priori bound"
+    lines = [f"# tisim margin ({report.get('pde', 'reaction_diffusion')})", "",
+             f"{report['plants']} unseen plants, N = {report['nx']}, dt = {report['dt']}, T = {report['t_end']:g};"
+             " regulated: final ||u|| below 1% of the initial. eps is relative to ||k_fd||_inf; eps_crit the largest"
+             f" that regulates (grid {report['grid']}, then {report['rounds']} geometric bisections).", "",
              "| family | shape | eps_crit p10 / p50 / p90 | regulated at every eps | model sup eps p50 / max |"
-             " safety factor min / p50 | Theorem 2 eps* (lambda_bar = 50) |",
+             f" safety factor min / p50 | {bound} |",
              "|---|---|---|---|---|---|---|"]
     for family, entry in report["families"].items():
         for name, shape in entry["shapes"].items():
@@ -204,11 +260,13 @@ def _markdown(report: dict) -> str:
             model = entry["model_sup_eps"]
             lines.append(f"| {family} | {name} | {fmt(q.get('0.1'), '.3g')} / {fmt(q.get('0.5'), '.3g')} /"
                          f" {fmt(q.get('0.9'), '.3g')} | {shape['censored_fraction']:.0%} | "
-                         f"{model['p50']:.3g} / {model['max']:.3g} | "
+                         + (f"{model['p50']:.3g} / {model['max']:.3g} | " if model else "- | ")
                          + (f"{entry['safety_factor']:.3g} / {entry['safety_factor_p50']:.3g} | "
-                            if name == "model" else "- | ")
-                         + (f"10^{entry['eps_star_log10']:.4g}" + (" (underflows)" if entry["eps_star_underflow"] else "")
-                            + " |"))
-    lines += ["", f"wall {report['wall_s']:.0f} s; the worst plant of each family (smallest safety factor) is recorded"
-              " at its eps_crit in margin-FAMILY-worst.rrd", ""]
+                            if name == "model" else "- | ") + _bound_cell(entry) + " |")
+    if transport:
+        lines += ["", "Theorem 2's eps* is the reaction-diffusion paper's; tisim has no a-priori kernel-error bound"
+                  " for the transport class, so none is given."]
+    worst = " the worst plant of each family (smallest safety factor) is recorded at its eps_crit in" \
+        " margin-FAMILY-worst.rrd" if report["model"] else " no model: the uniform and smooth shapes only"
+    lines += ["", f"wall {report['wall_s']:.0f} s;{worst}", ""]
     return "\n".join(lines)
