@@ -1,4 +1,4 @@
-"""The transport plant class: u_t = u_x + beta(x) u(0, t), U(t) = u(1, t) (docs/math.md, section 7).
+"""The transport plant class: u_t = u_x + beta(x) u(0, t), U(t) = u(1, t) (docs/math.md, section 8).
 
 Its step, inside the one step of :mod:`tisim.loop.step` (every integral by the class's quadrature,
 ``first_order``: left sums as the public codes, or ``trapezoid``; :func:`forward_weight`,
