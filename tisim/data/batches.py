@@ -10,9 +10,10 @@ from collections.abc import Callable, Iterator
 import numpy as np
 
 from ..core.kernel import solve_kernel
+from ..core.transport import solve_transport_kernel
 from ..errors import NonFiniteError
 from ..loop.simulate import build_loop
-from .chunks import ChunkLayout, DatasetError, EncodedRows, encode_rows, triangle_size
+from .chunks import KERNEL_ARRAYS, KERNEL_LAYOUTS, ChunkLayout, DatasetError, EncodedRows, encode_rows, kernel_size
 
 __all__ = ["early_steps", "rows_per_plant", "run_batch", "encode_batch", "LocalExecutor", "EARLY_DEFAULTS"]
 
@@ -32,6 +33,18 @@ def early_steps(config: dict) -> list[int]:
 def rows_per_plant(config: dict) -> int:
     """Samples of one plant: the regular ones and those of the early transient."""
     return config["dataset"]["samples_per_plant"] + len(early_steps(config))
+
+
+def solve_rows(config: dict, lambda_hat: np.ndarray) -> np.ndarray:
+    """The FD kernels of estimates (M, N) of a resolved recipe's plant class, as the store keeps them:
+    packed triangles (reaction-diffusion) or (M, N) (transport), in the recipe's kernel dtype."""
+    scheme, dtype, nx = config["kernel"]["scheme"], config["dataset"]["kernel_dtype"], config["grid"]["nx"]
+    layout = KERNEL_LAYOUTS[config["plant"]["pde"]]
+    if not len(lambda_hat):
+        return np.empty((0, kernel_size(layout, nx)), dtype=dtype)
+    if layout == "line":
+        return solve_transport_kernel(lambda_hat, scheme, dtype=dtype)
+    return solve_kernel(lambda_hat, scheme, triangle=True, dtype=dtype)
 
 
 def run_batch(config: dict, indices: np.ndarray) -> tuple[dict, int]:
@@ -56,14 +69,12 @@ def run_batch(config: dict, indices: np.ndarray) -> tuple[dict, int]:
     keep = np.isfinite(lambda_hat).all(axis=2)
     flat_keep = keep.reshape(-1)
     kept = lambda_hat.reshape(-1, nx)[flat_keep]
-    scheme, dtype = config["kernel"]["scheme"], dataset["kernel_dtype"]
     try:  # every kept row in one launch, packed as the store keeps it
-        kernel_tri = solve_kernel(kept, scheme, triangle=True, dtype=dtype) if len(kept) else \
-            np.empty((0, triangle_size(nx)), dtype=dtype)
+        kernels = solve_rows(config, kept)
     except NonFiniteError:
         for b in range(len(indices)):  # which plant (only on this error): one at a time
             try:
-                solve_kernel(lambda_hat[b, keep[b]], scheme, triangle=True, dtype=dtype)
+                solve_rows(config, lambda_hat[b, keep[b]])
             except NonFiniteError:
                 raise DatasetError(
                     f"plant {int(indices[b])}: the FD kernel of its lambda_hat overflows (max |lambda_hat| "
@@ -72,7 +83,7 @@ def run_batch(config: dict, indices: np.ndarray) -> tuple[dict, int]:
         raise
     rows = {
         "lambda_hat": kept,
-        "kernel_tri": kernel_tri,
+        KERNEL_ARRAYS[KERNEL_LAYOUTS[config["plant"]["pde"]]]: kernels,
         "lambda_true": np.repeat(lam, samples, axis=0)[flat_keep],
         "plant_id": np.repeat(indices, samples)[flat_keep].astype(np.int64),
         "time": np.tile(times, len(indices))[flat_keep],

@@ -11,9 +11,11 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import zlib
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from numcodecs import Blosc
@@ -21,14 +23,68 @@ from numcodecs import Blosc
 from ..errors import TisimError
 
 __all__ = ["DatasetError", "ChunkLayout", "EncodedRows", "encode_rows", "assemble_chunks", "FORMAT", "CODECS", "DEFAULT_CODEC",
-           "triangle_size", "pack_triangle", "unpack_triangle"]
+           "triangle_size", "pack_triangle", "unpack_triangle", "DEFAULT_PDE", "KERNEL_LAYOUTS", "KERNEL_ARRAYS",
+           "kernel_size", "array_names", "store_kinds", "discard_unfinished"]
 
 FORMAT = "tisim-kernel-dataset/3"
 #: Store codecs (blosc, byte shuffle): name -> (blosc cname, clevel).  bench/generate.py measures them
 #: (bytes per pair against pairs per second); lz4 writes 4-5x faster than zstd at level 5 for 3% more bytes.
 CODECS = {"lz4": ("lz4", 5), "zstd1": ("zstd", 1), "zstd3": ("zstd", 3), "zstd5": ("zstd", 5)}
 DEFAULT_CODEC = "lz4"
-_FLOAT_ARRAYS = ("lambda_hat", "kernel_tri", "lambda_true", "time")
+#: The kernel's row in a store, by plant class (the store's ``pde`` and ``kernel_layout`` attributes; a
+#: store without them is a reaction-diffusion one): a reaction-diffusion kernel is a triangle, packed row
+#: by row in the array ``kernel_tri`` (N (N+1) / 2 values a pair); a transport kernel is a function of
+#: one variable, ``kernel`` (N values a pair).
+DEFAULT_PDE = "reaction_diffusion"
+KERNEL_LAYOUTS = {"reaction_diffusion": "triangle", "transport": "line"}
+KERNEL_ARRAYS = {"triangle": "kernel_tri", "line": "kernel"}
+
+
+def kernel_size(layout: str, n: int) -> int:
+    """Values of one stored kernel on n points: N (N+1) / 2 (``triangle``) or N (``line``)."""
+    return triangle_size(n) if layout == "triangle" else n
+
+
+def array_names(layout: str) -> tuple[str, ...]:
+    """A store's arrays, in the order they are written and digested."""
+    return ("lambda_hat", KERNEL_ARRAYS[layout], "lambda_true", "plant_id", "time")
+
+
+_ANY_ARRAY = {*array_names("triangle"), *array_names("line")}  # what a store of either layout may hold
+
+
+def discard_unfinished(path) -> bool:
+    """Remove what a creation killed before its commit record left at ``path``; False where ``path``
+    holds anything else (nothing is removed then).  Call it holding the store's writer lock."""
+    path = Path(path)
+    if not path.is_dir() or (path / "commit.json").exists():
+        return False
+    entries = [p for p in path.iterdir() if p.name != "writer.lock"]
+    if any(p.name not in (*_ANY_ARRAY, "zarr.json") and not p.name.endswith(".partial") for p in entries):
+        return False
+    if (path / "zarr.json").exists():  # written first, with the format (see create)
+        try:
+            attributes = json.loads((path / "zarr.json").read_text()).get("attributes", {})
+        except (OSError, ValueError, AttributeError):
+            return False
+        if not isinstance(attributes, dict):
+            return False
+        if attributes.get("format") != FORMAT and (attributes or any(p.name in _ANY_ARRAY for p in entries)):
+            return False
+    elif any(p.name in _ANY_ARRAY for p in entries):
+        return False
+    for entry in entries:
+        shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+    return True
+
+
+def store_kinds(attrs: dict, where) -> tuple[str, str]:
+    """(pde, kernel_layout) of a store's attributes (absent: reaction-diffusion, triangle), checked."""
+    pde, layout = attrs.get("pde", DEFAULT_PDE), attrs.get("kernel_layout", "triangle")
+    if KERNEL_LAYOUTS.get(pde) != layout:
+        raise DatasetError(f"{where}: attributes pde {pde!r} and kernel_layout {layout!r} do not fit (expected one of "
+                           f"{KERNEL_LAYOUTS}); the store is damaged; regenerate it")
+    return pde, layout
 
 
 def triangle_size(n: int) -> int:
@@ -184,7 +240,7 @@ def encode_rows(layout: ChunkLayout, data: dict, start: int) -> EncodedRows:
 
 
 def _refuse_non_finite(where: str, values: dict[str, np.ndarray]) -> None:
-    for name in _FLOAT_ARRAYS:
+    for name in (name for name, value in values.items() if value.dtype.kind == "f"):
         rows = values[name].reshape(len(values[name]), -1)
         with np.errstate(over="ignore", invalid="ignore"):  # a row sum is finite iff its values are (or overflow)
             suspect = np.flatnonzero(~np.isfinite(rows.sum(axis=1)))

@@ -56,9 +56,10 @@ from ..loop.scenario import BUILTIN, ScenarioError, load_scenario, resolve, step
 from .batches import EARLY_DEFAULTS, LocalExecutor, early_steps, encode_batch, rows_per_plant
 from .store import (
     DEFAULT_CODEC,
+    KERNEL_LAYOUTS,
     DatasetError,
     KernelStore,
-    triangle_size,
+    kernel_size,
 )
 
 __all__ = ["RECIPES", "resolve_recipe", "generate", "GenerateReport", "estimate_dataset", "check_dataset_size",
@@ -90,11 +91,14 @@ RECIPES = {
 }
 
 
-def _part(lam: dict, plants: int, seed: int, *, adaptation: dict | None = None, **plant) -> dict:
-    """One part of a recipe with parts: the seed's loop and kernels (its ``adaptation`` changed where
-    given) on ``plants`` plants of the family ``lam``, with the ``plant`` keys given."""
-    part = {**copy.deepcopy(BUILTIN["seed"]), "plant": {"lambda": copy.deepcopy(lam), "plants": plants, "seed": seed,
-                                                           **plant}}
+def _part(lam: dict, plants: int, seed: int, *, adaptation: dict | None = None, base: dict | None = None,
+          **plant) -> dict:
+    """One part of a recipe with parts: the loop and kernels of ``base`` (default the seed's; its
+    ``adaptation`` changed where given) on ``plants`` plants of the family ``lam``, with the ``plant``
+    keys given (over those of ``base``)."""
+    base = copy.deepcopy(BUILTIN["seed"] if base is None else base)
+    part = {**base, "plant": {**base.get("plant", {}), "lambda": copy.deepcopy(lam), "plants": plants, "seed": seed,
+                              **plant}}
     return {**part, "adaptation": adaptation} if adaptation else part
 
 
@@ -141,6 +145,37 @@ RECIPES["seed-early-second-order"] = {**copy.deepcopy(RECIPES["seed-early"]), "k
 RECIPES["broad-second-order"] = {**copy.deepcopy(RECIPES["broad"]),
                                  "parts": [{**part, "kernel": dict(_SECOND_ORDER)} for part in RECIPES["broad"]["parts"]]}
 
+# The transport plant class (issue 27, SPEC-transport).  ``transport``: the adaptive paper's dataset, 10
+# plants beta = 5 cos(gamma arccos x) with gamma ~ U(2.7, 3.2), on dx = 0.01 (N = 101) and dt = 5e-4, the
+# adaptive fd loop from beta_hat = 1 and u0 = 1 with the notebook's gain 0.5, a (beta_hat, k_hat) pair
+# every 20 steps to T = 10: 1000 pairs a plant, 10000 pairs.  The kernels (in the loop and in the store)
+# are the class's trapezoid rule (second order, 1.9e-4 at N = 101 where the notebook's first-order rule
+# is 6.5% off); `--set kernel.scheme=first_order --set kernel.quadrature=first_order` gives the notebook's.
+_TRANSPORT_LOOP = {"grid": {"nx": 101, "dt": 5e-4, "t_end": 10.0},
+                   "plant": {"pde": "transport", "u0": 1.0},
+                   "adaptation": {"gain": 0.5, "lambda_hat0": 1.0, "lambda_bar": 10.0},
+                   "kernel": {"scheme": "trapezoid", "quadrature": "trapezoid"}}
+_TRANSPORT_BETA = {"family": "chebyshev", "amplitude": 5.0, "offset": 0.0}
+RECIPES["transport"] = {**_part(_TRANSPORT_BETA, 10, 0, base=_TRANSPORT_LOOP, g_range=[2.7, 3.2]),
+                        "dataset": {"sample_every": 20}}
+#: ``transport-broad``: the same loop on plants well beyond the paper's family, |beta| up to 10:
+#: Chebyshev gammas from 1 to 8 (PDEControlGym's 7.35 inside), constants in [-10, 2], random smooth
+#: beta around 0 and around -3, and the paper's family with gain 1 (other paths); a pair every 100
+#: steps to T = 10 (200 a plant), 100 plants: at most 20000 pairs.  Strongly unstable plants (beta
+#: mostly above 2) drive this loop's estimate to the projection bound 10 (kernels near -10 e^10 x)
+#: and diverge: their rows up to the divergence are kept (about 15% of the plants here).
+RECIPES["transport-broad"] = {
+    "parts": [
+        _part(_TRANSPORT_BETA, 30, 300, base=_TRANSPORT_LOOP, g_range=[1.0, 8.0]),
+        _part({"family": "constant", "c": -3.0}, 20, 301, base=_TRANSPORT_LOOP, c_range=[-10.0, 2.0]),
+        _part({"family": "random_smooth", "modes": 8, "bound": 10.0, "mean": 0.0}, 20, 302, base=_TRANSPORT_LOOP),
+        _part({"family": "random_smooth", "modes": 8, "bound": 10.0, "mean": -3.0}, 20, 303, base=_TRANSPORT_LOOP),
+        _part(_TRANSPORT_BETA, 10, 304, base=_TRANSPORT_LOOP, g_range=[2.7, 3.2], adaptation={"gain": 1.0}),
+    ],
+    "dataset": {"sample_every": 100},
+}
+
+
 def resolve_recipe(source, *, plants: int | None = None, overrides: dict | None = None) -> dict:
     """A recipe with every default filled in (see :func:`_resolve_single`); a recipe with ``parts``
     (several plant families in one store, e.g. ``broad``) resolves each part with the shared
@@ -153,8 +188,13 @@ def resolve_recipe(source, *, plants: int | None = None, overrides: dict | None 
     for part in raw["parts"]:
         count = part["plant"]["plants"] if plants is None else max(1, round(plants * part["plant"]["plants"] / total))
         parts.append(_resolve_single({**part, "dataset": raw.get("dataset", {})}, plants=count, overrides=overrides))
+    classes = sorted({part["plant"]["pde"] for part in parts})
+    if len(classes) > 1:
+        raise ScenarioError(f"a recipe's parts must share one plant class (plant.pde), got {classes}: one store holds "
+                            "the kernels of one class")
     return {"parts": parts, "dataset": parts[0]["dataset"], "grid": parts[0]["grid"], "kernel": parts[0]["kernel"],
-            "plant": {"plants": sum(p["plant"]["plants"] for p in parts), "seed": [p["plant"]["seed"] for p in parts]}}
+            "plant": {"plants": sum(p["plant"]["plants"] for p in parts), "seed": [p["plant"]["seed"] for p in parts],
+                      "pde": classes[0]}}
 
 
 def _units(config: dict) -> list[tuple[dict, np.ndarray, int]]:
@@ -191,12 +231,17 @@ def _fingerprint(config: dict) -> str:
     return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
 
 
+def _kernel_values(config: dict) -> int:
+    """Values of one stored kernel of a resolved recipe (its plant class's layout)."""
+    return kernel_size(KERNEL_LAYOUTS[config["plant"]["pde"]], config["grid"]["nx"])
+
+
 def _plant_bytes(config: dict) -> tuple[int, int]:
     """(bytes per plant of a batch, bytes once per batch)."""
     nx, samples = config["grid"]["nx"], rows_per_plant(config)
     # per plant: the loop, the batch's rows (lambda_hat, lambda_true, packed kernels) twice (as solved,
     # and encoded: compressed, at most as large) and the solver's rolling rows (4 N a sample)
-    row = 8 * 2 * nx + np.dtype(config["dataset"]["kernel_dtype"]).itemsize * triangle_size(nx) + 16
+    row = 8 * 2 * nx + np.dtype(config["dataset"]["kernel_dtype"]).itemsize * _kernel_values(config) + 16
     per_plant = loop_memory_per_plant(nx, samples, stored=False) + samples * (2 * row + 8 * 4 * nx)
     return per_plant, 0
 
@@ -232,7 +277,7 @@ def estimate_dataset(config: dict, rows_done: int = 0) -> dict:
                 "batch_memory": max(p["batch_memory"] for p in plans)}
     dataset, nx = config["dataset"], config["grid"]["nx"]
     pairs = config["plant"]["plants"] * rows_per_plant(config)
-    raw_per_pair = 8 * 2 * nx + np.dtype(dataset["kernel_dtype"]).itemsize * triangle_size(nx) + 8 + 8
+    raw_per_pair = 8 * 2 * nx + np.dtype(dataset["kernel_dtype"]).itemsize * _kernel_values(config) + 8 + 8
     per_batch = batch_plants_for(config)
     per_plant, once = _plant_bytes(config)
     remaining = max(pairs - rows_done, 0)
@@ -282,16 +327,20 @@ def _committed_rows(out: Path) -> int:
 
 def _open_store(out: Path, config: dict, fingerprint: str) -> KernelStore:
     """The store at ``out`` (held under its writer lock): created, or found, checked and verified."""
+    pde = config["plant"]["pde"]
     if not (out / "commit.json").exists():
         if not KernelStore.discard_unfinished(out):
             raise DatasetError(f"{out} exists and is not a tisim dataset store; choose another --out or remove it")
         return KernelStore.create(out, nx=config["grid"]["nx"], chunk_rows=config["dataset"]["chunk_rows"],
-                                  kernel_dtype=config["dataset"]["kernel_dtype"],
+                                  kernel_dtype=config["dataset"]["kernel_dtype"], pde=pde,
                                   codec=config["dataset"].get("codec", DEFAULT_CODEC), attrs={
             "recipe": config, "fingerprint": fingerprint, "seed": config["plant"]["seed"],
             "scheme": config["kernel"]["scheme"], "tisim_version": __version__,
         })
     store = KernelStore(out, mode="a")
+    if store.pde != pde:
+        raise DatasetError(f"{out} is a dataset store of the {store.pde} plant class, but this recipe is {pde} "
+                           "(plant.pde); choose another --out or remove it")
     if store.attrs.get("fingerprint") != fingerprint:
         raise DatasetError(
             f"{out} was made by a different recipe (fingerprint {store.attrs.get('fingerprint')}, this recipe"

@@ -34,7 +34,10 @@ from ..errors import environment_fault
 from .chunks import (
     CODECS,
     DEFAULT_CODEC,
+    DEFAULT_PDE,
     FORMAT,
+    KERNEL_ARRAYS,
+    KERNEL_LAYOUTS,
     ChunkLayout,
     DatasetError,
     EncodedRows,
@@ -42,10 +45,14 @@ from .chunks import (
     _digest,
     _record_digest,
     _threads,
+    array_names,
     assemble_chunks,
     check_crc,
+    discard_unfinished,
     encode_rows,
+    kernel_size,
     pack_triangle,
+    store_kinds,
     triangle_size,
     unpack_triangle,
 )
@@ -54,7 +61,6 @@ __all__ = ["DatasetError", "KernelStore", "pack_triangle", "unpack_triangle", "t
            "DEFAULT_CODEC", "ChunkLayout", "EncodedRows", "encode_rows"]
 
 _OLD_FORMATS = ("tisim-kernel-dataset/1", "tisim-kernel-dataset/2")
-_ARRAYS = ("lambda_hat", "kernel_tri", "lambda_true", "plant_id", "time")
 _SPAN_BYTES = 64 * 2**20  # decoded bytes per zarr read: whole chunks, at least one
 _REGENERATE = "regenerate with the same command after deleting the store"
 
@@ -82,10 +88,11 @@ class KernelStore:
 
     Reading: :attr:`rows`, :meth:`lambda_hat`, :meth:`kernels` (unpacked), :meth:`plant_ids`,
     and :class:`tisim.data.torch_dataset.KernelTorchDataset`.  Nothing is loaded until asked for;
-    what is read is checked against the commit record's digests.
+    what is read is checked against the commit record's digests.  :attr:`pde` is the plant class
+    of its pairs (``kernel_layout``: ``triangle`` or ``line``); ``pde`` given and different is refused.
     """
 
-    def __init__(self, path: str | Path, mode: str = "r") -> None:
+    def __init__(self, path: str | Path, mode: str = "r", *, pde: str | None = None) -> None:
         import zarr
 
         _silence_async_noise()
@@ -107,8 +114,13 @@ class KernelStore:
                                f"record); {_REGENERATE}")
         if found != FORMAT:
             raise DatasetError(f"{self.path}: unknown format {found!r}, expected {FORMAT!r}")
+        self.pde, self.kernel_layout = store_kinds(self.attrs, self.path)
+        if pde is not None and pde != self.pde:
+            raise DatasetError(f"{self.path} is a dataset store of the {self.pde} plant class, not {pde}; generate one "
+                               f"with a {pde} recipe (tisim generate ... --out another store)")
+        self.names = array_names(self.kernel_layout)
         try:
-            self._arrays = {name: self._group[name] for name in _ARRAYS}
+            self._arrays = {name: self._group[name] for name in self.names}
             self.nx = int(self.attrs["nx"])
             self.rows, self._batch_rows, self._digests = self._read_commit()
         except DatasetError:
@@ -152,7 +164,7 @@ class KernelStore:
             raise DatasetError(f"{where} is damaged (batch_rows does not end at {rows} rows after {batches} batches); "
                                f"{_REGENERATE}")
         chunks = math.ceil(rows / self.chunk_rows)
-        if (not isinstance(digests, dict) or set(digests) != set(_ARRAYS)
+        if (not isinstance(digests, dict) or set(digests) != set(self.names)
                 or any(not isinstance(d, list) or len(d) != chunks or not all(isinstance(x, str) for x in d)
                        for d in digests.values())):
             raise DatasetError(f"{where} is damaged (the chunk digests do not match {rows} committed rows); "
@@ -160,14 +172,14 @@ class KernelStore:
         if commit.get("record_digest") != _record_digest(commit):
             raise DatasetError(f"{where} does not match its own digest (record_digest): it was changed after tisim "
                                f"wrote it; {_REGENERATE}")
-        return rows, list(batch_rows), {name: list(digests[name]) for name in _ARRAYS}
+        return rows, list(batch_rows), {name: list(digests[name]) for name in self.names}
 
     # -- writing -------------------------------------------------------------------------
     @classmethod
     def create(cls, path: str | Path, *, nx: int, attrs: dict, chunk_rows: int = 500,
-               kernel_dtype: str = "float64", codec: str = DEFAULT_CODEC) -> KernelStore:
+               kernel_dtype: str = "float64", codec: str = DEFAULT_CODEC, pde: str = DEFAULT_PDE) -> KernelStore:
         """A new, empty store at ``path`` (which must not exist, or be a folder holding only ``writer.lock``);
-        ``codec`` one of :data:`CODECS`."""
+        ``codec`` one of :data:`CODECS`; the kernels of the plant class ``pde`` (:data:`KERNEL_LAYOUTS`)."""
         import zarr
         from zarr.codecs import BloscCodec
 
@@ -175,46 +187,26 @@ class KernelStore:
         if path.exists() and (not path.is_dir() or any(p.name != "writer.lock" for p in path.iterdir())):
             raise DatasetError(f"{path} already exists")
         group = zarr.open_group(str(path), mode="a")
-        group.attrs.update({"format": FORMAT, "nx": nx, **attrs})  # first: marks an unfinished creation as ours
+        layout = KERNEL_LAYOUTS[pde]
+        # first: marks an unfinished creation as ours
+        group.attrs.update({"format": FORMAT, "nx": nx, "pde": pde, "kernel_layout": layout, **attrs})
         if codec not in CODECS:
             raise DatasetError(f"unknown store codec {codec!r}; expected one of {sorted(CODECS)}")
         cname, clevel = CODECS[codec]
         compressors = [BloscCodec(cname=cname, clevel=clevel, shuffle="shuffle")]
-        tri = triangle_size(nx)
-        specs = {"lambda_hat": ((0, nx), "f8"), "kernel_tri": ((0, tri), np.dtype(kernel_dtype).str),
+        specs = {"lambda_hat": ((0, nx), "f8"), KERNEL_ARRAYS[layout]: ((0, kernel_size(layout, nx)),
+                                                                        np.dtype(kernel_dtype).str),
                  "lambda_true": ((0, nx), "f8"),
                  "plant_id": ((0,), "i8"), "time": ((0,), "f8")}
         for name, (shape, dtype) in specs.items():
             chunks = (chunk_rows,) + shape[1:]
             group.create_array(name, shape=shape, chunks=chunks, dtype=dtype, compressors=compressors)
         # commit.json last: a store without it is an unfinished creation (see discard_unfinished)
-        atomic_write_json(path / "commit.json", _commit_record([], {name: [] for name in _ARRAYS}))
+        atomic_write_json(path / "commit.json", _commit_record([], {name: [] for name in specs}))
         return cls(path, mode="a")
 
-    @staticmethod
-    def discard_unfinished(path: str | Path) -> bool:
-        """Remove what a creation killed before its commit record left at ``path``; False where ``path``
-        holds anything else (nothing is removed then).  Call it holding the store's writer lock."""
-        path = Path(path)
-        if not path.is_dir() or (path / "commit.json").exists():
-            return False
-        entries = [p for p in path.iterdir() if p.name != "writer.lock"]
-        if any(p.name not in (*_ARRAYS, "zarr.json") and not p.name.endswith(".partial") for p in entries):
-            return False
-        if (path / "zarr.json").exists():  # written first, with the format (see create)
-            try:
-                attributes = json.loads((path / "zarr.json").read_text()).get("attributes", {})
-            except (OSError, ValueError, AttributeError):
-                return False
-            if not isinstance(attributes, dict):
-                return False
-            if attributes.get("format") != FORMAT and (attributes or any(p.name in _ARRAYS for p in entries)):
-                return False
-        elif any(p.name in _ARRAYS for p in entries):
-            return False
-        for entry in entries:
-            shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
-        return True
+    #: remove what a creation killed before its commit record left (:func:`tisim.data.chunks.discard_unfinished`)
+    discard_unfinished = staticmethod(discard_unfinished)
 
     def truncate_to_commit(self) -> None:
         """Drop rows past the committed end and the temporary files left by a writer that was killed."""
@@ -269,7 +261,7 @@ class KernelStore:
             raise DatasetError(f"{self.path}: store opened read-only")
         layout, size = self.layout(), self.chunk_rows
         if self._tail is None:  # the committed rows of the partial last chunk, read (and checked) once
-            self._tail = {name: self._read_range(name, self.rows // size * size, self.rows) for name in _ARRAYS}
+            self._tail = {name: self._read_range(name, self.rows // size * size, self.rows) for name in self.names}
         committed = {name: list(d[:self.rows // size]) for name, d in self._digests.items()}
         files, digests, tail, end = assemble_chunks(layout, self._tail, self.rows, runs, committed)
         with ThreadPoolExecutor(_threads()) as pool:  # crc32 and writes release the GIL
@@ -382,7 +374,7 @@ class KernelStore:
 
     def verify(self) -> None:
         """Decode every committed row of every array and check it against the digests (DatasetError if not)."""
-        for name in _ARRAYS:
+        for name in self.names:
             step = self._chunks_per_read(name) * self.chunk_rows
             for lo in range(0, self.rows, step):
                 self._read_range(name, lo, min(lo + step, self.rows))
@@ -394,11 +386,18 @@ class KernelStore:
         return self._read("lambda_true", index)
 
     def kernels(self, index=slice(None)) -> np.ndarray:
-        """Unpacked kernels (M, N, N)."""
-        return unpack_triangle(self._read("kernel_tri", index), self.nx)
+        """Unpacked kernels: (M, N, N) triangles (zeros above the diagonal), or (M, N) for a ``line`` store."""
+        rows = self.kernels_packed(index)
+        return unpack_triangle(rows, self.nx) if self.kernel_layout == "triangle" else rows
 
     def kernels_packed(self, index=slice(None)) -> np.ndarray:
-        return self._read("kernel_tri", index)
+        """The kernels as stored: (M, N (N+1) / 2) packed triangles, or (M, N) for a ``line`` store."""
+        return self._read(KERNEL_ARRAYS[self.kernel_layout], index)
+
+    @property
+    def kernel_size(self) -> int:
+        """Values of one stored kernel (a row of :meth:`kernels_packed`)."""
+        return kernel_size(self.kernel_layout, self.nx)
 
     def plant_ids(self) -> np.ndarray:
         return self._read("plant_id", slice(None))

@@ -10,7 +10,8 @@ from .store import KernelStore, unpack_triangle
 
 
 class KernelTorchDataset(Dataset):
-    """(lambda_hat (N,), kernel (N, N)) float32 pairs, read from the store a chunk at a time.
+    """(lambda_hat (N,), kernel (N, N)) float32 pairs, read from the store a chunk at a time (a transport
+    store's kernels are (N,): its packed and unpacked rows are the same).
 
     Rows are read lazily; the most recent zarr chunk of rows is cached, so a sequential
     or shuffled-within-chunk pass reads each chunk once.  Use :meth:`load` for a small
@@ -40,11 +41,13 @@ class KernelTorchDataset(Dataset):
 
     def __getitem__(self, item: int):
         (lam, packed), offset = self._chunk_of(int(self.indices[item]))
-        kernel = packed[offset] if self.packed else unpack_triangle(packed[offset], self.nx)
+        kernel = packed[offset] if self.packed or self.store.kernel_layout == "line" else \
+            unpack_triangle(packed[offset], self.nx)
         return torch.from_numpy(lam[offset].astype(np.float32)), torch.from_numpy(kernel.astype(np.float32))
 
     def load(self, packed: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
-        """All pairs at once as tensors (B, N) and (B, N, N), or packed triangles (B, N (N+1)/2)."""
+        """All pairs at once as tensors (B, N) and (B, N, N), or packed triangles (B, N (N+1)/2); a
+        transport store's kernels (B, N) either way."""
         order = np.argsort(self.indices)
         lam = self.store.lambda_hat(self.indices[order])
         kernels = (self.store.kernels_packed if packed else self.store.kernels)(self.indices[order])

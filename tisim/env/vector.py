@@ -44,6 +44,7 @@ from ..core.options import INT64_MAX, as_integer
 from ..core.resources import require_memory
 from ..errors import InputError, UseAfterClose
 from ..loop.closed_loop import loop_memory_per_plant
+from ..loop.plants import DEFAULT_PLANT, plant_class
 from ..loop.scenario import resolve, steps_of
 from ..loop.simulate import build_loop
 from ..loop.sources import source_of
@@ -61,7 +62,9 @@ def env_memory_estimate(config: dict, num_envs: int) -> int:
     reset lambdas, the observation and the per-slot bookkeeping, from the configuration alone."""
     nx, kernel = config["grid"]["nx"], config["kernel"]
     source = source_of(kernel["backend"], update_every=kernel["update_every"], estimate=True)
-    loop = loop_memory_per_plant(nx, 1, stored_bytes=source.memory_per_plant(nx), field_fraction=0.0)
+    pde = plant_class(config["plant"].get("pde", DEFAULT_PLANT))
+    loop = loop_memory_per_plant(nx, 1, components=pde.components, stored_bytes=source.memory_per_plant(cells=pde.cells(nx)),
+                                 field_fraction=0.0)
     return num_envs * (loop + 8 * 4 * nx + 4 * nx + 64)
 
 

@@ -188,8 +188,8 @@ class ClosedLoop:
         """State, lane fields, stored kernels and logs of one plant for a run of ``steps`` steps."""
         itemsize = np.dtype(self.dtype).itemsize
         return loop_memory_per_plant(self.grid.nx, steps // self.log_every + 1, components=self.plant.components,
-                                     stored_bytes=self.source.memory_per_plant(self.plant.cells(self.grid.nx),
-                                                                               itemsize),
+                                     stored_bytes=self.source.memory_per_plant(cells=self.plant.cells(self.grid.nx),
+                                                                               itemsize=itemsize),
                                      field_fraction=self.field_plants / self.batch, itemsize=itemsize)
 
     def run(self, steps: int, *, progress: Callable[[int], None] | None = None,

@@ -1,7 +1,7 @@
 """What a kernel source does inside the step: its in-step behaviour, one template object per kind.
 
 The step (:mod:`tisim.loop.step`) asks the source's behaviour for the kernel pass of each step
-(``kernel_pass``) and reads its compile-time answers: does the step run a kernel pass at all
+(``kernel_pass(parts, at, n, dx, step, params, arrays, transforms)``) and reads its compile-time answers: does the step run a kernel pass at all
 (``kernel``), how many stored (cells) arrays per plant it reads (``stores``: 0, 1 the kernel, 2 the
 kernel and a perturbed loop's phi) and whether the step writes the stored kernel back
 (``rewrites``).  The pass itself is the plant class's (``plant.kernel_pass(layout, at, n, dx, how)``),
@@ -34,11 +34,20 @@ SWEEP, SWEEP_STORE, SWEEP_ONLY, LOAD, GAINS_ONLY = range(len(HOWS))
 
 
 @ti.func
-def perturb_group(layout: ti.template(), plant: ti.template(), at, n, eps, relative):
-    """k_hat = k + eps ||k||_inf phi on the group's stored kernels (lane by lane: ``eps``, and
-    ``relative`` != 0 for phi = k / ||k||_inf, i.e. k_hat = k + eps k; otherwise phi is component 1
-    of the stored kernel).  eps = 0 leaves every bit (k + 0 = k)."""
+def perturb_group(parts: ti.template(), at, n, arrays: ti.template()):
+    """k_hat = k + eps ||k||_inf phi on the group's stored kernels, lane by lane: each running plant's eps
+    and relative flag (``arrays.stored.perturb[b]``; 0 in absent and stopped lanes); relative
+    != 0: phi = k / ||k||_inf, i.e. k_hat = k + eps k; otherwise phi is component 1 of the stored
+    kernel.  eps = 0 leaves every bit (k + 0 = k)."""
+    layout, plant = ti.static((parts.layout, parts.plant))
     K = ti.static(layout.kernels)
+    eps, relative = layout.vec(0.0), layout.vec(0.0)
+    for k in ti.static(range(layout.lanes)):
+        b = at[2] * layout.lanes + k
+        if b < arrays.state.u.shape[0]:
+            if arrays.state.stopped[b] == 0:
+                eps[k] = arrays.stored.perturb[b, 0]
+                relative[k] = arrays.stored.perturb[b, 1]
     cells = plant.cells(n)
     sup = layout.vec(0.0)
     for i in range(plant.stored_rows(n)):
@@ -63,9 +72,8 @@ class Swept(_Behaviour):
     """fd every step: solved on the fly, fused with the transforms, nothing stored."""
 
     @ti.func
-    def kernel_pass(self, layout: ti.template(), plant: ti.template(), at, n, dx, step, every, transforms, eps,
-                    relative):
-        return plant.kernel_pass(layout, at, n, dx, SWEEP)
+    def kernel_pass(self, parts: ti.template(), at, n, dx, step, params, arrays: ti.template(), transforms):
+        return parts.plant.kernel_pass(parts.layout, at, n, dx, SWEEP)
 
 
 @ti.data_oriented
@@ -75,10 +83,10 @@ class Periodic(_Behaviour):
     stores, rewrites = 1, True
 
     @ti.func
-    def kernel_pass(self, layout: ti.template(), plant: ti.template(), at, n, dx, step, every, transforms, eps,
-                    relative):
+    def kernel_pass(self, parts: ti.template(), at, n, dx, step, params, arrays: ti.template(), transforms):
+        layout, plant = ti.static((parts.layout, parts.plant))
         gains, w_end, w_norm = 0, layout.vec(0.0), layout.vec(0.0)
-        if step % every == 0:
+        if step % params.update_every == 0:
             gains, w_end, w_norm = plant.kernel_pass(layout, at, n, dx, SWEEP_STORE)
         else:
             gains, w_end, w_norm = plant.kernel_pass(layout, at, n, dx, LOAD)
@@ -92,8 +100,8 @@ class Read(_Behaviour):
     stores = 1
 
     @ti.func
-    def kernel_pass(self, layout: ti.template(), plant: ti.template(), at, n, dx, step, every, transforms, eps,
-                    relative):
+    def kernel_pass(self, parts: ti.template(), at, n, dx, step, params, arrays: ti.template(), transforms):
+        layout, plant = ti.static((parts.layout, parts.plant))
         gains, w_end, w_norm = 0, layout.vec(0.0), layout.vec(0.0)
         if transforms:
             gains, w_end, w_norm = plant.kernel_pass(layout, at, n, dx, LOAD)
@@ -109,11 +117,11 @@ class Perturbed(_Behaviour):
     stores, rewrites = 2, True
 
     @ti.func
-    def kernel_pass(self, layout: ti.template(), plant: ti.template(), at, n, dx, step, every, transforms, eps,
-                    relative):
-        if step % every == 0:
+    def kernel_pass(self, parts: ti.template(), at, n, dx, step, params, arrays: ti.template(), transforms):
+        layout, plant = ti.static((parts.layout, parts.plant))
+        if step % params.update_every == 0:
             plant.kernel_pass(layout, at, n, dx, SWEEP_ONLY)
-            perturb_group(layout, plant, at, n, eps, relative)
+            perturb_group(parts, at, n, arrays)
         return plant.kernel_pass(layout, at, n, dx, LOAD)
 
 

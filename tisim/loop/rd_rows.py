@@ -26,10 +26,11 @@ def tri(layout: ti.template(), at, n, i, j):
 
 
 @ti.func
-def group_row(layout: ti.template(), at, n, i, dx, w_cur, w2, diagonal_weight, last_weight, prev: ti.template(),
-              cur: ti.template(), scheme: ti.template(), quadrature: ti.template(), how: ti.template()):
+def group_row(layout: ti.template(), at, n, i, dx, w_cur, w2, parity: ti.template(), codes: ti.template()):
     """Row i -> i+1 of the group's kernel, the forward integral of row i+1 and the adjoint share of
-    row i while both rows are in registers; row i+1 written over row i-1 (``prev``) in place.
+    row i while both rows are in registers; row i+1 written over row i-1 in place (row i in component
+    ``_ROW[(parity + 1) % 2]``, row i-1 and i+1 in ``_ROW[parity % 2]``).  ``codes`` = (scheme,
+    quadrature, how), compile-time.
 
     ``how``: sweep row i+1 (k[i+1,j] = -k[i-1,j] + (k[i,j-1] + k[i,j+1]) (1 + lambda_hat_j dx^2 / 2)
     and the row ends of :func:`tisim.core.kernel.kernel_row_ends`), also store it, only store it
@@ -38,6 +39,10 @@ def group_row(layout: ti.template(), at, n, i, dx, w_cur, w2, diagonal_weight, l
     Returns w_hat[i+1] and the update law's sum of w_hat^2 carried on to node i+1."""
     L = ti.static(layout.field)
     K = ti.static(layout.kernels)
+    scheme, quadrature, how = ti.static(codes)
+    prev, cur = ti.static(_ROW[parity % 2], _ROW[(parity + 1) % 2])
+    diagonal_weight = 1.0 if ti.static(quadrature == 0) else 0.5  # the adjoint's weight of node i
+    last_weight = 0.0 if ti.static(quadrature == 0) else 0.5  # forward, node j = m
     left = L[node(layout, at, 0), cur]  # k[i, j-1], k[i, j] carried in registers along the row
     middle = L[node(layout, at, 1), cur]
     L[node(layout, at, 0), prev] = layout.vec(0.0)
@@ -141,8 +146,7 @@ def evaluate_group(layout: ti.template(), at, n, dx, scheme: ti.template(), quad
     while i < n - 1:  # i odd here: row i in _ROW[1], row i + 1 goes over row i - 1 in _ROW[0]
         for r in ti.static(range(2)):
             if i + r < n - 1:
-                w_cur, w2 = group_row(layout, at, n, i + r, dx, w_cur, w2, 1.0 if ti.static(quadrature == 0) else 0.5,
-                                      last_weight, _ROW[r % 2], _ROW[(r + 1) % 2], scheme, quadrature, how)
+                w_cur, w2 = group_row(layout, at, n, i + r, dx, w_cur, w2, r, ti.static((scheme, quadrature, how)))
         i += 2
     return _ROW[0] + (n - 1) % 2, w_cur, w2
 

@@ -116,7 +116,7 @@ def memory_estimate(config: dict, *, plants: int | None = None) -> int:
     source = source_of(kernel["backend"], update_every=kernel["update_every"], estimate=True)
     pde = plant_class(config["plant"].get("pde", DEFAULT_PLANT))
     per_plant = loop_memory_per_plant(nx, entries, components=pde.components,
-                                      stored_bytes=source.memory_per_plant(pde.cells(nx)), field_fraction=field / plants)
+                                      stored_bytes=source.memory_per_plant(cells=pde.cells(nx)), field_fraction=field / plants)
     transient = 3 * field * nx * nx * 8 if kernel["reference"] else 0  # FD and backend kernels at one log time
     return plants * (per_plant + 4 * nx * 8) + transient  # plus lambda, lambda_hat0, u0 and the final copies
 

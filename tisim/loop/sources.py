@@ -61,7 +61,7 @@ class KernelSource:
     def stored(self) -> bool:
         return self.components > 0
 
-    def memory_per_plant(self, cells: int, itemsize: int = 8) -> int:
+    def memory_per_plant(self, *, cells: int, itemsize: int = 8) -> int:
         """Bytes of stored kernels per plant of ``cells`` values (0 for a source that stores none)."""
         return stored_memory_per_plant(cells, self.components, itemsize) if self.components else 0
 

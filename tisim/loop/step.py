@@ -265,19 +265,16 @@ def stop_test(parts: ti.template(), at, n, step, size, peak, params, arrays: ti.
 
 @ti.func
 def lane_inputs(parts: ti.template(), at, params, arrays: ti.template(), batch):
-    """Per lane: the boundary input, and (perturbed sources) eps and the relative flag; 0 where no plant runs."""
-    layout, source, state, stored = ti.static((parts.layout, parts.source, arrays.state, arrays.stored))
-    residual, eps, relative = layout.vec(0.0), layout.vec(0.0), layout.vec(0.0)
+    """Per lane: the boundary input (0 where no plant runs, or without the ``inputs`` flag)."""
+    layout, state = ti.static((parts.layout, arrays.state))
+    residual = layout.vec(0.0)
     for k in ti.static(range(layout.lanes)):
         b = plant_of(layout, at, k)
         if b < batch:
             if state.stopped[b] == 0:
                 if params.inputs != 0:
                     residual[k] = state.inputs[b]
-                if ti.static(source.stores == 2):
-                    eps[k] = stored.perturb[b, 0]
-                    relative[k] = stored.perturb[b, 1]
-    return residual, eps, relative
+    return residual
 
 
 @ti.func
@@ -287,7 +284,7 @@ def advance_lanes(parts: ti.template(), at, n, params, arrays: ti.template(), ba
     dx = 1.0 / (n - 1)
     logging = params.logging != 0
     alive = load_group(parts, at, n, dx, arrays, batch, logging)
-    residual, eps, relative = lane_inputs(parts, at, params, arrays, batch)
+    residual = lane_inputs(parts, at, params, arrays, batch)
     last_step = params.n1 + (1 if params.final != 0 else 0)
     for step in range(params.n0, last_step):
         if alive > 0:
@@ -296,8 +293,7 @@ def advance_lanes(parts: ti.template(), at, n, params, arrays: ti.template(), ba
             gains, w_end, w_norm = 0, layout.vec(0.0), layout.vec(0.0)
             if ti.static(source.kernel):
                 transforms = due or (params.adapt != 0 and advancing)
-                gains, w_end, w_norm = source.kernel_pass(layout, plant, at, n, dx, step, params.update_every,
-                                                          transforms, eps, relative)
+                gains, w_end, w_norm = source.kernel_pass(parts, at, n, dx, step, params, arrays, transforms)
             if due:
                 log_state(parts, at, step // params.log_every, n, dx, params, arrays, batch)
             if advancing:

@@ -4,8 +4,12 @@ resampling helpers, and the checks of model.json's architecture fields.
 
 A kind (:mod:`tisim.neural.deeponet`, :mod:`tisim.neural.fno`) implements two methods of its
 own: ``forward_normalised(lambda_hat)`` (the network's output on its own grid, the packed
-normalised triangle) and ``normalised_on_grid(lambda_hat)`` (the same on the grid of
+normalised kernel) and ``normalised_on_grid(lambda_hat)`` (the same on the grid of
 lambda_hat's own n points); everything in physical units is derived here, once.
+
+The output's layout follows the plant class (the architecture's ``pde``, :data:`tisim.data.chunks.KERNEL_LAYOUTS`):
+a reaction-diffusion kernel is a triangle, packed row by row (N (N+1) / 2 values); a transport
+kernel a function of one variable (N values), its packed and unpacked forms the same.
 """
 
 from __future__ import annotations
@@ -17,10 +21,12 @@ from contextlib import contextmanager
 import torch
 from torch import nn
 
+from ..data.chunks import DEFAULT_PDE, KERNEL_LAYOUTS, kernel_size
 from ..errors import TisimError
 
 __all__ = ["OperatorError", "ACTIVATIONS", "NORMALISATIONS", "TriangleModel", "resample_line", "resample_square",
-           "resample_packed", "set_normalisation", "FieldChecker", "pinned_threads"]
+           "resample_packed", "resample_output", "output_points", "set_normalisation", "FieldChecker", "pinned_threads",
+           "DEFAULT_PDE", "KERNEL_LAYOUTS", "kernel_size"]
 
 ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU, "tanh": nn.Tanh, "silu": nn.SiLU, "sigmoid": nn.Sigmoid}
 NORMALISATIONS = ("scalar", "pointwise")
@@ -70,47 +76,78 @@ def resample_packed(packed: torch.Tensor, n_from: int, n_to: int) -> torch.Tenso
     return fine[rows, cols]
 
 
+def resample_output(values: torch.Tensor, layout: str, n_from: int, n_to: int) -> torch.Tensor:
+    """One output field (P,) of grid n_from -> grid n_to: a packed triangle bilinearly
+    (:func:`resample_packed`), a line linearly."""
+    if layout == "triangle":
+        return resample_packed(values, n_from, n_to)
+    return resample_line(values[None], n_to)[0]
+
+
+def output_points(layout: str, n: int, device=None, dtype=None) -> torch.Tensor:
+    """The coordinates of the output on the grid of n points: the triangle's (x_i, y_j), j <= i, row
+    by row, (N (N+1) / 2, 2); or x_i, (N, 1)."""
+    x = torch.linspace(0.0, 1.0, n, device=device, dtype=dtype)
+    if layout == "line":
+        return x[:, None]
+    rows, cols = torch.tril_indices(n, n, device=device)
+    return torch.stack([x[rows], x[cols]], dim=-1)
+
+
 #: the memory one batched forward pass may hold (the loop's plug-in, the operators table)
 INFERENCE_BYTES = 256 * 2**20
 
 
 class TriangleModel(nn.Module):
-    """A model whose own output is the normalised packed triangle; this base gives every kind the
-    physical-unit outputs from the buffers ``output_mean``, ``output_std``, ``tri_rows``,
-    ``tri_cols`` and ``nx``, on its own grid and on any other."""
+    """A model whose own output is the normalised packed kernel (a triangle, or a line for a transport
+    model: :attr:`layout`); this base gives every kind the physical-unit outputs from the buffers
+    ``output_mean``, ``output_std`` and ``nx``, on its own grid and on any other."""
 
     nx: int
+    layout: str = "triangle"  #: the output's layout, "triangle" or "line" (set from the architecture's pde)
+
+    def _set_layout(self, nx: int, pde: str) -> int:
+        """Record the grid and the output layout of the plant class ``pde``; returns the output's size."""
+        if pde not in KERNEL_LAYOUTS:
+            raise OperatorError(f"unknown plant class (pde) {pde!r}; expected one of {sorted(KERNEL_LAYOUTS)}")
+        self.nx, self.pde, self.layout = nx, pde, KERNEL_LAYOUTS[pde]
+        if self.layout == "triangle":
+            rows, cols = torch.tril_indices(nx, nx)
+            self.register_buffer("tri_rows", rows, persistent=False)
+            self.register_buffer("tri_cols", cols, persistent=False)
+        return kernel_size(self.layout, nx)
 
     def forward_packed(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        """Packed triangles (B, N (N+1)/2) in physical units (row by row, as in the dataset store)."""
+        """Packed kernels in physical units: triangles (B, N (N+1)/2), row by row as in the dataset store,
+        or lines (B, N)."""
         return self.forward_normalised(lambda_hat) * self.output_std + self.output_mean
 
-    def forward(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        """Kernels (B, N, N) in physical units, zero above the diagonal."""
-        packed = self.forward_packed(lambda_hat)
-        out = packed.new_zeros(packed.shape[0], self.nx, self.nx)
-        out[:, self.tri_rows, self.tri_cols] = packed
-        return out
-
-    def packed_on_grid(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        """Packed triangles (B, n (n+1)/2) in physical units on the grid of ``lambda_hat``'s own n
-        points (resolution transfer; on the model's grid exactly :meth:`forward_packed`).  The output
-        normalisation, per point of the training grid, is resampled bilinearly to the new points."""
-        n = lambda_hat.shape[-1]
-        if n == self.nx:
-            return self.forward_packed(lambda_hat)
-        mean = resample_packed(self.output_mean, self.nx, n)
-        std = resample_packed(self.output_std.expand_as(self.output_mean), self.nx, n)
-        return self.normalised_on_grid(lambda_hat) * std + mean
-
-    def forward_grid(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        """Kernels (B, n, n) on the grid of ``lambda_hat``'s own n points, zero above the diagonal."""
-        n = lambda_hat.shape[-1]
-        rows, cols = torch.tril_indices(n, n, device=lambda_hat.device)
-        packed = self.packed_on_grid(lambda_hat)
+    def _unpack(self, packed: torch.Tensor, n: int) -> torch.Tensor:
+        if self.layout == "line":
+            return packed
+        rows, cols = (self.tri_rows, self.tri_cols) if n == self.nx else torch.tril_indices(n, n, device=packed.device)
         out = packed.new_zeros(packed.shape[0], n, n)
         out[:, rows, cols] = packed
         return out
+
+    def forward(self, lambda_hat: torch.Tensor) -> torch.Tensor:
+        """Kernels in physical units: (B, N, N), zero above the diagonal, or (B, N) for a line."""
+        return self._unpack(self.forward_packed(lambda_hat), self.nx)
+
+    def packed_on_grid(self, lambda_hat: torch.Tensor) -> torch.Tensor:
+        """Packed kernels in physical units on the grid of ``lambda_hat``'s own n points (resolution
+        transfer; on the model's grid exactly :meth:`forward_packed`).  The output normalisation, per
+        point of the training grid, is resampled to the new points (:func:`resample_output`)."""
+        n = lambda_hat.shape[-1]
+        if n == self.nx:
+            return self.forward_packed(lambda_hat)
+        mean = resample_output(self.output_mean, self.layout, self.nx, n)
+        std = resample_output(self.output_std.expand_as(self.output_mean), self.layout, self.nx, n)
+        return self.normalised_on_grid(lambda_hat) * std + mean
+
+    def forward_grid(self, lambda_hat: torch.Tensor) -> torch.Tensor:
+        """Kernels on the grid of ``lambda_hat``'s own n points: (B, n, n), zero above the diagonal, or (B, n)."""
+        return self._unpack(self.packed_on_grid(lambda_hat), lambda_hat.shape[-1])
 
     def inference_bytes_per_sample(self, n: int) -> int:
         """About how many bytes one sample's forward pass holds at once on a grid of n points."""
@@ -157,12 +194,15 @@ class FieldChecker:
     """Checks of one model.json ``architecture`` object: every error one line naming the file and the
     key (``architecture.width``) and saying the file is damaged."""
 
+    #: keys a model.json may leave out, and what they mean then (a directory from before the key existed)
+    OPTIONAL = {"pde": DEFAULT_PDE}
+
     def __init__(self, fields, expected: set[str], where: str, kind: str) -> None:
         self.where = where
         if not isinstance(fields, dict):
             raise OperatorError(f"{where}: architecture must be an object with the keys {sorted(expected)}, "
                                 f"got {fields!r}")
-        missing, unknown = sorted(expected - set(fields)), sorted(set(fields) - expected)
+        missing, unknown = sorted(expected - set(fields) - set(self.OPTIONAL)), sorted(set(fields) - expected)
         if missing:
             raise OperatorError(f"{where}: key architecture.{missing[0]} missing; the file is damaged")
         if unknown:
@@ -190,6 +230,12 @@ class FieldChecker:
         if not isinstance(self.fields[key], str) or self.fields[key] not in choices:
             self.fail(key, f"one of {sorted(choices)}")
         return self.fields[key]
+
+    def pde(self) -> str:
+        """The plant class the model is for (``reaction_diffusion`` where the key is absent)."""
+        if "pde" not in self.fields:
+            return self.OPTIONAL["pde"]
+        return self.choice("pde", KERNEL_LAYOUTS)
 
     def fraction(self, key: str) -> float:
         value = self.fields[key]

@@ -4,7 +4,9 @@
 
 Outputs are restricted to the triangle j <= i: the trunk is evaluated at the N (N+1)/2
 triangle points only (half the work of the full grid), once, and cached outside training
-(:meth:`DeepONet.trunk_basis`).  Inputs and outputs are normalised with statistics stored with
+(:meth:`DeepONet.trunk_basis`).  A transport model (``pde = "transport"``) is the same network
+for a kernel of one variable, G(beta_hat)(x_i) = sum_p branch_p(beta_hat) trunk_p(x_i) + bias: its
+trunk takes one coordinate and is evaluated at the N grid points.  Inputs and outputs are normalised with statistics stored with
 the weights.  On another grid (:meth:`DeepONet.normalised_on_grid`) the branch reads
 lambda_hat interpolated linearly to the model's own sensors and the trunk is evaluated at the
 new grid's triangle points: the same merge, at other points.
@@ -22,10 +24,14 @@ from torch import nn
 
 from .base import (
     ACTIVATIONS,
+    DEFAULT_PDE,
+    KERNEL_LAYOUTS,
     NORMALISATIONS,
     FieldChecker,
     OperatorError,
     TriangleModel,
+    kernel_size,
+    output_points,
     resample_line,
     set_normalisation,
 )
@@ -48,6 +54,7 @@ class Architecture:
     activation: str = "gelu"
     normalisation: str = "scalar"  # or "pointwise": a mean and std per sensor and per triangle point
     kind: str = "deeponet"
+    pde: str = DEFAULT_PDE  # the plant class: its kernel's layout (a triangle, or a line for "transport")
 
 
 def _mlp(widths: list[int], activation: str) -> nn.Sequential:
@@ -64,8 +71,13 @@ def _conv_side(nx: int) -> int:
     return ((nx - 5) // 2 + 1 - 5) // 2 + 1
 
 
+def _coordinates(architecture: Architecture) -> int:
+    """The trunk's inputs: (x, y) on the triangle, x on a line."""
+    return 2 if KERNEL_LAYOUTS.get(architecture.pde) == "triangle" else 1
+
+
 class DeepONet(TriangleModel):
-    """lambda_hat (B, N) -> kernel (B, N, N) on the grid x_j = j/(N-1)."""
+    """lambda_hat (B, N) -> kernel (B, N, N) on the grid x_j = j/(N-1) (or (B, N) for a transport model)."""
 
     def __init__(self, nx: int, architecture: Architecture) -> None:
         super().__init__()
@@ -73,7 +85,8 @@ class DeepONet(TriangleModel):
             raise OperatorError(f"unknown activation {architecture.activation!r}; expected {sorted(ACTIVATIONS)}")
         if architecture.normalisation not in NORMALISATIONS:
             raise OperatorError(f"unknown normalisation {architecture.normalisation!r}; expected 'scalar' or 'pointwise'")
-        self.nx, self.architecture = nx, architecture
+        self.architecture = architecture
+        size = self._set_layout(nx, architecture.pde)
         act = ACTIVATIONS[architecture.activation]
         if architecture.branch == "conv":
             side = _conv_side(nx)
@@ -87,23 +100,21 @@ class DeepONet(TriangleModel):
             self.branch = _mlp([nx, *architecture.branch_widths, architecture.basis], architecture.activation)
         else:
             raise OperatorError(f"unknown branch {architecture.branch!r}; expected one of {list(BRANCHES)}")
-        self.trunk = _mlp([2, *architecture.trunk_widths, architecture.basis], architecture.activation)
+        self.trunk = _mlp([_coordinates(architecture), *architecture.trunk_widths, architecture.basis],
+                          architecture.activation)
         self.trunk_activation = act()
         self.bias = nn.Parameter(torch.zeros(()))
-        rows, cols = torch.tril_indices(nx, nx)
-        x = torch.linspace(0.0, 1.0, nx)
-        self.register_buffer("tri_rows", rows, persistent=False)
-        self.register_buffer("tri_cols", cols, persistent=False)
-        self.register_buffer("tri_points", torch.stack([x[rows], x[cols]], dim=-1), persistent=False)
+        # the output's points: the triangle's (x_i, y_j), or x_i on a line
+        self.register_buffer("tri_points", output_points(self.layout, nx), persistent=False)
         pointwise = architecture.normalisation == "pointwise"
         self.register_buffer("input_mean", torch.zeros(nx if pointwise else ()))
         self.register_buffer("input_std", torch.ones(nx if pointwise else ()))
-        self.register_buffer("output_mean", torch.zeros(rows.numel()))
-        self.register_buffer("output_std", torch.ones(rows.numel() if pointwise else ()))
+        self.register_buffer("output_mean", torch.zeros(size))
+        self.register_buffer("output_std", torch.ones(size if pointwise else ()))
         self._cached_trunk = None
 
     def _trunk_at(self, points: torch.Tensor) -> torch.Tensor:
-        """The trunk's basis at ``points`` (P, 2), transposed: (p, P)."""
+        """The trunk's basis at ``points`` (P, 2) (or (P, 1) on a line), transposed: (p, P)."""
         return self.trunk_activation(self.trunk(points)).T
 
     def _merge(self, lambda_hat: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
@@ -111,7 +122,7 @@ class DeepONet(TriangleModel):
         return self.branch((lambda_hat - self.input_mean) / self.input_std) @ basis + self.bias
 
     def trunk_basis(self) -> torch.Tensor:
-        """Trunk outputs at the triangle points, transposed: (p, N (N+1)/2); cached outside training."""
+        """Trunk outputs at the output points, transposed: (p, N (N+1)/2) or (p, N); cached outside training."""
         if self.training or self._cached_trunk is None or self._cached_trunk.device != self.tri_points.device:
             basis = self._trunk_at(self.tri_points)
             if self.training:
@@ -124,17 +135,15 @@ class DeepONet(TriangleModel):
         return super().train(mode)
 
     def forward_normalised(self, lambda_hat: torch.Tensor, points: torch.Tensor | None = None) -> torch.Tensor:
-        """The network's own output: the normalised, packed triangle (B, N (N+1)/2), or its entries
-        ``points`` only (training on random points: the trunk and merge cost that fraction)."""
+        """The network's own output: the normalised, packed triangle (B, N (N+1)/2) (or line (B, N)), or
+        its entries ``points`` only (training on random points: the trunk and merge cost that fraction)."""
         return self._merge(lambda_hat, self.trunk_basis() if points is None else self._trunk_at(self.tri_points[points]))
 
     def normalised_on_grid(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        """The normalised packed triangle on the grid of lambda_hat's own n points: the branch reads
-        lambda_hat interpolated to the model's sensors, the trunk the new grid's triangle points."""
-        n = lambda_hat.shape[-1]
-        rows, cols = torch.tril_indices(n, n, device=lambda_hat.device)
-        x = torch.linspace(0.0, 1.0, n, device=lambda_hat.device, dtype=lambda_hat.dtype)
-        return self._merge(resample_line(lambda_hat, self.nx), self._trunk_at(torch.stack([x[rows], x[cols]], -1)))
+        """The normalised packed kernel on the grid of lambda_hat's own n points: the branch reads
+        lambda_hat interpolated to the model's sensors, the trunk the new grid's output points."""
+        points = output_points(self.layout, lambda_hat.shape[-1], lambda_hat.device, lambda_hat.dtype)
+        return self._merge(resample_line(lambda_hat, self.nx), self._trunk_at(points))
 
     def set_normalisation(self, lambda_hat: torch.Tensor, packed_kernels: torch.Tensor) -> None:
         """Input mean/std, output mean (per triangle point) and std from training data: scalars, or
@@ -145,7 +154,7 @@ class DeepONet(TriangleModel):
     def inference_bytes_per_sample(self, n: int) -> int:
         a = self.architecture
         branch = self.nx * self.nx + 32 * 16 * 16 * _conv_side(self.nx) ** 2 if a.branch == "conv" else 0
-        return 4 * (4 * n * (n + 1) // 2 + 2 * sum(a.branch_widths) + a.basis + branch + 2 * self.nx)
+        return 4 * (4 * kernel_size(self.layout, n) + 2 * sum(a.branch_widths) + a.basis + branch + 2 * self.nx)
 
 
 def parameter_count(nx: int, architecture: Architecture) -> int:
@@ -160,19 +169,19 @@ def parameter_count(nx: int, architecture: Architecture) -> int:
                   + 32 * side * side * width + width + width * basis + basis)
     else:
         branch = mlp([nx, *architecture.branch_widths, basis])
-    return branch + mlp([2, *architecture.trunk_widths, basis]) + 1
+    return branch + mlp([_coordinates(architecture), *architecture.trunk_widths, basis]) + 1
 
 
 def state_size(nx: int, architecture: Architecture) -> int:
     """Numbers in the saved state (parameters and normalisation buffers), without building the model."""
-    triangle = nx * (nx + 1) // 2
+    outputs = kernel_size(KERNEL_LAYOUTS[architecture.pde], nx)
     sensors = nx if architecture.normalisation == "pointwise" else 1
-    return parameter_count(nx, architecture) + 2 * sensors + triangle + (triangle if sensors > 1 else 1)
+    return parameter_count(nx, architecture) + 2 * sensors + outputs + (outputs if sensors > 1 else 1)
 
 
 def load_bytes(nx: int, architecture: Architecture) -> int:
-    """Memory to load the model: the state twice (file and model) and the triangle buffers."""
-    return 8 * state_size(nx, architecture) + 48 * (nx * (nx + 1) // 2)
+    """Memory to load the model: the state twice (file and model) and the output points' buffers."""
+    return 8 * state_size(nx, architecture) + 48 * kernel_size(KERNEL_LAYOUTS[architecture.pde], nx)
 
 
 def check_architecture(fields, nx: int, where: str) -> Architecture:
@@ -186,7 +195,7 @@ def check_architecture(fields, nx: int, where: str) -> Architecture:
     widths = {key: check.widths(key) for key in ("branch_widths", "trunk_widths")}
     architecture = Architecture(branch=branch, basis=check.positive_int("basis"),
                                 activation=check.choice("activation", ACTIVATIONS),
-                                normalisation=check.choice("normalisation", NORMALISATIONS), **widths)
+                                normalisation=check.choice("normalisation", NORMALISATIONS), pde=check.pde(), **widths)
     if branch == "conv" and (not widths["branch_widths"] or _conv_side(nx) < 1):
         raise OperatorError(f"{where}: the conv branch needs one branch width and nx >= 13 "
                             f"(got {list(widths['branch_widths'])}, nx = {nx})")

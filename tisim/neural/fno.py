@@ -16,6 +16,11 @@ checkpoint stays a plain safetensors file (written by :func:`tisim.neural.operat
 The third channel is the diagonal boundary value k(x, x) = -1/2 int_0^x lambda_hat (trapezoid),
 a function of lambda_hat like the other two: it gives the network the one non-local
 quantity the kernel's boundary condition asks for.
+
+A transport model (``pde = "transport"``, a kernel of one variable) is the same network one
+dimension down: input (B, 3, N) (beta_hat(x_i), int_0^{x_i} beta_hat, x_i; the integral is the
+first non-local term of k = -beta + int_0^x beta(x - y) k(y) dy), 1-D spectral layers keeping
+``modes`` coefficients, padding at x = 1, and the N outputs themselves.
 """
 
 from __future__ import annotations
@@ -25,9 +30,20 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .base import ACTIVATIONS, NORMALISATIONS, FieldChecker, OperatorError, TriangleModel, set_normalisation
+from .base import (
+    ACTIVATIONS,
+    DEFAULT_PDE,
+    KERNEL_LAYOUTS,
+    NORMALISATIONS,
+    FieldChecker,
+    OperatorError,
+    TriangleModel,
+    kernel_size,
+    set_normalisation,
+)
 
-__all__ = ["FNOArchitecture", "FNO", "SpectralConv2d", "parameter_count", "state_size", "check_architecture"]
+__all__ = ["FNOArchitecture", "FNO", "SpectralConv", "SpectralConv2d", "parameter_count", "state_size",
+           "check_architecture"]
 
 
 @dataclass(frozen=True)
@@ -41,6 +57,16 @@ class FNOArchitecture:
     pad_fraction: float = 0.1
     normalisation: str = "pointwise"  # of the output; the input is normalised by scalars (grid-free)
     kind: str = "fno"
+    pde: str = DEFAULT_PDE  # the plant class: a 2-D network on the triangle, or 1-D for "transport"
+
+
+def _dims(architecture: FNOArchitecture) -> int:
+    """The network's spatial dimensions: 2 on the (x, y) grid, 1 for a kernel of one variable."""
+    return 2 if KERNEL_LAYOUTS.get(architecture.pde) == "triangle" else 1
+
+
+#: input channels by dimension: (lambda_hat(x), lambda_hat(y), k(x, x), x, y), or (beta_hat, its integral, x)
+_CHANNELS = {2: 5, 1: 3}
 
 
 def _dft(n: int, frequencies: torch.Tensor, device) -> torch.Tensor:
@@ -49,21 +75,23 @@ def _dft(n: int, frequencies: torch.Tensor, device) -> torch.Tensor:
     return (torch.exp(-2j * torch.pi * j * frequencies.to(device, torch.float64)[None, :] / n) / n**0.5).to(torch.complex64)
 
 
-class SpectralConv2d(nn.Module):
+class SpectralConv(nn.Module):
     """Fourier layer: the lowest ``modes`` x ``modes`` Fourier coefficients (both signs along the
     first axis, the non-negative ones along the second, as in an rfft2) multiplied by learned complex
-    matrices, then back to the grid.
+    matrices, then back to the grid; with ``dims = 1``, the lowest ``modes`` coefficients of an rfft
+    of the one axis (the second axis's transform alone).
 
     The truncated transforms are matrix products with the few Fourier modes kept (a truncated DFT,
     the same numbers as rfft2 / irfft2 restricted to those modes): on a CPU, for 12 modes of a
     111 x 111 grid, several times cheaper than the full FFTs.
     """
 
-    def __init__(self, width: int, modes: int) -> None:
+    def __init__(self, width: int, modes: int, dims: int = 2) -> None:
         super().__init__()
-        self.modes = modes
+        self.modes, self.dims = modes, dims
         scale = 1.0 / (width * width)
-        self.weight = nn.Parameter(scale * torch.rand(width, width, 2 * modes, modes, 2))  # (in, out, kx, ky, re/im)
+        frequencies = (2 * modes, modes) if dims == 2 else (modes,)
+        self.weight = nn.Parameter(scale * torch.rand(width, width, *frequencies, 2))  # (in, out, [kx,] ky, re/im)
         self._bases: dict = {}
 
     def _basis(self, n1: int, n2: int, device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -79,7 +107,17 @@ class SpectralConv2d(nn.Module):
                                 inverse.real.contiguous(), inverse.imag.contiguous())
         return self._bases[key]
 
+    def _forward_1d(self, v: torch.Tensor) -> torch.Tensor:
+        _, ey_re, ey_im, inverse_re, inverse_im = self._basis(1, v.shape[-1], v.device)
+        m = ey_re.shape[1]
+        coefficients = torch.complex(v @ ey_re, v @ ey_im)  # (b, in, m)
+        weight = torch.view_as_complex(self.weight)[:, :, :m]
+        mixed = torch.einsum("bik,iok->bok", coefficients, weight)
+        return mixed.real @ inverse_re - mixed.imag @ inverse_im
+
     def forward(self, v: torch.Tensor) -> torch.Tensor:
+        if self.dims == 1:
+            return self._forward_1d(v)
         n1, n2 = v.shape[-2:]
         ex, ey_re, ey_im, inverse_re, inverse_im = self._basis(n1, n2, v.device)
         m1, m2 = ex.shape[1] // 2, ey_re.shape[1]
@@ -94,9 +132,13 @@ class SpectralConv2d(nn.Module):
         return back_x.real @ inverse_re - back_x.imag @ inverse_im
 
 
+#: the name of the 2-D layer before the 1-D one existed
+SpectralConv2d = SpectralConv
+
+
 class Pointwise(nn.Module):
     """A 1x1 convolution as one batched matrix product (on a CPU several times faster than
-    Conv2d's mkldnn path for these channel counts)."""
+    Conv2d's mkldnn path for these channel counts), on a grid of any dimension."""
 
     def __init__(self, channels_in: int, channels_out: int) -> None:
         super().__init__()
@@ -106,12 +148,13 @@ class Pointwise(nn.Module):
 
     def forward(self, v: torch.Tensor) -> torch.Tensor:
         return torch.addmm(self.bias, v.movedim(1, -1).reshape(-1, v.shape[1]), self.weight).reshape(
-            v.shape[0], v.shape[2], v.shape[3], -1).movedim(-1, 1)
+            v.shape[0], *v.shape[2:], -1).movedim(-1, 1)
 
 
 class FNO(TriangleModel):
-    """lambda_hat (B, N) -> kernel (B, N, N) on x_j = j/(N-1); the interface of
-    :class:`tisim.neural.deeponet.DeepONet` (:class:`tisim.neural.base.TriangleModel`)."""
+    """lambda_hat (B, N) -> kernel (B, N, N) on x_j = j/(N-1) (or (B, N), one dimension down, for a
+    transport model); the interface of :class:`tisim.neural.deeponet.DeepONet`
+    (:class:`tisim.neural.base.TriangleModel`)."""
 
     def __init__(self, nx: int, architecture: FNOArchitecture) -> None:
         super().__init__()
@@ -121,52 +164,58 @@ class FNO(TriangleModel):
             raise OperatorError(f"unknown normalisation {architecture.normalisation!r}")
         if min(architecture.width, architecture.modes, architecture.layers) < 1:
             raise OperatorError("width, modes and layers must be >= 1")
-        self.nx, self.architecture = nx, architecture
-        width = architecture.width
-        self.lift = Pointwise(5, width)
-        self.spectral = nn.ModuleList(SpectralConv2d(width, architecture.modes) for _ in range(architecture.layers))
+        self.architecture = architecture
+        size = self._set_layout(nx, architecture.pde)
+        width, self.dims = architecture.width, _dims(architecture)
+        self.lift = Pointwise(_CHANNELS[self.dims], width)
+        self.spectral = nn.ModuleList(SpectralConv(width, architecture.modes, self.dims)
+                                      for _ in range(architecture.layers))
         self.pointwise = nn.ModuleList(Pointwise(width, width) for _ in range(architecture.layers))
         self.activation = ACTIVATIONS[architecture.activation]()
         self.project = nn.Sequential(Pointwise(width, 2 * width), ACTIVATIONS[architecture.activation](),
                                      Pointwise(2 * width, 1))
-        rows, cols = torch.tril_indices(nx, nx)
-        self.register_buffer("tri_rows", rows, persistent=False)
-        self.register_buffer("tri_cols", cols, persistent=False)
         pointwise = architecture.normalisation == "pointwise"
         self.register_buffer("input_mean", torch.zeros(()))
         self.register_buffer("input_std", torch.ones(()))
-        self.register_buffer("output_mean", torch.zeros(rows.numel()))
-        self.register_buffer("output_std", torch.ones(rows.numel() if pointwise else ()))
+        self.register_buffer("output_mean", torch.zeros(size))
+        self.register_buffer("output_std", torch.ones(size if pointwise else ()))
 
     def _channels(self, lambda_hat: torch.Tensor) -> torch.Tensor:
         b, n = lambda_hat.shape
         a = (lambda_hat - self.input_mean) / self.input_std
         dx = 1.0 / (n - 1)
         integral = torch.cat([a.new_zeros(b, 1), torch.cumsum(0.5 * dx * (lambda_hat[:, 1:] + lambda_hat[:, :-1]), 1)], 1)
-        diagonal = -0.5 * integral / self.input_std
         x = torch.linspace(0.0, 1.0, n, device=a.device, dtype=a.dtype)
+        if self.dims == 1:
+            return torch.stack([a, integral / self.input_std, x[None].expand(b, n)], dim=1)
+        diagonal = -0.5 * integral / self.input_std
         return torch.stack([a[:, :, None].expand(b, n, n), a[:, None, :].expand(b, n, n),
                             diagonal[:, :, None].expand(b, n, n), x[None, :, None].expand(b, n, n),
                             x[None, None, :].expand(b, n, n)], dim=1)
 
     def _square(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        """The network's normalised output on the full (B, n, n) grid of lambda_hat's n points."""
+        """The network's normalised output on the full (B, n, n) grid of lambda_hat's n points (or
+        (B, n) in one dimension)."""
         n = lambda_hat.shape[-1]
         pad = max(1, round(self.architecture.pad_fraction * n))
-        v = nn.functional.pad(self.lift(self._channels(lambda_hat)), (0, pad, 0, pad))
+        v = nn.functional.pad(self.lift(self._channels(lambda_hat)), (0, pad) * self.dims)
         last = len(self.spectral) - 1
         for i, (spectral, pointwise) in enumerate(zip(self.spectral, self.pointwise, strict=True)):
             v = spectral(v) + pointwise(v)
             if i < last:
                 v = self.activation(v)
-        return self.project(v[..., :n, :n])[:, 0]
+        return self.project(v[..., :n, :n] if self.dims == 2 else v[..., :n])[:, 0]
 
     def forward_normalised(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        """Normalised packed triangles (B, N (N+1)/2)."""
+        """Normalised packed triangles (B, N (N+1)/2), or lines (B, N)."""
+        if self.dims == 1:
+            return self._square(lambda_hat)
         return self._square(lambda_hat)[:, self.tri_rows, self.tri_cols]
 
     def normalised_on_grid(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        """Normalised packed triangles on the grid of lambda_hat's own n points (the network is grid-free)."""
+        """Normalised packed kernels on the grid of lambda_hat's own n points (the network is grid-free)."""
+        if self.dims == 1:
+            return self._square(lambda_hat)
         n = lambda_hat.shape[-1]
         rows, cols = torch.tril_indices(n, n, device=lambda_hat.device)
         return self._square(lambda_hat)[:, rows, cols]
@@ -179,26 +228,28 @@ class FNO(TriangleModel):
 
     def inference_bytes_per_sample(self, n: int) -> int:
         side = n + max(1, round(self.architecture.pad_fraction * n))
-        return 4 * side * side * (5 + 10 * self.architecture.width)
+        return 4 * side**self.dims * (_CHANNELS[self.dims] + 10 * self.architecture.width)
 
 
 def parameter_count(nx: int, architecture: FNOArchitecture) -> int:
     """The number of parameters of ``FNO(nx, architecture)`` (any nx), without building it."""
-    w, m, layers = architecture.width, architecture.modes, architecture.layers
-    return (5 * w + w) + layers * (w * w * 2 * m * m * 2 + w * w + w) + (2 * w * w + 2 * w) + (2 * w + 1)
+    w, m, layers, dims = architecture.width, architecture.modes, architecture.layers, _dims(architecture)
+    spectral = w * w * 2 * m * m * 2 if dims == 2 else w * w * m * 2
+    return (_CHANNELS[dims] * w + w) + layers * (spectral + w * w + w) + (2 * w * w + 2 * w) + (2 * w + 1)
 
 
 def state_size(nx: int, architecture: FNOArchitecture) -> int:
     """Numbers in the saved state (parameters and normalisation buffers), without building the model."""
-    triangle = nx * (nx + 1) // 2
-    return parameter_count(nx, architecture) + 2 + triangle + (triangle if architecture.normalisation == "pointwise"
-                                                               else 1)
+    outputs = kernel_size(KERNEL_LAYOUTS[architecture.pde], nx)
+    return parameter_count(nx, architecture) + 2 + outputs + (outputs if architecture.normalisation == "pointwise"
+                                                              else 1)
 
 
 def load_bytes(nx: int, architecture: FNOArchitecture) -> int:
     """Memory to load the model: the state twice (file and model), the triangle indices and one layer's
     Fourier bases."""
-    return 8 * state_size(nx, architecture) + 16 * (nx * (nx + 1) // 2) + 64 * nx * architecture.modes
+    return (8 * state_size(nx, architecture) + 16 * kernel_size(KERNEL_LAYOUTS[architecture.pde], nx)
+            + 64 * nx * architecture.modes)
 
 
 def check_architecture(fields, nx: int, where: str) -> FNOArchitecture:
@@ -207,7 +258,7 @@ def check_architecture(fields, nx: int, where: str) -> FNOArchitecture:
     return FNOArchitecture(width=check.positive_int("width"), modes=check.positive_int("modes"),
                            layers=check.positive_int("layers"), activation=check.choice("activation", ACTIVATIONS),
                            pad_fraction=check.fraction("pad_fraction"),
-                           normalisation=check.choice("normalisation", NORMALISATIONS))
+                           normalisation=check.choice("normalisation", NORMALISATIONS), pde=check.pde())
 
 
 def describe(architecture: FNOArchitecture) -> str:

@@ -32,13 +32,10 @@ SOURCES = ("open", "exact", "frozen", "fd")
 #: Discretisations of the same continuous adaptive loop (docs/transport-adaptive.md, section 4).
 #: ``control_kernel``: "old" sets U^{n+1} with k_hat^n (the step order of the brief), "new" with the
 #: kernel of beta_hat^{n+1}, so that the discrete transform gives w_hat_{N-1}^{n+1} = 0 exactly.
-#: ``update``: "euler" (beta_hat += dt phi) or "normalised" (the step divided by 1 + dt |d phi / d beta_hat|
-#: as estimated below: a linearly implicit Euler step of the update law's stiff part).
 VARIANTS = {
-    "standard": {"control_kernel": "old", "update": "euler"},
-    "gym": {"control_kernel": "old", "update": "euler", "control": "gym"},
-    "consistent": {"control_kernel": "new", "update": "euler"},
-    "consistent_normalised": {"control_kernel": "new", "update": "normalised"},
+    "standard": {"control_kernel": "old"},
+    "consistent": {"control_kernel": "new"},
+    "gym": {"control_kernel": "old", "control": "gym"},
 }
 
 
@@ -165,24 +162,32 @@ def _control(k, u, quad, dx):
     return dx * s / (1.0 - dx * weights[-1] * k[..., 0])
 
 
-def _update(beta_hat, u, k, quad, dx, ex, gain, beta_bar, update, dt):
+def _update(beta_hat, u, k, quad, dx, ex, gain, beta_bar, dt):
     """phi of the update law, projected; returns (beta_hat^{n+1}, w_hat, int e^x w_hat^2)."""
     w = _transform(k, u, quad, dx)
     energy = dx * np.sum(quad["norm"] * ex * w**2, axis=-1)
     adj = _adjoint(k, w, ex, quad, dx)
     scale = gain / (1.0 + energy)
     phi = scale[:, None] * (ex * w - adj) * u[:, :1]
-    if update == "normalised":
-        # d phi_i / d beta_hat_i through w_hat's dependence on k_hat ~ -dx e^{x_i} u_0^2 ... bounded by
-        # scale * u_0^2 * (1 + int e^x): divide the step by 1 + dt times that rate.
-        rate = scale * u[:, 0] ** 2 * (1.0 + np.e)
-        phi = phi / (1.0 + dt * rate)[:, None]
     if beta_bar is not None:
         phi = np.where((np.abs(beta_hat) >= beta_bar) & (phi * beta_hat > 0), 0.0, phi)
         new = np.clip(beta_hat + dt * phi, -beta_bar, beta_bar)
     else:
         new = beta_hat + dt * phi
     return new, w, energy
+
+
+def _plant_step(u, beta, k, quad, dt, dx, control):
+    """Explicit Euler, first-order upwind on nodes 0..N-2, then the boundary node N-1 = U^{n+1}."""
+    un = u.copy()
+    un[:, :-1] += dt * ((u[:, 1:] - u[:, :-1]) / dx + beta[:, :-1] * u[:, :1])
+    if control == "open":
+        un[:, -1] = 0.0
+    elif control == "gym":  # PDEControlGym: U^{n+1} = dx sum_{j=0}^{N-1} k(1 - x_j) u_j^n, all nodes of u^n
+        un[:, -1] = dx * np.sum(k[:, ::-1] * u, axis=-1)
+    else:
+        un[:, -1] = _control(k, un, quad, dx)
+    return un
 
 
 def _norm(f, dx):
@@ -248,11 +253,9 @@ def transport_loop_numpy(beta, dt: float, steps: int, *, u0=1.0, source: str = "
 
     for step in range(steps + 1):
         if source == "fd":
-            if step > 0 and opts["control_kernel"] == "old" or step == 0:
+            if step == 0 or opts["control_kernel"] == "old":
                 k = transport_kernel_numpy(bh, rule)
-            new, w, energy = _update(bh, u, k, quad, dx, ex, gain, beta_bar, opts["update"], dt)
-        else:
-            new = bh
+            new, w, energy = _update(bh, u, k, quad, dx, ex, gain, beta_bar, dt)
         if step % log_every == 0:
             if source != "fd":
                 w = _transform(k, u, quad, dx)
@@ -260,25 +263,16 @@ def transport_loop_numpy(beta, dt: float, steps: int, *, u0=1.0, source: str = "
             record(step, w, energy)
         if step == steps:
             break
-        bh = new
-        un = u.copy()
-        un[:, :-1] += dt * ((u[:, 1:] - u[:, :-1]) / dx + beta[:, :-1] * u[:, :1])
-        if source == "fd" and opts["control_kernel"] == "new":
-            k = transport_kernel_numpy(bh, rule)
-        if source == "open":
-            un[:, -1] = 0.0
-        elif opts.get("control") == "gym":  # PDEControlGym: U^{n+1} = dx sum_{j=0}^{N-1} k(1 - x_j) u_j^n
-            un[:, -1] = dx * np.sum(k[:, ::-1] * u, axis=-1)
-        else:
-            un[:, -1] = _control(k, un, quad, dx)
-        u = un
+        if source == "fd":
+            bh = new
+            if opts["control_kernel"] == "new":
+                k = transport_kernel_numpy(bh, rule)
+        u = _plant_step(u, beta, k, quad, dt, dx, "open" if source == "open" else opts.get("control", "new"))
         if (step + 1) % 20 == 0 or (step + 1) % log_every == 0:  # a stopped plant stays at u = 0, beta_hat = 0
             dead = alive & ~(_norm(u, dx) < blowup)
             blown_at[dead] = (step + 1) * dt
             alive &= ~dead
             u[dead], bh[dead] = 0.0, 0.0
-            if source != "fd":
-                k[dead] = 0.0
     out = {name: np.array(values) for name, values in log.items()}
     out.update(u=u, beta_hat=bh, k_hat=k, blown_at=blown_at)
     if single:
