@@ -2,8 +2,8 @@
 loop's plug-in (:class:`NeuralKernels`).
 
 A model directory holds ``model.safetensors`` (the weights and normalisation buffers, float32)
-and ``model.json`` (format ``tisim-operator/3``: the ``kind``, the grid ``nx``, the
-``architecture``, the parameter count, the sha256 of the weights file, the training metadata,
+and ``model.json`` (format ``tisim-operator/3``: the ``kind``, the plant class ``pde`` (a
+directory without it is a reaction-diffusion model), the grid ``nx``, the ``architecture``, the parameter count, the sha256 of the weights file, the training metadata,
 and ``json_sha256``, the sha256 of everything else in model.json, so a changed field reads as
 damaged), both replaced atomically.  Loading dispatches on ``kind`` through
 :mod:`tisim.neural.registry` and checks, before it reads the weights: model.json is a regular
@@ -99,7 +99,8 @@ def save_operator(model: TriangleModel, directory: str | Path, *, metadata: dict
     weights = save(state)
     directory.mkdir(parents=True, exist_ok=True)
     architecture = asdict(model.architecture)
-    info = {"format": FORMAT, "kind": architecture["kind"], "nx": model.nx, "architecture": architecture,
+    info = {"format": FORMAT, "kind": architecture["kind"], "pde": architecture["pde"], "nx": model.nx,
+            "architecture": architecture,
             "parameters": sum(p.numel() for p in model.parameters()),
             "weights_sha256": hashlib.sha256(weights).hexdigest(), **_json_safe(metadata)}
     info = json.loads(json.dumps(info))  # what a reader parses (tuples become lists) is what is digested
@@ -184,6 +185,9 @@ def check_info(info: dict, where: str, directory: Path):
     if isinstance(fields, dict) and fields.get("kind", info["kind"]) != info["kind"]:
         raise OperatorError(f"{where}: architecture.kind {fields.get('kind')!r} is not the kind {info['kind']!r}")
     architecture = kind.check(fields, nx, where)
+    if info.get("pde", architecture.pde) != architecture.pde:
+        raise OperatorError(f"{where}: pde {info.get('pde')!r} is not the architecture's {architecture.pde!r}; the file "
+                            "is damaged")
     count = kind.parameter_count(nx, architecture)
     need, memory = kind.load_bytes(nx, architecture), available_memory_bytes()
     if need > _MEMORY_SHARE * memory:
@@ -248,6 +252,11 @@ class LoadedOperator:
         return self.info["kind"]
 
     @property
+    def pde(self) -> str:
+        """The plant class the model was trained for (its kernels' shape: (N, N) or (N,))."""
+        return self.model.architecture.pde
+
+    @property
     def lambda_hat_range(self) -> dict | None:
         """``{"min": [...], "max": [...]}`` per grid point: the lambda_hat the model was trained on."""
         return self.info.get("lambda_hat_range")
@@ -266,12 +275,14 @@ class LoadedOperator:
         return np.asarray(bounds["min"], dtype=np.float64) - margin, np.asarray(bounds["max"], dtype=np.float64) + margin
 
     def kernel_function(self) -> NeuralKernels:
-        """The closed loop's plug-in: numpy lambda_hat (B, N) -> numpy kernels (B, N, N), on the model's device."""
+        """The closed loop's plug-in: numpy lambda_hat (B, N) -> numpy kernels (B, N, N), or (B, N) for a
+        transport model, on the model's device."""
         return NeuralKernels(self.model, self.device)
 
 
 class NeuralKernels:
-    """``lambda_hat (B, N) -> kernels (B, N, N)`` (float64 numpy, zero above the diagonal) through a model.
+    """``lambda_hat (B, N) -> kernels (B, N, N)`` (float64 numpy, zero above the diagonal) through a model;
+    ``(B, N)`` for a transport model (a kernel of one variable: :attr:`shape`).
 
     :meth:`into` writes the triangle into a caller's array instead (the closed loop's own
     kernel buffer): no (B, N, N) temporaries, which at B = 500 cost 3x the forward pass.  The
@@ -284,27 +295,30 @@ class NeuralKernels:
         self.model, self.device = model, device
         self.dtype = next(model.parameters()).dtype
         n = model.nx
-        self._flat_index = (model.tri_rows * n + model.tri_cols).cpu()  # row-major positions of the triangle
+        self.shape = (n, n) if model.layout == "triangle" else (n,)  #: one plant's kernel
+        # row-major positions of the triangle (of every point on a line)
+        self._flat_index = (model.tri_rows * n + model.tri_cols).cpu() if model.layout == "triangle" else \
+            torch.arange(n)
         rows = model.rows_per_pass(n)
         self.chunk = max(ROW_BLOCK, rows - rows % ROW_BLOCK)
 
     def __call__(self, lambda_hat: np.ndarray) -> np.ndarray:
         lambda_hat = np.asarray(lambda_hat)
-        out = np.zeros((lambda_hat.shape[0], self.model.nx, self.model.nx))
+        out = np.zeros((lambda_hat.shape[0], *self.shape))
         return self.into(lambda_hat, out)
 
     def into(self, lambda_hat: np.ndarray, out: np.ndarray) -> np.ndarray:
         """Write the kernels of ``lambda_hat`` (B, N) on and below the diagonal of ``out``
         ((B, N, N), float64 or float32, C-contiguous, writable); entries above the diagonal are
-        left as they are."""
+        left as they are.  A transport model writes the whole of ``out`` (B, N)."""
         n, lambda_hat = self.model.nx, np.asarray(lambda_hat)
         if lambda_hat.ndim != 2 or lambda_hat.shape[1] != n:
             raise ValueError(f"lambda_hat must have shape (B, {n}), got {lambda_hat.shape}")
         if (out.dtype not in (np.float64, np.float32) or not out.flags.c_contiguous or not out.flags.writeable
-                or out.shape != (len(lambda_hat), n, n)):
+                or out.shape != (len(lambda_hat), *self.shape)):
             raise ValueError(f"out must be a writable C-contiguous float64/float32 array of shape "
-                             f"({len(lambda_hat)}, {n}, {n}), got {out.dtype} {out.shape}")
-        target = torch.from_numpy(out).view(len(lambda_hat), n * n)  # shares out's memory
+                             f"{(len(lambda_hat), *self.shape)}, got {out.dtype} {out.shape}")
+        target = torch.from_numpy(out).view(len(lambda_hat), math.prod(self.shape))  # shares out's memory
         with torch.inference_mode(), pinned_threads(1 if self.device.type == "cpu" else torch.get_num_threads()):
             for start in range(0, len(lambda_hat), self.chunk):
                 rows = lambda_hat[start:start + self.chunk]

@@ -3,13 +3,15 @@
 A model.json's ``kind`` (``"deeponet"``, ``"fno"``) names a :class:`ModelKind`: the model class,
 its architecture dataclass, the check of every architecture field, and the sizes the loader
 checks before it reads or builds anything (parameters, numbers in the saved state, memory to
-load).  :data:`ARCHITECTURES` names the architectures the training plans use.
+load).  :data:`ARCHITECTURES` names the architectures the training plans use; each kind serves both
+plant classes (its ``pde`` field: a triangle, or a kernel of one variable), and the trainer builds
+the class of its store (:func:`build_model`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from torch import nn
 
@@ -51,6 +53,13 @@ ARCHITECTURES = {
                              activation="gelu", normalisation="pointwise"),
     "fno": FNOArchitecture(),
     "fno-tiny": FNOArchitecture(width=8, modes=4, layers=1),
+    # the transport class (issue 27): kernels of one variable, the trunk at N points, the FNO in 1-D.
+    # transport-paper: the adaptive paper's notebook (branch N -> 64 -> 64, trunk 1 -> 64 -> 64, ReLU)
+    "transport-paper": Architecture(branch="mlp", branch_widths=(64,), trunk_widths=(64,), basis=64, activation="relu",
+                                    pde="transport"),
+    "transport": Architecture(branch="mlp", branch_widths=(128, 128), trunk_widths=(64, 64), basis=64,
+                              activation="gelu", normalisation="pointwise", pde="transport"),
+    "transport-fno": FNOArchitecture(width=24, modes=16, layers=4, pde="transport"),
 }
 #: names an older tisim used for architectures and training plans, and what they are called now
 RENAMED = {"seed": "paper"}
@@ -78,6 +87,9 @@ def architecture_from_dict(fields, nx: int, where: str = "architecture"):
     return kind_of(kind, where).check(fields, nx, where)
 
 
-def build_model(nx: int, architecture) -> nn.Module:
-    """A fresh model of ``architecture`` (a dataclass) on the grid of ``nx`` points."""
+def build_model(nx: int, architecture, pde: str | None = None) -> nn.Module:
+    """A fresh model of ``architecture`` (a dataclass) on the grid of ``nx`` points, for the plant class
+    ``pde`` where given (the architecture's own otherwise): the same family, its output the class's."""
+    if pde is not None:
+        architecture = replace(architecture, pde=pde)
     return kind_of(architecture.kind, "architecture").model(nx, architecture)

@@ -23,7 +23,7 @@ import torch
 from ..core.files import WriterLock
 from ..core.options import COMMAND
 from ..core.paths import require
-from ..data.store import KernelStore, triangle_size
+from ..data.store import KernelStore
 from ..data.torch_dataset import ChunkShuffleSampler, KernelTorchDataset
 from .base import OperatorError, TriangleModel, pinned_threads
 from .checkpoint import Checkpoint, TrainingError
@@ -64,6 +64,7 @@ class TrainingPlan:
     samples_per_epoch: int | None = None  # an epoch of this many shuffled rows (default: all of them)
     lambda_hat_bound: float | None = None  # train and test on rows with max |lambda_hat| <= this only
     threads: int = 1
+    pde: str | None = None  # the plant class whose stores the plan is for (None: either)
 
 
 PLANS = {
@@ -78,6 +79,13 @@ PLANS = {
                         schedule="cosine", samples_per_epoch=512, lambda_hat_bound=100.0),
     "fno-tiny": TrainingPlan(epochs=3, batch_size=8, learning_rate=3e-3, weight_decay=0.0, loss="relative_l2",
                              schedule="cosine"),
+    # the transport class (issue 27, docs/operators.md): the notebook's DeepONet and its 500 epochs of MSE;
+    # a smooth, pointwise-normalised DeepONet on the relative L2 loss; a 1-D FNO
+    "transport-paper": TrainingPlan(epochs=500, step_size=100, weight_decay=0.0, pde="transport"),
+    "transport": TrainingPlan(epochs=300, batch_size=64, learning_rate=2e-3, weight_decay=0.0, loss="relative_l2",
+                              schedule="cosine", pde="transport"),
+    "transport-fno": TrainingPlan(epochs=60, batch_size=32, learning_rate=3e-3, weight_decay=0.0, loss="relative_l2",
+                                  schedule="cosine", samples_per_epoch=2048, pde="transport"),
 }
 
 LossFunction = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -115,7 +123,8 @@ class BudgetCosine(torch.optim.lr_scheduler.LRScheduler):
 
 
 def relative_triangle_error(k_hat: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-    """||k - k_hat||_T / ||k||_T per sample over the triangle, for packed triangles (B, N (N+1)/2)."""
+    """||k - k_hat||_T / ||k||_T per sample over the triangle, for packed triangles (B, N (N+1)/2); over
+    the N points for kernels of one variable (B, N)."""
     return torch.sqrt(((k_hat - k) ** 2).sum(-1) / (k**2).sum(-1).clamp_min(1e-30))
 
 
@@ -147,7 +156,7 @@ class TrainingData:
             self.dropped_rows = int((~inside).sum())
             self.train_rows, self.test_rows = self.train_rows[inside[self.train_rows]], self.test_rows[inside[self.test_rows]]
         self._dataset = KernelTorchDataset(store, self.train_rows, packed=True)
-        self.streaming = len(self.train_rows) * (store.nx + triangle_size(store.nx)) * 4 > in_memory_limit_bytes
+        self.streaming = len(self.train_rows) * (store.nx + store.kernel_size) * 4 > in_memory_limit_bytes
         if self.streaming:  # normalisation from a sample of the training rows
             sample = np.random.default_rng(seed).choice(self.train_rows, size=min(len(self.train_rows), 5000),
                                                         replace=False)
@@ -258,11 +267,12 @@ class Trainer:
 
 
 def evaluate(model: TriangleModel, lambda_hat: torch.Tensor, kernels: torch.Tensor, batch: int = 500) -> dict:
-    """Per-sample errors on the triangle (``kernels`` packed): the relative L2 error's mean, median,
-    p90 and max, and the sup-norm error max |k - k_hat| (its max and its max relative to max |k|)."""
+    """Per-sample errors on the triangle (``kernels`` packed; on the N points for a transport model): the
+    relative L2 error's mean, median, p90 and max, the sup-norm error max |k - k_hat| (its max and its max
+    relative to max |k|), and ``mse``, the mean of (k - k_hat)^2 over every point and sample (physical units)."""
     model.eval()
     device = next(model.parameters()).device
-    relative, sup, scale = [], [], []
+    relative, sup, scale, squares = [], [], [], 0.0
     with torch.no_grad():
         for i in range(0, len(lambda_hat), batch):
             k = kernels[i : i + batch].to(device)
@@ -270,14 +280,16 @@ def evaluate(model: TriangleModel, lambda_hat: torch.Tensor, kernels: torch.Tens
             relative.append(relative_triangle_error(k_hat, k))
             sup.append((k_hat - k).abs().amax(-1))
             scale.append(k.abs().amax(-1))
+            squares += float(((k_hat - k).double() ** 2).sum())
     if not relative:  # no rows (a store of one plant has no test split): no figures, and valid JSON
         return {"mean": None, "median": None, "p90": None, "max": None, "sup": None, "sup_relative": None,
-                "count": 0}
+                "mse": None, "count": 0}
     values = torch.cat(relative).cpu().numpy().astype(np.float64)
     sup_values, scales = torch.cat(sup).cpu().numpy(), torch.cat(scale).cpu().numpy()
     return {"mean": float(values.mean()), "median": float(np.median(values)), "p90": float(np.quantile(values, 0.9)),
             "max": float(values.max()), "sup": float(sup_values.max()),
-            "sup_relative": float((sup_values / np.maximum(scales, 1e-30)).max()), "count": int(values.size)}
+            "sup_relative": float((sup_values / np.maximum(scales, 1e-30)).max()),
+            "mse": squares / (values.size * kernels.shape[-1]), "count": int(values.size)}
 
 
 def training_range(data: TrainingData) -> dict:
@@ -355,13 +367,18 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
     max_minutes = None if max_minutes is None else COMMAND["--max-minutes"].check(max_minutes, "max_minutes")
     device = device or default_device()
     store = KernelStore(require(data, "input folder", "data"))  # judged by what they are (tisim.core.paths)
+    if plan.pde is not None and store.pde != plan.pde:
+        raise TrainingError(f"{data} is a dataset store of the {store.pde} plant class, but configuration {config!r} is "
+                            f"for {plan.pde} stores; use another configuration (e.g. light, accurate, fno) or a "
+                            f"{plan.pde} store")
     out = require(out, "output folder", "out")
     out.mkdir(parents=True, exist_ok=True)
     with WriterLock(out / "writer.lock", f"model directory {out}"), pinned_threads(plan.threads):
         torch.manual_seed(seed)
         split = TrainingData(store, test_fraction=test_fraction, seed=seed, in_memory_limit_bytes=in_memory_limit_bytes,
                              lambda_hat_bound=plan.lambda_hat_bound)
-        model = build_model(store.nx, named_architecture(plan.architecture or config))
+        # the architecture's family with the store's plant class: a transport store makes a transport model
+        model = build_model(store.nx, named_architecture(plan.architecture or config), pde=store.pde)
         model.set_normalisation(split.train_lambda_hat, split.train_kernels)
         model.to(device)
         optimizer = torch.optim.Adam(model.parameters(), lr=plan.learning_rate, weight_decay=plan.weight_decay)
