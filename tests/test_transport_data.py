@@ -31,6 +31,15 @@ RD_TINY = {
 }
 
 
+def rd_store(path: Path, nx: int = 5) -> Path:
+    """A reaction-diffusion store written directly (6 rows of 2 plants), without running a loop."""
+    rows = np.arange(6.0)[:, None]
+    store = KernelStore.create(path, nx=nx, attrs={}, chunk_rows=4)
+    store.append_batch({"lambda_hat": rows + np.zeros((6, nx)), "kernel_tri": rows + np.ones((6, nx * (nx + 1) // 2)),
+                        "lambda_true": np.zeros((6, nx)), "plant_id": np.arange(6) // 3, "time": np.arange(6.0)})
+    return path
+
+
 def _files(path: Path) -> dict:
     return {str(f.relative_to(path)): f.read_bytes() for f in sorted(path.rglob("*")) if f.is_file()}
 
@@ -122,16 +131,16 @@ def test_a_store_of_one_class_is_refused_for_the_other(tmp_path):
                                            r"reaction_diffusion; generate one with a reaction_diffusion recipe"):
         KernelStore(tmp_path / "t.zarr", pde="reaction_diffusion")
     assert KernelStore(tmp_path / "t.zarr", pde="transport").rows == 70
-    generate(RD_TINY, tmp_path / "rd.zarr")
+    rd_store(tmp_path / "rd.zarr")
     with pytest.raises(DatasetError, match="this recipe is transport"):
         generate(TINY, tmp_path / "rd.zarr")
     rd = KernelStore(tmp_path / "rd.zarr", pde="reaction_diffusion")
-    assert (rd.pde, rd.kernel_layout, rd.kernels().shape) == ("reaction_diffusion", "triangle", (2 * 2, 21, 21))
+    assert (rd.pde, rd.kernel_layout, rd.kernels().shape) == ("reaction_diffusion", "triangle", (6, 5, 5))
 
 
 def test_a_store_without_the_class_attributes_is_reaction_diffusion_and_a_contradiction_is_damage(tmp_path):
     """Stores written before the transport class have no pde or kernel_layout: they read as they did."""
-    generate(RD_TINY, tmp_path / "old.zarr")
+    rd_store(tmp_path / "old.zarr")
     meta_path = tmp_path / "old.zarr" / "zarr.json"
     meta = json.loads(meta_path.read_text())
     assert meta["attributes"]["pde"] == "reaction_diffusion" and meta["attributes"]["kernel_layout"] == "triangle"
