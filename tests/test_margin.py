@@ -85,3 +85,18 @@ def test_margin_refuses_bad_arguments(tiny_model, tmp_path):
         margin.run_margin(tiny_model, tmp_path / "m", plants=2, shapes=("uniform",), nx=21)
     with pytest.raises(ValueError, match="plants"):
         margin.run_margin(tiny_model, tmp_path / "m", plants=1, nx=21)
+
+
+def test_margin_runs_for_the_transport_class_without_a_model(tmp_path):
+    """The transport class's margin: its benchmark loop, the uniform and smooth shapes, no a-priori bound."""
+    report = margin.run_margin(None, tmp_path / "t", plants=2, rounds=1, nx=21, pde="transport", log=lambda m: None)
+    assert report["pde"] == "transport" and report["model"] is None
+    for entry in report["families"].values():
+        assert set(entry["shapes"]) == {"uniform", "smooth"} and entry["eps_star"] is None
+        crit = entry["shapes"]["uniform"]["eps_crit"]["0.5"]
+        assert crit == 0.0 or crit in margin.GRID or np.isclose(crit, np.sqrt(np.array(margin.GRID[:-1]) * margin.GRID[1:])).any()
+    text = (tmp_path / "t" / "report.md").read_text()
+    assert "no a-priori bound" in text and "| chebyshev | smooth |" in text
+    # eps = 0 is the fd loop itself: it regulates the benchmark plant (so eps_crit > 0 is measurable)
+    config = resolve(margin.margin_scenario("chebyshev", 1, nx=21, pde="transport"))
+    assert margin._regulated(config, np.array([0]), np.array([0.0]), np.zeros((1, 21)), np.zeros(1, dtype=int)).all()

@@ -7,6 +7,7 @@ from conftest import ARCH
 
 import tisim
 from tisim import ClosedLoop, Grid
+from tisim.loop.scenario import ScenarioError, resolve
 from tisim.loop.sources import FdSweep, Fixed, Open, Perturbed, Supplied
 from tisim.testing import transport_reference as reference
 
@@ -135,3 +136,55 @@ def test_source_arguments_beside_source_are_refused():
                   {"lambda_hat_range": (np.zeros(NX), np.ones(NX))}):
         with pytest.raises(tisim.errors.InputError, match=f"{next(iter(extra))} has no effect beside source="):
             transport_loop(beta, source=Fixed("exact"), **extra)
+
+
+def test_scenarios_name_the_class_and_take_its_defaults():
+
+
+    config = resolve("transport")
+    assert config["plant"]["pde"] == "transport" and config["grid"]["dt"] == 5e-4
+    assert config["kernel"]["scheme"] == "trapezoid" and config["plant"]["lambda"]["amplitude"] == 5.0
+    assert resolve("seed")["plant"]["pde"] == "reaction_diffusion"  # the default class, its own defaults
+    assert resolve({"plant": {"pde": "transport"}, "grid": {"dt": 1e-3}})["grid"]["dt"] == 1e-3  # the user's wins
+    with pytest.raises(ScenarioError, match="plant.pde must be one of"):
+        resolve({"plant": {"pde": "wave"}})
+    with pytest.raises(ScenarioError, match="kernel.scheme"):
+        resolve({"plant": {"pde": "transport"}, "kernel": {"scheme": "seed"}})  # reaction-diffusion's rule
+    with pytest.raises(ScenarioError, match="upwind CFL"):
+        resolve({"plant": {"pde": "transport"}, "grid": {"dt": 0.02}})
+
+
+def test_a_scenario_runs_end_to_end_for_the_transport_class():
+    result = tisim.simulate("transport-gym", grid={"nx": 21, "dt": 1e-3, "t_end": 1.0})
+    assert result.summary["config"]["plant"]["pde"] == "transport"
+    assert result.logs.series("u_l2")[-1, 0] < 0.5 * result.logs.series("u_l2")[0, 0]
+    assert result.summary["memory_per_plant_bytes"] < ClosedLoop(
+        Grid(21, dt=1e-3), np.zeros(21), backend="exact").memory_per_plant_bytes(1000)  # (N,) kernels, not (N, N)
+
+
+def test_the_grid_bound_is_the_classs():
+    Grid(101, dt=0.01, pde="transport")  # dt = dx: CFL 1
+    with pytest.raises(ValueError, match="upwind CFL"):
+        Grid(101, dt=0.011, pde="transport")
+    with pytest.raises(ValueError, match="FTCS"):
+        Grid(101, dt=1e-4)
+    with pytest.raises(ValueError, match="pde must be one of"):
+        Grid(101, pde="wave")
+
+
+def test_the_adaptive_loop_regulates_the_benchmark_plants_with_a_small_transient():
+    """beta = 5 cos(gamma arccos x), gamma in [2.7, 3.2], from beta_hat = 1, u0 = 1 (dx = 0.01, dt = 5e-4),
+    the transport scenario's gain 2.5 and projection 2.5: peak below 10 ||u(0)||, ||u(12)|| and ||u(30)||
+    below 1% (docs/math.md, section 8.3); the spec's gain 5 with the bound 10 blows up."""
+    config = resolve("transport")
+    gain, bar = config["adaptation"]["gain"], config["adaptation"]["lambda_bar"]
+    beta = chebyshev_beta(101, [2.7, 2.85, 3.0, 3.2])
+    logs = transport_loop(beta, dt=5e-4, backend="fd", gain=gain, lambda_bar=bar, log_every=200).run(60000)
+    u = logs.series("u_l2")
+    assert not logs.diverged.any()
+    assert (u.max(axis=0) < 10 * u[0]).all(), u.max(axis=0) / u[0]
+    assert (u[np.searchsorted(logs.time, 12.0)] < 0.01 * u[0]).all()
+    assert (u[-1] < 0.01 * u[0]).all()
+    loose = transport_loop(beta, dt=5e-4, backend="fd", gain=5.0, lambda_bar=10.0, log_every=200,
+                           divergence_bound=1e6).run(20000)
+    assert loose.diverged.all()  # the large gain without a tight bound: the instability of section 8.3

@@ -38,8 +38,8 @@ Schema (every key optional; the defaults are the seed's values)::
     divergence_bound = 1e8    # max |u| above which a plant is stopped and flagged
 
 With ``pde = "transport"`` the defaults are the transport benchmark's (:data:`CLASS_DEFAULTS`, from
-the class: nx = 101, dt = 5e-4, t_end = 30, beta = 5 cos(3 arccos x), u0 = 1, beta_hat0 = 1, gain 1,
-lambda_bar 10, the trapezoid rule and quadrature); a key the user sets wins over them.
+the class: nx = 101, dt = 5e-4, t_end = 30, beta = 5 cos(3 arccos x), u0 = 1, beta_hat0 = 1, gain 2.5,
+lambda_bar 2.5, the trapezoid rule and quadrature); a key the user sets wins over them.
 
 Built-in scenarios: ``seed`` (docs/math.md, section 4: seed scheme and sums, T = 0.5), ``seed-T1``
 (the same to T = 1), ``transport`` (the adaptive transport benchmark, docs/math.md, section 7) and

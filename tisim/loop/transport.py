@@ -262,11 +262,13 @@ class Transport(PlantClass):
     quadratures = RULES
     default_scheme, default_quadrature = "trapezoid", "trapezoid"
     components = len(COMPONENTS)
-    #: the adaptive benchmark (SPEC-transport): beta = 5 cos(3 arccos x), beta_hat(x, 0) = 1, u(x, 0) = 1
+    #: the adaptive benchmark (SPEC-transport): beta = 5 cos(3 arccos x), beta_hat(x, 0) = 1, u(x, 0) = 1,
+    #: gain 2.5 and the projection |beta_hat| <= 2.5, which regulate every gamma in [2.7, 3.2] with a peak
+    #: below 10 ||u(0)|| and ||u(12)|| < 1% (docs/math.md, section 8.3)
     scenario_defaults = {
         "grid": {"nx": 101, "dt": 5e-4, "t_end": 30.0},
         "plant": {"lambda": {"family": "chebyshev", "g": 3.0, "amplitude": 5.0, "offset": 0.0}, "u0": 1.0},
-        "adaptation": {"gain": 1.0, "lambda_hat0": 1.0, "lambda_bar": 10.0},
+        "adaptation": {"gain": 2.5, "lambda_hat0": 1.0, "lambda_bar": 2.5},
         "kernel": {"scheme": "trapezoid", "quadrature": "trapezoid"},
         "output": {"log_every": 200},
     }
