@@ -175,7 +175,7 @@ def _record_plants(text: str, field_plants: int) -> list[int]:
 @_arch
 @_precision
 def simulate(scenario, plants, assignments, out_dir, record_path, record_plants, arch, precision):
-    """Run SCENARIO (a TOML file or a built-in name: seed, seed-T1) and save its logs."""
+    """Run SCENARIO (a TOML file or a built-in name: seed, seed-T1, transport, transport-gym) and save its logs."""
     import tisim
     from tisim.loop.scenario import resolve
     from tisim.loop.simulate import check_memory
