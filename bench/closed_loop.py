@@ -6,7 +6,8 @@ The fd source with update_every = 1 (the paper's setting) for B plants at once, 
 and 401, f64 and f32; then, at B = 1000 and N = 101 (f64), the other sources beside it, each
 timed alternately with the fd loop in the same process (best of three): the margin's perturbed
 loop (eps = 0.1, half the plants relative, half a smooth shape), the open loop, the frozen kernel
-and a supplied kernel (the FD solve as a Python callable, every 10 steps).
+and a supplied kernel (the FD solve as a Python callable, every 10 steps); and, where the checkout
+has plant classes, the transport class's fd, exact and open loops on its benchmark plants.
 
 Roof: the flop rate of a numpy 2000 x 2000 matrix product in the same precision, measured in
 the same process right before and right after each row (best of three each; the row uses their
@@ -67,6 +68,17 @@ def _sources(nx: int, batch: int) -> dict:
             "supplied": {"backend": "neural", "kernel_function": tisim.solve_kernel, "update_every": 10}}
 
 
+def _transport_loops(nx: int, batch: int) -> dict:
+    """The transport class's loops (fd, exact, open) on its benchmark plants, where the checkout has plant classes."""
+    if not hasattr(tisim, "PLANT_NAMES"):
+        return {}
+    beta = 5.0 * np.cos(np.linspace(2.7, 3.2, batch)[:, None] * np.arccos(np.linspace(0, 1, nx)))
+    common = dict(plant="transport", lambda_hat0=1.0, u0=1.0, gain=2.5, lambda_bar=2.5, log_every=100,
+                  field_plants=min(batch, 8))
+    return {f"transport {backend}": ClosedLoop(tisim.Grid(nx, dt=5e-4, pde="transport"), beta, backend=backend,
+                                               **common) for backend in ("fd", "exact", "open")}
+
+
 def rates(loops: dict, batch: int, budget_s: float) -> dict:
     """Best-of-three plant-steps/s of each loop, timed alternately."""
     steps = {}
@@ -121,13 +133,15 @@ def main() -> None:
     tisim.init(arch="cpu", precision="f64")
     batch = 100 if args.quick else 1000
     loops = {name: _loop(101, batch, **options) for name, options in _sources(101, batch).items()}
+    loops.update(_transport_loops(101, batch))
     by_source = rates(loops, batch, budget)
     old_sources = baseline.get("sources", {})
     source_rows = [[name, f"{rate:.3g}", f"{by_source['fd'] / rate:.2f}",
                     "-" if name not in old_sources else f"{old_sources[name]:.3g}",
                     "-" if name not in old_sources else f"{old_sources['fd'] / old_sources[name]:.2f}"]
                    for name, rate in by_source.items()]
-    print(f"\nEvery kernel source, B = {batch}, N = 101, f64 (cost x fd: the fd loop's rate over this one's)")
+    print(f"\nEvery kernel source, B = {batch}, N = 101, f64 (cost x fd: the reaction-diffusion fd loop's rate over"
+          " this one's; transport: its benchmark loop, dt = 5e-4)")
     print_table(["source", "plant-steps/s", "cost x fd", "baseline ps/s", "baseline cost x fd"], source_rows)
 
     seed_wall = float("inf")

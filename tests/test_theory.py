@@ -104,3 +104,8 @@ def test_for_scenario_and_bad_input():
             theory.eps_star(bad)
     with pytest.raises(InputError, match="eps"):
         theory.gamma_star(-1e-3, 1.0)
+
+
+def test_theorem_2_is_refused_for_another_plant_class():
+    with pytest.raises(InputError, match="no a-priori bound for the transport class"):
+        theory.for_scenario(resolve("transport"))

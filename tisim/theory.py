@@ -214,7 +214,8 @@ def _plant_bound(plant: dict) -> float:
 
 
 def for_scenario(config: dict, eps: float | None = None) -> dict:
-    """Theorem 2's constants for a resolved scenario (:func:`tisim.loop.scenario.resolve`'s dict).
+    """Theorem 2's constants for a resolved reaction-diffusion scenario (:func:`tisim.loop.scenario.resolve`'s
+    dict; another plant class is refused: the theorem is that plant's).
 
     lambda_bar is ``adaptation.lambda_bar`` (the projection bound); a scenario without
     projection (the seed) takes max(sup|lambda|, sup|lambda_hat(0)|) and is marked
@@ -227,6 +228,9 @@ def for_scenario(config: dict, eps: float | None = None) -> dict:
         adaptation, plant = config["adaptation"], config["plant"]
     except (KeyError, TypeError):
         raise InputError("for_scenario needs a resolved scenario (tisim.loop.scenario.resolve)") from None
+    if plant.get("pde", "reaction_diffusion") != "reaction_diffusion":
+        raise InputError(f"Theorem 2's constants are the reaction-diffusion plant's; tisim has no a-priori bound for"
+                         f" the {plant['pde']} class (plant.pde); use a reaction-diffusion scenario")
     projection = adaptation.get("lambda_bar") is not None
     if projection:
         lambda_bar = float(adaptation["lambda_bar"])
