@@ -155,6 +155,18 @@ def test_a_store_without_the_class_attributes_is_reaction_diffusion_and_a_contra
         KernelStore(tmp_path / "old.zarr")
 
 
+def test_a_non_finite_transport_kernel_is_refused_and_nothing_written(tmp_path):
+    store = KernelStore.create(tmp_path / "t.zarr", nx=5, attrs={}, chunk_rows=4, pde="transport")
+    batch = {"lambda_hat": np.ones((6, 5)), "kernel": np.ones((6, 5)), "lambda_true": np.ones((6, 5)),
+             "plant_id": np.repeat([6, 7], 3), "time": np.arange(6.0)}
+    batch["kernel"][4, 2] = np.inf
+    with pytest.raises(DatasetError, match=r"kernel of plant\(s\) 7 is not finite .* not written"):
+        store.append_batch(batch)
+    with pytest.raises(DatasetError, match=r"batch array kernel has shape \(6, 21\), expected \(6, \*\(5,\)\)"):
+        store.append_batch({**batch, "kernel": np.ones((6, 21))})
+    assert KernelStore(tmp_path / "t.zarr").rows == 0
+
+
 def test_an_unfinished_transport_creation_is_discarded(tmp_path):
     """A creation killed before its commit record (zarr.json and the arrays, no commit.json) is ours to
     remove, the transport arrays included; a folder holding anything else is not."""

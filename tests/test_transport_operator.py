@@ -67,6 +67,22 @@ def test_each_family_has_a_one_variable_output(name):
         assert rd.dims == 2 and rd(beta).shape == (3, 17, 17)
 
 
+def test_a_transport_deeponet_on_a_finer_grid_is_its_own_output_at_the_shared_points():
+    """Resolution transfer of a line: on a grid of 2 (N - 1) + 1 points, the branch reads beta_hat back at
+    its sensors and the trunk runs at the old points among the new; the per-point normalisation is
+    resampled linearly, exact at the old points."""
+    torch.manual_seed(1)
+    model = build_model(17, ARCHITECTURES["transport"], pde="transport")
+    generator = torch.Generator().manual_seed(2)
+    model.set_normalisation(torch.randn(40, 17, generator=generator) + 2,
+                            torch.randn(40, 17, generator=generator) * torch.linspace(0.5, 4, 17) - 3)
+    model.eval()
+    beta = torch.randn(3, 17) + 1
+    fine = torch.nn.functional.interpolate(beta[:, None], size=33, mode="linear", align_corners=True)[:, 0]
+    with torch.no_grad():
+        assert torch.allclose(model.forward_grid(fine)[:, ::2], model(beta), rtol=1e-5, atol=1e-5)
+
+
 def test_the_one_dimensional_truncated_dft_equals_rfft():
     torch.manual_seed(0)
     layer = SpectralConv(3, 4, dims=1)
@@ -82,8 +98,13 @@ def test_a_transport_store_trains_a_transport_model(models, store, config):
     directory = models / config
     info = json.loads((directory / "model.json").read_text())
     assert info["pde"] == "transport" and info["architecture"]["pde"] == "transport"
-    assert info["metrics"]["test"]["count"] > 0 and info["metrics"]["test"]["mse"] > 0
     loaded = load_operator(directory, nx=21, pde="transport", device=CPU)
+    test_rows = np.flatnonzero(np.isin(KernelStore(store).plant_ids(), info["test_plants"]))
+    assert info["metrics"]["test"]["count"] == len(test_rows) > 0
+    with torch.no_grad():  # the MSE in physical units over every point and test sample
+        k_hat = loaded.model(torch.as_tensor(KernelStore(store).lambda_hat(test_rows), dtype=torch.float32)).double()
+    mse = float(((k_hat.numpy() - KernelStore(store).kernels(test_rows).astype(np.float32)) ** 2).mean())
+    assert info["metrics"]["test"]["mse"] == pytest.approx(mse, rel=1e-4)
     assert loaded.pde == "transport" and loaded.model.layout == "line"
     with pytest.raises(OperatorError) as refused:
         load_operator(directory, pde="reaction_diffusion")
