@@ -22,21 +22,30 @@ Quadratures ("rule"), all in units of dx:
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
-__all__ = ["transport_kernel_numpy", "transport_transform_numpy", "transport_loop_numpy", "closed_form_kernel", "VARIANTS"]
+__all__ = ["transport_kernel_numpy", "transport_transform_numpy", "transport_loop_numpy", "RECOMMENDED_DT", "closed_form_kernel", "VARIANTS"]
 
 RULES = ("first_order", "trapezoid")
 SOURCES = ("open", "exact", "frozen", "fd")
 
-#: Discretisations of the same continuous adaptive loop (docs/transport-adaptive.md, section 4).
+#: Discretisations of the same continuous adaptive loop (docs/transport-adaptive.md, sections 4-5).
 #: ``control_kernel``: "old" sets U^{n+1} with k_hat^n (the step order of the brief), "new" with the
 #: kernel of beta_hat^{n+1}, so that the discrete transform gives w_hat_{N-1}^{n+1} = 0 exactly.
+#: ``control`` "gym": PDEControlGym's step, U^{n+1} from u^n over all N nodes.  "recommended" also
+#: fills in rule, gain and beta_bar where the call leaves them None (docs/transport-adaptive.md, section 5).
 VARIANTS = {
     "standard": {"control_kernel": "old"},
     "consistent": {"control_kernel": "new"},
     "gym": {"control_kernel": "old", "control": "gym"},
+    "recommended": {"control_kernel": "new", "rule": "trapezoid", "gain": 2.5, "beta_bar": 2.5},
 }
+
+
+#: The time step the recommended variant was measured at (dx = 0.01; dt / dx = 0.05).
+RECOMMENDED_DT = 5e-4
 
 
 def _check_rule(rule: str) -> None:
@@ -44,6 +53,7 @@ def _check_rule(rule: str) -> None:
         raise ValueError(f"rule must be one of {RULES}, not {rule!r}")
 
 
+@functools.lru_cache(maxsize=8)
 def _kernel_weights(n: int, rule: str) -> np.ndarray:
     """C[i, m]: the weight of beta_{i-m} k_m in the kernel's convolution sum at node i."""
     i, m = np.arange(n)[:, None], np.arange(n)[None, :]
@@ -54,11 +64,16 @@ def _kernel_weights(n: int, rule: str) -> np.ndarray:
     return c
 
 
-def _toeplitz(v: np.ndarray) -> np.ndarray:
-    """G[b, i, j] = v[b, i - j] for j <= i, else 0 (a read-only view)."""
-    n = v.shape[-1]
-    padded = np.concatenate([np.zeros(v.shape[:-1] + (n - 1,)), v], axis=-1)
-    return np.lib.stride_tricks.sliding_window_view(padded, n, axis=-1)[..., ::-1]
+@functools.lru_cache(maxsize=8)
+def _lag(n: int) -> np.ndarray:
+    """L[i, j] = max(i - j, 0): the index of a lower-triangular Toeplitz matrix's entries."""
+    i, j = np.arange(n)[:, None], np.arange(n)[None, :]
+    return np.maximum(i - j, 0)
+
+
+def _toeplitz(v: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """G[b, i, j] = v[b, i - j] weights[i, j] (weights vanish above the diagonal)."""
+    return v[..., _lag(v.shape[-1])] * weights
 
 
 def transport_kernel_numpy(beta, rule: str = "first_order") -> np.ndarray:
@@ -69,6 +84,10 @@ def transport_kernel_numpy(beta, rule: str = "first_order") -> np.ndarray:
     beta = np.atleast_2d(beta)
     n = beta.shape[-1]
     dx = 1.0 / (n - 1)
+    if n <= 64:  # a dense solve is the faster one on small grids
+        matrix = np.eye(n) - dx * _toeplitz(beta, _kernel_weights(n, rule))
+        k = np.linalg.solve(matrix, -beta[..., None])[..., 0]
+        return k[0] if single else k
     # Nodes 1..N-1 form a lower-triangular Toeplitz system T(a) k = rhs: a = (1 - c dx beta_0, -dx beta_1,
     # -dx beta_2, ...) with c = 0 (first_order) or 1/2 (trapezoid), rhs_i = -beta_i (1 + c dx beta_0)
     # (k_0 = -beta_0 enters with weight c).  T(a)^{-1} is the Toeplitz matrix of the power series 1 / a(z).
@@ -136,8 +155,7 @@ def _quadrature(n: int, rule: str) -> dict:
 
 def _transform(k, u, quad, dx):
     """w_hat = u - int_0^x k(x - y) u dy."""
-    g = _toeplitz(k) * quad["forward"]
-    return u - dx * (g @ u[..., None])[..., 0]
+    return u - dx * (_toeplitz(k, quad["forward"]) @ u[..., None])[..., 0]
 
 
 def transport_transform_numpy(k, u, rule: str = "first_order") -> np.ndarray:
@@ -151,7 +169,7 @@ def transport_transform_numpy(k, u, rule: str = "first_order") -> np.ndarray:
 
 def _adjoint(k, w, ex, quad, dx):
     """A_i = int_{x_i}^1 e^y k(y - x_i) w(y) dy."""
-    gt = np.swapaxes(_toeplitz(k), -1, -2) * quad["adjoint"]
+    gt = k[..., _lag(k.shape[-1]).T] * quad["adjoint"]  # k(x_m - x_i) for m >= i
     return dx * (gt @ (ex * w)[..., None])[..., 0]
 
 
@@ -194,7 +212,22 @@ def _norm(f, dx):
     return np.sqrt(dx * np.sum(f**2, axis=-1))
 
 
-def transport_loop_numpy(beta, dt: float, steps: int, *, u0=1.0, source: str = "fd", rule: str = "first_order",
+def _settings(source, variant, rule, gain, beta_bar):
+    """The variant's options, with its defaults for rule, gain and beta_bar where the call gave None."""
+    if source not in SOURCES:
+        raise ValueError(f"source must be one of {SOURCES}, not {source!r}")
+    if variant not in VARIANTS:
+        raise ValueError(f"variant must be one of {tuple(VARIANTS)}, not {variant!r}")
+    opts = VARIANTS[variant]
+    rule = rule or opts.get("rule", "first_order")
+    _check_rule(rule)
+    gain = opts.get("gain") if gain is None and source == "fd" else gain
+    if source == "fd" and gain is None:
+        raise ValueError("source 'fd' needs a gain")
+    return opts, rule, gain, opts.get("beta_bar") if beta_bar is None else beta_bar
+
+
+def transport_loop_numpy(beta, dt: float, steps: int, *, u0=1.0, source: str = "fd", rule: str | None = None,
                          gain: float | None = None, beta_hat0=None, beta_bar: float | None = None,
                          log_every: int = 100, variant: str = "standard", blowup: float = 1e6) -> dict:
     """The closed loop in plain numpy, batched over plants; returns the log and the final state.
@@ -211,17 +244,17 @@ def transport_loop_numpy(beta, dt: float, steps: int, *, u0=1.0, source: str = "
     4. u_j^{n+1} = u_j^n + dt ((u_{j+1}^n - u_j^n) / dx + beta_j u_0^n), j <= N - 2, then
        U^{n+1} = u_{N-1}^{n+1} = int_0^1 k(1 - y) u^{n+1} dy with the rule's weights, solved for U
        where node N - 1 carries weight (trapezoid: 1/2 with k(0)).  The kernel is k_hat^n in the
-       standard variant, the kernel of beta_hat^{n+1} in the "consistent" ones (VARIANTS).
+       standard variant, the kernel of beta_hat^{n+1} in "consistent" and "recommended" (VARIANTS;
+       "recommended" = consistent + trapezoid + gain 2.5 + beta_bar 2.5, measured at dt = 5e-4,
+       dx = 0.01; ``rule``, ``gain``, ``beta_bar`` left None take the variant's, else first_order
+       and no projection).
 
     Logged every ``log_every`` steps (and at t = 0): t, u_norm (sqrt(dx sum u^2)), U, beta_err
     (||beta - beta_hat||), w_norm (||w_hat||), lyapunov (1/2 log(1 + int e^x w_hat^2) + ||beta -
     beta_hat||^2 / (2 gain)).  A plant whose ||u|| passes ``blowup`` is stopped; its later logs are inf
     and ``blown_at`` holds the time (inf where it never blew up).
     """
-    _check_rule(rule)
-    if source not in SOURCES:
-        raise ValueError(f"source must be one of {SOURCES}, not {source!r}")
-    opts = VARIANTS[variant]
+    opts, rule, gain, beta_bar = _settings(source, variant, rule, gain, beta_bar)
     beta = np.asarray(beta, dtype=np.float64)
     single = beta.ndim == 1
     beta = np.atleast_2d(beta)
@@ -234,8 +267,6 @@ def transport_loop_numpy(beta, dt: float, steps: int, *, u0=1.0, source: str = "
     quad = _quadrature(n, rule)
     u = np.broadcast_to(np.asarray(u0, dtype=np.float64), (batch, n)).copy()
     bh = np.broadcast_to(np.asarray(1.0 if beta_hat0 is None else beta_hat0, dtype=np.float64), (batch, n)).copy()
-    if source == "fd" and gain is None:
-        raise ValueError("source 'fd' needs a gain")
     gain = None if gain is None else np.broadcast_to(np.asarray(gain, dtype=np.float64), (batch,))
     fixed = {"exact": beta, "frozen": bh}.get(source)
     k = transport_kernel_numpy(fixed if fixed is not None else bh, rule)
