@@ -212,7 +212,7 @@ def _family_entry(config: dict, crit: dict, model_eps: np.ndarray | None, fd_run
                                for b in range(config["plant"]["plants"]) if np.isfinite(last[b]).all()]))
     shapes = {name: {"eps_crit": quantiles(crit[name]), "censored_fraction": float(crit[name + "_censored"].mean())}
               for name in SHAPES if name in crit}
-    entry = {"plants": int(config["plant"]["plants"]), "eps_crit": shapes.get("model", shapes["uniform"])["eps_crit"],
+    entry = {"plants": int(config["plant"]["plants"]), "eps_crit": shapes["model" if "model" in shapes else "uniform"]["eps_crit"],
              "shapes": shapes, "max_lambda_hat": float(np.nanmax(np.abs(fd_run.logs.lambda_hat))),
              "kernel_sup_median": k_scale, "eps_star": None, "eps_star_log10": None, "eps_star_underflow": None,
              "eps_star_relative": None, "lambda_bar": None, "model_sup_eps": None, "safety_factor": None,

@@ -1,8 +1,10 @@
-"""Columns of 1D tensors for ``send_columns`` (the SDK's converter takes one tensor per call).
+"""Curves over x as bar charts, and the columns of 1D tensors they are sent in.
 
 ``rr.BarChart`` values are ``TensorData``, and the SDK's converter refuses batches, so per-time
 bar charts would need one ``rr.log`` per log time (about 1 ms each).  Here the whole (L, N)
-array becomes one Arrow column of L tensors of shape (N,), sent in one call.
+array becomes one Arrow column of L tensors of shape (N,), sent in one call
+(:func:`bar_values_column`); :func:`log_bars` logs a chart's static parts, :func:`log_curves`
+its values at every log time.
 """
 
 from __future__ import annotations
@@ -11,7 +13,13 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 
-__all__ = ["bar_values_column"]
+__all__ = ["bar_values_column", "log_bars", "log_curves", "COLOURS", "REFERENCE_WIDTH"]
+
+#: the bar charts' colours: the state, an estimate over its truth, a kernel over its reference, an error
+COLOURS = {"u": (90, 170, 230), "estimate": (80, 140, 230), "true": (230, 80, 80), "row": (120, 200, 90),
+           "fd": (230, 80, 80), "error": (230, 150, 60)}
+#: reference curves (the true coefficient, the reference kernel) are thinner bars drawn over the estimate's
+REFERENCE_WIDTH = 0.35
 
 
 class _Batch:
@@ -46,3 +54,17 @@ def _tensors(values: np.ndarray) -> pa.Array:
 def bar_values_column(values: np.ndarray) -> rr.ComponentColumn:
     """A ``BarChart:values`` column: one bar chart per row of ``values`` (L, N)."""
     return rr.ComponentColumn(rr.BarChart.descriptor_values(), _Batch(_tensors(values)))
+
+
+def log_bars(recording: rr.RecordingStream, entity: str, x: np.ndarray, colour, width: float = 1.0) -> None:
+    """A bar chart's static parts (abscissa x, bars ``width`` grid steps wide, colour); the values go per time."""
+    widths = np.full(x.size, width * (x[1] - x[0]), dtype=np.float32)
+    recording.log(entity, [rr.components.TensorDataBatch(x).described(rr.BarChart.descriptor_abscissa()),
+                           rr.components.LengthBatch(widths).described(rr.BarChart.descriptor_widths()),
+                           rr.components.ColorBatch([colour]).described(rr.BarChart.descriptor_color())], static=True)
+
+
+def log_curves(recording: rr.RecordingStream, base: str, index, curves: dict[str, np.ndarray]) -> None:
+    """Bar charts over x, one per log time: ``curves`` maps an entity under ``base`` to (L, N) values."""
+    for entity, values in curves.items():
+        recording.send_columns(f"{base}/{entity}", indexes=index, columns=[bar_values_column(values)])

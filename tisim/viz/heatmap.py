@@ -21,11 +21,13 @@ from dataclasses import dataclass
 import numpy as np
 import rerun as rr
 
-__all__ = ["Heatmap", "value_range", "bounds", "log_frame", "SPACETIME_ASPECT"]
+__all__ = ["Heatmap", "value_range", "bounds", "log_frame", "log_spacetime", "SPACETIME_ASPECT", "SPACETIME_QUANTILE"]
 
 MASK_GREY = (128, 128, 128, 255)
 #: width / height the space-time image u(t, x) is drawn at (its panels are wider than tall)
 SPACETIME_ASPECT = 2.0
+#: a space-time colour scale ends at this quantile of |value| (an early spike saturates)
+SPACETIME_QUANTILE = 0.995
 _LABEL = (200, 200, 200)
 _SCALE_STEPS = 64
 
@@ -119,3 +121,16 @@ def log_frame(recording: rr.RecordingStream, heat: Heatmap, *, x_name: str, x_en
     _labels(recording, f"{heat.entity}/axes",
             [(0.0, h + h / 14, x_ends[0]), (w, h + h / 14, x_ends[1]), (w / 2, h + h / 14, x_name),
              (-h / 10, h, y_ends[0]), (-h / 10, 0.0, y_ends[1]), (-h / 10, h / 2, y_name)])
+
+
+def log_spacetime(recording: rr.RecordingStream, entity: str, times: np.ndarray, values: np.ndarray, *,
+                  colormap: str = "cyantoyellow") -> None:
+    """``values`` (L, N) over (t, x) as one static heatmap ``entity``: rows x (top = 1), columns t,
+    stretched to :data:`SPACETIME_ASPECT`, a signed range saturating at :data:`SPACETIME_QUANTILE`."""
+    lo, hi = value_range(values, symmetric=True, quantile=SPACETIME_QUANTILE)
+    nx = values.shape[1]
+    heat = Heatmap(entity, height=nx, width=len(times), lo=lo, hi=hi, colormap=colormap,
+                   shown_width=SPACETIME_ASPECT * nx, clipped=bool(np.nanmax(np.abs(values)) > hi))
+    recording.log(f"{heat.entity}/image", heat.image(values.T[::-1]), static=True)
+    log_frame(recording, heat, x_name="t (s)", x_ends=(f"{times[0]:.3g}", f"{times[-1]:.3g}"), y_name="x",
+              y_ends=("0", "1"))
