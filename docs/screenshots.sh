@@ -8,6 +8,7 @@
 #   tisim experiment seed --recordings recordings            # seed-open.rrd, seed-fd.rrd, seed-neural.rrd
 #   tisim experiment sweep --model runs/seed/models/light --plants 20 --t-end 0.1 --out recordings
 #                                                            # sweep-chebyshev-worst.rrd, sweep-random_smooth-worst.rrd
+#   tisim simulate transport --out runs/transport --record recordings/transport-fd.rrd      # transport-fd.rrd
 # Each file is shown with its default blueprint at the last time of the run, at 1600x1000.
 # Installs xvfb, Mesa's Vulkan driver and ImageMagick with apt-get when they are missing (Debian).
 set -euo pipefail
@@ -37,7 +38,7 @@ shots=$(mktemp -d)
 trap 'rm -rf "$shots"' EXIT
 found=0
 for file in "$recordings"/seed-open.rrd "$recordings"/seed-fd.rrd "$recordings"/seed-neural.rrd \
-            "$recordings"/sweep-*-worst.rrd; do
+            "$recordings"/sweep-*-worst.rrd "$recordings"/transport-*.rrd; do
     [ -f "$file" ] || continue
     found=$((found + 1))
     name=$(basename "$file" .rrd)
@@ -49,4 +50,4 @@ for file in "$recordings"/seed-open.rrd "$recordings"/seed-fd.rrd "$recordings"/
     convert "$shots/$name.png" -resize "${size%x*}x" -colors 256 "PNG8:$out/$name.png"
     echo "$out/$name.png ($(($(stat -c %s "$out/$name.png") / 1024)) KB, $(($(date +%s) - start)) s)"
 done
-[ "$found" -gt 0 ] || { echo "Error: no seed-*.rrd or sweep-*-worst.rrd in $recordings" >&2; exit 1; }
+[ "$found" -gt 0 ] || { echo "Error: no seed-*.rrd, sweep-*-worst.rrd or transport-*.rrd in $recordings" >&2; exit 1; }
