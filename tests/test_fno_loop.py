@@ -70,7 +70,7 @@ def test_simulate_api_runs_the_fno_and_logs_its_error(fno_model):
         expected = triangle_rel_l2(by_hand(lambda_hat), tisim.solve_kernel(lambda_hat, scheme))
         np.testing.assert_allclose(run.logs.kernel_error[entry], expected, rtol=1e-5)
     # the same loop with the hand-built FNO as the plug-in: the same bits
-    plain = tisim.simulate(SCENARIO, kernel=kernel, output={"log_every": 20}, kernel_function=by_hand)
+    plain = tisim.simulate(SCENARIO, kernel={**kernel, "model": None}, output={"log_every": 20}, kernel_function=by_hand)
     np.testing.assert_array_equal(run.logs.final_u, plain.logs.final_u)
     np.testing.assert_array_equal(run.logs.scalars, plain.logs.scalars)
     assert run.summary["kernel_rel_l2_max"] > 0  # an FNO trained for seconds is not the FD kernel

@@ -140,9 +140,9 @@ def test_neural_backend_runs_in_the_loop(tiny_model):
     # the in-place path (into the loop's own buffer) runs the same loop as the plain callable
     function = load_operator(root / "model").kernel_function()
     scenario = {k: v for k, v in TINY.items() if k != "dataset"}
-    plain = tisim.simulate(scenario, kernel={"backend": "neural", "model": str(root / "model")}, plant={"plants": 2},
+    plain = tisim.simulate(scenario, kernel={"backend": "neural"}, plant={"plants": 2},
                            kernel_function=lambda a: function(a))
-    fast = tisim.simulate(scenario, kernel={"backend": "neural", "model": str(root / "model")}, plant={"plants": 2}, kernel_function=function)
+    fast = tisim.simulate(scenario, kernel={"backend": "neural"}, plant={"plants": 2}, kernel_function=function)
     np.testing.assert_array_equal(plain.logs.final_u, fast.logs.final_u)
     np.testing.assert_array_equal(plain.logs.scalars, fast.logs.scalars)
 

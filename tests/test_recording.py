@@ -44,7 +44,7 @@ def recordings(tmp_path_factory):
         "open": tisim.simulate("seed", kernel={"backend": "open"}, grid=grid),
         "fd": tisim.simulate("seed", grid=grid),
         "neural": tisim.simulate("seed", plants=2, grid=grid, output={"field_plants": 2}, kernel_function=_scaled_fd,
-                                 kernel={"backend": "neural", "model": "unused", "reference": True,
+                                 kernel={"backend": "neural", "reference": True,
                                          "update_every": 10}),
     }
     facts = {name: record_simulation(run, out / f"{name}.rrd", plants=[0, 1] if name == "neural" else [0],
@@ -246,6 +246,22 @@ def test_view_rejects_what_is_not_a_recording(tmp_path):
         lines = result.output.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("Error: ") and message in lines[0], result.output
         assert result.exception is None or isinstance(result.exception, SystemExit)
+
+
+@pytest.mark.parametrize("keep", ["100 bytes", "half", "all but the last 100 bytes"])
+def test_view_refuses_a_truncated_recording_before_starting_the_viewer(recordings, tmp_path, monkeypatch, keep):
+    """Rerun's own verification: 100 bytes (the magic, no whole message), half a file (no footer), all but
+    the last 100 bytes (a damaged footer); the viewer is never started."""
+    data = recordings["fd"][1].read_bytes()
+    cut = tmp_path / "cut.rrd"
+    cut.write_bytes(data[:{"100 bytes": 100, "half": len(data) // 2, "all but the last 100 bytes": -100}[keep]])
+    monkeypatch.setattr(subprocess, "call", lambda command: pytest.fail("the viewer was started"))
+    result = CliRunner().invoke(main, ["view", str(cut)])
+    lines = result.output.strip().splitlines()
+    assert result.exit_code == 1 and len(lines) == 1 and "damaged or truncated Rerun recording" in lines[0], result.output
+    for port in ("0", "-1"):
+        result = CliRunner().invoke(main, ["view", str(recordings["fd"][1]), "--web", "--web-port", port])
+        assert result.exit_code == 2 and "--web-port" in result.output
 
 
 def test_view_runs_the_viewer(recordings, monkeypatch):

@@ -197,6 +197,17 @@ def test_a_kernel_function_is_never_silently_ignored():
     with pytest.raises(InputError, match="kernel_function has no effect"):
         ReactionDiffusionVectorEnv(2, scenario=ENV_SHORT, frame_skip=10, controller="adaptive_fd",
                                    kernel_function=kernels)
+    # the function is the neural backend's kernel: no kernel.model needed, and one beside it is refused
+    run = tisim.simulate("seed", grid={"t_end": 0.001}, kernel={"backend": "neural"},
+                         kernel_function=lambda lambda_hat: tisim.solve_kernel(lambda_hat, "seed"))
+    np.testing.assert_array_equal(run.logs.final_u, tisim.simulate("seed", grid={"t_end": 0.001}).logs.final_u)
+    for model in ("unused", "models/seed"):
+        with pytest.raises(InputError, match=f"kernel.model \\('{model}'\\) has no effect beside kernel_function"):
+            tisim.simulate("seed", grid={"t_end": 0.001}, kernel={"backend": "neural", "model": model},
+                           kernel_function=kernels)
+    with pytest.raises(InputError, match="kernel_function returned dtype complex128"):
+        tisim.simulate("seed", grid={"t_end": 0.001}, kernel={"backend": "neural"},
+                       kernel_function=lambda lambda_hat: tisim.solve_kernel(lambda_hat).astype(complex))
 
 
 @pytest.mark.parametrize("seed, message", [(1.5, "seed must be an integer, got 1.5"), ([1, 2.5], "got 2.5"),

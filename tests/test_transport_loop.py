@@ -50,6 +50,25 @@ def test_matches_the_independent_numpy_loop(rule, source):
         np.testing.assert_allclose(logs.series("lambda_err_l2"), ref["beta_err"], rtol=1e-9, atol=1e-12)
 
 
+def test_the_projection_engages_and_releases_at_both_bounds_as_the_reference_does():
+    """|beta_hat| <= 1.2 under gain 4: entries reach +1.2 and -1.2 and later move back inside (the
+    projection stops only an outward push); the whole path equals the numpy reference's."""
+    steps, dt, bar = 1000, 2e-3, 1.2
+    beta = chebyshev_beta(NX, [2.7, 3.0, 3.2])
+    u0 = 1.0 + 0.5 * np.sin(3.0 * np.linspace(0.0, 1.0, NX))
+    logs = transport_loop(beta, dt=dt, u0=u0, gain=4.0, lambda_bar=bar, log_every=5).run(steps)
+    ref = reference.transport_loop_numpy(beta, dt, steps, u0=u0, source="fd", rule="trapezoid", gain=4.0,
+                                         beta_hat0=1.0, beta_bar=bar, log_every=5)
+    np.testing.assert_allclose(logs.final_lambda_hat, ref["beta_hat"], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(logs.series("lyapunov"), ref["lyapunov"], rtol=1e-9)
+    path = logs.lambda_hat  # (log times, plants, N)
+    assert np.abs(path).max() <= bar
+    for bound in (bar, -bar):
+        at = path == bound
+        later_inside = np.flip(np.logical_or.accumulate(np.flip(np.abs(path) < bar, 0), 0), 0)
+        assert at.sum() > 50 and (at[:-1] & later_inside[1:]).sum() > 50, bound
+
+
 def test_a_plant_gives_the_same_bits_alone_in_any_batch_and_layout():
     beta = chebyshev_beta(NX, np.linspace(2.7, 3.2, 11))
     together = transport_loop(beta, backend="fd", log_every=50).run(300)

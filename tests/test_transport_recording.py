@@ -43,7 +43,7 @@ def runs(tmp_path_factory):
     runs = {
         "fd": tisim.simulate("transport", grid=GRID, output=OUTPUT),
         "neural": tisim.simulate("transport", plants=2, grid=GRID, output=OUTPUT, kernel_function=_scaled_solver,
-                                 kernel={"backend": "neural", "model": "unused", "reference": True,
+                                 kernel={"backend": "neural", "reference": True,
                                          "update_every": 10}),
     }
     for name, run in runs.items():

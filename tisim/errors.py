@@ -235,7 +235,15 @@ def one_line(error: BaseException, command: str | None = None) -> str:
         if not isinstance(error, (TisimError, ValueError)):  # a bug: say how to report it
             message = (f"internal error ({type(error).__name__}: {message}); run again with --debug and report the"
                        " traceback")
-    return " ".join(message.split())
+    return " ".join(_shortened(word) for word in message.split())[:_MESSAGE_CHARS]
+
+
+#: an error line's longest word and whole length: a value pasted whole (a 5 MB path) is cut, its length said
+_WORD_CHARS, _MESSAGE_CHARS = 200, 2000
+
+
+def _shortened(word: str) -> str:
+    return word if len(word) <= _WORD_CHARS else f"{word[:60]}...({len(word):,} characters)"
 
 
 def interrupted(command: str | None, terminated: bool = False) -> str:

@@ -18,6 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
+from ..errors import InputError
+from .options import as_flag, environment_choice
+
 __all__ = ["init", "ensure_initialized", "runtime", "generation", "Runtime"]
 
 _ARCHES = ("auto", "cpu", "cuda")
@@ -56,10 +59,11 @@ def init(arch: str = "auto", precision: str = "f64", *, debug: bool = False) -> 
     Returns the :class:`Runtime` actually started.
     """
     global _runtime, _generation
-    if arch not in _ARCHES:
-        raise ValueError(f"arch must be one of {_ARCHES}, got {arch!r}")
-    if precision not in _PRECISIONS:
-        raise ValueError(f"precision must be one of {tuple(_PRECISIONS)}, got {precision!r}")
+    if not isinstance(arch, str) or arch not in _ARCHES:
+        raise InputError(f"arch must be one of {_ARCHES}, got {arch!r}")
+    if not isinstance(precision, str) or precision not in _PRECISIONS:
+        raise InputError(f"precision must be one of {tuple(_PRECISIONS)}, got {precision!r}")
+    debug = as_flag(debug, "debug")
     if arch == "auto":
         arch = "cuda" if _cuda_driver_present() else "cpu"
     ti_arch = ti.cuda if arch == "cuda" else ti.cpu
@@ -88,10 +92,8 @@ def ensure_initialized() -> Runtime:
     ``TISIM_PRECISION``.
     """
     if _runtime is None:
-        return init(
-            arch=os.environ.get("TISIM_ARCH", "auto"),
-            precision=os.environ.get("TISIM_PRECISION", "f64"),
-        )
+        return init(arch=environment_choice("TISIM_ARCH", "auto", _ARCHES),
+                    precision=environment_choice("TISIM_PRECISION", "f64", tuple(_PRECISIONS)))
     return _runtime
 
 

@@ -7,11 +7,13 @@ end ``u(0) = 0``; index ``nx - 1`` is the actuated end ``u(1) = U(t)``.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+
+from ..errors import InputError
+from .options import INT32_MAX, as_integer, as_real
 
 __all__ = ["Grid", "max_stable_dt", "max_upwind_dt", "DT_BOUNDS"]
 
@@ -25,15 +27,16 @@ def max_stable_dt(nx: int, lambda_min: float = 0.0) -> float:
     is ``dx^2 / 2`` for ``lambda >= 0``.  A positive lambda only adds physical
     growth, so it does not relax the bound here.
     """
-    dx = 1.0 / (nx - 1)
-    lam = min(float(lambda_min), 0.0)
+    dx = 1.0 / (as_integer(nx, "nx", 3) - 1)
+    lam = min(as_real(lambda_min, "lambda_min"), 0.0)
     return 2.0 * dx * dx / (4.0 - lam * dx * dx)
 
 
 def max_upwind_dt(nx: int, lambda_min: float = 0.0) -> float:
     """Largest dt for which explicit first-order upwind transport on ``nx`` points is stable: the CFL
     bound dt <= dx at unit speed (the recirculation term beta u(0) is a physical source, not a limit)."""
-    return 1.0 / (nx - 1)
+    as_real(lambda_min, "lambda_min")
+    return 1.0 / (as_integer(nx, "nx", 3) - 1)
 
 
 #: Each plant class's explicit stability bound (its scheme's name in the message): one line per class.
@@ -57,18 +60,12 @@ class Grid:
     pde: str = "reaction_diffusion"
 
     def __post_init__(self) -> None:
-        if isinstance(self.nx, bool) or not isinstance(self.nx, (int, np.integer)):
-            raise ValueError(f"nx must be an integer >= 3, got {self.nx!r}")
-        if self.nx < 3:
-            raise ValueError(f"nx must be >= 3 (both boundaries and one interior point), got {self.nx}")
-        object.__setattr__(self, "nx", int(self.nx))
+        # nx >= 3: both boundaries and one interior point
+        object.__setattr__(self, "nx", as_integer(self.nx, "nx", 3, INT32_MAX, "a grid index is 32-bit"))
         if not isinstance(self.pde, str) or self.pde not in DT_BOUNDS:
-            raise ValueError(f"pde must be one of {list(DT_BOUNDS)}, got {self.pde!r}")
+            raise InputError(f"pde must be one of {list(DT_BOUNDS)}, got {self.pde!r}")
         if self.dt is not None:
-            dt = float(self.dt)
-            if not math.isfinite(dt) or dt <= 0:
-                raise ValueError(f"dt must be a positive finite number, got {self.dt!r}")
-            object.__setattr__(self, "dt", dt)
+            object.__setattr__(self, "dt", as_real(self.dt, "dt", 0.0, low_open=True))
             self.check_dt()
 
     @property
@@ -85,13 +82,13 @@ class Grid:
         return DT_BOUNDS[self.pde][0](self.nx, lambda_min)
 
     def check_dt(self, lambda_min: float = 0.0) -> None:
-        """Raise ``ValueError`` unless ``dt`` is stable for a reaction term >= ``lambda_min``."""
+        """Raise :class:`~tisim.errors.InputError` (a ``ValueError``) unless ``dt`` is stable for a reaction term >= ``lambda_min``."""
         if self.dt is None:
-            raise ValueError("this Grid has no dt; build it as Grid(nx, dt=...) to step a plant")
+            raise InputError("this Grid has no dt; build it as Grid(nx, dt=...) to step a plant")
         bound = self.max_stable_dt(lambda_min)
         if self.dt > bound:
             detail = f", min lambda = {min(lambda_min, 0.0):.6g}" if self.pde == "reaction_diffusion" else ""
-            raise ValueError(
+            raise InputError(
                 f"dt = {self.dt:.6g} is above the {DT_BOUNDS[self.pde][1]} stability bound for nx = {self.nx}"
                 f" (dx = {self.dx:.6g}{detail}): the largest stable"
                 f" dt is {bound:.6g}. Use dt <= {bound:.6g} or fewer grid points."
@@ -100,8 +97,9 @@ class Grid:
     def steps_for(self, duration: float) -> int:
         """Number of steps of size ``dt`` that make up ``duration`` (must divide evenly)."""
         if self.dt is None:
-            raise ValueError("this Grid has no dt")
+            raise InputError("this Grid has no dt; build it as Grid(nx, dt=...)")
+        duration = as_real(duration, "duration", 0.0, low_open=True)
         steps = round(duration / self.dt)
         if steps < 1 or abs(steps * self.dt - duration) > 1e-9 * max(duration, 1.0):
-            raise ValueError(f"duration {duration} is not a positive whole number of steps dt = {self.dt}")
+            raise InputError(f"duration {duration} is not a positive whole number of steps dt = {self.dt}")
         return steps

@@ -26,6 +26,7 @@ from ..errors import InputError, NonFiniteError, SizeError
 from . import checks
 from .backend import ensure_initialized
 from .launch import Variants
+from .options import as_flag
 from .resources import require_memory
 from .spread import spread_factor
 from .sweep import (
@@ -306,6 +307,8 @@ def solve_kernel(lambda_hat, scheme: str = "second_order", *, triangle: bool = F
     """
     runtime = ensure_initialized()
     code = scheme_code(scheme)
+    if triangle is not True and triangle is not False:
+        triangle = as_flag(triangle, "triangle")
     lambda_hat, batched = checks.as_profile_batch(lambda_hat, "lambda_hat", runtime.dtype)
     batch, n = lambda_hat.shape
     if out is None and dtype is None:  # the common call: nothing to check

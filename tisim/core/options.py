@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -34,7 +35,7 @@ import numpy as np
 from ..errors import InputError
 
 __all__ = ["INT32_MAX", "INT64_MAX", "Option", "SCENARIO", "DATASET", "COMMAND", "as_integer", "as_real",
-           "check_steps", "resolve_dataset", "is_number"]
+           "as_flag", "environment_choice", "environment_integer", "check_steps", "resolve_dataset", "is_number"]
 
 #: the largest count a compiled (Taichi) kernel's 32-bit integer argument holds
 INT32_MAX = 2**31 - 1
@@ -86,6 +87,36 @@ def as_real(value, key: str, low: float | None = None, high: float | None = None
         why = f" ({feeds})" if feeds else ""
         raise InputError(f"{key} must be <= {high:g}{why}, got {number!r}")
     return number
+
+
+def as_flag(value, key: str) -> bool:
+    """``value`` as a bool: True or False (numpy's bool too), nothing else ("yes", 1, None are refused)."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise InputError(f"{key} must be True or False, got {_shown(value)}")
+    return bool(value)
+
+
+def environment_choice(name: str, default: str, choices) -> str:
+    """The environment variable ``name`` (``default`` when unset or empty), one of ``choices``; refused
+    naming the variable."""
+    value = os.environ.get(name, "") or default
+    if value not in choices:
+        raise InputError(f"environment variable {name} must be one of {list(choices)}, got {value!r}: set it to one"
+                         f" of them, or unset it")
+    return value
+
+
+def environment_integer(name: str, default: int, low: int = 0, high: int | None = None) -> int:
+    """The environment variable ``name`` as an integer in [low, high] (``default`` when unset or empty)."""
+    text = os.environ.get(name, "").strip()
+    if not text:
+        return default
+    try:
+        value = int(text)
+    except ValueError:
+        raise InputError(f"environment variable {name} must be an integer, got {text[:40]!r}: set it to a whole"
+                         " number, or unset it") from None
+    return as_integer(value, f"environment variable {name}", low, high)
 
 
 @dataclass(frozen=True)
@@ -230,7 +261,7 @@ COMMAND: dict[str, Option] = {o.key: o for o in [
     Option("--neural-update-every", "int", 1, INT32_MAX, feeds=_KERNEL_I32),
     Option("--rounds", "int", 0, 8),
     Option("--nx", "int", 3, 20001, feeds="N x N kernels indexed by 32-bit integers in the compiled kernels"),
-    Option("--port", "int", 0, 65535),
+    Option("--port", "int", 1, 65535),  # 0 would ask the OS for any port, and the printed URL would be wrong
 ]}
 
 

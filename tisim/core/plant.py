@@ -20,6 +20,7 @@ from ..errors import InputError, NonFiniteError
 from . import checks
 from .backend import ensure_initialized
 from .grid import Grid
+from .options import as_integer
 from .spread import spread_factor
 
 __all__ = ["PlantStepper", "ftcs_interior", "LAUNCH_STEPS"]
@@ -128,8 +129,11 @@ class PlantStepper:
 
     def initial_state(self, u0, batch: int | None = None) -> np.ndarray:
         """A fresh state array (B, N) from ``u0``: a number, (N,) or (B, N)."""
-        batch = batch or self.batch
+        batch = self.batch if batch is None else as_integer(batch, "batch", 1)
         values = checks.as_real_array(u0, "u0", self._dtype)
         if values.ndim == 0:
             return np.full((batch, self.grid.nx), values, dtype=self._dtype)
+        if values.shape not in ((self.grid.nx,), (batch, self.grid.nx)):
+            raise InputError(f"u0 must be a number, shape ({self.grid.nx},) or ({batch}, {self.grid.nx}), got shape"
+                             f" {values.shape}")
         return np.ascontiguousarray(np.broadcast_to(values, (batch, self.grid.nx)), dtype=self._dtype).copy()

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from numcodecs import Blosc
 
+from ..core.options import environment_integer
 from ..errors import TisimError
 
 __all__ = ["DatasetError", "ChunkLayout", "EncodedRows", "encode_rows", "assemble_chunks", "FORMAT", "CODECS", "DEFAULT_CODEC",
@@ -208,7 +209,7 @@ def check_crc(layout: ChunkLayout, name: str, chunk: int, data: bytes, crc: int 
 
 
 def _threads() -> int:
-    return max(1, int(os.environ.get("TISIM_ENCODE_THREADS", 0)) or os.cpu_count() or 1)
+    return environment_integer("TISIM_ENCODE_THREADS", 0, 0, 4096) or os.cpu_count() or 1
 
 
 def encode_rows(layout: ChunkLayout, data: dict, start: int) -> EncodedRows:

@@ -15,7 +15,6 @@ to the controller's U and nothing logged (what :mod:`tisim.env` steps).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 
 import numpy as np
@@ -23,6 +22,7 @@ import numpy as np
 from ..core import checks
 from ..core.backend import ensure_initialized
 from ..core.grid import Grid
+from ..core.options import INT32_MAX, as_integer, as_real
 from ..errors import InputError
 from .plants import DEFAULT_PLANT, PlantClass, plant_class
 from .sources import BACKENDS, FdSweep, KernelSource, Perturbation, Perturbed, source_of
@@ -86,7 +86,7 @@ class ClosedLoop:
         if not isinstance(grid, Grid):
             raise InputError(f"grid must be a tisim.Grid, got {type(grid).__name__}")
         if grid.dt is None:
-            raise ValueError("the closed loop needs a Grid with dt")
+            raise InputError("the closed loop needs a Grid with dt: Grid(nx, dt=...)")
         if grid.pde != self.plant.name:  # the grid's dt bound is its class's
             grid = Grid(grid.nx, dt=grid.dt, pde=self.plant.name)
         self.grid = grid
@@ -101,14 +101,11 @@ class ClosedLoop:
         self.u0 = np.ascontiguousarray(np.broadcast_to(self.u0, (batch, n)))
         self.batch = batch
         grid.check_dt(lambda_min=float(self.lam.min()))
-        if not (isinstance(gain, (int, float)) and math.isfinite(gain) and gain > 0):
-            raise ValueError(f"gain must be a positive finite number, got {gain!r}")
-        self.gain = float(gain)
+        self.gain = as_real(gain, "gain", 0.0, low_open=True)
         if lambda_bar is not None:
-            if not (math.isfinite(lambda_bar) and lambda_bar > 0):
-                raise ValueError(f"lambda_bar must be a positive finite number or None, got {lambda_bar!r}")
+            lambda_bar = as_real(lambda_bar, "lambda_bar", 0.0, low_open=True)
             if np.abs(self.lambda_hat0).max() > lambda_bar:
-                raise ValueError(f"|lambda_hat0| reaches {np.abs(self.lambda_hat0).max():.4g}, above lambda_bar = {lambda_bar}")
+                raise InputError(f"|lambda_hat0| reaches {np.abs(self.lambda_hat0).max():.4g}, above lambda_bar = {lambda_bar}")
         self.lambda_bar = None if lambda_bar is None else float(lambda_bar)
         self.scheme = self.plant.default_scheme if scheme is None else scheme
         self.quadrature = self.plant.default_quadrature if quadrature is None else quadrature
@@ -131,16 +128,11 @@ class ClosedLoop:
                                  f" made); remove {unused[0]}, or build the source with it")
             update_every = source.every
         self.source = source
-        for name, value in (("update_every", update_every), ("log_every", log_every)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        self.log_every = int(log_every)
-        self.field_plants = min(batch, 64) if field_plants is None else int(field_plants)
-        if not 0 <= self.field_plants <= batch:
-            raise ValueError(f"field_plants must be in [0, {batch}], got {field_plants}")
-        if not divergence_bound > 0:
-            raise ValueError("divergence_bound must be positive")
-        self.divergence_bound = float(divergence_bound)
+        as_integer(update_every, "update_every", 1, INT32_MAX, "the step counter is 32-bit")
+        self.log_every = as_integer(log_every, "log_every", 1, INT32_MAX, "the step counter is 32-bit")
+        self.field_plants = min(batch, 64) if field_plants is None else as_integer(field_plants, "field_plants", 0, batch,
+                                                                                    "the loop's plants")
+        self.divergence_bound = as_real(divergence_bound, "divergence_bound", 0.0, low_open=True)
         if perturbation is not None:
             self.perturbation = perturbation
         self.source.check(batch, n, self.plant.kernel_shape(n))
@@ -151,7 +143,7 @@ class ClosedLoop:
             return np.full((1, self.grid.nx), array, dtype=self.dtype)
         array, _ = checks.as_profile_batch(array, name, self.dtype, nx=self.grid.nx)
         if array.shape[0] not in (1, batch) and batch != 1:
-            raise ValueError(f"{name} has batch {array.shape[0]}, expected 1 or {batch}")
+            raise InputError(f"{name} has batch {array.shape[0]}, expected 1 or {batch}")
         return array
 
     @property
@@ -201,8 +193,7 @@ class ClosedLoop:
         ``progress(steps_done)`` is called after every chunk.  ``layout`` (``layout="gpu"|"cpu"``,
         ``lanes=``) forces the chunk kernel's layout (the tests compare them).
         """
-        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
-            raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
+        steps = as_integer(steps, "steps", 0)
         source = self.source
         state = RunState(self, steps, **layout)
         source.prepare(self, state, np.arange(self.batch), 0)

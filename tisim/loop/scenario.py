@@ -178,6 +178,7 @@ def _pde_of(raw: dict, overrides: dict | None) -> str:
 def load_scenario(source: str | Path | dict) -> dict:
     """The unresolved scenario: a built-in name, a TOML file path, or a dict of sections."""
     if isinstance(source, dict):
+        _check_depth(source, "the scenario")
         return copy.deepcopy(source)
     name = str(source)
     if name in BUILTIN:
@@ -189,12 +190,32 @@ def load_scenario(source: str | Path | dict) -> dict:
     if kind is not Kind.FILE:
         raise ScenarioError(f"{path} is {kind.value}; give a scenario TOML file or a built-in name {sorted(BUILTIN)}")
     try:
-        return tomllib.loads(path.read_text())
+        return _check_depth(tomllib.loads(path.read_text()), str(path))
+    except RecursionError:
+        raise ScenarioError(f"{path}: nests tables or arrays too deeply to read (a scenario nests at most"
+                            f" {_DEPTH} levels)") from None
     except tomllib.TOMLDecodeError as error:
         raise ScenarioError(f"{path}: not valid TOML ({error})") from None
     except (OSError, UnicodeDecodeError) as error:
         fix = "; fix its permissions (chmod)" if isinstance(error, PermissionError) else ""
         raise ScenarioError(f"{path}: cannot read it ({getattr(error, 'strerror', None) or error}){fix}") from None
+
+
+#: how deep a scenario nests (section, key, a family's table, its lists): far more than any scenario needs
+_DEPTH = 8
+
+
+def _check_depth(value, where: str):
+    """``value`` unless it nests dicts and lists deeper than :data:`_DEPTH` (walked without recursion)."""
+    pending = [(value, 0)]
+    while pending:
+        item, depth = pending.pop()
+        if isinstance(item, (dict, list, tuple)):
+            if depth >= _DEPTH:
+                raise ScenarioError(f"{where} nests tables or arrays more than {_DEPTH} levels deep; a scenario is"
+                                    " sections of keys, each a value, a list or a table of values")
+            pending.extend((child, depth + 1) for child in (item.values() if isinstance(item, dict) else item))
+    return value
 
 
 def parse_assignment(text: str) -> tuple[str, str, Any]:
@@ -210,12 +231,14 @@ def parse_assignment(text: str) -> tuple[str, str, Any]:
     return section, key, value
 
 
-def resolve(source: str | Path | dict, *, plants: int | None = None, overrides: dict | None = None) -> dict:
+def resolve(source: str | Path | dict, *, plants: int | None = None, overrides: dict | None = None,
+            kernel_function: bool = False) -> dict:
     """The scenario with every default filled in and every value checked (:mod:`tisim.core.options`).
 
     ``overrides`` is a dict of sections (``{"kernel": {"backend": "exact"}}``), applied
     after the scenario; ``plants`` overrides ``plant.plants``.  A key the user set that has no
     effect under the other settings (``plant.g_range`` on a constant family) is refused.
+    ``kernel_function``: the caller supplies the neural kernel itself, so ``kernel.model`` is not needed.
     """
     config = copy.deepcopy(DEFAULTS)
     raw = load_scenario(source)
@@ -270,8 +293,9 @@ def resolve(source: str | Path | dict, *, plants: int | None = None, overrides: 
     kernel["update_every"] = _check("kernel.update_every", kernel["update_every"])
     kernel["model"] = _check("kernel.model", None if kernel["model"] is None else str(kernel["model"])
                              if isinstance(kernel["model"], Path) else kernel["model"])
-    if kernel["backend"] == "neural" and not kernel["model"]:
-        raise ScenarioError("kernel.model must name a model directory when kernel.backend = 'neural'")
+    if kernel["backend"] == "neural" and not kernel["model"] and not kernel_function:
+        raise ScenarioError("kernel.model must name a model directory when kernel.backend = 'neural' (or give"
+                            " kernel_function= in Python)")
     kernel["reference"] = _check("kernel.reference", kernel["reference"])
     for key in ("log_every", "field_plants", "divergence_bound"):
         output[key] = _check(f"output.{key}", output[key])

@@ -84,6 +84,9 @@ def build_loop(config: dict, kernel_function: Callable | None = None, *, indices
     if kernel_function is not None and kernel["backend"] != "neural":  # never silently ignored (tisim.core.options)
         raise InputError(f"kernel_function has no effect unless kernel.backend = 'neural' (the env's controller"
                          f" 'adaptive_neural'), got {kernel['backend']!r}; remove it")
+    if kernel_function is not None and kernel["model"]:  # one of the two says where the kernels come from
+        raise InputError(f"kernel.model ({kernel['model']!r}) has no effect beside kernel_function, which gives the"
+                         " kernels itself; remove one of them")
     if kernel["backend"] == "neural" and kernel_function is None:
         from ..neural.operator import load_operator  # torch only when asked for
 
@@ -172,12 +175,14 @@ def simulate(scenario="seed", *, plants: int | None = None, overrides: dict | No
     """Run a scenario (built-in name, TOML path or dict) and return a :class:`SimulationResult`.
 
     Section keywords override the scenario: ``simulate("seed", kernel={"backend": "exact"})``.
+    ``kernel_function`` (lambda_hat (B, N) -> kernels) is the neural backend's kernel, given instead of
+    ``kernel.model``: ``simulate("seed", kernel={"backend": "neural"}, kernel_function=fn)``.
     ``progress(steps_done, steps_total)`` is called as chunks finish.
     """
     merged = dict(overrides or {})
     for section, values in sections.items():
         merged.setdefault(section, {}).update(values)
-    config = resolve(scenario, plants=plants, overrides=merged)
+    config = resolve(scenario, plants=plants, overrides=merged, kernel_function=kernel_function is not None)
     check_memory(config)
     runtime = ensure_initialized()
     loop, lam, parameters = build_loop(config, kernel_function)

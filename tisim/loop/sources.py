@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core.options import INT32_MAX, as_integer
 from ..errors import InputError
 
 __all__ = ["BACKENDS", "KernelSource", "FdSweep", "Fixed", "Supplied", "Open", "Perturbed", "Perturbation",
@@ -34,9 +35,7 @@ BACKENDS = ("fd", "frozen", "exact", "open", "neural")
 
 
 def _period(every) -> int:
-    if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
-        raise InputError(f"update_every must be an integer >= 1, got {every!r}")
-    return int(every)
+    return as_integer(every, "update_every", 1, INT32_MAX, "the step counter is 32-bit")
 
 
 def stored_memory_per_plant(cells: int, components: int, itemsize: int = 8) -> int:
@@ -177,9 +176,11 @@ class Supplied(KernelSource):
             writer(lambda_hat, out)
             return out
         kernels = np.asarray(self.fn(lambda_hat))
+        if kernels.dtype.kind not in "fiu":  # complex, bool, object, text: no kernel (a cast would drop a part)
+            raise InputError(f"kernel_function returned dtype {kernels.dtype}; it must return real kernels (float)")
         expected = (lambda_hat.shape[0], *self.kernel_shape)
         if kernels.shape != expected:
-            raise ValueError(f"kernel_function returned shape {kernels.shape}, expected {expected}")
+            raise InputError(f"kernel_function returned shape {kernels.shape}, expected {expected}")
         if out is not None:
             out[:] = kernels
             return out

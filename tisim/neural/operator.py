@@ -29,6 +29,7 @@ import torch
 
 from ..core import backend
 from ..core.files import atomic_write_bytes, atomic_write_json
+from ..core.paths import Kind, classify, require
 from ..core.resources import available_memory_bytes, format_bytes
 from ..errors import environment_fault
 from .base import OperatorError, TriangleModel, pinned_threads
@@ -137,8 +138,11 @@ def read_bounded(path: Path, limit: int, *, whole: bool = True) -> bytes:
 
 def read_info(directory: Path) -> dict:
     """The parsed model.json of ``directory`` (its size checked before it is read)."""
-    if not directory.exists():
+    kind = classify(directory)
+    if kind is Kind.MISSING:
         raise OperatorError(f"{directory}: no such model directory")
+    if kind not in (Kind.FOLDER, Kind.FILE):  # too long a name, a dangling link, no permission, ...: said by kind
+        require(directory, "input folder", "model directory", error=OperatorError)
     if not directory.is_dir():
         raise OperatorError(f"{directory} is a file; a model is a directory with model.json and model.safetensors")
     path = directory / "model.json"

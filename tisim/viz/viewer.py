@@ -3,6 +3,7 @@ the rerun-sdk wheel, run as ``python -m rerun``)."""
 
 from __future__ import annotations
 
+import subprocess
 import sys
 from pathlib import Path
 from urllib.parse import quote
@@ -26,7 +27,33 @@ def check_recording(path: str | Path) -> Path:
         raise ValueError(f"{path}: cannot be read ({error.strerror or error})") from None
     if head != _MAGIC:
         raise ValueError(f"{path}: not a Rerun recording (.rrd); write one with `tisim simulate ... --record FILE.rrd`")
+    verify_recording(path)
     return path
+
+
+#: seconds Rerun's verification may take (it reads the whole file: about 1 s for 100 MB here)
+VERIFY_TIMEOUT_S = 600
+
+
+def verify_recording(path: Path) -> None:
+    """Rerun's own check (``rerun rrd verify``: every message decodes, the footer and its manifests are
+    there) of ``path``; a truncated or damaged recording is a ValueError naming the file and the damage."""
+    command = [sys.executable, "-m", "rerun", "rrd", "verify", str(path)]
+    try:
+        done = subprocess.run(command, capture_output=True, text=True, timeout=VERIFY_TIMEOUT_S, check=False)
+    except subprocess.TimeoutExpired:
+        raise ValueError(f"{path}: Rerun's verification did not finish in {VERIFY_TIMEOUT_S} s") from None
+    except OSError as error:
+        raise ValueError(f"cannot run Rerun's verification of {path}: {error}") from None
+    output = (done.stdout + done.stderr).strip()
+    if done.returncode == 0 and "1 file verified" in output:
+        return
+    lines = [line for line in output.splitlines() if line.strip() and not line.startswith("Error: Verification")]
+    detail = lines[-1].replace(f'"{path.name}": ', "").replace(f'"{path}": ', "") if lines else "no data in it"
+    if "0 files verified" in detail:
+        detail = "it holds no complete message"
+    raise ValueError(f"{path}: a damaged or truncated Rerun recording ({detail}); write it again (tisim simulate ..."
+                     " --record FILE.rrd)")
 
 
 def web_url(web_port: int, grpc_port: int) -> str:
