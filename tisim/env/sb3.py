@@ -28,7 +28,7 @@ __all__ = ["Sb3VecEnv"]
 
 
 class Sb3VecEnv(VecEnv):
-    """Stable-Baselines3 view of ``vector_env`` (a :class:`~tisim.env.ReactionDiffusionVectorEnv`)."""
+    """Stable-Baselines3 view of ``vector_env`` (a :class:`~tisim.env.PDEVectorEnv` or one of its presets)."""
 
     def __init__(self, vector_env) -> None:
         self.vector_env = vector_env
@@ -37,7 +37,7 @@ class Sb3VecEnv(VecEnv):
 
     def _open(self):
         if self.vector_env is None:
-            raise UseAfterClose("this Sb3VecEnv is closed; make a new one (Sb3VecEnv(ReactionDiffusionVectorEnv(...)))")
+            raise UseAfterClose("this Sb3VecEnv is closed; make a new one (Sb3VecEnv(PDEVectorEnv(...)))")
         return self.vector_env
 
     def _slots(self, indices) -> list[int]:

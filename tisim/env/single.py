@@ -1,7 +1,8 @@
-"""``ReactionDiffusionEnv``: one plant as a plain ``gymnasium.Env`` (what ``gymnasium.make`` builds).
+"""One plant as a plain ``gymnasium.Env`` (what ``gymnasium.make`` builds): :class:`PDEEnv` and its presets
+:class:`ReactionDiffusionEnv` (``tisim/ReactionDiffusion-v0``) and :class:`TransportEnv` (``tisim/Transport-v0``).
 
-A thin view of a one-slot :class:`~tisim.env.vector.ReactionDiffusionVectorEnv` with autoreset
-disabled: the same dynamics, reward, termination, truncation and seeding (this plant is slot 0).
+A thin view of a one-slot vector env (:class:`~tisim.env.vector.PDEVectorEnv` or its preset) with
+autoreset disabled: the same dynamics, reward, termination, truncation and seeding (this plant is slot 0).
 """
 
 from __future__ import annotations
@@ -10,31 +11,33 @@ import gymnasium
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
-from .vector import ReactionDiffusionVectorEnv
+from .transport import TransportVectorEnv
+from .vector import PDEVectorEnv, ReactionDiffusionVectorEnv
 
-__all__ = ["ReactionDiffusionEnv"]
+__all__ = ["PDEEnv", "ReactionDiffusionEnv", "TransportEnv"]
 
 
-class ReactionDiffusionEnv(gymnasium.Env):
-    """One boundary-controlled plant; keyword arguments as :class:`ReactionDiffusionVectorEnv`'s.
+class PDEEnv(gymnasium.Env):
+    """One boundary-controlled plant; keyword arguments as its :attr:`VECTOR` class's.
 
-    ``info["lam"]`` (N,) after ``reset`` is the episode's true lambda.
+    ``info["lam"]`` (N,) after ``reset`` is the episode's true coefficient (and ``info["u0"]`` its
+    initial level, where the env draws one).
     """
 
     metadata = {"render_modes": []}
+    VECTOR = PDEVectorEnv
 
     def __init__(self, **kwargs) -> None:
         kwargs.pop("autoreset_mode", None)
-        self.vector = ReactionDiffusionVectorEnv(1, autoreset_mode=AutoresetMode.DISABLED, **kwargs)
+        self.vector = self.VECTOR(1, autoreset_mode=AutoresetMode.DISABLED, **kwargs)
         self.observation_space = self.vector.single_observation_space
         self.action_space = self.vector.single_action_space
         self.render_mode = None
-        self._first = True
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         observations, info = self.vector.reset(seed=seed, options=options)
-        return observations[0], {"lam": info["lam"][0]}
+        return observations[0], {key: value[0] for key, value in info.items() if not key.startswith("_")}
 
     def step(self, action):
         action = np.asarray(action, dtype=np.float64)
@@ -45,8 +48,21 @@ class ReactionDiffusionEnv(gymnasium.Env):
 
     @property
     def lam(self) -> np.ndarray:
-        """(N,) the episode's true lambda."""
+        """(N,) the episode's true coefficient."""
         return self.vector.lam[0]
 
     def close(self) -> None:
         self.vector.close()
+
+
+class ReactionDiffusionEnv(PDEEnv):
+    """One reaction-diffusion plant; keyword arguments as :class:`ReactionDiffusionVectorEnv`'s."""
+
+    VECTOR = ReactionDiffusionVectorEnv
+
+
+class TransportEnv(PDEEnv):
+    """One transport plant, PDEControlGym's TransportPDE1D preset; keyword arguments as
+    :class:`~tisim.env.transport.TransportVectorEnv`'s."""
+
+    VECTOR = TransportVectorEnv

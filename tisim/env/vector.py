@@ -1,35 +1,42 @@
-"""``ReactionDiffusionVectorEnv``: B boundary-controlled plants of one scenario as a gymnasium ``VectorEnv``.
+"""``PDEVectorEnv``: B boundary-controlled plants of one scenario as a gymnasium ``VectorEnv``, any plant class.
 
-Each slot b is one plant ``u_t = u_xx + lambda_b(x) u`` on [0, 1], ``u(0) = 0``, ``u(1) = U``,
-stepped by the closed loop's Taichi kernel (:meth:`tisim.ClosedLoop.start`): one launch per
-``step`` advances every plant ``frame_skip`` plant steps (``dt`` of the scenario each), the action
-held for all of them.
+Each slot b is one plant of the scenario's class (``plant.pde``): ``reaction_diffusion``, ``u_t =
+u_xx + lambda_b(x) u``, ``u(0) = 0``, ``u(1) = U``, or ``transport``, ``u_t = u_x + beta_b(x) u(0,
+t)``, ``u(1) = U``, stepped by the closed loop's Taichi kernel (:meth:`tisim.ClosedLoop.start`): one
+launch per ``step`` (two for a split reward) advances every plant ``frame_skip`` plant steps
+(``dt`` of the scenario each), the action held for all of them.  The named envs are presets of
+this one class: :class:`ReactionDiffusionVectorEnv` (``tisim/ReactionDiffusion-v0``) and
+:class:`tisim.env.transport.TransportVectorEnv` (``tisim/Transport-v0``, PDEControlGym's TransportPDE1D).
 
 - **Action** (per slot, ``Box(low, high, (1,))``, ``action_bounds``): a boundary input added to the
   controller's U at every plant step.  ``controller``: ``"none"`` (U = action: open loop),
-  ``"exact"`` (backstepping with the kernel of the true lambda), ``"adaptive_fd"`` (the adaptive
-  loop, kernel swept from lambda_hat every ``kernel.update_every`` steps) or ``"adaptive_neural"``
+  ``"exact"`` (backstepping with the kernel of the true coefficient), ``"adaptive_fd"`` (the adaptive
+  loop, kernel solved from the estimate every ``kernel.update_every`` steps) or ``"adaptive_neural"``
   (the kernel from a neural operator: ``model`` directory, or ``kernel_function``).  A zero
   action is the controller alone (``adaptive_fd``: the same bits as ``tisim.simulate``).
   Actions outside the bounds are clipped; a NaN or infinite action, or one of the wrong shape,
   raises :class:`tisim.errors.InputError`.
 - **Observation**: u at every node (float32, N values) or at the nodes ``sensors``; the true
-  lambda is not observed (it is in ``info["lam"]`` for the slots reset by that call).
-- **Reward**: ``-(||u||^2 + control_cost * U^2) * dt_control`` with ``||u||^2 = dx sum_j u_j^2``
-  (every node) and U = u(1) of the state at the end of the step, ``dt_control = frame_skip * dt``.
+  coefficient is not observed (it is in ``info["lam"]`` for the slots reset by that call).
+- **Initial state** (``u0_range``): None, the scenario's ``plant.u0``; ``(low, high)``, u(x, 0) = c,
+  c uniform in the range, drawn per episode from the slot's own stream (``info["u0"]``).
+- **Reward** (``reward``, :mod:`tisim.env.rewards`): ``"quadratic"``, ``-(||u||^2 + control_cost
+  * U^2) * dt_control`` with ``||u||^2 = dx sum_j u_j^2`` and U = u(1) of the state at the end of
+  the step, ``dt_control = frame_skip * dt``; or ``"tuned"``, PDEControlGym's TunedReward1D.
 - **Termination**: the loop's divergence test (a non-finite state, or max |u| above
-  ``output.divergence_bound``; also a non-finite neural kernel); the terminal observation and
-  reward are clipped to +-divergence_bound (NaN counts as the bound), so they stay finite.
-  **Truncation** at ``grid.t_end`` (``frame_skip`` must divide its steps).
+  ``output.divergence_bound``; also a non-finite neural kernel; for ``"tuned"`` also ||u|| >= the
+  bound); the terminal observation and reward are clipped to +-divergence_bound (NaN counts as the
+  bound), so they stay finite.  **Truncation** at ``grid.t_end`` (``frame_skip`` must divide its steps).
 - **Autoreset** (``autoreset_mode``): ``NEXT_STEP`` (default: a done slot is reset by the next
   ``step``, which ignores its action and returns reward 0), ``SAME_STEP`` (reset in the same call;
   ``info["final_obs"]`` / ``info["final_info"]``) or ``DISABLED`` (reset with
-  ``reset(options={"reset_mask": mask})``).  Each slot is reset alone, with a fresh lambda from its
+  ``reset(options={"reset_mask": mask})``).  Each slot is reset alone, with a fresh plant from its
   own stream (:mod:`tisim.env.episodes`): ``reset(seed=s)`` starts episode 0 of every slot under
   ``s``; every later reset of slot b starts its next episode.  Without a seed the scenario's
   ``plant.seed`` is used.
 
-One plant: ``gymnasium.make("tisim/ReactionDiffusion-v0")`` (:class:`tisim.env.ReactionDiffusionEnv`).
+Keyword arguments left None (``u0_range``: left "preset") take the preset's value (:attr:`PDEVectorEnv.PRESET`).  One plant:
+``gymnasium.make("tisim/ReactionDiffusion-v0")`` (:class:`tisim.env.ReactionDiffusionEnv`).
 """
 
 from __future__ import annotations
@@ -48,9 +55,10 @@ from ..loop.plants import DEFAULT_PLANT, plant_class
 from ..loop.scenario import resolve, steps_of
 from ..loop.simulate import build_loop
 from ..loop.sources import source_of
-from .episodes import episode_lambdas
+from .episodes import episode_draws
+from .rewards import reward_of
 
-__all__ = ["CONTROLLERS", "ReactionDiffusionVectorEnv", "autoreset_mode_of", "env_memory_estimate"]
+__all__ = ["CONTROLLERS", "PDEVectorEnv", "ReactionDiffusionVectorEnv", "autoreset_mode_of", "env_memory_estimate"]
 
 #: Controller name -> the closed loop's kernel backend.
 CONTROLLERS = {"none": "open", "adaptive_fd": "fd", "adaptive_neural": "neural", "exact": "exact"}
@@ -59,13 +67,14 @@ CONTROLLERS = {"none": "open", "adaptive_fd": "fd", "adaptive_neural": "neural",
 def env_memory_estimate(config: dict, num_envs: int) -> int:
     """Bytes ``num_envs`` slots of a resolved scenario allocate: the loop's state, lane fields and
     stored kernels (:func:`tisim.loop.closed_loop.loop_memory_per_plant`, no logs), the true and
-    reset lambdas, the observation and the per-slot bookkeeping, from the configuration alone."""
+    reset coefficients, the initial states, the observation and the per-slot bookkeeping, from the
+    configuration alone."""
     nx, kernel = config["grid"]["nx"], config["kernel"]
     source = source_of(kernel["backend"], update_every=kernel["update_every"], estimate=True)
     pde = plant_class(config["plant"].get("pde", DEFAULT_PLANT))
     loop = loop_memory_per_plant(nx, 1, components=pde.components, stored_bytes=source.memory_per_plant(cells=pde.cells(nx)),
                                  field_fraction=0.0)
-    return num_envs * (loop + 8 * 4 * nx + 4 * nx + 64)
+    return num_envs * (loop + 8 * 5 * nx + 4 * nx + 64)
 
 
 def autoreset_mode_of(value) -> AutoresetMode:
@@ -78,34 +87,55 @@ def autoreset_mode_of(value) -> AutoresetMode:
     raise InputError(f"autoreset_mode must be one of {[m.name for m in AutoresetMode]}, got {value!r}")
 
 
-class ReactionDiffusionVectorEnv(VectorEnv):
-    """``num_envs`` boundary-controlled reaction-diffusion plants stepped in one Taichi launch (see the module doc).
+def _check_range(value, name: str) -> tuple[float, float] | None:
+    if value is None:
+        return None
+    try:
+        low, high = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be (low, high) or None, got {value!r}") from None
+    if not (np.isfinite(low) and np.isfinite(high) and low <= high):
+        raise InputError(f"{name} must be finite with low <= high, got {value!r}")
+    return low, high
 
-    Good values: ``ReactionDiffusionVectorEnv(64, scenario="seed", frame_skip=100, controller="adaptive_fd")``.
+
+class PDEVectorEnv(VectorEnv):
+    """``num_envs`` boundary-controlled plants of any class stepped in one Taichi launch (see the module doc).
+
+    ``PLANT``: the plant class a preset requires of its scenario (None: any); ``PRESET``: the values of
+    the keyword arguments left None.
     """
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+    PLANT: str | None = None
+    PRESET = {"scenario": "seed", "frame_skip": 100, "action_bounds": (-50.0, 50.0), "reward": "quadratic",
+              "u0_range": None}
 
-    def __init__(self, num_envs: int = 1, *, scenario="seed", frame_skip: int = 100, controller: str = "none",
-                 control_cost: float = 0.1, action_bounds=(-50.0, 50.0), sensors=None,
+    def __init__(self, num_envs: int = 1, *, scenario=None, frame_skip: int | None = None, controller: str = "none",
+                 reward=None, control_cost: float | None = None, action_bounds=None, u0_range="preset", sensors=None,
                  autoreset_mode=AutoresetMode.NEXT_STEP, overrides: dict | None = None, model=None,
                  kernel_function=None, render_mode: str | None = None) -> None:
+        preset = type(self).PRESET
+        scenario = preset["scenario"] if scenario is None else scenario
+        frame_skip = preset["frame_skip"] if frame_skip is None else frame_skip
+        action_bounds = preset["action_bounds"] if action_bounds is None else action_bounds
+        u0_range = preset["u0_range"] if isinstance(u0_range, str) and u0_range == "preset" else u0_range
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise InputError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if controller not in CONTROLLERS:
             raise InputError(f"unknown controller {controller!r}; expected one of {list(CONTROLLERS)}")
         if isinstance(frame_skip, bool) or not isinstance(frame_skip, (int, np.integer)) or frame_skip < 1:
             raise InputError(f"frame_skip must be an integer >= 1, got {frame_skip!r}")
-        if not (isinstance(control_cost, (int, float)) and np.isfinite(control_cost) and control_cost >= 0):
-            raise InputError(f"control_cost must be a finite number >= 0, got {control_cost!r}")
         if render_mode is not None:
             raise InputError(f"render_mode {render_mode!r} is not supported (record episodes with tisim.viz)")
+        self.reward = reward_of(preset["reward"] if reward is None else reward, control_cost)
+        self.control_cost = getattr(self.reward, "control_cost", 0.0)
+        self.u0_range = _check_range(u0_range, "u0_range")
         self.num_envs, self.frame_skip, self.controller = int(num_envs), int(frame_skip), controller
-        self.control_cost = float(control_cost)
         self.metadata = {**type(self).metadata, "autoreset_mode": autoreset_mode_of(autoreset_mode)}
         self.autoreset_mode = self.metadata["autoreset_mode"]
         self.config = config = self._configure(scenario, self.num_envs, overrides, controller, model,
-                                                      kernel_function)
+                                               kernel_function)
         steps = steps_of(config)
         if steps % self.frame_skip:
             raise InputError(f"frame_skip = {frame_skip} must divide the episode's {steps} plant steps "
@@ -117,8 +147,35 @@ class ReactionDiffusionVectorEnv(VectorEnv):
         ensure_initialized()
         loop, _, _ = build_loop(config, kernel_function, log_every=steps or 1, field_plants=0)
         self.loop, self.state = loop, loop.start(outputs=True)
-        nx = loop.grid.nx
         self.dx, self.bound = loop.grid.dx, loop.divergence_bound
+        self._spaces(loop.grid.nx, sensors, action_bounds)
+        batch = self.num_envs
+        self._seeds = np.full(batch, config["plant"]["seed"], dtype=np.int64)
+        self._episodes = np.full(batch, -1, dtype=np.int64)  # the episode each slot runs (-1: none yet)
+        self._elapsed = np.zeros(batch, dtype=np.int64)
+        self._pending = np.zeros(batch, dtype=bool)  # NEXT_STEP: done last call, reset by this one
+        self._u0 = self.state.u.copy()  # each slot's initial state this episode
+        self._started = False
+        self._tracker = self.reward.tracker(batch, self.frame_skip, steps, self.bound)
+        # what every step's launch reads besides the state: (cost, dt_control, bound, reward form)
+        self._env_params = np.array([self.control_cost, self.dt_control, self.bound, self.reward.form],
+                                    dtype=loop.lam.dtype)
+
+    def _configure(self, scenario, plants, overrides, controller, model, kernel_function) -> dict:
+        """The resolved scenario with the controller's backend (and the model directory for neural)."""
+        config = resolve(scenario, plants=plants, overrides=overrides)
+        pde = config["plant"]["pde"]
+        if self.PLANT is not None and pde != self.PLANT:
+            raise InputError(f"{type(self).__name__} steps {self.PLANT} plants, but the scenario's plant.pde is"
+                             f" {pde!r}; use PDEVectorEnv (any class) or the {pde} env")
+        if controller == "adaptive_neural":
+            config["kernel"]["model"] = model or config["kernel"]["model"]
+            if kernel_function is None and not config["kernel"]["model"]:
+                raise InputError("controller 'adaptive_neural' needs model= (a model directory) or kernel_function=")
+        config["kernel"]["backend"] = CONTROLLERS[controller]
+        return config
+
+    def _spaces(self, nx: int, sensors, action_bounds) -> None:
         self.sensors = None if sensors is None else self._check_sensors(sensors, nx)
         low, high = self._check_bounds(action_bounds)
         self.single_action_space = gymnasium.spaces.Box(low, high, shape=(1,), dtype=np.float32)
@@ -128,26 +185,7 @@ class ReactionDiffusionVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self._low, self._high = float(low), float(high)
-        batch = self.num_envs
-        self._seeds = np.full(batch, config["plant"]["seed"], dtype=np.int64)
-        self._episodes = np.full(batch, -1, dtype=np.int64)  # the episode each slot runs (-1: none yet)
-        self._elapsed = np.zeros(batch, dtype=np.int64)
-        self._pending = np.zeros(batch, dtype=bool)  # NEXT_STEP: done last call, reset by this one
-        self._started = False
-        # what every step's launch reads besides the state: the observed nodes and (cost, dt_control, bound)
         self._sensors = (np.arange(nx) if self.sensors is None else self.sensors).astype(np.int32)
-        self._env_params = np.array([self.control_cost, self.dt_control, self.bound], dtype=loop.lam.dtype)
-
-    @staticmethod
-    def _configure(scenario, plants, overrides, controller, model, kernel_function) -> dict:
-        """The resolved scenario with the controller's backend (and the model directory for neural)."""
-        config = resolve(scenario, plants=plants, overrides=overrides)
-        if controller == "adaptive_neural":
-            config["kernel"]["model"] = model or config["kernel"]["model"]
-            if kernel_function is None and not config["kernel"]["model"]:
-                raise InputError("controller 'adaptive_neural' needs model= (a model directory) or kernel_function=")
-        config["kernel"]["backend"] = CONTROLLERS[controller]
-        return config
 
     @staticmethod
     def _check_sensors(sensors, nx: int) -> np.ndarray:
@@ -175,7 +213,8 @@ class ReactionDiffusionVectorEnv(VectorEnv):
 
         ``seed``: an int (every slot starts episode 0 under it), a list of one per slot, or None
         (each reset slot starts its next episode; the first reset uses the scenario's ``plant.seed``).
-        ``info["lam"]`` (B, N) holds the true lambda of the reset slots (mask ``info["_lam"]``).
+        ``info["lam"]`` (B, N) holds the true coefficient of the reset slots (mask ``info["_lam"]``),
+        and with ``u0_range`` ``info["u0"]`` (B,) their initial level.
         """
         self._check_open("reset")
         checked = None if seed is None else [as_integer(s, "seed", 0, INT64_MAX)
@@ -203,15 +242,23 @@ class ReactionDiffusionVectorEnv(VectorEnv):
         self._check_open("step")
         if not self._started:
             raise gymnasium.error.ResetNeeded("call reset() before step()")
-        state, pending = self.state, self._pending
+        state, pending, batch = self.state, self._pending, self.num_envs
         self._check_actions(actions, state.inputs)
         # the outputs are the caller's (a learner keeps them): fresh, unfilled; the launch writes each once
-        observations = np.empty((self.num_envs, len(self._sensors)), dtype=np.float32)
-        rewards = np.empty(self.num_envs, dtype=self._env_params.dtype)
-        done = np.empty(self.num_envs, dtype=np.uint8)
-        state.advance(self.frame_skip, (observations, rewards, done, self._sensors, self._env_params))
-        terminated = done.view(bool)
+        observations = np.empty((batch, len(self._sensors)), dtype=np.float32)
+        values = np.empty(batch, dtype=self._env_params.dtype)
+        done, effort, mids = np.empty(batch, dtype=np.uint8), np.empty(batch), None
+        split = self._tracker.split
+        if split is not None:  # the reward's lagged norm falls inside the step: stop there once
+            mids, first = np.empty(batch), np.empty(batch)
+            state.advance(split, (observations, mids, done, self._sensors, self._env_params, first))
+        state.advance(self.frame_skip - (split or 0), (observations, values, done, self._sensors, self._env_params,
+                                                       effort))
+        if split is not None:
+            effort += first
         self._elapsed += 1
+        rewards, terminated = self._tracker.finish(values, mids, effort, self._elapsed, self.episode_steps,
+                                                   done.view(bool))
         truncated = (self._elapsed >= self.episode_steps) & ~terminated
         info: dict = {}
         if pending.any():  # NEXT_STEP: the slots done last call start their next episode instead
@@ -237,19 +284,24 @@ class ReactionDiffusionVectorEnv(VectorEnv):
 
     def _check_open(self, call: str) -> None:
         if self.state is None:
-            raise UseAfterClose(f"{call}() on a closed environment: make a new ReactionDiffusionVectorEnv")
+            raise UseAfterClose(f"{call}() on a closed environment: make a new {type(self).__name__}")
 
     # ---- internals ---------------------------------------------------------------------------------
 
     @property
     def lam(self) -> np.ndarray:
-        """(B, N) the true lambda of each slot's current episode (for analysis; not observed)."""
+        """(B, N) the true coefficient (lambda, or beta) of each slot's current episode (not observed)."""
         return self.state.lam
 
     @property
     def lambda_hat(self) -> np.ndarray:
         """(B, N) each slot's current estimate (the adaptive controllers'; lambda_hat0 or lambda otherwise)."""
         return self.state.lambda_hat
+
+    @property
+    def initial_state(self) -> np.ndarray:
+        """(B, N) each slot's initial state u(x, 0) this episode."""
+        return self._u0.copy()
 
     @property
     def episodes(self) -> np.ndarray:
@@ -274,19 +326,38 @@ class ReactionDiffusionVectorEnv(VectorEnv):
         np.clip(values, self._low, self._high, out=out)
 
     def _reset_slots(self, slots: np.ndarray) -> dict:
-        """Start the next episode of ``slots`` (a fresh lambda each); returns the info with their lambda."""
+        """Start the next episode of ``slots`` (a fresh plant each); returns the info with their coefficient."""
         if not slots.size:
             return {}
         self._episodes[slots] += 1
-        lam = episode_lambdas(self.config, self._seeds[slots], slots, self._episodes[slots])
-        self.state.reset_plants(slots, lam)
+        lam, levels = episode_draws(self.config, self._seeds[slots], slots, self._episodes[slots], self.u0_range)
+        if levels is None:
+            self.state.reset_plants(slots, lam)
+        else:
+            self.state.reset_plants(slots, lam, np.repeat(levels[:, None], self.state.u.shape[1], axis=1))
+        self._u0[slots] = self.state.u[slots]
+        self._tracker.start(slots, self._u0[slots])
         self._elapsed[slots] = 0
-        full = np.zeros((self.num_envs, lam.shape[1]))
-        full[slots] = lam
         present = np.zeros(self.num_envs, dtype=bool)
         present[slots] = True
-        return {"lam": full, "_lam": present}
+        full = np.zeros((self.num_envs, lam.shape[1]))
+        full[slots] = lam
+        info = {"lam": full, "_lam": present}
+        if levels is not None:
+            info["u0"], info["_u0"] = np.zeros(self.num_envs), present.copy()
+            info["u0"][slots] = levels
+        return info
 
     def _observe(self, slots=None) -> np.ndarray:
         u = self.state.u if slots is None else self.state.u[slots]
         return (u if self.sensors is None else u[:, self.sensors]).astype(np.float32)
+
+
+class ReactionDiffusionVectorEnv(PDEVectorEnv):
+    """Reaction-diffusion plants (``tisim/ReactionDiffusion-v0``): the ``seed`` scenario, frame_skip 100,
+    actions in +-50, the quadratic reward (control_cost 0.1), u0 the scenario's.
+
+    Good values: ``ReactionDiffusionVectorEnv(64, scenario="seed", frame_skip=100, controller="adaptive_fd")``.
+    """
+
+    PLANT = "reaction_diffusion"

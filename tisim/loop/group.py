@@ -131,11 +131,11 @@ def _make_kernel(parts: Parts, stores: int, outputs: bool) -> Variants:
             @ti.kernel
             def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, floats: A1,
                     ints: I32, scalars: A1, log_u: A1, log_estimate: A1, obs: F32, reward: A1, done: U8,
-                    sensors: I32, env_params: A1):
+                    sensors: I32, env_params: A1, effort: A1):
                 chunk(floats, ints, ti.static(ChunkArrays(
                     StateArrays(u, coefficient, estimate, stopped, stopped_at, inputs),
                     LogArrays(scalars, log_u, log_estimate), None,
-                    EnvArrays(obs, reward, done, sensors, env_params))))
+                    EnvArrays(obs, reward, done, sensors, env_params, effort))))
         elif stores == 1 and not outputs:
             @ti.kernel
             def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, floats: A1,
@@ -147,11 +147,11 @@ def _make_kernel(parts: Parts, stores: int, outputs: bool) -> Variants:
             @ti.kernel
             def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, floats: A1,
                     ints: I32, scalars: A1, log_u: A1, log_estimate: A1, kernels: A2, obs: F32, reward: A1,
-                    done: U8, sensors: I32, env_params: A1):
+                    done: U8, sensors: I32, env_params: A1, effort: A1):
                 chunk(floats, ints, ti.static(ChunkArrays(
                     StateArrays(u, coefficient, estimate, stopped, stopped_at, inputs),
                     LogArrays(scalars, log_u, log_estimate), StoredArrays(kernels),
-                    EnvArrays(obs, reward, done, sensors, env_params))))
+                    EnvArrays(obs, reward, done, sensors, env_params, effort))))
         else:
             @ti.kernel
             def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, floats: A1,

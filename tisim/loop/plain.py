@@ -5,16 +5,24 @@ for every plant class.
 
 import taichi as ti
 
-__all__ = ["env_outputs"]
+__all__ = ["env_outputs", "direct_effort", "REWARD_FORMS"]
+
+#: What :func:`env_outputs` writes into ``env.reward`` (``env.env_params[3]``; absent: 0): the
+#: quadratic reward, or the Euclidean norm sqrt(sum_j u_j^2) (the host finishes a reward from it).
+REWARD_FORMS = ("quadratic", "norm")
 
 
 @ti.func
 def env_outputs(b, n, dx, state: ti.template(), env: ti.template()):
     """The environment's outputs of plant b at the end of a launch: the observation (float32, u at
     the nodes ``env.sensors``), the reward -(||u||^2 + control_cost U^2) dt_control (``env.env_params`` =
-    control_cost, dt_control, bound) and the stopped flag; a stopped plant's u is clipped to
-    +-bound first (NaN counts as the bound), so its terminal figures stay finite."""
+    control_cost, dt_control, bound[, form]; form 1: the Euclidean norm sqrt(sum_j u_j^2) instead,
+    :data:`REWARD_FORMS`) and the stopped flag; a stopped plant's u is clipped to +-bound first (NaN
+    counts as the bound), so its terminal figures stay finite."""
     cost, dt_control, bound = env.env_params[0], env.env_params[1], env.env_params[2]
+    form = 0
+    if env.env_params.shape[0] > 3:
+        form = ti.cast(env.env_params[3], ti.i32)
     stopped = state.stopped[b] != 0
     energy = 0.0
     for j in range(n):
@@ -25,10 +33,23 @@ def env_outputs(b, n, dx, state: ti.template(), env: ti.template()):
     boundary = state.u[b, n - 1]
     if stopped:
         boundary = ti.select(boundary != boundary, bound, ti.min(ti.max(boundary, -bound), bound))
-    env.reward[b] = -(energy * dx + cost * boundary * boundary) * dt_control
+    if form == 1:
+        env.reward[b] = ti.sqrt(energy)
+    else:
+        env.reward[b] = -(energy * dx + cost * boundary * boundary) * dt_control
     for s in range(env.sensors.shape[0]):
         value = state.u[b, env.sensors[s]]
         if stopped:
             value = ti.select(value != value, bound, ti.min(ti.max(value, -bound), bound))
         env.obs[b, s] = ti.cast(value, ti.f32)
     env.done[b] = ti.cast(1 if stopped else 0, ti.u8)
+
+
+@ti.func
+def direct_effort(b, params, state: ti.template()):
+    """sum |U| over the steps [n0, n1) of plant b stepped on its own state (U = its boundary input
+    there), 0 for a plant stopped before them (read before the steps)."""
+    effort = 0.0
+    if state.stopped[b] == 0 and params.inputs != 0:
+        effort = (params.n1 - params.n0) * ti.abs(state.inputs[b])
+    return effort

@@ -135,7 +135,8 @@ class RunState:
         coefficient, default the loop's; ``outputs``: the environment's arrays, for a state built with them)."""
         arrays = self._arrays if lam is None else (self._arrays[0], lam, *self._arrays[2:])
         if self.kernel.outputs != bool(outputs):
-            raise ValueError("a kernel built with outputs=True takes (obs, reward, done, sensors, env_params), and only it")
+            raise ValueError("a kernel built with outputs=True takes (obs, reward, done, sensors, env_params, effort),"
+                             " and only it")
         self.kernel(self.batch, self.cells, *arrays, *outputs)
 
     def stop_failed(self, bad: np.ndarray, step: int, name: str) -> None:
@@ -209,12 +210,14 @@ class LoopState:
     def advance(self, steps: int, outputs: tuple = ()) -> None:
         """Advance every running plant by ``steps`` steps (one launch, or one per host kernel refresh);
         ``outputs`` = (obs (B, S) float32, reward (B,), done (B,) uint8, sensors (S,) int32,
-        env_params (control_cost, dt_control, bound)) for a state built with ``outputs=True``."""
+        env_params (control_cost, dt_control, bound[, form]), effort (B,): sum |U| over the launch)
+        for a state built with ``outputs=True`` (:class:`tisim.loop.step.EnvArrays`)."""
         if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
             raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
         loop, run, source = self.loop, self._run, self.loop.source
         every = source.every
         end = self.step + int(steps)
+        effort, carried = (outputs[5] if len(outputs) > 5 else None), None
         while self.step < end:
             chunk_end = end
             if source.refreshes_on_host:
@@ -226,10 +229,15 @@ class LoopState:
             run.set_chunk(phase, phase + chunk_end - self.step, final=False)
             run.launch(self.lam, outputs)
             self.step = chunk_end
+            if effort is not None and self.step < end:  # several launches: effort sums over all of them
+                carried = effort.copy() if carried is None else carried + effort
+        if carried is not None:
+            effort += carried
 
-    def reset_plants(self, plants, lam=None) -> None:
-        """Plants ``plants`` back to the loop's u0 and lambda_hat0 (and, with ``lam`` (len(plants), N)
-        or (N,), a new true lambda), running again; the other plants are untouched."""
+    def reset_plants(self, plants, lam=None, u0=None) -> None:
+        """Plants ``plants`` back to the loop's u0 (or ``u0``, (len(plants), N) or (N,): their initial
+        states this time) and lambda_hat0 (and, with ``lam`` (len(plants), N) or (N,), a new true
+        lambda), running again; the other plants are untouched."""
         loop, run, source = self.loop, self._run, self.loop.source
         plants = np.asarray(plants, dtype=np.int64).reshape(-1)
         if plants.size and (plants.min() < 0 or plants.max() >= loop.batch):
@@ -238,7 +246,10 @@ class LoopState:
             values, _ = checks.as_profile_batch(lam, "lam", loop.dtype, nx=loop.grid.nx)
             loop.grid.check_dt(lambda_min=float(values.min()))
             self.lam[plants] = values
-        self.u[plants] = loop.u0[plants]
+        if u0 is None:
+            self.u[plants] = loop.u0[plants]
+        else:
+            self.u[plants], _ = checks.as_profile_batch(u0, "u0", loop.dtype, nx=loop.grid.nx)
         self.lambda_hat[plants] = source.initial_lambda_hat(loop.lambda_hat0[plants], self.lam[plants])
         run.stopped_flags[plants] = 0
         run.stopped_at[plants] = 0

@@ -31,7 +31,7 @@ from typing import NamedTuple
 import taichi as ti
 
 from .layout import GroupLayout, cell, group_at, node, plant_of
-from .plain import env_outputs
+from .plain import direct_effort, env_outputs
 
 __all__ = ["SCALARS", "PARAMETER_FIELDS", "FLOAT_FIELDS", "INT_FIELDS", "StateArrays", "LogArrays", "StoredArrays",
            "EnvArrays", "ChunkArrays", "Parts", "GroupLayout", "advance_group", "step_params", "DIRECT_STEPS_BELOW"]
@@ -105,13 +105,15 @@ class Parts:
 
 class EnvArrays(NamedTuple):
     """The environment's outputs: obs (B, S) float32, reward (B,), done (B,) uint8, the sensor nodes
-    (S,) int32 and (control_cost, dt_control, bound)."""
+    (S,) int32, (control_cost, dt_control, bound[, form]) and effort (B,): sum |U| over the launch's
+    steps (meaningful for the plants that ran to its end)."""
 
     obs: object
     reward: object
     done: object
     sensors: object
     env_params: object
+    effort: object
 
 
 _PARAMS: dict = {}
@@ -286,6 +288,7 @@ def advance_lanes(parts: ti.template(), at, n, params, arrays: ti.template(), ba
     alive = load_group(parts, at, n, dx, arrays, batch, logging)
     residual = lane_inputs(parts, at, params, arrays, batch)
     last_step = params.n1 + (1 if params.final != 0 else 0)
+    effort = layout.vec(0.0)  # the environment's sum |U| over the chunk
     for step in range(params.n0, last_step):
         if alive > 0:
             due = logging and step % params.log_every == 0
@@ -304,6 +307,8 @@ def advance_lanes(parts: ti.template(), at, n, params, arrays: ti.template(), ba
                     else:
                         plant.clear_adjoint(layout, at, n)
                 peak, u_size = plant.advance(layout, at, n, dx, params, gains, residual)
+                if ti.static(layout.outputs):
+                    effort += ti.abs(layout.field[node(layout, at, n - 1), plant.U])
                 size += u_size
                 stopped_now, mask = stop_test(parts, at, n, step, size, peak, params, arrays, batch)
                 residual = ti.select(mask != 0.0, 0.0, residual)
@@ -311,6 +316,8 @@ def advance_lanes(parts: ti.template(), at, n, params, arrays: ti.template(), ba
     for k in range(layout.lanes):
         b = plant_of(layout, at, k)
         if b < batch:
+            if ti.static(layout.outputs):
+                arrays.env.effort[b] = effort[k]
             if arrays.state.stopped[b] == 0:
                 store_plant(parts, at, k, b, n, arrays, False)
 
@@ -321,7 +328,7 @@ def advance_group(parts: ti.template(), g, groups, params, arrays: ti.template()
     logs for fewer than :data:`DIRECT_STEPS_BELOW` steps, plant by plant on the state itself (the
     class's ``plant.advance_direct``: the same bits).  With ``layout.outputs`` (the environment,
     ``arrays.env``), each plant's observation, reward and stopped flag are then written
-    (:func:`tisim.loop.plain.env_outputs`)."""
+    (:func:`tisim.loop.plain.env_outputs`), and its sum |U| over the chunk (``env.effort``)."""
     layout, plant, state = ti.static((parts.layout, parts.plant, arrays.state))
     n = state.u.shape[1]
     direct = False
@@ -331,6 +338,8 @@ def advance_group(parts: ti.template(), g, groups, params, arrays: ti.template()
         for k in range(layout.lanes):
             b = g * layout.lanes + k
             if b < batch:
+                if ti.static(layout.outputs):
+                    arrays.env.effort[b] = direct_effort(b, params, state)
                 plant.advance_direct(b, n, params, state)
     else:
         advance_lanes(parts, group_at(g, n, groups), n, params, arrays, batch)
