@@ -178,10 +178,11 @@ def simulate(scenario, plants, assignments, out_dir, record_path, record_plants,
     """Run SCENARIO (a TOML file or a built-in name: seed, seed-T1, transport, transport-gym) and save its logs."""
     import tisim
     from tisim.loop.scenario import resolve
-    from tisim.loop.simulate import check_memory
+    from tisim.loop.simulate import check_memory, claim_outputs
 
     config = resolve(scenario, plants=plants, overrides=_overrides(assignments))  # every check before any work
     check_memory(config)
+    claim_outputs(out_dir, record_path)
     indices = None
     if record_path:
         field = config["output"]["field_plants"]
@@ -189,11 +190,11 @@ def simulate(scenario, plants, assignments, out_dir, record_path, record_plants,
     _start(arch, precision)
     with _Progress("step", "simulate") as progress:
         result = tisim.simulate(config, progress=progress)
-    out = result.save(out_dir)
-    if record_path:
+    if record_path:  # first: a recording that cannot be written leaves no results behind, as its error says
         from .viz.recording import record_simulation
 
         record_simulation(result, record_path, plants=indices)
+    out = result.save(out_dir)
     summary = result.summary
     click.echo(f"{summary['plants']} plant(s), {summary['steps']} steps in {summary['wall_s']:.3f} s "
                f"({summary['plant_steps_per_s']:.3g} plant-steps/s); diverged: {sum(summary['diverged'])}"
@@ -280,7 +281,7 @@ def train(data_path, config_name, out_dir, epochs, max_minutes, seed, arch):
 
 @main.group()
 def experiment() -> None:
-    """End-to-end experiments: the paper's seed experiment, a plant sweep, the stability margin."""
+    """End-to-end experiments: the paper's seed experiment, the transport benchmark, a plant sweep, the stability margin."""
 
 
 @experiment.command("seed")
@@ -298,14 +299,31 @@ def experiment_seed(quick, out_dir, recordings_dir, config_name, max_train_minut
     """Reproduce the paper's experiment end to end and write a report beside the paper's figures."""
     from .experiments.seed import run_seed_experiment
 
-    source = click.get_current_context().get_parameter_source("out_dir")
-    if recordings_dir is None:
-        recordings_dir = "recordings" if source == click.core.ParameterSource.DEFAULT else out_dir
+    if recordings_dir is None:  # recordings/, or OUT where --out is given
+        recordings_dir = out_dir if click.get_current_context().get_parameter_source("out_dir").name != "DEFAULT" else "recordings"
     _start(arch)
-    report = run_seed_experiment(out_dir, quick=quick, config=config_name, recordings_dir=recordings_dir,
-                                 max_train_minutes=max_train_minutes, log=lambda m: click.echo(m, err=True))
+    _echo_report(out_dir, run_seed_experiment(out_dir, quick=quick, config=config_name, recordings_dir=recordings_dir,
+                                              max_train_minutes=max_train_minutes, log=lambda m: click.echo(m, err=True)))
+
+
+def _echo_report(out_dir, report: dict | None = None) -> None:
+    """report.md, and the whole run's time where there is a report."""
     click.echo((Path(out_dir) / "report.md").read_text())
-    click.echo(f"total {report['timings']['total_s']:.1f} s; report in {out_dir}/report.md, report.json")
+    if report is not None:
+        click.echo(f"total {report['timings']['total_s']:.1f} s; report in {out_dir}/report.md, report.json")
+
+
+@experiment.command("transport")
+@click.option("--quick", is_flag=True, help="Seconds to a minute (tiny data, 2 epochs): for tests.")
+@click.option("--out", "out_dir", type=PathParam("output folder"), default="runs/transport", show_default=True,
+              help="Folder for report.md, report.json, the dataset, the models and the .rrd recordings.")
+@_arch
+def experiment_transport(quick, out_dir, arch):
+    """The adaptive transport benchmark end to end: open, FD and neural loops, its data, a DeepONet and an FNO."""
+    from .experiments.transport import run_transport_experiment
+
+    _start(arch)
+    _echo_report(out_dir, run_transport_experiment(out_dir, quick=quick, log=lambda m: click.echo(m, err=True)))
 
 
 @experiment.command("sweep")
@@ -330,7 +348,7 @@ def experiment_sweep(model_dir, plants, t_end, neural_update_every, out_dir, arc
         _start(arch)
         run_sweep(model_dir, out_dir, plants=plants, t_end=t_end, neural_update_every=neural_update_every,
                   log=lambda m: click.echo(m, err=True), executor=executor)
-    click.echo((Path(out_dir) / "report.md").read_text())
+    _echo_report(out_dir)
 
 
 @experiment.command("margin")
@@ -350,7 +368,7 @@ def experiment_margin(model_dir, pde, plants, rounds, out_dir, arch):
     model_dir = "runs/seed/models/accurate" if model_dir is None and pde == "reaction_diffusion" else model_dir  # seed's
     _start(arch)
     run_margin(model_dir, out_dir, plants=plants, rounds=rounds, pde=pde, log=lambda m: click.echo(m, err=True))
-    click.echo((Path(out_dir) / "report.md").read_text())
+    _echo_report(out_dir)
 
 
 def _lambda_of(spec: str, nx: int):

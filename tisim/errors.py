@@ -30,7 +30,7 @@ import traceback
 from collections.abc import Iterator
 
 __all__ = ["TisimError", "InputError", "SizeError", "NonFiniteError", "UseAfterClose", "EnvironmentFault",
-           "describe", "environment_fault", "during", "ACTIVITIES", "torch_write_failure", "one_line", "interrupted",
+           "describe", "environment_fault", "during", "ACTIVITIES", "library_write_failure", "one_line", "interrupted",
            "Terminated", "sigterm_as_interrupt"]
 
 
@@ -101,13 +101,16 @@ def _activity_of(error: BaseException, command: str | None) -> str | None:
     return command
 
 
-_TORCH_WRITE = re.compile(r"inline_container\.cc|PytorchStreamWriter|file write failed|unexpected pos",
-                          re.IGNORECASE)
+#: a library's own report of a failed write, without an errno: torch's zip writer, Rerun's file sink
+_LIBRARY_WRITE = re.compile(r"inline_container\.cc|PytorchStreamWriter|file write failed|unexpected pos"
+                            r"|File-writer thread shut down prematurely|Failed to flush", re.IGNORECASE)
 
 
-def torch_write_failure(error: BaseException) -> bool:
-    """Whether ``error`` is torch's report of a failed write (its zip writer's ``[enforce fail ...]``)."""
-    return isinstance(error, RuntimeError) and bool(_TORCH_WRITE.search(str(error)))
+def library_write_failure(error: BaseException) -> bool:
+    """Whether ``error`` is a library's report of a failed write that carries no errno: torch's zip writer
+    (``[enforce fail at inline_container.cc ...]``) or Rerun's file sink (``File-writer thread shut down
+    prematurely``)."""
+    return isinstance(error, RuntimeError) and bool(_LIBRARY_WRITE.search(str(error)))
 
 
 def diagnose_write(folder: str | os.PathLike, written: int = 0) -> int:
@@ -183,8 +186,8 @@ def describe(error: BaseException, command: str | None = None) -> str | None:
         return _memory(activity, f" (needed {match.group(1)} more)" if match else "")
     if isinstance(error, OSError) and error.errno is not None:
         return _os_error(error, activity)
-    if torch_write_failure(error):
-        return (f"a file could not be written (torch: {str(error).splitlines()[0][:120]}); it is most often a full"
+    if library_write_failure(error):
+        return (f"a file could not be written ({str(error).splitlines()[0][:120]}); it is most often a full"
                 f" disk or a file size limit (ulimit -f): free some space or raise the limit{_kept(activity)}")
     if _taichi(error):
         first = (str(error).strip().splitlines() or [type(error).__name__])[0][:200]
@@ -200,7 +203,7 @@ _FAULTS = {errno.EACCES, errno.EPERM, errno.ENOSPC, errno.EDQUOT, errno.EFBIG, e
 
 
 def _is_fault(error: BaseException | None) -> bool:
-    if isinstance(error, MemoryError) or torch_write_failure(error):
+    if isinstance(error, MemoryError) or library_write_failure(error):
         return True
     return isinstance(error, OSError) and error.errno in _FAULTS
 

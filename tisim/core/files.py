@@ -32,7 +32,7 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-from ..errors import TisimError, diagnose_write, torch_write_failure
+from ..errors import TisimError, diagnose_write, library_write_failure
 from .paths import require
 
 __all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "WriterLock",
@@ -120,7 +120,7 @@ def _name_the_target(error: BaseException, path: Path, tmp: Path) -> BaseExcepti
     torch's ``[enforce fail at inline_container.cc ...]`` names neither the file nor the cause."""
     if isinstance(error, OSError) and not error.filename:
         return WriteError(error.errno, error.strerror or str(error), str(path))
-    if torch_write_failure(error):
+    if library_write_failure(error):
         try:
             written = tmp.stat().st_size
         except OSError:

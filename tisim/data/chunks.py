@@ -56,23 +56,27 @@ _ANY_ARRAY = {*array_names("triangle"), *array_names("line")}  # what a store of
 
 def discard_unfinished(path) -> bool:
     """Remove what a creation killed before its commit record left at ``path``; False where ``path``
-    holds anything else (nothing is removed then).  Call it holding the store's writer lock."""
+    holds anything that is not provably ours (nothing is removed then).  Call it holding the store's
+    writer lock.
+
+    Ours means: a ``zarr.json`` whose attributes carry this format (the creation writes them before
+    anything else, see :meth:`tisim.data.store.KernelStore.create`), beside only the store's arrays and
+    its own ``*.partial`` temporaries.  A folder without that ``zarr.json`` is the user's whatever it
+    holds (``*.partial`` files or folders named like arrays included); an empty folder, or one holding
+    only the writer lock, has nothing to remove."""
     path = Path(path)
     if not path.is_dir() or (path / "commit.json").exists():
         return False
     entries = [p for p in path.iterdir() if p.name != "writer.lock"]
+    if not entries:
+        return True
     if any(p.name not in (*_ANY_ARRAY, "zarr.json") and not p.name.endswith(".partial") for p in entries):
         return False
-    if (path / "zarr.json").exists():  # written first, with the format (see create)
-        try:
-            attributes = json.loads((path / "zarr.json").read_text()).get("attributes", {})
-        except (OSError, ValueError, AttributeError):
-            return False
-        if not isinstance(attributes, dict):
-            return False
-        if attributes.get("format") != FORMAT and (attributes or any(p.name in _ANY_ARRAY for p in entries)):
-            return False
-    elif any(p.name in _ANY_ARRAY for p in entries):
+    try:
+        attributes = json.loads((path / "zarr.json").read_text()).get("attributes", {})
+    except (OSError, ValueError, AttributeError):  # absent, unreadable or not ours
+        return False
+    if not isinstance(attributes, dict) or attributes.get("format") != FORMAT:
         return False
     for entry in entries:
         shutil.rmtree(entry) if entry.is_dir() else entry.unlink()

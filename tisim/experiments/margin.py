@@ -38,7 +38,8 @@ from pathlib import Path
 import numpy as np
 
 from .. import theory
-from ..core.files import atomic_write_text, check_writable
+from ..core.files import check_writable
+from ..core.outputs import OutputFolder
 from ..errors import InputError
 from ..loop.closed_loop import Perturbation
 from ..loop.plants import DEFAULT_PLANT, plant_class
@@ -49,6 +50,8 @@ from ._report import fmt, quantiles
 __all__ = ["run_margin", "SHAPES", "margin_scenario"]
 
 SHAPES = ("uniform", "smooth", "model")
+#: the two unseen families, half the plants each
+FAMILIES = ("chebyshev", "random_smooth")
 #: The first round's eps values (relative to ||k_fd||_inf); the bisection then halves the bracket geometrically.
 GRID = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
 
@@ -167,7 +170,11 @@ def run_margin(model_dir: str | Path | None, out_dir: str | Path = "runs/margin"
     from ..viz.recording import record_simulation
 
     out = check_writable(out_dir, "--out")
-    recordings = Path(recordings_dir) if recordings_dir is not None else out
+    folder = OutputFolder(out)
+    recordings = OutputFolder(recordings_dir if recordings_dir is not None else out, "--recordings")
+    folder.claim(["report.json", "report.md"])
+    if model_dir is not None:
+        recordings.claim(f"margin-{family}-worst.rrd" for family in FAMILIES)
     model = None
     if model_dir is not None:
         from ..neural.operator import load_operator
@@ -178,7 +185,7 @@ def run_margin(model_dir: str | Path | None, out_dir: str | Path = "runs/margin"
     report: dict = {"pde": pde, "plants": plants, "nx": nx, "dt": first["grid"]["dt"],
                     "t_end": first["grid"]["t_end"], "model": None if model_dir is None else str(model_dir),
                     "grid": list(GRID), "rounds": rounds, "families": {}}
-    for family in ("chebyshev", "random_smooth"):
+    for family in FAMILIES:
         count = plants - plants // 2 if family == "chebyshev" else plants // 2
         config = resolve(margin_scenario(family, count, nx=nx, dt=dt, pde=pde))
         shape = plant_class(pde).kernel_shape(nx)
@@ -196,10 +203,11 @@ def run_margin(model_dir: str | Path | None, out_dir: str | Path = "runs/margin"
         worst = int(np.argmin(crit["model"] / np.maximum(model_eps, 1e-300)))
         entry["worst_plant"] = worst
         _record_worst(config, worst, float(crit["model"][worst]), directions[worst],
-                      recordings / f"margin-{family}-worst.rrd", record_simulation)
+                      recordings.folder / f"margin-{family}-worst.rrd", record_simulation)
+        recordings.adopt([recordings.folder / f"margin-{family}-worst.rrd"])
     report["wall_s"] = time.perf_counter() - started
-    atomic_write_text(out / "report.json", json.dumps(report, indent=2, allow_nan=False))
-    atomic_write_text(out / "report.md", _markdown(report))
+    folder.write_text("report.json", json.dumps(report, indent=2, allow_nan=False))
+    folder.write_text("report.md", _markdown(report))
     return report
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.files import atomic_write_text
+from ..core.outputs import OutputFolder
 from ..data.generate import RECIPES, generate
 from ..data.store import KernelStore
 from ._report import fmt
@@ -100,6 +100,8 @@ def run_operators(models: dict, out_dir: str | Path = "runs/operators", *, grids
     if truth not in TRUTHS:
         raise ValueError(f"truth must be one of {sorted(TRUTHS)}, got {truth!r}")
     out = Path(out_dir)
+    folder = OutputFolder(out)
+    folder.claim(["operators.json", "report.md"])
     out.mkdir(parents=True, exist_ok=True)
     import torch
 
@@ -122,8 +124,8 @@ def run_operators(models: dict, out_dir: str | Path = "runs/operators", *, grids
     report = {"models": {k: str(v) for k, v in models.items()}, "grids": list(grids), "plants_per_family": plants,
               "t_end": t_end, "truth": truth,
               "rows": rows}
-    atomic_write_text(out / "operators.json", json.dumps(report, indent=2))
-    atomic_write_text(out / "report.md", _markdown(report))
+    folder.write_text("operators.json", json.dumps(report, indent=2))
+    folder.write_text("report.md", _markdown(report))
     return report
 
 

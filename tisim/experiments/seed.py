@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.files import atomic_write_text, check_writable
+from ..core.files import check_writable
+from ..core.outputs import OutputFolder
 from ..data.generate import generate, resolve_recipe
 from ..errors import InputError
 from ..loop.simulate import simulate
@@ -45,8 +46,16 @@ def _at(logs, name, t):
 
 
 def _write(out: Path, report: dict) -> None:
-    atomic_write_text(out / "report.json", json.dumps(report, indent=2, default=float))
-    atomic_write_text(out / "report.md", _markdown(report))
+    folder = OutputFolder(out)
+    folder.write_text("report.json", json.dumps(report, indent=2, default=float))
+    folder.write_text("report.md", _markdown(report))
+
+
+def _record(shots: OutputFolder, run, name: str) -> float:
+    """Record ``run`` as ``name`` in the recordings folder (entered in its ledger); the seconds it took."""
+    seconds = record_simulation(run, shots.folder / name)["record_s"]
+    shots.adopt([shots.folder / name])
+    return seconds
 
 
 class _Clock:
@@ -142,6 +151,9 @@ def run_seed_experiment(out_dir: str | Path = "runs/seed", *, quick: bool = Fals
     recordings = Path(recordings_dir) if recordings_dir is not None else Path("recordings")
     for folder, what in ((out, "--out"), (recordings, "--recordings")):
         check_writable(folder, what)
+    shots = OutputFolder(recordings, "--recordings")  # before any work: nothing of the user's is replaced
+    OutputFolder(out).claim(["report.json", "report.md"])
+    shots.claim(f"seed-{name}.rrd" for name in ("open", "fd", "neural"))
     if config not in RECIPE_OF:
         raise InputError(f"config must be one of {sorted(RECIPE_OF)}, got {config!r}")
     clock, record_s = _Clock(), 0.0
@@ -151,11 +163,11 @@ def run_seed_experiment(out_dir: str | Path = "runs/seed", *, quick: bool = Fals
     log("1/7 open loop (U = 0)")
     run, report["open_loop"] = _open_loop(quick)
     clock.lap("open_loop_s")
-    record_s += record_simulation(run, recordings / "seed-open.rrd")["record_s"]
+    record_s += _record(shots, run, "seed-open.rrd")
     log("2/7 adaptive loop, FD kernel (the seed's scheme and sums)")
     run, report["fd"] = _fd_loop(quick)
     clock.lap("fd_s")
-    record_s += record_simulation(run, recordings / "seed-fd.rrd")["record_s"]
+    record_s += _record(shots, run, "seed-fd.rrd")
     recipe = RECIPE_OF[config]
     log(f"3/7 dataset (recipe '{recipe}': {_recipe_text(recipe)})")
     data, report["dataset"] = _dataset(out, quick, recipe)
@@ -167,7 +179,7 @@ def run_seed_experiment(out_dir: str | Path = "runs/seed", *, quick: bool = Fals
     log("5/7 adaptive loop, neural kernel, unseen plant g = 9")
     run, report["neural"] = _neural_loop(model_dir, quick, report["open_loop"]["u_l2_t0"])
     clock.lap("neural_s")
-    record_s += record_simulation(run, recordings / "seed-neural.rrd")["record_s"]
+    record_s += _record(shots, run, "seed-neural.rrd")
     log("6/7 the stability margin of the trained model (tisim experiment margin for the full table)")
     report["margin"] = _margin(model_dir, out / "margin", quick)
     clock.lap("margin_s")

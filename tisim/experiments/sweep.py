@@ -12,13 +12,14 @@ or more; the worst plant's shard is run again here, alone, for its recording).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from pathlib import Path
 
 import numpy as np
 
-from ..core.files import atomic_write
+from ..core.outputs import OutputFolder
 from ..loop.scenario import resolve, steps_of
 from ..loop.simulate import SimulationResult, build_loop, l2_norm, simulate
 from ._report import fmt, quantiles
@@ -52,15 +53,21 @@ def run_sweep(model: str | Path, out_dir: str | Path = "runs/sweep", *, plants: 
     ``plants-<family>-<kernel>.npz`` (final_u_l2, NaN where stopped; diverged; kernel_rel_l2).
     ``executor`` runs the plants elsewhere (see the module docstring).
     """
-    from ..neural.operator import load_operator
+    from ..neural.operator import load_operator, model_digest
 
     nx = load_operator(model, device=None).model.nx
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    recordings = Path(recordings_dir) if recordings_dir is not None else out
+    recordings = OutputFolder(recordings_dir if recordings_dir is not None else out, "--recordings")
+    folder = OutputFolder(out)
     families = sweep_families(plants)
-    report: dict = {"plants": plants, "t_end": t_end, "model": str(model), "nx": nx,
-                    "neural_update_every": neural_update_every, "results": {}}
+    runs = [f"{family}/{backend}" for family in families for backend in ("fd", "neural", "frozen")]
+    folder.claim(["sweep.json", "report.md", *(f"plants-{key.replace('/', '-')}.npz" for key in runs)])
+    recordings.claim(f"sweep-{family}-worst.rrd" for family in families)
+    out.mkdir(parents=True, exist_ok=True)
+    # the model by what it is, not where it is: a model retrained in place is another model (model.json
+    # holds the weights' digest)
+    report: dict = {"plants": plants, "t_end": t_end, "model": str(model), "model_digest": model_digest(model),
+                    "nx": nx, "neural_update_every": neural_update_every, "results": {}}
     state = out / "sweep.json"
     if state.exists():
         try:
@@ -85,10 +92,11 @@ def run_sweep(model: str | Path, out_dir: str | Path = "runs/sweep", *, plants: 
                         "output": {"log_every": 1000, "field_plants": overrides["plant"]["plants"]}, **overrides}
             entry, figures, record = _run(sections, executor)
             if backend == "neural":
-                record(recordings / f"sweep-{family}-worst.rrd", entry["worst_plant"])
-            _save_plants(out / f"plants-{family}-{backend}.npz", figures)
+                record(recordings.folder / f"sweep-{family}-worst.rrd", entry["worst_plant"])
+                recordings.adopt([recordings.folder / f"sweep-{family}-worst.rrd"])
+            folder.write(f"plants-{family}-{backend}.npz", functools.partial(_save_plants, figures=figures))
             report["results"][key] = entry
-            state.write_text(json.dumps(report, indent=2))
+            folder.write_text("sweep.json", json.dumps(report, indent=2))
     lines = ["# tisim sweep", "", f"{plants} unseen plants to t = {t_end} on N = {nx}; neural kernel refreshed every"
              f" {neural_update_every} steps; regulated means final ||u|| < 1% of the initial; the kernel error is"
              " each plant's mean relative L2 error along its trajectory (every 1000 steps)", "",
@@ -103,7 +111,7 @@ def run_sweep(model: str | Path, out_dir: str | Path = "runs/sweep", *, plants: 
         lines.append(f"| {key} | {e['plants']} | {e['regulated_fraction']:.1%} | {e['diverged_fraction']:.1%} | "
                      f"{'-' if failed is None else format(failed, '.1%')} | "
                      f"{fmt(q['0.1'], '.3g')} / {fmt(q['0.5'], '.3g')} / {fmt(q['0.9'], '.3g')} | {kernel} | {e['wall_s']:.1f} |")
-    (out / "report.md").write_text("\n".join(lines) + "\n")
+    folder.write_text("report.md", "\n".join(lines) + "\n")
     return report
 
 
@@ -186,12 +194,9 @@ def _record(run: SimulationResult, path: Path, plant: int, first: int = 0) -> No
     record_simulation(run, path, plants=[plant])
 
 
-def _save_plants(path: Path, figures: dict) -> None:
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as handle:
-            np.savez_compressed(handle, **figures)
-
-    atomic_write(path, write)
+def _save_plants(temporary: Path, figures: dict) -> None:
+    with open(temporary, "wb") as handle:  # a file object: savez would add ".npz" to a temporary name
+        np.savez_compressed(handle, **figures)
 
 
 def _sweep_entry(figures: dict, wall_s: float, steps: int) -> dict:

@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -17,8 +18,8 @@ import numpy as np
 from .._version import __version__
 from ..core import families
 from ..core.backend import ensure_initialized
-from ..core.files import atomic_write, atomic_write_json
 from ..core.grid import Grid
+from ..core.outputs import OutputFolder
 from ..core.paths import require
 from ..core.resources import require_memory
 from ..errors import InputError
@@ -132,6 +133,22 @@ def check_memory(config: dict) -> int:
     return estimate
 
 
+#: what :meth:`SimulationResult.save` writes into its folder
+OUTPUTS = ("summary.json", "trajectory.npz")
+
+
+def claim_outputs(out_dir, record_path=None) -> None:
+    """simulate's outputs, before any work: nothing in ``out_dir`` that tisim did not write is replaced
+    (:mod:`tisim.core.outputs`), and the recording is a file of its own, not the folder or one of its files."""
+    OutputFolder(out_dir).claim(OUTPUTS)
+    if record_path is None:
+        return
+    out = Path(out_dir).resolve()
+    if Path(record_path).resolve() in {out, *(out / name for name in OUTPUTS)}:
+        raise InputError(f"--record {record_path} is the --out folder or one of its files; give the recording a"
+                         " file name of its own (e.g. --record run.rrd)")
+
+
 @dataclass
 class SimulationResult:
     """A finished run: the resolved ``config``, the :class:`LoopLogs`, the true ``lam`` and the summary."""
@@ -144,8 +161,11 @@ class SimulationResult:
     loop: ClosedLoop | None = None  # what ran (the recorder asks it for the kernels it used)
 
     def save(self, out_dir: str | Path) -> Path:
-        """Write ``summary.json`` and ``trajectory.npz`` (time vector, logged arrays) under ``out_dir``."""
+        """Write ``summary.json`` and ``trajectory.npz`` (time vector, logged arrays) under ``out_dir``;
+        files of those names there that tisim did not write are refused (:mod:`tisim.core.outputs`)."""
         out = require(out_dir, "output folder", "out_dir")  # judged by what it is (tisim.core.paths)
+        folder = OutputFolder(out, "out_dir")
+        folder.claim(OUTPUTS)
         out.mkdir(parents=True, exist_ok=True)
         arrays = {"time": self.logs.time, "x": self.x, "lambda": self.lam, "u": self.logs.u,
                   "lambda_hat": self.logs.lambda_hat, "diverged": self.logs.diverged}
@@ -160,8 +180,8 @@ class SimulationResult:
             with open(tmp, "wb") as handle:  # a file object: savez would add ".npz" to a temporary name
                 np.savez_compressed(handle, **arrays)
 
-        atomic_write(out / "trajectory.npz", write)
-        atomic_write_json(out / "summary.json", self.summary, indent=2)
+        folder.write("trajectory.npz", write)
+        folder.write_text("summary.json", json.dumps(self.summary, indent=2, allow_nan=False))
         return out
 
 

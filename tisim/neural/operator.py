@@ -36,7 +36,7 @@ from .base import OperatorError, TriangleModel, pinned_threads
 from .deeponet import Architecture, DeepONet, parameter_count
 from .registry import ARCHITECTURES, kind_of
 
-__all__ = ["ARCHITECTURES", "Architecture", "DeepONet", "save_operator", "load_operator", "OperatorError",
+__all__ = ["ARCHITECTURES", "Architecture", "DeepONet", "save_operator", "load_operator", "model_digest", "OperatorError",
            "LoadedOperator", "NeuralKernels", "default_device", "FORMAT", "parameter_count", "json_digest",
            "read_info", "check_info",
            "regular_file_size", "read_bounded"]
@@ -134,6 +134,12 @@ def read_bounded(path: Path, limit: int, *, whole: bool = True) -> bytes:
     if len(data) > limit:
         raise OperatorError(f"{path} is larger than its size said; the model is damaged")
     return data
+
+
+def model_digest(directory: str | Path) -> str:
+    """What a model directory holds, as one digest: model.json's own (it covers every field, the weights'
+    sha256 among them), so a model retrained in place has another digest than the one before."""
+    return read_info(Path(directory))["json_sha256"]
 
 
 def read_info(directory: Path) -> dict:

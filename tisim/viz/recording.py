@@ -27,12 +27,15 @@ metadata (``scenario``); the default blueprint (:mod:`tisim.viz.blueprint`) show
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
 
+from ..core.files import atomic_write
+from ..errors import diagnose_write
 from ..loop.closed_loop import SCALARS
 from ..loop.plants import DEFAULT_PLANT, plant_class
 from .blueprint import Panels, blueprint
@@ -43,8 +46,26 @@ from .plant_views import plant_view, triangle_mask
 __all__ = ["record_simulation", "recorded_kernels", "RERUN_VERSION", "HEATMAP_FRAMES", "triangle_mask"]
 
 RERUN_VERSION = rr.__version__
+#: the longest wait for Rerun's file writer to drain (a stalled sink must not hang the command)
+_FLUSH_TIMEOUT_S = 600.0
 #: Most kernel images per plant (evenly spaced log times; the curves keep every log time).
 HEATMAP_FRAMES = 256
+
+
+#: how a complete .rrd file ends: its footer's magic, then a 4-byte version (Rerun 0.41)
+_FOOTER_MAGIC = b"RRF2FOOT"
+
+
+def _check_complete(path: Path) -> None:
+    """Refuse a recording without its footer: Rerun's file sink can fail at the end of the stream (a file
+    size limit, a full disk) with only a log line, leaving a truncated file behind."""
+    size = path.stat().st_size
+    with path.open("rb") as handle:
+        handle.seek(max(0, size - 16))
+        tail = handle.read()
+    if _FOOTER_MAGIC not in tail:
+        code = diagnose_write(path.parent, size)
+        raise OSError(code, f"{os.strerror(code)}: Rerun wrote {size:,} bytes without the recording's footer")
 
 
 def _pde(result) -> str:
@@ -142,14 +163,20 @@ def record_simulation(result, path: str | Path, *, plants: list[int] | None = No
         raise ValueError(f"heatmap_frames must be >= 1, got {heatmap_frames}")
     panels = _panels(result, plants)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    recording = rr.RecordingStream(application_id, recording_id=f"{application_id}-{path.stem}")
-    recording.save(str(path), default_blueprint=blueprint(panels))
     flags = _flags(result, plants, panels.view.coefficient)
-    recording.log("scenario", rr.TextDocument(flags + "```json\n" + json.dumps(result.config, indent=2) + "\n```",
-                                              media_type="text/markdown"), static=True)
-    for p in plants:
-        _record_plant(recording, result, p, panels, heatmap_frames)
-    recording.flush()
-    recording.disconnect()
+
+    def write(temporary: Path) -> None:  # the whole recording, then one rename: a failed run keeps the old file
+        recording = rr.RecordingStream(application_id, recording_id=f"{application_id}-{path.stem}")
+        try:
+            recording.save(str(temporary), default_blueprint=blueprint(panels))
+            recording.log("scenario", rr.TextDocument(flags + "```json\n" + json.dumps(result.config, indent=2)
+                                                      + "\n```", media_type="text/markdown"), static=True)
+            for p in plants:
+                _record_plant(recording, result, p, panels, heatmap_frames)
+            recording.flush(timeout_sec=_FLUSH_TIMEOUT_S)
+        finally:
+            recording.disconnect()
+        _check_complete(temporary)
+
+    atomic_write(path, write)
     return {"record_s": time.perf_counter() - start, "bytes": path.stat().st_size}
