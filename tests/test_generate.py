@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 import tisim
+from tisim.data.chunks import _record_digest
 from tisim.data.generate import generate, resolve_recipe
-from tisim.data.store import DatasetError, KernelStore, _record_digest, pack_triangle, unpack_triangle
+from tisim.data.store import DatasetError, KernelStore, pack_triangle, unpack_triangle
 from tisim.data.torch_dataset import KernelTorchDataset
 from tisim.loop.scenario import ScenarioError
 from tisim.testing import reference

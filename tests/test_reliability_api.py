@@ -115,3 +115,31 @@ def test_a_value_too_long_to_echo_is_cut_and_its_length_said(tmp_path, length):
     line = result.output.strip().splitlines()[-1]
     assert result.exit_code == 1 and line.startswith("Error: model directory xxx")
     assert f"({length:,} characters)" in line and len(line) < 400
+
+
+@pytest.mark.parametrize("keyword, value, message", [
+    ("test_fraction", 1.0, "test_fraction must be <= 0.99"), ("test_fraction", -0.1, "test_fraction must be >= 0"),
+    ("test_fraction", float("nan"), "test_fraction must be finite"), ("epochs", 0, "epochs must be >= 1"),
+    ("epochs", 2.5, "epochs must be an integer"),
+    ("plan_overrides", {"batch_size": 0}, "batch_size must be >= 1"),
+    ("plan_overrides", {"learning_rate": float("inf")}, "learning_rate must be finite"),
+    ("plan_overrides", {"learning_rate": 0.0}, "learning_rate must be > 0"),
+    ("plan_overrides", {"weight_decay": -1e-4}, "weight_decay must be >= 0"),
+    ("plan_overrides", {"samples_per_epoch": 0.5}, "samples_per_epoch must be an integer"),
+    ("plan_overrides", {"threads": True}, "threads must be an integer"),
+])
+def test_training_arguments_are_refused_before_torch_sees_them(tmp_path, keyword, value, message):
+    from tisim.neural.training import train
+
+    with pytest.raises(TisimError, match=message):
+        train(tmp_path / "missing", "tiny", tmp_path / "m", **{keyword: value})
+
+
+@pytest.mark.parametrize("nx", [5, 11, 12])
+def test_the_papers_convolutional_branch_refuses_a_grid_too_small_for_it(nx):
+    from tisim.neural.deeponet import DeepONet
+    from tisim.neural.registry import ARCHITECTURES
+
+    with pytest.raises(TisimError, match=f"needs nx >= 13 grid points, got nx = {nx}"):
+        DeepONet(nx, ARCHITECTURES["paper"])
+    assert DeepONet(13, ARCHITECTURES["paper"]) is not None

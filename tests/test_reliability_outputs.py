@@ -160,3 +160,59 @@ def test_the_ledger_digest_is_the_files(tmp_path):
 
     assert entry["sha256"] == hashlib.sha256((tmp_path / "a.npz").read_bytes()).hexdigest()
     assert entry["bytes"] == (tmp_path / "a.npz").stat().st_size
+
+
+def test_a_store_of_one_precision_is_not_resumed_in_the_other(tmp_path, reinit):
+    f64 = tmp_path / "f64.zarr"
+    generate(TINY_RECIPE, f64)
+    assert "precision" not in KernelStore(f64).attrs  # an f64 store keeps the attributes it always had
+    reinit(arch="cpu", precision="f32")
+    with pytest.raises(TisimError, match="was generated in f64 but this run is f32"):
+        generate(TINY_RECIPE, f64)
+    f32 = tmp_path / "f32.zarr"
+    generate(TINY_RECIPE, f32)
+    assert KernelStore(f32).attrs["precision"] == "f32"
+    assert KernelStore(f32).fingerprint() != KernelStore(f64).fingerprint()
+    reinit(arch="cpu", precision="f64")
+    with pytest.raises(TisimError, match="was generated in f32 but this run is f64"):
+        generate(TINY_RECIPE, f32)
+
+
+def test_a_store_whose_nx_disagrees_with_its_arrays_is_damaged(tmp_path):
+    out = tmp_path / "d.zarr"
+    generate(TINY_RECIPE, out)
+    meta = json.loads((out / "zarr.json").read_text())
+    for nx in (12, 10, 2):
+        meta["attributes"]["nx"] = nx
+        (out / "zarr.json").write_text(json.dumps(meta))
+        with pytest.raises(TisimError, match=f"which does not fit the store's nx = {nx}; the store is damaged"):
+            KernelStore(out)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    from tisim.neural.training import train
+
+    root = tmp_path_factory.mktemp("ckpt")
+    generate({**TINY_RECIPE, "grid": {"nx": 15, "dt": 2e-4, "t_end": 0.004}, "plant": {"plants": 4, "seed": 5}},
+             root / "d.zarr")
+    train(root / "d.zarr", "tiny", root / "m", epochs=2, seed=0)
+    return root
+
+
+@pytest.mark.parametrize("where", [0.3, 0.6, 0.9])
+def test_one_flipped_bit_in_the_training_state_is_refused_on_resume(trained, tmp_path, where):
+    """The state's own sha256: a flip anywhere in the stored tensors (not only in the zip's metadata) is
+    refused, where a plain torch.load would resume with other weights."""
+    import shutil
+
+    from tisim.neural.training import TrainingError, train
+
+    model = tmp_path / "m"
+    shutil.copytree(trained / "m", model)
+    state = model / "train_state.pt"
+    data = bytearray(state.read_bytes())
+    data[int(len(data) * where)] ^= 0x10
+    state.write_bytes(bytes(data))
+    with pytest.raises(TrainingError, match="train_state.pt (does not match its own sha256|is damaged)"):
+        train(trained / "d.zarr", "tiny", model, epochs=3, seed=0)

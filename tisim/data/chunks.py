@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 import zlib
@@ -25,7 +26,7 @@ from ..errors import TisimError
 
 __all__ = ["DatasetError", "ChunkLayout", "EncodedRows", "encode_rows", "assemble_chunks", "FORMAT", "CODECS", "DEFAULT_CODEC",
            "triangle_size", "pack_triangle", "unpack_triangle", "DEFAULT_PDE", "KERNEL_LAYOUTS", "KERNEL_ARRAYS",
-           "kernel_size", "array_names", "store_kinds", "discard_unfinished"]
+           "kernel_size", "row_shape", "read_commit", "array_names", "store_kinds", "discard_unfinished"]
 
 FORMAT = "tisim-kernel-dataset/3"
 #: Store codecs (blosc, byte shuffle): name -> (blosc cname, clevel).  bench/generate.py measures them
@@ -49,6 +50,17 @@ def kernel_size(layout: str, n: int) -> int:
 def array_names(layout: str) -> tuple[str, ...]:
     """A store's arrays, in the order they are written and digested."""
     return ("lambda_hat", KERNEL_ARRAYS[layout], "lambda_true", "plant_id", "time")
+
+
+#: the remedy of a damaged store
+REGENERATE = "regenerate with the same command after deleting the store"
+
+
+def row_shape(name: str, layout: str, nx: int) -> tuple[int, ...]:
+    """The shape of one row of a store's array ``name`` on ``nx`` points."""
+    if name in ("plant_id", "time"):
+        return ()
+    return (kernel_size(layout, nx),) if name == KERNEL_ARRAYS[layout] else (nx,)
 
 
 _ANY_ARRAY = {*array_names("triangle"), *array_names("line")}  # what a store of either layout may hold
@@ -81,6 +93,34 @@ def discard_unfinished(path) -> bool:
     for entry in entries:
         shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
     return True
+
+
+def read_commit(path: Path, names, chunk_rows: int) -> tuple[int, list[int], dict]:
+    """The committed rows, each batch's end row and the chunk digests of the store at ``path`` (its arrays
+    ``names``, chunks of ``chunk_rows`` rows), from ``commit.json``, checked against its own digest."""
+    where = f"{path / 'commit.json'}"
+    try:
+        commit = json.loads((path / "commit.json").read_text())
+    except (OSError, ValueError) as error:
+        raise DatasetError(f"{where} is damaged ({type(error).__name__}: {error}); {REGENERATE}") from None
+    rows, batches, batch_rows, digests = (commit.get(k) if isinstance(commit, dict) else None
+                                          for k in ("rows", "batches", "batch_rows", "digests"))
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in (rows, batches)):
+        raise DatasetError(f"{where} is damaged (rows and batches must be integers >= 0); {REGENERATE}")
+    if (not isinstance(batch_rows, list) or len(batch_rows) != batches or batch_rows != sorted(batch_rows)
+            or (batch_rows and batch_rows[-1] != rows) or (not batch_rows and rows)):
+        raise DatasetError(f"{where} is damaged (batch_rows does not end at {rows} rows after {batches} batches); "
+                           f"{REGENERATE}")
+    chunks = math.ceil(rows / chunk_rows)
+    if (not isinstance(digests, dict) or set(digests) != set(names)
+            or any(not isinstance(d, list) or len(d) != chunks or not all(isinstance(x, str) for x in d)
+                   for d in digests.values())):
+        raise DatasetError(f"{where} is damaged (the chunk digests do not match {rows} committed rows); "
+                           f"{REGENERATE}")
+    if commit.get("record_digest") != _record_digest(commit):
+        raise DatasetError(f"{where} does not match its own digest (record_digest): it was changed after tisim "
+                           f"wrote it; {REGENERATE}")
+    return rows, list(batch_rows), {name: list(digests[name]) for name in names}
 
 
 def store_kinds(attrs: dict, where) -> tuple[str, str]:

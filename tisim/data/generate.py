@@ -177,7 +177,7 @@ def _committed_rows(out: Path) -> int:
         return 0
 
 
-def _open_store(out: Path, config: dict, fingerprint: str) -> KernelStore:
+def _open_store(out: Path, config: dict, fingerprint: str, precision: str = "f64") -> KernelStore:
     """The store at ``out`` (held under its writer lock): created, or found, checked and verified."""
     pde = config["plant"]["pde"]
     if not (out / "commit.json").exists():
@@ -188,11 +188,16 @@ def _open_store(out: Path, config: dict, fingerprint: str) -> KernelStore:
                                   codec=config["dataset"].get("codec", DEFAULT_CODEC), attrs={
             "recipe": config, "fingerprint": fingerprint, "seed": config["plant"]["seed"],
             "scheme": config["kernel"]["scheme"], "tisim_version": __version__,
+            **({} if precision == "f64" else {"precision": precision}),  # f64 stores: the attributes they had
         })
     store = KernelStore(out, mode="a")
     if store.pde != pde:
         raise DatasetError(f"{out} is a dataset store of the {store.pde} plant class, but this recipe is {pde} "
                            "(plant.pde); choose another --out or remove it")
+    made_in = store.attrs.get("precision", "f64")  # a store without the attribute was made before it: f64
+    if made_in != precision:
+        raise DatasetError(f"{out} was generated in {made_in} but this run is {precision} (TISIM_PRECISION or"
+                           f" --precision); resume it in {made_in}, or choose another --out")
     if store.attrs.get("fingerprint") != fingerprint:
         raise DatasetError(
             f"{out} was made by a different recipe (fingerprint {store.attrs.get('fingerprint')}, this recipe"
@@ -217,15 +222,16 @@ def generate(recipe="seed", out: str | Path = "data/seed.zarr", *, plants: int |
     for a damaged or foreign store, :class:`tisim.core.files.LockError` while another writer runs.
     """
     config = resolve_recipe(recipe, plants=plants, overrides=overrides)
-    fingerprint = _fingerprint(config)
     out = require(out, "output store", "out", error=DatasetError)  # judged by what it is (tisim.core.paths)
     if out.exists() and not out.is_dir():
         raise DatasetError(f"{out} is a file; --out must name a dataset store (a folder)")
     plan = check_dataset_size(config, out, _committed_rows(out))
-    ensure_initialized()
+    precision = ensure_initialized().precision
+    # the precision the loops ran in is part of what made the pairs (f64 stores keep their fingerprints)
+    fingerprint = _fingerprint(config if precision == "f64" else {**config, "precision": precision})
     out.mkdir(parents=True, exist_ok=True)
     with WriterLock(out / "writer.lock", f"dataset store {out}"):
-        store = _open_store(out, config, fingerprint)
+        store = _open_store(out, config, fingerprint, precision)
         report = _fill(store, config, progress, executor)
     report.planned_pairs = plan["pairs"]
     return report

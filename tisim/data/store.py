@@ -17,7 +17,6 @@ digest of its own fields, so an edited record (rows, batches) is refused as well
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -38,12 +37,12 @@ from .chunks import (
     FORMAT,
     KERNEL_ARRAYS,
     KERNEL_LAYOUTS,
+    REGENERATE,
     ChunkLayout,
     DatasetError,
     EncodedRows,
     _commit_record,
     _digest,
-    _record_digest,
     _threads,
     array_names,
     assemble_chunks,
@@ -52,6 +51,8 @@ from .chunks import (
     encode_rows,
     kernel_size,
     pack_triangle,
+    read_commit,
+    row_shape,
     store_kinds,
     triangle_size,
     unpack_triangle,
@@ -62,7 +63,6 @@ __all__ = ["DatasetError", "KernelStore", "pack_triangle", "unpack_triangle", "t
 
 _OLD_FORMATS = ("tisim-kernel-dataset/1", "tisim-kernel-dataset/2")
 _SPAN_BYTES = 64 * 2**20  # decoded bytes per zarr read: whole chunks, at least one
-_REGENERATE = "regenerate with the same command after deleting the store"
 
 
 class _QuietAsync(logging.Filter):
@@ -107,11 +107,11 @@ class KernelStore:
             self.attrs = dict(self._group.attrs)
         except Exception as error:  # zarr raises many kinds for damaged metadata
             raise environment_fault(error, self.path) or DatasetError(
-                f"{self.path}: damaged dataset store ({type(error).__name__}: {error}); {_REGENERATE}") from None
+                f"{self.path}: damaged dataset store ({type(error).__name__}: {error}); {REGENERATE}") from None
         found = self.attrs.get("format")
         if found in _OLD_FORMATS:
             raise DatasetError(f"{self.path}: a dataset store of the old format {found!r} (no digest of its commit "
-                               f"record); {_REGENERATE}")
+                               f"record); {REGENERATE}")
         if found != FORMAT:
             raise DatasetError(f"{self.path}: unknown format {found!r}, expected {FORMAT!r}")
         self.pde, self.kernel_layout = store_kinds(self.attrs, self.path)
@@ -122,19 +122,22 @@ class KernelStore:
         try:
             self._arrays = {name: self._group[name] for name in self.names}
             self.nx = int(self.attrs["nx"])
-            self.rows, self._batch_rows, self._digests = self._read_commit()
+            self.rows, self._batch_rows, self._digests = read_commit(self.path, self.names, self.chunk_rows)
         except DatasetError:
             raise
         except Exception as error:
             raise environment_fault(error, self.path) or DatasetError(
-                f"{self.path}: damaged dataset store ({type(error).__name__}: {error}); {_REGENERATE}") from None
+                f"{self.path}: damaged dataset store ({type(error).__name__}: {error}); {REGENERATE}") from None
         for name, array in self._arrays.items():
+            if self.nx < 3 or array.shape[1:] != row_shape(name, self.kernel_layout, self.nx):
+                raise DatasetError(f"{self.path}: array {name} has shape {array.shape}, which does not fit the store's"
+                                   f" nx = {self.nx}; the store is damaged; {REGENERATE}")
             if array.shape[0] < self.rows:
                 raise DatasetError(f"{self.path}: array {name} has {array.shape[0]} rows but {self.rows} are committed; "
-                                   f"the store is damaged; {_REGENERATE}")
+                                   f"the store is damaged; {REGENERATE}")
             if array.chunks[0] != self.chunk_rows:
                 raise DatasetError(f"{self.path}: array {name} has chunks of {array.chunks[0]} rows, "
-                                   f"lambda_hat of {self.chunk_rows}; the store is damaged; {_REGENERATE}")
+                                   f"lambda_hat of {self.chunk_rows}; the store is damaged; {REGENERATE}")
         self._tail: dict | None = None  # the committed rows of the last, partial chunk (a writer's, read once)
         self._layout: ChunkLayout | None = None
         self._known_folders: set = set()
@@ -148,31 +151,6 @@ class KernelStore:
     def batch_rows(self) -> tuple[int, ...]:
         """The row where each committed batch ends (the commit record's ``batch_rows``)."""
         return tuple(self._batch_rows)
-
-    def _read_commit(self) -> tuple[int, list[int], dict]:
-        where = f"{self.path / 'commit.json'}"
-        try:
-            commit = json.loads((self.path / "commit.json").read_text())
-        except (OSError, ValueError) as error:
-            raise DatasetError(f"{where} is damaged ({type(error).__name__}: {error}); {_REGENERATE}") from None
-        rows, batches, batch_rows, digests = (commit.get(k) if isinstance(commit, dict) else None
-                                              for k in ("rows", "batches", "batch_rows", "digests"))
-        if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in (rows, batches)):
-            raise DatasetError(f"{where} is damaged (rows and batches must be integers >= 0); {_REGENERATE}")
-        if (not isinstance(batch_rows, list) or len(batch_rows) != batches or batch_rows != sorted(batch_rows)
-                or (batch_rows and batch_rows[-1] != rows) or (not batch_rows and rows)):
-            raise DatasetError(f"{where} is damaged (batch_rows does not end at {rows} rows after {batches} batches); "
-                               f"{_REGENERATE}")
-        chunks = math.ceil(rows / self.chunk_rows)
-        if (not isinstance(digests, dict) or set(digests) != set(self.names)
-                or any(not isinstance(d, list) or len(d) != chunks or not all(isinstance(x, str) for x in d)
-                       for d in digests.values())):
-            raise DatasetError(f"{where} is damaged (the chunk digests do not match {rows} committed rows); "
-                               f"{_REGENERATE}")
-        if commit.get("record_digest") != _record_digest(commit):
-            raise DatasetError(f"{where} does not match its own digest (record_digest): it was changed after tisim "
-                               f"wrote it; {_REGENERATE}")
-        return rows, list(batch_rows), {name: list(digests[name]) for name in self.names}
 
     # -- writing -------------------------------------------------------------------------
     @classmethod
@@ -294,7 +272,7 @@ class KernelStore:
         key = array.metadata.encode_chunk_key((chunk,) + (0,) * (array.ndim - 1))
         if not (self.path / name / key).exists() and reason == "checksum mismatch":
             reason = f"chunk file {name}/{key} missing"
-        return DatasetError(f"{self.path}: {name} rows {lo}-{hi}: chunk missing or damaged ({reason}); {_REGENERATE}")
+        return DatasetError(f"{self.path}: {name} rows {lo}-{hi}: chunk missing or damaged ({reason}); {REGENERATE}")
 
     def _decode(self, name: str, lo: int, hi: int) -> np.ndarray:
         """Rows [lo, hi) as zarr decodes them, a failing chunk named."""
@@ -311,7 +289,7 @@ class KernelStore:
                         name, chunk, f"{type(failed).__name__}: {failed}") from None
             raise environment_fault(error, self.path) or DatasetError(
                 f"{self.path}: cannot read {name} rows {lo}-{hi - 1} ({type(error).__name__}: "
-                f"{error}); the store is damaged; {_REGENERATE}") from None
+                f"{error}); the store is damaged; {REGENERATE}") from None
 
     def _chunks_per_read(self, name: str) -> int:
         array = self._arrays[name]

@@ -1,8 +1,11 @@
 """Training checkpoints (``train_state.pt``): written atomically, read without pickle, refused when
-damaged, foreign or non-finite."""
+damaged (its own sha256 over the state's bytes: a flipped bit in a stored weight is caught), foreign
+or non-finite."""
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -43,7 +46,12 @@ class Checkpoint:
                  "scheduler": trainer.scheduler.state_dict(), "epoch": trainer.epoch,
                  "history": json.dumps(trainer.history), "fingerprint": self.fingerprint, "config": self.config,
                  "rng": torch.get_rng_state()}
-        atomic_write(self.path, lambda tmp: torch.save(state, tmp))
+        buffer = io.BytesIO()
+        torch.save(state, buffer)
+        payload = buffer.getvalue()
+        sealed = {"state": torch.frombuffer(bytearray(payload), dtype=torch.uint8),
+                  "sha256": hashlib.sha256(payload).hexdigest()}
+        atomic_write(self.path, lambda tmp: torch.save(sealed, tmp))
 
     def restore(self, trainer: Trainer) -> bool:
         """Load into ``trainer``; False when there is no checkpoint yet."""
@@ -51,11 +59,17 @@ class Checkpoint:
             return False
         remedy = f"remove {self.path} to start this training again, or use another --out"
         try:
-            state = torch.load(self.path, map_location=trainer.device, weights_only=True)
-            fingerprint, config = state["fingerprint"], state["config"]
+            sealed = torch.load(self.path, map_location="cpu", weights_only=True)
+            payload = sealed["state"].numpy().tobytes()
+            digest_ok = hashlib.sha256(payload).hexdigest() == sealed["sha256"]
+            if digest_ok:
+                state = torch.load(io.BytesIO(payload), map_location=trainer.device, weights_only=True)
+                fingerprint, config = state["fingerprint"], state["config"]
         except Exception as error:  # torch raises many kinds for a truncated or foreign file
             raise environment_fault(error, self.path) or TrainingError(
                 f"{self.path} is damaged ({type(error).__name__}); {remedy}") from None
+        if not digest_ok:
+            raise TrainingError(f"{self.path} does not match its own sha256 (a changed or damaged file); {remedy}")
         if fingerprint != self.fingerprint or config != self.config:
             raise TrainingError(f"{self.path} belongs to another dataset or configuration; {remedy}")
         if not _finite_state(state["model"]):

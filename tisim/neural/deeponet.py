@@ -90,6 +90,9 @@ class DeepONet(TriangleModel):
         act = ACTIVATIONS[architecture.activation]
         if architecture.branch == "conv":
             side = _conv_side(nx)
+            if side < 1:  # its two 5x5 stride-2 convolutions leave nothing of a smaller image
+                raise OperatorError(f"the conv branch (the paper's architecture) needs nx >= 13 grid points, got nx ="
+                                    f" {nx}; use an mlp-branch configuration (tiny, light, accurate) or a finer grid")
             self.branch = nn.Sequential(
                 nn.Linear(nx, nx * nx), nn.Unflatten(1, (1, nx, nx)),
                 nn.Conv2d(1, 16, 5, stride=2), act(), nn.Conv2d(16, 32, 5, stride=2), act(), nn.Flatten(),

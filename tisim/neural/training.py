@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from ..core.files import WriterLock
-from ..core.options import COMMAND
+from ..core.options import COMMAND, INT32_MAX, as_integer, as_real
 from ..core.paths import require
 from ..data.store import KernelStore
 from ..data.torch_dataset import ChunkShuffleSampler, KernelTorchDataset
@@ -317,9 +317,22 @@ def _plan(config: str, overrides: dict | None) -> TrainingPlan:
         named_architecture(plan.architecture or config)
     except OperatorError as error:
         raise TrainingError(str(error)) from None
-    if isinstance(plan.threads, bool) or not isinstance(plan.threads, int) or plan.threads < 1:
-        raise TrainingError(f"threads must be an integer >= 1, got {plan.threads!r}")
-    return plan
+    return _checked_numbers(plan)
+
+
+#: the plan's numbers and their bounds (the one schema's helpers: tisim.core.options); None where optional
+_COUNTS = ("epochs", "batch_size", "step_size", "threads", "points_per_step", "samples_per_epoch")
+_POSITIVE = ("learning_rate", "gamma", "final_lr_fraction", "budget_minutes", "lambda_hat_bound")
+
+
+def _checked_numbers(plan: TrainingPlan) -> TrainingPlan:
+    """``plan`` with every count an integer >= 1 and every rate finite (> 0; weight decay >= 0)."""
+    changes = {name: as_integer(getattr(plan, name), name, 1, INT32_MAX, "a count torch takes")
+               for name in _COUNTS if getattr(plan, name) is not None}
+    changes.update({name: as_real(getattr(plan, name), name, 0.0, low_open=True)
+                    for name in _POSITIVE if getattr(plan, name) is not None})
+    changes["weight_decay"] = as_real(plan.weight_decay, "weight_decay", 0.0)
+    return replace(plan, **changes)
 
 
 def _fit_to_budget(trainer: Trainer, plan: TrainingPlan, epochs: int, progress, max_minutes: float | None) -> int:
@@ -360,9 +373,9 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
     ``progress(epoch, epochs, train_loss, test_error_mean)`` per epoch.
     """
     plan = _plan(config, plan_overrides)
-    epochs = plan.epochs if epochs is None else epochs
-    if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 1:
-        raise TrainingError(f"epochs must be an integer >= 1, got {epochs!r}")
+    epochs = plan.epochs if epochs is None else as_integer(epochs, "epochs", 1, INT32_MAX, "a count torch takes")
+    # at least one plant must be left to train on: a fraction of 1 tests on every plant
+    test_fraction = as_real(test_fraction, "test_fraction", 0.0, 0.99)
     seed = COMMAND["--seed"].check(seed, "seed")  # the one schema (tisim.core.options): no float seeds, no nan minutes
     max_minutes = None if max_minutes is None else COMMAND["--max-minutes"].check(max_minutes, "max_minutes")
     device = device or default_device()
