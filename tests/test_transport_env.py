@@ -5,6 +5,7 @@ the flags, per-episode u0, the controllers under a residual action and the refus
 import gymnasium
 import numpy as np
 import pytest
+from conftest import ARCH
 from gymnasium.utils.env_checker import check_env
 
 import tisim
@@ -271,3 +272,35 @@ def test_plant_class_neutral_env_and_refusals():
     _, reward, *_ = env.step(np.zeros((2, 1)))
     np.testing.assert_allclose(reward, np.linalg.norm(env.initial_state, axis=1) - np.linalg.norm(env.state.u, axis=1),
                                rtol=1e-12)
+
+
+def test_single_precision_gives_the_same_rewards(reinit):
+    """f32 runs (16 lanes): every output array in the run's precision (the fast launcher keeps one
+    signature: a float64 array beside a float32 one was written past its end)."""
+    reference = run(TransportVectorEnv(3, controller="exact", **SHORT))
+    reinit(arch=ARCH, precision="f32")
+    single = run(TransportVectorEnv(3, controller="exact", **SHORT))
+    assert single[3].dtype == np.float32 and single[0].dtype == np.float64
+    np.testing.assert_array_equal(single[1], reference[1])
+    np.testing.assert_array_equal(single[2], reference[2])
+    np.testing.assert_allclose(single[0], reference[0], rtol=1e-3, atol=1e-3)
+
+
+@pytest.mark.parametrize("frame_skip", [16, 1])
+def test_a_slot_reset_alone_gets_the_reward_of_a_fresh_episode(frame_skip):
+    """The lag's ring of norms is shared by the slots' steps; a slot reset mid-run starts from zeros."""
+    late = TransportVectorEnv(2, controller="exact", frame_skip=frame_skip, autoreset_mode="disabled", **SHORT)
+    fresh = TransportVectorEnv(2, controller="exact", frame_skip=frame_skip, autoreset_mode="disabled", **SHORT)
+    late.reset(seed=4)
+    fresh.reset(seed=4)
+    fresh.reset()  # every slot's episode 1
+    for _ in range(7):
+        late.step(np.zeros((2, 1)))
+    late.reset(options={"reset_mask": np.array([False, True])})  # slot 1's episode 1, seven steps later
+    steps = 30 if frame_skip == 16 else 250
+    for k in range(steps):
+        action = np.full((2, 1), action_at(k * frame_skip))
+        _, reward, *_ = late.step(action)
+        _, expected, *_ = fresh.step(action)
+        assert reward[1] == expected[1], k
+    np.testing.assert_array_equal(late.state.u[1], fresh.state.u[1])

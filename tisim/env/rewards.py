@@ -96,22 +96,24 @@ class _TunedTracker:
     """Each slot's norms still needed for the lagged term and its sum |u(1)| since its reset.
 
     lag = q frame_skip + r: the lagged state of env step k is the end of step k - q (r = 0: one launch a
-    step) or ``split = frame_skip - r`` plant steps into step k - q (two launches a step).  ``history[b,
-    k % (q + 1)]`` holds that norm of step k; step 0's is |u0| (r = 0) or 0 (before the episode)."""
+    step) or ``split = frame_skip - r`` plant steps into step k - q (two launches a step).  Every slot
+    steps at once, so one counter ``count`` of steps indexes the ring: ``history[count % (q + 1), b]``
+    holds that norm of slot b's current step (a contiguous row a step); a slot's step 0 (its reset)
+    holds |u0| (r = 0) or 0, and the rest of its column is zeroed then: before its episode."""
 
     def __init__(self, spec: TunedReward1D, num_envs: int, frame_skip: int, steps: int, bound: float) -> None:
         self.spec, self.frame_skip, self.steps, self.bound = spec, frame_skip, steps, bound
         self.q, r = divmod(spec.lag, frame_skip)
         self.split = frame_skip - r if r else None
-        self.history = np.zeros((num_envs, self.q + 1))
+        self.history = np.zeros((self.q + 1, num_envs))
         self.effort = np.zeros(num_envs)
-        self._rows = np.arange(num_envs)
+        self.count = 0
 
     def start(self, slots: np.ndarray, u0: np.ndarray) -> None:
         """Slots ``slots`` begin an episode at the states ``u0`` (len(slots), N)."""
-        self.history[slots] = 0.0
+        self.history[:, slots] = 0.0
         if self.split is None:
-            self.history[slots, 0] = np.linalg.norm(u0, axis=1)
+            self.history[self.count % (self.q + 1), slots] = np.linalg.norm(u0, axis=1)
         self.effort[slots] = np.abs(u0[:, -1])
 
     def finish(self, norms, mids, effort, elapsed, episode_steps, stopped):
@@ -119,12 +121,13 @@ class _TunedTracker:
         its sum |U| and each slot's steps done since its reset (``elapsed``, this one counted)."""
         spec, depth = self.spec, self.q + 1
         self.effort += effort
+        self.count += 1
         if depth == 1:
             lagged = norms if mids is None else mids
         else:
-            self.history[self._rows, elapsed % depth] = norms if mids is None else mids
-            lagged = self.history[self._rows, (elapsed - self.q) % depth]
-        rewards = lagged - norms
+            self.history[self.count % depth] = norms if mids is None else mids
+            lagged = self.history[(self.count - self.q) % depth]
+        rewards = np.subtract(lagged, norms, dtype=np.float64)  # float64 in either precision
         diverged = stopped | ~(norms < self.bound)
         last = (elapsed >= episode_steps) & (norms < spec.NORM_LIMIT) & ~diverged
         if last.any():

@@ -244,13 +244,15 @@ class PDEVectorEnv(VectorEnv):
             raise gymnasium.error.ResetNeeded("call reset() before step()")
         state, pending, batch = self.state, self._pending, self.num_envs
         self._check_actions(actions, state.inputs)
-        # the outputs are the caller's (a learner keeps them): fresh, unfilled; the launch writes each once
+        # the outputs are the caller's (a learner keeps them): fresh, unfilled; the launch writes each once.
+        # Every real one in the run's precision: the fast launcher keeps the first call's signature.
+        real = self._env_params.dtype
         observations = np.empty((batch, len(self._sensors)), dtype=np.float32)
-        values = np.empty(batch, dtype=self._env_params.dtype)
-        done, effort, mids = np.empty(batch, dtype=np.uint8), np.empty(batch), None
+        values, effort, mids = np.empty(batch, dtype=real), np.empty(batch, dtype=real), None
+        done = np.empty(batch, dtype=np.uint8)
         split = self._tracker.split
         if split is not None:  # the reward's lagged norm falls inside the step: stop there once
-            mids, first = np.empty(batch), np.empty(batch)
+            mids, first = np.empty(batch, dtype=real), np.empty(batch, dtype=real)
             state.advance(split, (observations, mids, done, self._sensors, self._env_params, first))
         state.advance(self.frame_skip - (split or 0), (observations, values, done, self._sensors, self._env_params,
                                                        effort))
