@@ -9,6 +9,12 @@ import os
 # Taichi prints a banner line at import; tisim's commands print their own output (set
 # ENABLE_TAICHI_HEADER_PRINT=1 to see it again).
 os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
+# Taichi's library aborts the process at import (std::string thrown, rc 134) without HOME unless
+# XDG_CACHE_HOME names its cache folder: cron, systemd and some containers run without HOME.
+if not os.environ.get("HOME") and not os.environ.get("XDG_CACHE_HOME"):
+    import tempfile
+
+    os.environ["XDG_CACHE_HOME"] = os.path.join(tempfile.gettempdir(), f"tisim-cache-{os.getuid()}")
 
 from ._version import __version__  # noqa: E402
 from .core import families  # noqa: E402

@@ -169,6 +169,33 @@ def _memory(activity: str | None, detail: str = "") -> str:
     return f"{what}{detail}; {remedy}"
 
 
+#: a library's report that the process hit one of its own limits (no errno): address space, threads
+_ADDRESS_SPACE = re.compile(r"Virtual memory allocation \((\d+) B\) failed|mmap failed|cannot allocate memory", re.I)
+_THREADS = re.compile(r"Failed to spawn thread|can't start new thread|Resource temporarily unavailable|"
+                      r"pthread_create|thread creation failed", re.I)
+
+
+def _process_limit(error: BaseException) -> str | None:
+    """The line for a limit of this process (ulimit -v, a thread limit), whichever library hit it."""
+    if not isinstance(error, (RuntimeError, OSError)) or (isinstance(error, OSError) and error.errno is not None):
+        return None
+    text = str(error)
+    match = _ADDRESS_SPACE.search(text)
+    if match:
+        size = f" of {int(match.group(1)) / 2**30:.3g} GiB" if match.group(1) else ""
+        try:
+            soft = resource.getrlimit(resource.RLIMIT_AS)[0]
+            limit = "" if soft == resource.RLIM_INFINITY else f" (ulimit -v is {soft // 1024:,} KiB)"
+        except (OSError, ValueError):
+            limit = ""
+        return (f"the process could not reserve address space{size}{limit}: Taichi reserves about 1-2 GiB of"
+                " virtual memory at start; raise the limit (ulimit -v unlimited) or run where it is higher")
+    if _THREADS.search(text):
+        return ("the process could not start a thread (a limit on threads or processes: ulimit -u, a container's"
+                " pids limit); raise the limit, or run fewer tisim processes at once")
+    return None
+
+
 def _taichi(error: BaseException) -> bool:
     module = type(error).__module__ or ""
     return module.startswith("taichi") or (isinstance(error, RuntimeError) and str(error).startswith("[taichi"))
@@ -186,6 +213,9 @@ def describe(error: BaseException, command: str | None = None) -> str | None:
         return _memory(activity, f" (needed {match.group(1)} more)" if match else "")
     if isinstance(error, OSError) and error.errno is not None:
         return _os_error(error, activity)
+    limit = _process_limit(error)
+    if limit is not None:
+        return limit
     if library_write_failure(error):
         return (f"a file could not be written ({str(error).splitlines()[0][:120]}); it is most often a full"
                 f" disk or a file size limit (ulimit -f): free some space or raise the limit{_kept(activity)}")
@@ -203,7 +233,8 @@ _FAULTS = {errno.EACCES, errno.EPERM, errno.ENOSPC, errno.EDQUOT, errno.EFBIG, e
 
 
 def _is_fault(error: BaseException | None) -> bool:
-    if isinstance(error, MemoryError) or library_write_failure(error):
+    if isinstance(error, MemoryError) or library_write_failure(error) or (
+            error is not None and _process_limit(error) is not None):
         return True
     return isinstance(error, OSError) and error.errno in _FAULTS
 
