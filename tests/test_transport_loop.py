@@ -207,3 +207,39 @@ def test_the_adaptive_loop_regulates_the_benchmark_plants_with_a_small_transient
     loose = transport_loop(beta, dt=5e-4, backend="fd", gain=5.0, lambda_bar=10.0, log_every=200,
                            divergence_bound=1e6).run(20000)
     assert loose.diverged.all()  # the large gain without a tight bound: the instability of section 8.3
+
+
+@pytest.mark.parametrize("pde", ["transport", "reaction_diffusion"])
+@pytest.mark.parametrize("chunk", [1, 7, 400])  # below DIRECT_STEPS_BELOW: plant by plant; above: in the lanes
+def test_the_stop_step_is_the_first_step_a_free_run_passes_the_bound(pde, chunk):
+    """The divergence threshold itself, not a window: a free run's peak max |u| after each step, and a
+    bound between two of them; the stopped run stops exactly at the first step past it."""
+    nx, steps = 21, 400
+    # constant beta = 3 > 1: an unstable mode e^{2.82 t}; lambda = 40 > pi^2: e^{30 t}
+    lam, dt = (np.full(nx, 3.0), 1e-2) if pde == "transport" else (np.full(nx, 40.0), 1e-3)
+
+    def start(bound):
+        return ClosedLoop(Grid(nx, dt=dt, pde=pde), lam, plant=pde, backend="open", u0=1.0, lambda_hat0=0.0,
+                          divergence_bound=bound).start()
+
+    free = start(1e300)
+    peaks = []
+    for _ in range(steps):
+        free.advance(1)
+        peaks.append(np.abs(free.u[0]).max())
+    peaks = np.array(peaks)
+    assert peaks[-1] > 100 * peaks[0]  # the open loop grows
+    first = int(np.argmax(peaks > 10.0 * peaks[0]))
+    bound = 0.5 * (peaks[first - 1] + peaks[first]) if peaks[first - 1] < peaks[first] else peaks[first] * 0.999
+    bound = max(bound, peaks[:first].max() * (1 + 1e-9))
+    expected = int(np.argmax(peaks > bound)) + 1  # steps are counted from 1
+    stopped, first_seen = start(bound), None
+    while stopped.step < steps:
+        stopped.advance(min(chunk, steps - stopped.step))
+        if stopped.stopped[0] and first_seen is None:
+            first_seen = stopped.step
+    assert first_seen == -(-expected // chunk) * chunk  # flagged by the chunk holding the expected step
+    np.testing.assert_array_equal(np.abs(stopped.u[0]).max(), peaks[expected - 1])  # and stopped at that step
+    logs = ClosedLoop(Grid(nx, dt=dt, pde=pde), lam, plant=pde, backend="open", u0=1.0, lambda_hat0=0.0,
+                      divergence_bound=bound, log_every=chunk).run(steps, chunk_steps=chunk)
+    assert logs.diverged[0] and logs.diverged_time[0] == pytest.approx(expected * dt, rel=1e-12)
