@@ -157,9 +157,9 @@ class PDEVectorEnv(VectorEnv):
         self._u0 = self.state.u.copy()  # each slot's initial state this episode
         self._started = False
         self._tracker = self.reward.tracker(batch, self.frame_skip, steps, self.bound)
-        # what every step's launch reads besides the state: (cost, dt_control, bound, reward form)
-        self._env_params = np.array([self.control_cost, self.dt_control, self.bound, self.reward.form],
-                                    dtype=loop.lam.dtype)
+        # what every step's launch reads besides the state: (cost, dt_control, bound, reward form, every node observed)
+        self._env_params = np.array([self.control_cost, self.dt_control, self.bound, self.reward.form,
+                                     float(self.sensors is None)], dtype=loop.lam.dtype)
 
     def _configure(self, scenario, plants, overrides, controller, model, kernel_function) -> dict:
         """The resolved scenario with the controller's backend (and the model directory for neural)."""

@@ -13,35 +13,64 @@ REWARD_FORMS = ("quadratic", "norm")
 
 
 @ti.func
+def _clipped(value, bound):
+    """value within +-bound, NaN as the bound (a stopped plant's figures)."""
+    return ti.select(value != value, bound, ti.min(ti.max(value, -bound), bound))
+
+
+@ti.func
 def env_outputs(b, n, dx, state: ti.template(), env: ti.template()):
     """The environment's outputs of plant b at the end of a launch: the observation (float32, u at
     the nodes ``env.sensors``), the reward -(||u||^2 + control_cost U^2) dt_control (``env.env_params`` =
-    control_cost, dt_control, bound[, form]; form 1: the Euclidean norm sqrt(sum_j u_j^2) instead,
-    :data:`REWARD_FORMS`) and the stopped flag; a stopped plant's u is clipped to +-bound first (NaN
-    counts as the bound), so its terminal figures stay finite."""
+    control_cost, dt_control, bound[, form[, full]]; form 1: the Euclidean norm sqrt(sum_j u_j^2)
+    instead, :data:`REWARD_FORMS`) and the stopped flag; a stopped plant's u is clipped to +-bound
+    first (NaN counts as the bound), so its terminal figures stay finite.  ``full`` = 1: the sensors
+    are every node in order, observed in the same pass as the sum (four partial sums: no chain of
+    dependent additions)."""
     cost, dt_control, bound = env.env_params[0], env.env_params[1], env.env_params[2]
-    form = 0
+    form, full = 0, 0
     if env.env_params.shape[0] > 3:
         form = ti.cast(env.env_params[3], ti.i32)
+    if env.env_params.shape[0] > 4:
+        full = ti.cast(env.env_params[4], ti.i32)
     stopped = state.stopped[b] != 0
-    energy = 0.0
-    for j in range(n):
+    e0, e1, e2, e3 = 0.0, 0.0, 0.0, 0.0
+    quads = n // 4
+    for q in range(quads):
+        j = 4 * q
+        v0, v1, v2, v3 = state.u[b, j], state.u[b, j + 1], state.u[b, j + 2], state.u[b, j + 3]
+        if stopped:
+            v0, v1, v2, v3 = _clipped(v0, bound), _clipped(v1, bound), _clipped(v2, bound), _clipped(v3, bound)
+        e0 += v0 * v0
+        e1 += v1 * v1
+        e2 += v2 * v2
+        e3 += v3 * v3
+        if full != 0:
+            env.obs[b, j] = ti.cast(v0, ti.f32)
+            env.obs[b, j + 1] = ti.cast(v1, ti.f32)
+            env.obs[b, j + 2] = ti.cast(v2, ti.f32)
+            env.obs[b, j + 3] = ti.cast(v3, ti.f32)
+    for j in range(4 * quads, n):
         value = state.u[b, j]
         if stopped:
-            value = ti.select(value != value, bound, ti.min(ti.max(value, -bound), bound))
-        energy += value * value
+            value = _clipped(value, bound)
+        e0 += value * value
+        if full != 0:
+            env.obs[b, j] = ti.cast(value, ti.f32)
+    energy = (e0 + e1) + (e2 + e3)
     boundary = state.u[b, n - 1]
     if stopped:
-        boundary = ti.select(boundary != boundary, bound, ti.min(ti.max(boundary, -bound), bound))
+        boundary = _clipped(boundary, bound)
     if form == 1:
         env.reward[b] = ti.sqrt(energy)
     else:
         env.reward[b] = -(energy * dx + cost * boundary * boundary) * dt_control
-    for s in range(env.sensors.shape[0]):
-        value = state.u[b, env.sensors[s]]
-        if stopped:
-            value = ti.select(value != value, bound, ti.min(ti.max(value, -bound), bound))
-        env.obs[b, s] = ti.cast(value, ti.f32)
+    if full == 0:
+        for s in range(env.sensors.shape[0]):
+            value = state.u[b, env.sensors[s]]
+            if stopped:
+                value = _clipped(value, bound)
+            env.obs[b, s] = ti.cast(value, ti.f32)
     env.done[b] = ti.cast(1 if stopped else 0, ti.u8)
 
 
