@@ -2,8 +2,7 @@
 
 A user's mistake or an environment fault (a bad key or path, a damaged or unwritable file, a full disk, too little
 memory, Ctrl-C or SIGTERM, exit 143) ends in one line, ``Error: ...`` (tisim.errors), and a non-zero exit;
-``--debug`` (or ``TISIM_DEBUG=1``) shows the traceback instead, for bug reports.
-"""
+``--debug`` (or ``TISIM_DEBUG=1``) shows the traceback instead, for bug reports."""
 
 from __future__ import annotations
 
@@ -120,7 +119,6 @@ def _debug(ctx: click.Context) -> bool:
 def _start(arch: str, precision: str = "f64") -> None:
     """The one entry point that picks the backend: Taichi's arch, and with it torch's device."""
     import tisim
-
     tisim.init(arch=arch, precision=precision)
 
 
@@ -131,7 +129,6 @@ def _executor(address: str | None, arch: str, precision: str = "f64"):
         yield None
         return
     from .distributed.ray_backend import RayExecutor, connect
-
     with connect(address):
         executor = RayExecutor(arch=arch, precision=precision)
         click.echo(f"ray: {executor.workers} worker(s) at {address}", err=True)
@@ -179,7 +176,6 @@ def simulate(scenario, plants, assignments, out_dir, record_path, record_plants,
     import tisim
     from tisim.loop.scenario import resolve
     from tisim.loop.simulate import check_memory, claim_outputs
-
     config = resolve(scenario, plants=plants, overrides=_overrides(assignments))  # every check before any work
     check_memory(config)
     claim_outputs(out_dir, record_path)
@@ -220,11 +216,9 @@ def generate(recipe, out_path, plants, assignments, arch, precision, ray_address
 
     Interrupted runs resume where they stopped when the same command is run again.  With --ray the
     batches run as Ray tasks; this process holds the store's lock and commits them in order (the
-    store is the same, byte for byte), so OUT is a path on this machine (or a shared file system).
-    """
+    store is the same, byte for byte), so OUT is a path on this machine (or a shared file system)."""
     from .data.generate import check_dataset_size, resolve_recipe
     from .data.generate import generate as run_generate
-
     config = resolve_recipe(recipe, plants=plants, overrides=_overrides(assignments))
     plan = check_dataset_size(config, Path(out_path))
     click.echo(f"planned: {plan['pairs']:,} pairs in {plan['batches']} batch(es), about"
@@ -261,7 +255,6 @@ class _RenamedChoice(click.Choice):  # the old name (tisim.neural.registry.RENAM
 def train(data_path, config_name, out_dir, epochs, max_minutes, seed, arch):
     """Train a neural operator (DeepONet or FNO) on DATA; resumes from OUT/train_state.pt if present."""
     from .neural.training import train as run_train
-
     _start(arch)
     with _Progress("epoch", "train") as bar:
         metrics = run_train(data_path, config_name, out_dir, epochs=epochs, seed=seed, max_minutes=max_minutes,
@@ -298,19 +291,13 @@ def experiment() -> None:
 def experiment_seed(quick, out_dir, recordings_dir, config_name, max_train_minutes, arch):
     """Reproduce the paper's experiment end to end and write a report beside the paper's figures."""
     from .experiments.seed import run_seed_experiment
-
     if recordings_dir is None:  # recordings/, or OUT where --out is given
         recordings_dir = out_dir if click.get_current_context().get_parameter_source("out_dir").name != "DEFAULT" else "recordings"
     _start(arch)
-    _echo_report(out_dir, run_seed_experiment(out_dir, quick=quick, config=config_name, recordings_dir=recordings_dir,
-                                              max_train_minutes=max_train_minutes, log=lambda m: click.echo(m, err=True)))
-
-
-def _echo_report(out_dir, report: dict | None = None) -> None:
-    """report.md, and the whole run's time where there is a report."""
+    report = run_seed_experiment(out_dir, quick=quick, config=config_name, recordings_dir=recordings_dir,
+                                 max_train_minutes=max_train_minutes, log=lambda m: click.echo(m, err=True))
     click.echo((Path(out_dir) / "report.md").read_text())
-    if report is not None:
-        click.echo(f"total {report['timings']['total_s']:.1f} s; report in {out_dir}/report.md, report.json")
+    click.echo(f"total {report['timings']['total_s']:.1f} s; report in {out_dir}/report.md, report.json")
 
 
 @experiment.command("transport")
@@ -321,9 +308,10 @@ def _echo_report(out_dir, report: dict | None = None) -> None:
 def experiment_transport(quick, out_dir, arch):
     """The adaptive transport benchmark end to end: open, FD and neural loops, its data, a DeepONet and an FNO."""
     from .experiments.transport import run_transport_experiment
-
     _start(arch)
-    _echo_report(out_dir, run_transport_experiment(out_dir, quick=quick, log=lambda m: click.echo(m, err=True)))
+    report = run_transport_experiment(out_dir, quick=quick, log=lambda m: click.echo(m, err=True))
+    click.echo((Path(out_dir) / "report.md").read_text())
+    click.echo(f"total {report['timings']['total_s']:.1f} s; report in {out_dir}/report.md, report.json")
 
 
 @experiment.command("sweep")
@@ -339,16 +327,14 @@ def experiment_transport(quick, out_dir, arch):
 def experiment_sweep(model_dir, plants, t_end, neural_update_every, out_dir, arch, ray_address):
     """Many unseen plants with the fd, neural and frozen kernels: regulated fraction, ||u|| and kernel error.
 
-    With --ray each run's plants are sharded across Ray tasks (MODEL must be readable at the same
-    path on every node); the table, per-plant files and recordings are those of the local sweep.
-    """
+    With --ray each run's plants are sharded across Ray tasks (MODEL must be readable at the same path on every
+    node); the table, per-plant files and recordings are those of the local sweep."""
     from .experiments.sweep import run_sweep
-
     with _executor(ray_address, arch) as executor:
         _start(arch)
         run_sweep(model_dir, out_dir, plants=plants, t_end=t_end, neural_update_every=neural_update_every,
                   log=lambda m: click.echo(m, err=True), executor=executor)
-    _echo_report(out_dir)
+    click.echo((Path(out_dir) / "report.md").read_text())
 
 
 @experiment.command("margin")
@@ -364,16 +350,14 @@ def experiment_sweep(model_dir, plants, t_end, neural_update_every, out_dir, arc
 def experiment_margin(model_dir, pde, plants, rounds, out_dir, arch):
     """The measured stability margin: eps_crit per plant for perturbed kernels, beside the model's error and eps*."""
     from .experiments.margin import run_margin
-
     model_dir = "runs/seed/models/accurate" if model_dir is None and pde == "reaction_diffusion" else model_dir  # seed's
     _start(arch)
     run_margin(model_dir, out_dir, plants=plants, rounds=rounds, pde=pde, log=lambda m: click.echo(m, err=True))
-    _echo_report(out_dir)
+    click.echo((Path(out_dir) / "report.md").read_text())
 
 
 def _lambda_of(spec: str, nx: int):
     import tisim
-
     if spec == "seed":
         return tisim.families.chebyshev(nx, 9.0)
     try:
@@ -395,7 +379,6 @@ def kernel(lambda_spec, nx, scheme, arch, precision):
     import numpy as np
 
     import tisim
-
     _start(arch, precision)
     k = tisim.solve_kernel(_lambda_of(lambda_spec, nx), scheme=scheme)
     row = k[-1]
@@ -417,7 +400,6 @@ def view(recording, web, web_port, grpc_port):
     import subprocess
 
     from .viz.viewer import check_recording, viewer_command, web_url
-
     try:
         path = check_recording(require(recording, "input file", "RECORDING"))
     except ValueError as error:
