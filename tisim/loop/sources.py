@@ -191,16 +191,30 @@ class Supplied(KernelSource):
         full[plants] = lambda_hat
         return self.call(full)[plants]
 
-    def refresh(self, loop, run, step):
+    def prepare(self, loop, run, plants, step):
+        """(Re)started plants mid-period get the function's kernel of their initial estimate at once; the
+        other plants keep the kernels of the last refresh (a refresh at a period's start makes them all)."""
+        if step % self.every and len(plants):
+            self.refresh(loop, run, step, plants)
+
+    def refresh(self, loop, run, step, plants=None):
+        """Every plant's kernel at ``step`` (or only those of ``plants``: the function still sees the whole
+        batch, and only their rows are kept)."""
+        chosen = np.ones(run.batch, dtype=bool) if plants is None else np.isin(np.arange(run.batch), plants)
         stopped = run.stopped[:, None]
         lambda_hat = np.where(stopped, loop.lambda_hat0, run.lambda_hat) if stopped.any() else run.lambda_hat
         if self.lambda_hat_range is not None:  # the model is asked about an estimate it never saw
             low, high = self.lambda_hat_range
             outside = ((run.lambda_hat < low) | (run.lambda_hat > high)).any(axis=1)
-            new = outside & ~stopped[:, 0] & (run.out_of_range_step < 0)
+            new = outside & ~stopped[:, 0] & (run.out_of_range_step < 0) & chosen
             run.out_of_range_step[new] = step
-        kernels = self.call(lambda_hat, out=run.kernels)
-        run.stop_failed(~np.isfinite(kernels.reshape(run.batch, -1)).all(axis=1) & ~stopped[:, 0], step, self.name)
+        if plants is None:
+            kernels = self.call(lambda_hat, out=run.kernels)
+        else:
+            run.kernels[chosen] = self.call(lambda_hat)[chosen]
+            kernels = run.kernels
+        failed = ~np.isfinite(kernels.reshape(run.batch, -1)).all(axis=1) & ~stopped[:, 0] & chosen
+        run.stop_failed(failed, step, self.name)
 
     def __repr__(self) -> str:
         return f"Supplied({getattr(self.fn, '__name__', type(self.fn).__name__)}, every={self.every})"

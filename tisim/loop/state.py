@@ -254,5 +254,4 @@ class LoopState:
         run.stopped_flags[plants] = 0
         run.stopped_at[plants] = 0
         run.kernel_failed[plants] = False
-        source.prepare(loop, run, plants, self.step)
-        self._refresh = self._refresh or source.refreshes_on_host
+        source.prepare(loop, run, plants, self.step)  # their kernels now (mid-period), the others' kept
