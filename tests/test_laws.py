@@ -72,3 +72,29 @@ def test_a_plant_reset_mid_period_runs_on_its_own_kernel_at_once(backend, every,
     reference.advance(5 + steps)
     np.testing.assert_array_equal(both.u[1], reference.u[1])
     assert not np.array_equal(untouched, both.u[1])
+
+
+@pytest.mark.parametrize("edge", ["low", "high", "both", "neither"])
+def test_the_range_flag_is_raised_at_the_first_refresh_past_either_edge(edge):
+    """A neural source's training range (low, high): a plant is flagged at the first kernel refresh whose
+    estimate is below low or above high anywhere, each edge on its own; the logs (at every refresh) say when."""
+    nx, every = 21, 10
+    lam = np.stack([np.full(nx, 60.0), np.full(nx, -10.0), np.full(nx, 25.0)])
+    low = {"low": 24.0, "both": 24.0}.get(edge, -1e6)
+    high = {"high": 26.0, "both": 26.0}.get(edge, 1e6)
+    loop = tisim.ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="neural", kernel_function=tisim.solve_kernel,
+                            update_every=every, log_every=every, lambda_hat_range=(np.full(nx, low), np.full(nx, high)),
+                            lambda_hat0=25.0, u0=20.0, gain=50.0)
+    logs = loop.run(2000)
+    path = logs.lambda_hat  # (log times, plants, N), logged at the refresh steps
+    for plant in range(3):
+        outside = ((path[:, plant] < low) | (path[:, plant] > high)).any(axis=1)
+        assert bool(logs.out_of_range[plant]) == bool(outside.any())
+        if outside.any():
+            assert logs.out_of_range_time[plant] == pytest.approx(logs.time[np.argmax(outside)], abs=1e-12)
+        else:
+            assert np.isnan(logs.out_of_range_time[plant])
+    if edge != "neither":
+        assert logs.out_of_range.any()
+    below, above = (path < 24.0).any(axis=(0, 2)), (path > 26.0).any(axis=(0, 2))
+    assert below.all() and above.all()  # every plant crosses both edges: each edge is tested on its own
