@@ -59,11 +59,15 @@ class Checkpoint:
             return False
         remedy = f"remove {self.path} to start this training again, or use another --out"
         try:
-            sealed = torch.load(self.path, map_location="cpu", weights_only=True)
-            payload = sealed["state"].numpy().tobytes()
-            digest_ok = hashlib.sha256(payload).hexdigest() == sealed["sha256"]
+            sealed = torch.load(self.path, map_location=trainer.device, weights_only=True)
+            if "sha256" not in sealed and "fingerprint" in sealed:  # written before the seal: taken as it is
+                state, digest_ok = sealed, True
+            else:
+                payload = sealed["state"].cpu().numpy().tobytes()
+                digest_ok = hashlib.sha256(payload).hexdigest() == sealed["sha256"]
+                if digest_ok:
+                    state = torch.load(io.BytesIO(payload), map_location=trainer.device, weights_only=True)
             if digest_ok:
-                state = torch.load(io.BytesIO(payload), map_location=trainer.device, weights_only=True)
                 fingerprint, config = state["fingerprint"], state["config"]
         except Exception as error:  # torch raises many kinds for a truncated or foreign file
             raise environment_fault(error, self.path) or TrainingError(
