@@ -6,7 +6,6 @@ Each case names what is wrong (the key, file or option) in its message; none sta
 import os
 import subprocess
 import sys
-import time
 
 import pytest
 from click.testing import CliRunner
@@ -76,10 +75,16 @@ def test_user_mistakes_give_one_line_errors(tmp_path):
     assert not failures, "\n".join(failures)
 
 
-def test_a_billion_plants_refused_at_once_with_an_estimate(tmp_path):
-    started = time.perf_counter()
+def test_a_billion_plants_refused_at_once_with_an_estimate(tmp_path, monkeypatch):
+    """Refused from the configuration: no plant is drawn and no loop built (a spy on both)."""
+    import tisim.loop.simulate as simulate
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("work started before the refusal")
+
+    monkeypatch.setattr(simulate, "draw_plant", no_work)
+    monkeypatch.setattr(simulate, "build_loop", no_work)
     result = CliRunner().invoke(main, ["simulate", "seed", "--plants", "1000000000", "--out", str(tmp_path / "o")])
-    assert time.perf_counter() - started < 2.0
     assert result.exit_code == 1 and "TiB of memory" in result.stderr and "--plants" in result.stderr
 
 

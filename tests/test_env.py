@@ -181,16 +181,19 @@ def test_bad_input_is_one_clear_error():
     assert np.isfinite(env.state.u).all() and not np.array_equal(before, env.state.u)
 
 
-def test_an_environment_too_large_is_refused_before_anything_is_allocated():
-    import time
-
+def test_an_environment_too_large_is_refused_before_anything_is_allocated(monkeypatch):
+    import tisim.env.vector as vector
+    import tisim.loop.simulate as simulate
     from tisim.errors import SizeError
 
-    start = time.perf_counter()
+    def no_work(*args, **kwargs):
+        raise AssertionError("plants drawn or a loop built before the refusal")
+
+    monkeypatch.setattr(vector, "build_loop", no_work)  # refused from the configuration, not after drawing 10^6 plants
+    monkeypatch.setattr(simulate, "draw_plant", no_work)
     with pytest.raises(SizeError, match="num_envs"):
         ReactionDiffusionVectorEnv(10**6, scenario="seed", frame_skip=100, controller="adaptive_neural",
                                    kernel_function=tisim.solve_kernel)  # 10^6 stored 101 x 101 kernels
-    assert time.perf_counter() - start < 2.0  # refused from the configuration, not after drawing 10^6 plants
 
 
 def test_a_closed_environment_says_so():

@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -223,12 +222,19 @@ def test_unfinished_creation_recreated_and_foreign_folder_refused(tmp_path):
         generate(TINY, mine / "notes.txt")
 
 
-def test_a_billion_plants_refused_at_once_with_an_estimate(tmp_path):
-    started = time.perf_counter()
+def _no_work(*args, **kwargs):
+    raise AssertionError("work started before the refusal")
+
+
+def test_a_billion_plants_refused_at_once_with_an_estimate(tmp_path, monkeypatch):
+    import tisim.data.generate as generating
+    import tisim.loop.simulate as simulate
+
+    monkeypatch.setattr(simulate, "draw_plant", _no_work)  # a spy: no plant drawn, no store made
+    monkeypatch.setattr(generating.KernelStore, "create", _no_work)
     with pytest.raises(SizeError, match=r"1,000,000,000 plants x 10 samples = 10,000,000,000 pairs \(.* TiB "
                                         r"uncompressed\) needs about .* TiB on disk, but .* free; lower --plants"):
         generate(TINY, tmp_path / "huge.zarr", plants=10**9)
-    assert time.perf_counter() - started < 2.0
     assert not (tmp_path / "huge.zarr").exists()
 
 
@@ -362,17 +368,17 @@ def test_each_bad_model_json_field_refused(model_dir, key, value, named):
         load_operator(model_dir)
 
 
-def test_a_model_too_large_for_memory_refused_before_building(model_dir):
+def test_a_model_too_large_for_memory_refused_before_building(model_dir, monkeypatch):
+    import tisim.neural.operator as operator
     from tisim.neural.operator import OperatorError, load_operator
 
     info = json.loads((model_dir / "model.json").read_text())
     info["architecture"]["basis"] = 10**9
     (model_dir / "model.json").write_text(json.dumps(_signed(info)))
-    started = time.perf_counter()
+    monkeypatch.setattr(operator, "_read_weights", _no_work)  # a spy: no weight read, no model built
     with pytest.raises(OperatorError, match=r"basis 1000000000.*parameters and needs about .* to load, more than "
                                             r"half of the .* available"):
         load_operator(model_dir)
-    assert time.perf_counter() - started < 1.0
 
 
 def test_not_a_model_directory_refused(tmp_path, model_dir):
