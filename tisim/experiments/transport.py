@@ -280,10 +280,10 @@ def _markdown(report: dict) -> str:
         f" {fmt(n['final_u_l2'], '.3g')} | the FD loop on the same plant: {fmt(same['u_l2_peak'], '.3g')}"
         f" (t = {same['t_peak']:.1f}), {fmt(same['final_u_l2'], '.3g')} |",
         f"| whole adaptive run, FD / neural kernel | {f['wall_s']:.2f} s / {n['wall_s']:.2f} s | |",
-        f"| margin (model direction, {m['t_end']:g} s at dt = {m['dt']:g}): eps_crit p50 / safety factor"
-        " (chebyshev, random smooth) | " + " / ".join(
-            f"{fmt(m[k]['eps_crit_p50'], '.3g')} / {fmt(m[k]['safety_factor'], '.3g')} ({m[k]['plants']} plants)"
-            for k in ("chebyshev", "random_smooth")) + " | no a-priori bound for this class |",
+        f"| margin in the DeepONet's error direction ({m['t_end']:g} s at dt = {m['dt']:g}): eps_crit median,"
+        " safety factor (eps_crit / the model's sup-norm error, min over plants) | " + "; ".join(
+            f"{k.replace('_', ' ')} {fmt(m[k]['eps_crit_p50'], '.3g')}, {fmt(m[k]['safety_factor'], '.3g')}"
+            f" ({m[k]['plants']} plants)" for k in ("chebyshev", "random_smooth")) + " | no a-priori bound for this class |",
         "", "## Operators (test split: the held-out training plants)", "", *_operator_rows(report),
         "", "## Timings (s)", "", "| step | s |", "|---|---|",
         *[f"| {k} | {v:.2f} |" for k, v in report["timings"].items()],

@@ -80,8 +80,7 @@ PLANS = {
     "fno-tiny": TrainingPlan(epochs=3, batch_size=8, learning_rate=3e-3, weight_decay=0.0, loss="relative_l2",
                              schedule="cosine"),
     # the transport class (issue 27, docs/operators.md): the notebook's DeepONet and its 500 epochs of MSE;
-    # a smooth, pointwise-normalised DeepONet on the relative L2 loss (batch 32 and lr 5e-3: on the benchmark
-    # loop's data, docs/transport.md, 1.0% -> 0.75% test mean for twice the steps of batch 64, lr 2e-3); a 1-D FNO
+    # a pointwise-normalised DeepONet on the relative L2 loss (batch 32, lr 5e-3: docs/transport.md); a 1-D FNO
     "transport-paper": TrainingPlan(epochs=500, step_size=100, weight_decay=0.0, pde="transport"),
     "transport": TrainingPlan(epochs=150, batch_size=32, learning_rate=5e-3, weight_decay=0.0, loss="relative_l2",
                               schedule="cosine", pde="transport"),
