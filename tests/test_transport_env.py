@@ -74,18 +74,19 @@ def test_reward_is_pde_control_gyms_tuned_reward(history, frame_skip):
         np.testing.assert_array_equal(rewards, reference_rewards)
 
 
-def test_open_loop_plant_is_the_upwind_scheme():
+@pytest.mark.parametrize("frame_skip", [100, 4, 1])  # in the lanes; plant by plant on the state (under 8 steps)
+def test_open_loop_plant_is_the_upwind_scheme(frame_skip):
     """controller none: u_j += dt ((u_{j+1} - u_j) / dx + beta_j u_0), u_{N-1} = U, in a few lines of numpy."""
-    env = TransportVectorEnv(2, **SHORT, frame_skip=100)
+    env = TransportVectorEnv(2, **SHORT, frame_skip=frame_skip)
     env.reset(seed=1)
     beta, u = env.lam.copy(), env.initial_state.copy()
     dt, ratio = 1e-4, 1e-4 / 0.01
     assert np.allclose(beta[0], 5 * np.cos(7.35 * np.arccos(np.linspace(0, 1, 101))), atol=1e-12)
-    for k in range(env.episode_steps):
+    for k in range(min(env.episode_steps, 400)):
         action = np.array([[3.0], [-25.0]]) * np.cos(k)
         obs, *_ = env.step(action)
         clipped = np.clip(action[:, 0], -20.0, 20.0)
-        for _ in range(100):
+        for _ in range(frame_skip):
             u[:, :-1] = u[:, :-1] + ratio * (u[:, 1:] - u[:, :-1]) + dt * beta[:, :-1] * u[:, :1]
             u[:, -1] = clipped
         np.testing.assert_allclose(env.state.u, u, rtol=1e-12, atol=1e-12)
