@@ -143,3 +143,41 @@ def test_the_papers_convolutional_branch_refuses_a_grid_too_small_for_it(nx):
     with pytest.raises(TisimError, match=f"needs nx >= 13 grid points, got nx = {nx}"):
         DeepONet(nx, ARCHITECTURES["paper"])
     assert DeepONet(13, ARCHITECTURES["paper"]) is not None
+
+
+ENV_SCENARIO = {"grid": {"nx": 21, "dt": 1e-4, "t_end": 0.005}}
+
+
+@pytest.mark.parametrize("actions", [[["1.5"], ["2"]], np.array([[1 + 2j], [0]]), [[True], [False]], [[None], [1]],
+                                     "ab", np.array([["x"], ["y"]], dtype=object)])
+def test_env_actions_that_are_not_real_numbers_are_refused_not_cast(actions):
+    from tisim.env import ReactionDiffusionVectorEnv
+
+    env = ReactionDiffusionVectorEnv(2, scenario=ENV_SCENARIO, frame_skip=10)
+    env.reset(seed=1)
+    with pytest.raises(TisimError, match=r"actions must be real numbers \(float or int\)"):
+        env.step(actions)
+    observations, *_ = env.step(np.array([[1], [2]], dtype=np.int32))  # integers are numbers
+    assert observations.shape == (2, 21)
+
+
+@pytest.mark.parametrize("mask", [[np.nan, 1], [2, 0], [-1, 1], ["a", "b"], [0.5, 1.0]])
+def test_a_reset_mask_of_other_than_booleans_is_refused(mask):
+    from tisim.env import ReactionDiffusionVectorEnv
+
+    env = ReactionDiffusionVectorEnv(2, scenario=ENV_SCENARIO, frame_skip=10)
+    env.reset(seed=1)
+    with pytest.raises(TisimError, match=r"options\['reset_mask'\] must be booleans"):
+        env.reset(options={"reset_mask": mask})
+    for good in ([1, 0], [True, False], np.array([0, 1], dtype=np.uint8)):
+        env.reset(options={"reset_mask": good})
+
+
+@pytest.mark.parametrize("action", ["1.0", np.array([1j]), np.array([True])])
+def test_the_one_plant_env_refuses_actions_that_are_not_real_numbers(action):
+    from tisim.env import ReactionDiffusionEnv
+
+    env = ReactionDiffusionEnv(scenario=ENV_SCENARIO, frame_skip=10)
+    env.reset(seed=0)
+    with pytest.raises(TisimError, match=r"action must be a real number"):
+        env.step(action)

@@ -11,6 +11,7 @@ import gymnasium
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
+from ..errors import InputError
 from .transport import TransportVectorEnv
 from .vector import PDEVectorEnv, ReactionDiffusionVectorEnv
 
@@ -40,7 +41,9 @@ class PDEEnv(gymnasium.Env):
         return observations[0], {key: value[0] for key, value in info.items() if not key.startswith("_")}
 
     def step(self, action):
-        action = np.asarray(action, dtype=np.float64)
+        action = np.asarray(action)
+        if action.dtype.kind not in "fiu":  # text, complex, bools, objects: never cast
+            raise InputError(f"action must be a real number (float or int), shape (1,), got dtype {action.dtype}")
         if action.shape not in ((1,), ()):
             raise gymnasium.error.InvalidAction(f"action must have shape (1,), got {action.shape}")
         observations, rewards, terminated, truncated, _ = self.vector.step(action.reshape(1, 1))

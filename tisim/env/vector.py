@@ -222,7 +222,11 @@ class PDEVectorEnv(VectorEnv):
         super().reset(seed=checked[0] if checked and np.ndim(seed) == 0 else None)  # a Python int (the one schema)
         mask = np.ones(self.num_envs, dtype=bool)
         if options and "reset_mask" in options:
-            mask = np.asarray(options["reset_mask"], dtype=bool)
+            mask = np.asarray(options["reset_mask"])
+            if mask.dtype != bool and not (mask.dtype.kind in "iu" and np.isin(mask, (0, 1)).all()):
+                raise InputError(f"options['reset_mask'] must be booleans (or 0 / 1), one per slot; got"
+                                 f" {mask.ravel().tolist()[:8]}")
+            mask = mask.astype(bool)
             if mask.shape != (self.num_envs,):
                 raise InputError(f"options['reset_mask'] must have shape ({self.num_envs},), got {mask.shape}")
         if seed is not None:
@@ -315,10 +319,13 @@ class PDEVectorEnv(VectorEnv):
         values = actions
         if not (isinstance(actions, np.ndarray) and actions.dtype.kind == "f"):
             try:
-                values = np.asarray(actions, dtype=np.float64)
+                values = np.asarray(actions)
             except (TypeError, ValueError):
-                raise InputError(f"actions must be numbers, shape ({self.num_envs}, 1), got"
-                                 f" {type(actions).__name__}") from None
+                values = np.asarray(None)
+            if values.dtype.kind not in "fiu":  # text, complex, bools, objects: never cast (a part dropped)
+                raise InputError(f"actions must be real numbers (float or int), shape ({self.num_envs}, 1), got"
+                                 f" {type(actions).__name__} of dtype {values.dtype}")
+            values = values.astype(np.float64)
         if values.shape not in ((self.num_envs, 1), (self.num_envs,)):
             raise InputError(f"actions must have shape ({self.num_envs}, 1) (or ({self.num_envs},)), got {values.shape}")
         values = values.reshape(self.num_envs)
