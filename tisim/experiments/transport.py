@@ -284,6 +284,9 @@ def _markdown(report: dict) -> str:
         " safety factor (eps_crit / the model's sup-norm error, min over plants) | " + "; ".join(
             f"{k.replace('_', ' ')} {fmt(m[k]['eps_crit_p50'], '.3g')}, {fmt(m[k]['safety_factor'], '.3g')}"
             f" ({m[k]['plants']} plants)" for k in ("chebyshev", "random_smooth")) + " | no a-priori bound for this class |",
+        *(["", "A safety factor of 0 is a plant not regulated even at the smallest eps (0.01): the margin's random"
+             " smooth family holds a plant that the FD loop does not regulate either (docs/transport.md)."]
+          if any(m[k]["safety_factor"] == 0 for k in ("chebyshev", "random_smooth")) else []),
         "", "## Operators (test split: the held-out training plants)", "", *_operator_rows(report),
         "", "## Timings (s)", "", "| step | s |", "|---|---|",
         *[f"| {k} | {v:.2f} |" for k, v in report["timings"].items()],
