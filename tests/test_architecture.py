@@ -213,12 +213,7 @@ def _imports(name: str, path: Path):
         if isinstance(node, (ast.Try, ast.If)):
             for child in node.body + node.orelse + [s for h in getattr(node, "handlers", []) for s in h.body]:
                 top.add(id(child))
-    typing_only = {id(child) for node in ast.walk(tree)  # `if TYPE_CHECKING:` imports never run
-                   if isinstance(node, ast.If) and getattr(node.test, "id", None) == "TYPE_CHECKING"
-                   for child in node.body}
-    for node in ast.walk(tree):
-        if id(node) in typing_only:
-            continue
+    for node in ast.walk(tree):  # `if TYPE_CHECKING:` imports count too: a type-only circle is a circle
         if isinstance(node, ast.ImportFrom):
             if node.level:
                 base = package.split(".")
@@ -307,7 +302,7 @@ def test_function_level_imports_only_for_heavy_modules():
     wrong = []
     for name, path in _modules():
         for target, top, _names, line, ours in _imports(name, path):
-            if top or name == "tisim.cli":
+            if top or name == "tisim.cli" or name.startswith("tisim.cli."):
                 continue  # the CLI defers each command's imports to the command
             if not ours:
                 if target.split(".")[0] not in HEAVY:

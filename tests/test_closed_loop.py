@@ -247,7 +247,7 @@ def test_example_scenarios_resolve():
 
     import tomllib
 
-    examples = sorted((Path(__file__).resolve().parent.parent / "experiments").glob("*.toml"))
+    examples = sorted((Path(__file__).resolve().parent.parent / "examples").glob("*.toml"))
     assert examples
     for path in examples:
         written = tomllib.loads(path.read_text())

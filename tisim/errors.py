@@ -29,7 +29,7 @@ import threading
 import traceback
 from collections.abc import Iterator
 
-__all__ = ["TisimError", "InputError", "SizeError", "NonFiniteError", "UseAfterClose", "EnvironmentFault",
+__all__ = ["TisimError", "InputError", "SizeError", "NonFiniteError", "TrainingError", "UseAfterClose", "EnvironmentFault",
            "describe", "environment_fault", "during", "ACTIVITIES", "library_write_failure", "one_line", "interrupted",
            "Terminated", "sigterm_as_interrupt"]
 
@@ -48,6 +48,10 @@ class InputError(TisimError):
 
 class NonFiniteError(TisimError):
     """A computation whose result would be NaN or inf (an overflow), refused instead of returned."""
+
+
+class TrainingError(TisimError):
+    """A training run that cannot go on (a damaged checkpoint, a non-finite loss, bad settings)."""
 
 
 class UseAfterClose(TisimError):

@@ -42,7 +42,7 @@ the class: nx = 101, dt = 5e-4, t_end = 30, beta = 5 cos(3 arccos x), u0 = 1, be
 lambda_bar 2.5, the trapezoid rule and quadrature); a key the user sets wins over them.
 
 Built-in scenarios: ``seed`` (docs/math.md, section 4: seed scheme and sums, T = 0.5), ``seed-T1``
-(the same to T = 1), ``transport`` (the adaptive transport benchmark, docs/math.md, section 7) and
+(the same to T = 1), ``transport`` (the adaptive transport benchmark, docs/math.md, section 8) and
 ``transport-gym`` (PDEControlGym's TransportPDE1D plant with the exact kernel).
 """
 

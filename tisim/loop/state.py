@@ -4,7 +4,6 @@ and a persistent run stepped from outside (:class:`LoopState`, for the RL enviro
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -12,9 +11,6 @@ from ..core import checks
 from .group import ChunkKernel, field_memory_per_plant
 from .sources import warn_failed
 from .step import FLOAT_FIELDS, INT_FIELDS, SCALARS
-
-if TYPE_CHECKING:
-    from .closed_loop import ClosedLoop
 
 __all__ = ["LoopLogs", "RunState", "LoopState", "StepParameters", "loop_memory_per_plant"]
 
@@ -82,7 +78,7 @@ class RunState:
     """The arrays of one run: state, stored kernels, parameters, status and logs, allocated once;
     :meth:`launch` runs the chunk kernel on them."""
 
-    def __init__(self, loop: ClosedLoop, steps: int, *, layout: str | None = None, lanes: int | None = None,
+    def __init__(self, loop, steps: int, *, layout: str | None = None, lanes: int | None = None,
                  outputs: bool = False) -> None:
         batch, n, dtype, source, plant = loop.batch, loop.grid.nx, loop.dtype, loop.source, loop.plant
         self.batch, self.nx, self.field_plants, self.log_every = batch, n, loop.field_plants, loop.log_every
@@ -187,7 +183,7 @@ class LoopState:
     launch (:func:`tisim.loop.step.env_outputs`).
     """
 
-    def __init__(self, loop: ClosedLoop, **layout) -> None:
+    def __init__(self, loop, **layout) -> None:
         self.loop = loop
         self._run = run = RunState(loop, 0, **layout)
         run.params.set(logging=0, inputs=1)

@@ -8,21 +8,15 @@ import hashlib
 import io
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import torch
 
 from ..core.files import atomic_write
-from ..errors import TisimError, environment_fault
-
-if TYPE_CHECKING:
-    from .training import Trainer
+from ..errors import TrainingError, environment_fault
 
 __all__ = ["Checkpoint", "TrainingError"]
 
 
-class TrainingError(TisimError):
-    """A training run that cannot go on (a damaged checkpoint, a non-finite loss, bad settings)."""
 
 
 
@@ -41,7 +35,7 @@ class Checkpoint:
     def __init__(self, path: str | Path, *, fingerprint: str, config: str) -> None:
         self.path, self.fingerprint, self.config = Path(path), fingerprint, config
 
-    def save(self, trainer: Trainer) -> None:
+    def save(self, trainer) -> None:
         state = {"model": trainer.model.state_dict(), "optimizer": trainer.optimizer.state_dict(),
                  "scheduler": trainer.scheduler.state_dict(), "epoch": trainer.epoch,
                  "history": json.dumps(trainer.history), "fingerprint": self.fingerprint, "config": self.config,
@@ -53,7 +47,7 @@ class Checkpoint:
                   "sha256": hashlib.sha256(payload).hexdigest()}
         atomic_write(self.path, lambda tmp: torch.save(sealed, tmp))
 
-    def restore(self, trainer: Trainer) -> bool:
+    def restore(self, trainer) -> bool:
         """Load into ``trainer``; False when there is no checkpoint yet."""
         if not self.path.exists():
             return False

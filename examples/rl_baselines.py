@@ -1,7 +1,7 @@
 """Backstepping baselines and PPO in the same environment, on the same held-out seeds.
 
-    python experiments/rl_baselines.py [--model MODEL_DIR] [--ppo-steps 50000] [--episodes 16]
-                                       [--out experiments/results/rl_baselines]
+    python examples/rl_baselines.py [--model MODEL_DIR] [--ppo-steps 50000] [--episodes 16]
+                                       [--out examples/results/rl_baselines]
 
 The task: the seed's plant family (N = 101, lambda = 25 + 25 cos(g arccos x), g ~ U(8.5, 9.5),
 u0 = 20, T = 0.5), one action every frame_skip = 100 plant steps (dt_control = 1e-3), reward
@@ -133,7 +133,7 @@ def main() -> None:
     parser.add_argument("--model", help="a neural operator directory (default: train a tiny one here)")
     parser.add_argument("--ppo-steps", type=int, default=50000)
     parser.add_argument("--episodes", type=int, default=16)
-    parser.add_argument("--out", default="experiments/results/rl_baselines")
+    parser.add_argument("--out", default="examples/results/rl_baselines")
     args = parser.parse_args()
     tisim.init(arch="auto", precision="f64")
     out = Path(args.out)

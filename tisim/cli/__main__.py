@@ -1,0 +1,5 @@
+"""``python -m tisim.cli``: the command line."""
+
+from . import main
+
+main()
