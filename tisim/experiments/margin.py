@@ -216,12 +216,15 @@ def _family_entry(config: dict, crit: dict, model_eps: np.ndarray | None, fd_run
     a-priori bound for that class)."""
     pde = plant_class(config["plant"]["pde"])
     last = fd_run.logs.lambda_hat[-1]
-    k_scale = float(np.median([np.abs(pde.solve(last[b], config["kernel"]["scheme"])).max()
-                               for b in range(config["plant"]["plants"]) if np.isfinite(last[b]).all()]))
+    sups = [np.abs(pde.solve(last[b], config["kernel"]["scheme"])).max()
+            for b in range(config["plant"]["plants"]) if np.isfinite(last[b]).all()]
+    k_scale = float(np.median(sups)) if sups else None  # None: every plant's fd loop diverged
+    estimates = np.abs(fd_run.logs.lambda_hat)
     shapes = {name: {"eps_crit": quantiles(crit[name]), "censored_fraction": float(crit[name + "_censored"].mean())}
               for name in SHAPES if name in crit}
     entry = {"plants": int(config["plant"]["plants"]), "eps_crit": shapes["model" if "model" in shapes else "uniform"]["eps_crit"],
-             "shapes": shapes, "max_lambda_hat": float(np.nanmax(np.abs(fd_run.logs.lambda_hat))),
+             "shapes": shapes,
+             "max_lambda_hat": float(np.nanmax(estimates)) if np.isfinite(estimates).any() else None,
              "kernel_sup_median": k_scale, "eps_star": None, "eps_star_log10": None, "eps_star_underflow": None,
              "eps_star_relative": None, "lambda_bar": None, "model_sup_eps": None, "safety_factor": None,
              "safety_factor_p50": None}
