@@ -5,7 +5,14 @@ for every plant class.
 
 import taichi as ti
 
-__all__ = ["env_outputs", "direct_effort", "REWARD_FORMS"]
+__all__ = ["env_outputs", "direct_effort", "diverged", "REWARD_FORMS"]
+
+
+@ti.func
+def diverged(peak, size, bound):
+    """The one stop test (in the lanes and on the direct path, for every plant class): a state that is
+    not finite (its sum |u| is NaN, which fails ==, or past 1e300) or whose max |u| is beyond ``bound``."""
+    return not (size == size and size < 1e300) or peak > bound
 
 #: What :func:`env_outputs` writes into ``env.reward`` (``env.env_params[3]``; absent: 0): the
 #: quadratic reward, or the Euclidean norm sqrt(sum_j u_j^2) (the host finishes a reward from it).

@@ -28,6 +28,7 @@ from ..core.plant import ftcs_interior
 from ..core.transforms import QUADRATURES, forward_weight
 from .layout import node
 from .passes import GAINS_ONLY
+from .plain import diverged
 from .plant_class import PlantClass
 from .rd_rows import (
     _ADJOINT,
@@ -215,7 +216,7 @@ class ReactionDiffusionStep:
                 for j in range(n):
                     peak = ti.max(peak, ti.abs(state.u[b, j]))
                     size += ti.abs(state.u[b, j])
-                if not (size == size and size < 1e300) or peak > params.divergence_bound:  # NaN fails ==
+                if diverged(peak, size, params.divergence_bound):
                     state.stopped[b] = 1
                     state.stopped_at[b] = step + 1
 

@@ -31,7 +31,7 @@ from typing import NamedTuple
 import taichi as ti
 
 from .layout import GroupLayout, cell, group_at, node, plant_of
-from .plain import direct_effort, env_outputs
+from .plain import direct_effort, diverged, env_outputs
 
 __all__ = ["SCALARS", "PARAMETER_FIELDS", "FLOAT_FIELDS", "INT_FIELDS", "StateArrays", "LogArrays", "StoredArrays",
            "EnvArrays", "ChunkArrays", "Parts", "GroupLayout", "advance_group", "step_params", "DIRECT_STEPS_BELOW"]
@@ -256,7 +256,7 @@ def stop_test(parts: ti.template(), at, n, step, size, peak, params, arrays: ti.
         b = plant_of(layout, at, k)
         if b < batch:
             if state.stopped[b] == 0:
-                if not (size[k] == size[k] and size[k] < 1e300) or peak[k] > params.divergence_bound:  # NaN fails ==
+                if diverged(peak[k], size[k], params.divergence_bound):
                     state.stopped[b] = 1
                     state.stopped_at[b] = step + 1
                     store_plant(parts, at, k, b, n, arrays, True)

@@ -26,6 +26,7 @@ from ..core.metrics import rel_l2
 from ..core.transport import RULES, solve_transport_kernel, transport_start, transport_value
 from .layout import cell, node
 from .passes import GAINS_ONLY, LOAD, SWEEP_ONLY, SWEEP_STORE
+from .plain import diverged
 from .plant_class import PlantClass
 
 __all__ = ["Transport", "TransportStep", "COMPONENTS", "forward_weight", "adjoint_weight"]
@@ -247,7 +248,7 @@ class TransportStep:
                 state.u[b, n - 1] = residual
                 peak = ti.max(peak, ti.abs(residual))
                 size += ti.abs(residual)
-                if not (size == size and size < 1e300) or peak > params.divergence_bound:  # NaN fails ==
+                if diverged(peak, size, params.divergence_bound):
                     state.stopped[b] = 1
                     state.stopped_at[b] = step + 1
 
