@@ -35,3 +35,18 @@ def reinit():
 def observed_orders(errors):
     errors = np.asarray(errors)
     return np.log2(errors[:-1] / errors[1:])
+
+
+#: The suite's longest files, longest first: `make test` runs the files on two workers (pytest-xdist,
+#: ``--dist loadfile``) in collection order, so the long ones start first and the short ones fill in
+#: (longest processing time first) instead of one long file running alone at the end.
+LONG_FILES = ("test_simd_loop.py", "test_closed_loop.py", "test_ray.py", "test_device_script.py", "test_recording.py",
+              "test_env.py", "test_margin.py", "test_fno_loop.py", "test_transport_env.py", "test_laws.py",
+              "test_experiment_transport.py", "test_operator.py", "test_reliability_outputs.py",
+              "test_transport_loop.py", "test_generate.py", "test_integrity.py", "test_training_accuracy.py",
+              "test_transport_recording.py", "test_transport_operator.py", "test_reliability_faults.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: index for index, name in enumerate(LONG_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FILES)))  # stable: each file keeps its order

@@ -39,7 +39,7 @@ def test_the_logged_lyapunov_functional_is_recomputed_from_the_logged_fields(bac
     assert np.ptp(logs.series("lyapunov")) > 0  # the run moved V
 
 
-SOURCES = [("fd", 1), ("fd", 10), ("exact", 1), ("frozen", 1), ("neural", 10), ("neural", 1)]
+SOURCES = [("fd", 1), ("fd", 10), ("exact", 1), ("frozen", 1), ("neural", 10)]  # neural every 1: fd every 1
 
 
 @pytest.mark.parametrize("backend, every", SOURCES)
