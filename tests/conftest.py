@@ -25,6 +25,16 @@ def _sb3_logs_in_a_temporary_folder(tmp_path_factory):
 ARCH = os.environ.get("TISIM_ARCH", "cpu")
 
 
+@pytest.fixture(scope="module")
+def rerun_strict():
+    """Rerun's strict mode for a recording module: a wrong entity or component raises instead of warning."""
+    import rerun as rr  # only the recording tests need it
+
+    rr.set_strict_mode(True)
+    yield
+    rr.set_strict_mode(False)
+
+
 @pytest.fixture
 def reinit():
     """Let a test start Taichi with other settings; f64 on the suite's arch is restored afterwards."""

@@ -28,11 +28,7 @@ def _scaled_fd(lambda_hat):
     return SCALE * solve_kernel(lambda_hat, "seed")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _strict():
-    rr.set_strict_mode(True)
-    yield
-    rr.set_strict_mode(False)
+pytestmark = pytest.mark.usefixtures("rerun_strict")
 
 
 @pytest.fixture(scope="module")

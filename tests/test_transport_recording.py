@@ -28,11 +28,7 @@ def _scaled_solver(beta_hat):
     return SCALE * TRANSPORT.solve(beta_hat, "trapezoid")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _strict():
-    rr.set_strict_mode(True)
-    yield
-    rr.set_strict_mode(False)
+pytestmark = pytest.mark.usefixtures("rerun_strict")
 
 
 @pytest.fixture(scope="module")

@@ -26,7 +26,7 @@ from ..errors import InputError
 from ..loop.simulate import simulate
 from ..neural.training import train
 from ..viz.recording import record_simulation
-from ._report import fmt
+from ._report import Clock, fmt
 from .margin import run_margin
 from .timing import kernel_timing_table
 
@@ -56,19 +56,6 @@ def _record(shots: OutputFolder, run, name: str) -> float:
     seconds = record_simulation(run, shots.folder / name)["record_s"]
     shots.adopt([shots.folder / name])
     return seconds
-
-
-class _Clock:
-    """Seconds per named stage of the experiment."""
-
-    def __init__(self) -> None:
-        self.started = self.last = time.perf_counter()
-        self.timings: dict[str, float] = {}
-
-    def lap(self, name: str) -> float:
-        now = time.perf_counter()
-        self.timings[name], self.last = now - self.last, now
-        return self.timings[name]
 
 
 def _open_loop(quick: bool):
@@ -156,7 +143,7 @@ def run_seed_experiment(out_dir: str | Path = "runs/seed", *, quick: bool = Fals
     shots.claim(f"seed-{name}.rrd" for name in ("open", "fd", "neural"))
     if config not in RECIPE_OF:
         raise InputError(f"config must be one of {sorted(RECIPE_OF)}, got {config!r}")
-    clock, record_s = _Clock(), 0.0
+    clock, record_s = Clock(), 0.0
     report: dict = {"quick": quick, "config": config}
     name = "tiny" if quick else config
 

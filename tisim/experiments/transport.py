@@ -28,7 +28,7 @@ from ..data.recipes import resolve_recipe
 from ..loop.simulate import build_plants, claim_outputs, simulate
 from ..neural.training import train
 from ..viz.recording import record_simulation
-from ._report import fmt
+from ._report import Clock, fmt
 from .margin import run_margin
 
 __all__ = ["run_transport_experiment", "LOOP", "NOTEBOOK", "TARGETS"]
@@ -42,18 +42,6 @@ NOTEBOOK = {"deeponet_test_mse": 1.9e-3}
 TARGETS = {"dataset_s": 2.0, "deeponet_test_mean": 0.01, "deeponet_test_max": 0.03, "neural_kernel_mean": 0.01,
            "total_s": 300.0}
 OPERATORS = (("deeponet", "transport"), ("fno", "transport-fno"))
-
-
-class _Clock:
-    """Seconds per named step."""
-
-    def __init__(self) -> None:
-        self.started = self.last = time.perf_counter()
-        self.timings: dict[str, float] = {}
-
-    def lap(self, name: str) -> None:
-        now = time.perf_counter()
-        self.timings[name], self.last = now - self.last, now
 
 
 def _chebyshev(g: float) -> dict:
@@ -188,7 +176,7 @@ def run_transport_experiment(out_dir: str | Path = "runs/transport", *, quick: b
     claim_outputs(out / "neural")
     OutputFolder(out / "margin").claim(["report.json", "report.md", "margin-chebyshev-worst.rrd",
                                         "margin-random_smooth-worst.rrd"])
-    clock, record_s = _Clock(), 0.0
+    clock, record_s = Clock(), 0.0
 
     def record(run, name: str) -> float:
         seconds = record_simulation(run, shots.folder / names[name])["record_s"]
