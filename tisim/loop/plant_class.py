@@ -16,6 +16,9 @@ class PlantClass:
 
     name = ""  #: the scenario's ``plant.pde``
     coefficient = ""  #: the name of the plant's coefficient (lambda, beta)
+    #: how recordings label it: the coefficient's symbol, its estimate's, and the first term of the
+    #: Lyapunov functional V (the second is ||coefficient error||^2 / 2 gain)
+    labels: dict = {"symbol": "", "estimate": "", "lyapunov": ""}
     schemes: dict = {}  #: kernel rule name -> compile-time code
     quadratures: dict = {}  #: quadrature name -> compile-time code
     default_scheme = ""

@@ -226,6 +226,7 @@ class ReactionDiffusion(PlantClass):
 
     name = "reaction_diffusion"
     coefficient = "lambda"
+    labels = {"symbol": "λ", "estimate": "λ̂", "lyapunov": "½ log(1 + ‖ŵ‖²)"}
     schemes = SCHEMES
     quadratures = QUADRATURES
     default_scheme, default_quadrature = "second_order", "trapezoid"

@@ -259,6 +259,8 @@ class Transport(PlantClass):
 
     name = "transport"
     coefficient = "beta"
+    #: (the viewer's font puts no combining hat over β)
+    labels = {"symbol": "β", "estimate": "β_hat", "lyapunov": "½ log(1 + ∫ eˣ ŵ² dx)"}
     schemes = RULES
     quadratures = RULES
     default_scheme, default_quadrature = "trapezoid", "trapezoid"

@@ -35,11 +35,6 @@ from .heatmap import SPACETIME_ASPECT, Heatmap, log_frame, log_spacetime, value_
 
 __all__ = ["PlantView", "TriangleView", "LineView", "plant_view", "triangle_mask", "triangle_images"]
 
-_SYMBOLS = {"lambda": "λ", "beta": "β"}
-#: the estimate's label (the viewer's font puts no combining hat over β)
-_ESTIMATES = {"lambda": "λ̂", "beta": "β_hat"}
-#: the first term of each class's Lyapunov functional V (the second is ||coefficient error||^2 / 2 gain)
-_LYAPUNOV = {"reaction_diffusion": "½ log(1 + ‖ŵ‖²)", "transport": "½ log(1 + ∫ eˣ ŵ² dx)"}
 
 
 @dataclass(frozen=True)
@@ -49,7 +44,7 @@ class PlantView:
     coefficient: str = "lambda"  # the entity name of the coefficient and its estimate
     symbol: str = "λ"  # its label
     estimate: str = "λ̂"  # its estimate's label
-    lyapunov: str = _LYAPUNOV["reaction_diffusion"]
+    lyapunov: str = "½ log(1 + ‖ŵ‖²)"  # the first term of its Lyapunov functional
     control = ""  # U's formula (the control law's integral)
     error_norm = ""  # where the kernel's relative L2 error is taken
 
@@ -173,7 +168,6 @@ def plant_view(pde: str = DEFAULT_PLANT) -> PlantView:
     dims = len(plant.kernel_shape(2))
     if dims not in _VIEWS:
         raise ValueError(f"no recording view for kernels of {dims} dimensions (plant class {plant.name})")
-    name = plant.coefficient
-    symbol = _SYMBOLS.get(name, name)
-    return _VIEWS[dims](coefficient=name, symbol=symbol, estimate=_ESTIMATES.get(name, f"{symbol}_hat"),
-                        lyapunov=_LYAPUNOV.get(plant.name, "½ log(1 + ‖ŵ‖²)"))
+    labels = plant.labels  # the class's own: its symbol, its estimate's, its functional's first term
+    return _VIEWS[dims](coefficient=plant.coefficient, symbol=labels["symbol"], estimate=labels["estimate"],
+                        lyapunov=labels["lyapunov"])
