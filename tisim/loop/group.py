@@ -15,6 +15,7 @@ from ..core.resources import require_memory
 from ..core.spread import spread_factor
 from .passes import BEHAVIOURS
 from .step import (
+    INT_FIELDS,
     ChunkArrays,
     EnvArrays,
     GroupLayout,
@@ -27,7 +28,9 @@ from .step import (
     step_params,
 )
 
-__all__ = ["ChunkKernel", "group_lanes", "lane_field", "field_memory_per_plant"]
+__all__ = ["ChunkKernel", "group_lanes", "group_count", "lane_field", "field_memory_per_plant"]
+
+_GROUPS = INT_FIELDS.index("groups")
 
 #: Smallest lane field, in nodes (the test suite's sizes all fit: one compile per precision).
 _MIN_CAPACITY = 1 << 13
@@ -41,11 +44,17 @@ def group_lanes(precision: str, arch: str, batch: int) -> int:
     return 8 if precision == "f64" else 16
 
 
-def field_memory_per_plant(nx: int, components: int, *, stored_cells: int = 0, itemsize: int = 8) -> int:
-    """Bytes of lane fields one plant takes (before rounding up to whole groups and field sizes):
-    the step's ``components`` node vectors and, where the kernel is stored, its cells (each of the
-    ``stored_cells`` counted once per stored array)."""
-    return (components * nx + stored_cells) * itemsize
+def group_count(batch: int, lanes: int) -> int:
+    """The lane groups that hold ``batch`` plants at ``lanes`` plants a group (the last one partly
+    empty): computed here once per launch and passed to the chunk kernel (step parameter ``groups``)."""
+    return -(-batch // lanes)
+
+
+def field_memory_per_plant(nx: int, components: int, *, itemsize: int = 8) -> int:
+    """Bytes of the node lane field one plant takes (before rounding up to whole groups and field
+    sizes): the step's ``components`` node vectors.  The kernel lane field's share is counted with
+    the stored kernels (:func:`tisim.loop.sources.stored_memory_per_plant`, the one formula)."""
+    return components * nx * itemsize
 
 
 _FIELDS: dict = {}  # (generation, kind, precision, lanes, gpu, components) -> (field, capacity, tree)
@@ -106,7 +115,7 @@ def _make_kernel(parts: Parts, stores: int, outputs: bool) -> Variants:
             # (spread on the CPU: tisim.core.spread); one group runs serialised.
             params = read_params(kind, floats, ints)
             batch = arrays.state.u.shape[0]
-            groups = (batch + parts.layout.lanes - 1) // parts.layout.lanes
+            groups = params.groups  # the host's group_count(batch, lanes)
             if ti.static(serial):
                 ti.loop_config(serialize=True)
                 for g in range(groups):
@@ -190,7 +199,8 @@ class ChunkKernel:
         runtime = backend.ensure_initialized()
         gpu = runtime.arch == "cuda" if self.layout is None else self.layout == "gpu"
         width = self.lanes or group_lanes(runtime.precision, "cuda" if gpu else "cpu", batch)
-        groups = -(-batch // width)
+        groups = group_count(batch, width)
+        arrays[7][_GROUPS] = groups  # the step parameters' ints (the order above): the kernel reads it there
         n = arrays[0].shape[1]
         field, capacity = lane_field("nodes", runtime.precision, width, groups * n, self.components, gpu)
         stored, kernel_capacity = None, 0

@@ -44,10 +44,12 @@ _COL = {name: SCALARS.index(name) for name in SCALARS}
 #: The step's scalars, by name: the real ones, then the integer ones (the host's
 #: :class:`tisim.loop.state.StepParameters` packs them in this order, :func:`read_params` reads them).
 #: ``estimate_bound``: the projection bound; ``adapt`` / ``control``: the update law and the control
-#: law run; ``logging = 0``: nothing is logged (persistent stepping); ``inputs = 1``: inputs[b] is added to U.
+#: law run; ``logging = 0``: nothing is logged (persistent stepping); ``inputs = 1``: inputs[b] is added to U;
+#: ``groups``: the lane groups of the batch, set by the host at each launch
+#: (:func:`tisim.loop.group.group_count`, the one place it is computed).
 FLOAT_FIELDS = ("dt", "gain", "estimate_bound", "divergence_bound")
 INT_FIELDS = ("n0", "n1", "log_every", "update_every", "final", "adapt", "control", "field_plants", "logging",
-              "inputs")
+              "inputs", "groups")
 PARAMETER_FIELDS = FLOAT_FIELDS + INT_FIELDS
 
 #: Without a kernel, chunks shorter than this run on the state itself, not in the lanes (measured at
@@ -134,7 +136,7 @@ def read_params(kind: ti.template(), floats: ti.template(), ints: ti.template())
     with named fields."""
     return kind(dt=floats[0], gain=floats[1], estimate_bound=floats[2], divergence_bound=floats[3], n0=ints[0],
                 n1=ints[1], log_every=ints[2], update_every=ints[3], final=ints[4], adapt=ints[5], control=ints[6],
-                field_plants=ints[7], logging=ints[8], inputs=ints[9])
+                field_plants=ints[7], logging=ints[8], inputs=ints[9], groups=ints[10])
 
 
 @ti.func
