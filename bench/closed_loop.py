@@ -64,8 +64,8 @@ def _sources(nx: int, batch: int) -> dict:
     phi = np.repeat(np.tril(np.outer(x, np.cos(0.5 * np.pi * x)))[None], batch, axis=0)
     return {"fd": {}, "perturbed": {"perturbation": Perturbation(eps=np.full(batch, 0.1),
                                                                  relative=np.arange(batch) % 2 == 0, fields=phi)},
-            "open": {"backend": "open"}, "frozen": {"backend": "frozen"},
-            "supplied": {"backend": "neural", "kernel_function": tisim.solve_kernel, "update_every": 10}}
+            "open": {"source": "open"}, "frozen": {"source": "frozen"},
+            "supplied": {"source": "neural", "kernel_function": tisim.solve_kernel, "update_every": 10}}
 
 
 def _transport_loops(nx: int, batch: int) -> dict:
@@ -75,7 +75,7 @@ def _transport_loops(nx: int, batch: int) -> dict:
     beta = 5.0 * np.cos(np.linspace(2.7, 3.2, batch)[:, None] * np.arccos(np.linspace(0, 1, nx)))
     common = dict(plant="transport", lambda_hat0=1.0, u0=1.0, gain=2.5, lambda_bar=2.5, log_every=100,
                   field_plants=min(batch, 8))
-    return {f"transport {backend}": ClosedLoop(tisim.Grid(nx, dt=5e-4, pde="transport"), beta, backend=backend,
+    return {f"transport {backend}": ClosedLoop(tisim.Grid(nx, dt=5e-4, pde="transport"), beta, source=backend,
                                                **common) for backend in ("fd", "exact", "open")}
 
 

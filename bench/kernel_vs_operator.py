@@ -40,7 +40,7 @@ def main() -> None:
                  for r in rows])
     whole = {}
     if args.model:
-        neural_kernel = {"backend": "neural", "model": args.model}
+        neural_kernel = {"source": "neural", "model": args.model}
         for kernel in ({}, neural_kernel):  # compile both loops first: time the runs, not the JIT
             tisim.simulate("seed", kernel=kernel, grid={"t_end": 0.001})
         fd = tisim.simulate("seed")

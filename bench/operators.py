@@ -30,7 +30,7 @@ ABLATION = [
 
 
 def g9_path(model: str) -> dict:
-    run = tisim.simulate("seed-T1", kernel={"backend": "neural", "model": model, "reference": True},
+    run = tisim.simulate("seed-T1", kernel={"source": "neural", "model": model, "reference": True},
                          output={"field_plants": 1})
     errors = run.logs.kernel_error[:, 0]
     return {"kernel_rel_l2_mean": float(errors[errors == errors].mean()), "kernel_rel_l2_max": float(errors.max()),

@@ -72,11 +72,11 @@ def test_matches_numpy_loop_for_every_row_rotation(nx):
 
 
 def test_open_loop_grows_and_exact_kernel_gives_target_decay():
-    open_run = tisim.simulate("seed", kernel={"backend": "open"}, grid={"t_end": 0.1})
+    open_run = tisim.simulate("seed", kernel={"source": "open"}, grid={"t_end": 0.1})
     u_l2 = open_run.logs.series("u_l2")[:, 0]
     assert u_l2[-1] > 3 * u_l2[0]
     assert np.all(np.diff(u_l2[len(u_l2) // 2 :]) > 0)  # unstable: growing once the transient is over
-    exact = tisim.simulate("seed", kernel={"backend": "exact", "scheme": "second_order", "quadrature": "trapezoid"},
+    exact = tisim.simulate("seed", kernel={"source": "exact", "scheme": "second_order", "quadrature": "trapezoid"},
                            grid={"t_end": 0.3}, output={"log_every": 500})
     w = exact.logs.series("w_hat_l2")[:, 0]
     t = exact.logs.time
@@ -88,7 +88,7 @@ def test_open_loop_grows_and_exact_kernel_gives_target_decay():
 def test_trapezoid_control_law_solves_for_the_boundary_value():
     nx = 31
     lam = tisim.families.chebyshev(nx, 9.0)
-    loop = ClosedLoop(tisim.Grid(nx, dt=2e-4), lam, backend="exact", scheme="second_order", quadrature="trapezoid")
+    loop = ClosedLoop(tisim.Grid(nx, dt=2e-4), lam, source="exact", scheme="second_order", quadrature="trapezoid")
     logs = loop.run(37)
     u = logs.final_u[0]
     k_row = tisim.solve_kernel(lam, "second_order")[-1]
@@ -124,11 +124,11 @@ def test_diverging_plant_is_stopped_without_disturbing_the_others():
     nx = 101
     good = tisim.families.chebyshev(nx, 9.0)
     lam = np.stack([good, np.full(nx, 3000.0), good])
-    loop = ClosedLoop(tisim.Grid(nx, dt=1e-5), lam, backend="open", divergence_bound=1e6)
+    loop = ClosedLoop(tisim.Grid(nx, dt=1e-5), lam, source="open", divergence_bound=1e6)
     logs = loop.run(3000)
     assert logs.diverged.tolist() == [False, True, False]
     assert 0 < logs.diverged_time[1] < 0.03
-    alone = ClosedLoop(tisim.Grid(nx, dt=1e-5), good, backend="open", divergence_bound=1e6).run(3000)
+    alone = ClosedLoop(tisim.Grid(nx, dt=1e-5), good, source="open", divergence_bound=1e6).run(3000)
     np.testing.assert_array_equal(logs.final_u[0], alone.final_u[0])
     assert np.isnan(logs.series("u_l2")[-1, 1]) and np.isfinite(logs.series("u_l2")[-1, 0])
 
@@ -142,14 +142,14 @@ def test_neural_plug_in_point_equals_fd():
         calls.append(lambda_hat.shape)
         return tisim.solve_kernel(lambda_hat)
 
-    neural = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="neural", kernel_function=kernel_function,
+    neural = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, source="neural", kernel_function=kernel_function,
                         update_every=5).run(200)
-    fd = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="fd", update_every=5).run(200)
+    fd = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, source="fd", update_every=5).run(200)
     assert len(calls) == 41 and calls[0] == (2, nx)  # steps 0, 5, ..., 195, and 200 for the final log entry
     # a supplied kernel equal to the sweep's is read by the sweep's own row pass: the fd loop's bits
     for name in ("final_u", "final_lambda_hat", "scalars", "u", "lambda_hat"):
         np.testing.assert_array_equal(getattr(neural, name), getattr(fd, name), err_msg=name)
-    every_step = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="neural", kernel_function=tisim.solve_kernel).run(200)
+    every_step = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, source="neural", kernel_function=tisim.solve_kernel).run(200)
     swept = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam).run(200)  # swept on the fly, nothing stored
     np.testing.assert_array_equal(every_step.final_u, swept.final_u)
     np.testing.assert_array_equal(every_step.scalars, swept.scalars)
@@ -158,7 +158,7 @@ def test_neural_plug_in_point_equals_fd():
         return np.zeros((2, nx, nx - 1))
 
     with pytest.raises(ValueError, match="kernel_function returned shape"):
-        ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="neural", kernel_function=broken).run(3)
+        ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, source="neural", kernel_function=broken).run(3)
 
 
 def test_reference_kernels_measure_the_backend_error():
@@ -166,10 +166,10 @@ def test_reference_kernels_measure_the_backend_error():
     uniform 1% error reads 1%; a shifted estimate's error is what an independent numpy sweep and
     norm give from the logged lambda_hat; frozen's grows from 0 as lambda_hat moves away."""
     lam = tisim.families.chebyshev(41, 9.0)
-    scaled = ClosedLoop(tisim.Grid(41, dt=1e-4), lam, backend="neural", log_every=10,
+    scaled = ClosedLoop(tisim.Grid(41, dt=1e-4), lam, source="neural", log_every=10,
                         kernel_function=lambda a: 1.01 * tisim.solve_kernel(a)).run(50, reference_kernels=True)
     np.testing.assert_allclose(scaled.kernel_error, 0.01, rtol=1e-9)
-    shifted = ClosedLoop(tisim.Grid(41, dt=1e-4), lam, backend="neural", log_every=10, scheme="seed",
+    shifted = ClosedLoop(tisim.Grid(41, dt=1e-4), lam, source="neural", log_every=10, scheme="seed",
                          kernel_function=lambda a: tisim.solve_kernel(a + 2.0, "seed")).run(50, reference_kernels=True)
     for entry, lambda_hat in enumerate(shifted.lambda_hat[:, 0]):
         k, k_ref = reference.kernel_numpy(lambda_hat + 2.0, "seed"), reference.kernel_numpy(lambda_hat, "seed")
@@ -178,9 +178,9 @@ def test_reference_kernels_measure_the_backend_error():
         assert shifted.kernel_error[entry, 0] == pytest.approx(expected, rel=1e-9)
     fd = tisim.simulate("seed", grid={"t_end": 0.01}, kernel={"reference": True})
     assert fd.summary["kernel_rel_l2_max"] == 0.0  # computed: the sweep against itself
-    frozen = tisim.simulate("seed", grid={"t_end": 0.01}, kernel={"backend": "frozen", "reference": True})
+    frozen = tisim.simulate("seed", grid={"t_end": 0.01}, kernel={"source": "frozen", "reference": True})
     assert frozen.logs.kernel_error[0, 0] == 0.0 and frozen.summary["kernel_rel_l2_max"] == 0.0  # never adapts
-    exact = tisim.simulate("seed", grid={"t_end": 0.01}, kernel={"backend": "exact", "reference": True})
+    exact = tisim.simulate("seed", grid={"t_end": 0.01}, kernel={"source": "exact", "reference": True})
     assert exact.summary["kernel_rel_l2_max"] == 0.0  # lambda_hat = lambda: the FD kernel of the estimate
 
 
@@ -188,7 +188,7 @@ def test_reference_kernels_measure_the_backend_error():
     ("overrides", "message"),
     [
         ({"grid": {"nx": 101, "dx": 0.1}}, "grid.dx"),
-        ({"kernel": {"backend": "spectral"}}, "kernel.backend"),
+        ({"kernel": {"source": "spectral"}}, "kernel.source"),
         ({"grid": {"dt": 1e-4}}, "largest stable dt is 5e-05"),
         ({"adaptation": {"gain": -1.0}}, "adaptation.gain"),
         ({"grid": {"nx": 2}}, "grid.nx"),
@@ -196,7 +196,7 @@ def test_reference_kernels_measure_the_backend_error():
         ({"plant": {"lambda": {"family": "chebyshev", "h": 2}}}, "plant.lambda.h"),
         ({"stuff": {"a": 1}}, "stuff"),
         ({"grid": {"t_end": 0.123456789}}, "whole number"),
-        ({"kernel": {"backend": "neural"}}, "kernel.model"),
+        ({"kernel": {"source": "neural"}}, "kernel.model"),
     ],
 )
 def test_bad_scenarios_are_refused_naming_the_key(overrides, message):
@@ -211,13 +211,13 @@ def test_toml_file_and_cli(tmp_path):
         'plants = 5\ng_range = [8.5, 9.5]\nseed = 7\n[output]\nlog_every = 50\n'
     )
     out = tmp_path / "run"
-    result = CliRunner().invoke(main, ["simulate", str(scenario), "--out", str(out), "--set", "kernel.backend=frozen"])
+    result = CliRunner().invoke(main, ["simulate", str(scenario), "--out", str(out), "--set", "kernel.source=frozen"])
     assert result.exit_code == 0, result.output
     summary = json.loads((out / "summary.json").read_text())
     for key in ("plants", "steps", "wall_s", "plant_steps_per_s", "final_u_l2", "final_u_max",
                 "final_lambda_err_l2", "diverged", "config"):
         assert key in summary
-    assert summary["plants"] == 5 and summary["steps"] == 500 and summary["config"]["kernel"]["backend"] == "frozen"
+    assert summary["plants"] == 5 and summary["steps"] == 500 and summary["config"]["kernel"]["source"] == "frozen"
     g = summary["parameters"]["g"]
     assert np.allclose(g, [tisim.families.uniform(np.random.default_rng([7, b]), 8.5, 9.5, 1)[0] for b in range(5)])
     data = np.load(out / "trajectory.npz")
@@ -233,13 +233,13 @@ def test_loop_refusals():
     with pytest.raises(ValueError, match="gain"):
         ClosedLoop(grid, lam, gain=0.0)
     with pytest.raises(ValueError, match="backend"):
-        ClosedLoop(grid, lam, backend="magic")
+        ClosedLoop(grid, lam, source="magic")
     with pytest.raises(ValueError, match="lambda_bar"):
         ClosedLoop(grid, lam, lambda_bar=10.0, lambda_hat0=25.0)
     with pytest.raises(ValueError, match="finite"):
         ClosedLoop(grid, np.full(11, np.nan))
     with pytest.raises(ValueError, match="kernel_function"):
-        ClosedLoop(grid, lam, backend="neural")
+        ClosedLoop(grid, lam, source="neural")
 
 
 def test_example_scenarios_resolve():
@@ -266,11 +266,11 @@ def test_example_scenarios_resolve():
 def test_neural_backend_survives_a_diverging_plant():
     nx = 21
     lam = np.stack([tisim.families.chebyshev(nx, 9.0), np.full(nx, 3000.0)])
-    loop = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="neural", divergence_bound=1e6,
+    loop = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, source="neural", divergence_bound=1e6,
                       kernel_function=lambda a: tisim.solve_kernel(a))
     logs = loop.run(400)
     assert logs.diverged.tolist() == [False, True]
-    alone = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam[0], backend="neural",
+    alone = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam[0], source="neural",
                        kernel_function=lambda a: tisim.solve_kernel(a)).run(400)
     np.testing.assert_array_equal(logs.final_u[0], alone.final_u[0])
 
@@ -281,7 +281,7 @@ def test_f32_loop_close_to_f64(reinit):
     for precision in ("f64", "f32"):
         reinit(arch="cpu", precision=precision)
         for backend in ("fd", "frozen"):
-            run = tisim.simulate("seed", kernel={"backend": backend}, grid={"t_end": 0.02})
+            run = tisim.simulate("seed", kernel={"source": backend}, grid={"t_end": 0.02})
             runs[precision, backend] = run.logs
     for backend in ("fd", "frozen"):
         single, double = runs["f32", backend], runs["f64", backend]
@@ -299,7 +299,7 @@ def test_stored_kernel_backends_match_the_numpy_loop(backend):
     lam = tisim.families.chebyshev(nx, np.array([8.6, 9.4]))
     u0 = 20.0 * np.sin(np.linspace(0, 1, nx) * 2.0) + 5.0
     for scheme, quadrature in (("seed", "seed"), ("second_order", "trapezoid")):
-        logs = ClosedLoop(tisim.Grid(nx, dt=dt), lam, lambda_hat0=25.0, u0=u0, gain=50.0, backend=backend,
+        logs = ClosedLoop(tisim.Grid(nx, dt=dt), lam, lambda_hat0=25.0, u0=u0, gain=50.0, source=backend,
                           scheme=scheme, quadrature=quadrature, log_every=100).run(steps)
         for b in range(2):
             source = np.full(nx, 25.0) if backend == "frozen" else lam[b]
@@ -321,8 +321,8 @@ def test_a_callable_kernel_failing_for_one_plant_stops_that_plant_alone():
 
     grid = tisim.Grid(nx, dt=1e-4)
     with pytest.warns(RuntimeWarning, match=r"plant\(s\) \[1\]"):
-        failing = ClosedLoop(grid, lam, backend="neural", kernel_function=kernels, update_every=5).run(200)
-    healthy = ClosedLoop(grid, lam, backend="neural", kernel_function=tisim.solve_kernel, update_every=5).run(200)
+        failing = ClosedLoop(grid, lam, source="neural", kernel_function=kernels, update_every=5).run(200)
+    healthy = ClosedLoop(grid, lam, source="neural", kernel_function=tisim.solve_kernel, update_every=5).run(200)
     assert failing.kernel_failed.tolist() == [False, True, False]
     assert failing.diverged.tolist() == [False, False, False]
     assert failing.kernel_failed_time[1] == 0.0
@@ -353,7 +353,7 @@ def test_a_loop_runs_twice_from_its_initial_state():
     """run() starts from u0 and lambda_hat0 each time (it does not write into the loop's arrays)."""
     lam = tisim.families.chebyshev(21, np.array([8.7, 9.3]))
     for backend in ("fd", "exact"):
-        loop = ClosedLoop(tisim.Grid(21, dt=1e-4), lam, backend=backend)
+        loop = ClosedLoop(tisim.Grid(21, dt=1e-4), lam, source=backend)
         before = loop.lambda_hat0.copy()
         first, second = loop.run(60), loop.run(60)
         np.testing.assert_array_equal(first.final_u, second.final_u)
@@ -376,7 +376,7 @@ def test_perturbation_is_the_kernel_it_says():
             sup = np.abs(k).max(axis=(1, 2), keepdims=True)
             return k + eps * sup * phi
 
-        ref = ClosedLoop(grid, lam, backend="neural", kernel_function=kernels, log_every=50).run(300)
+        ref = ClosedLoop(grid, lam, source="neural", kernel_function=kernels, log_every=50).run(300)
         np.testing.assert_allclose(logs.final_u, ref.final_u, rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(logs.final_lambda_hat, ref.final_lambda_hat, rtol=1e-10)
 
@@ -394,7 +394,7 @@ def test_a_large_uniform_kernel_error_destabilises():
     with pytest.raises(ValueError, match="fields"):
         ClosedLoop(grid, lam, perturbation=Perturbation(eps=np.zeros(3), relative=np.zeros(3, bool)))
     with pytest.raises(ValueError, match="fd backend"):
-        ClosedLoop(grid, lam, backend="exact", perturbation=perturbation)
+        ClosedLoop(grid, lam, source="exact", perturbation=perturbation)
 
 
 def test_out_of_range_flag_fires_outside_the_training_range_only():
@@ -405,13 +405,13 @@ def test_out_of_range_flag_fires_outside_the_training_range_only():
     free = ClosedLoop(grid, lam, log_every=1, field_plants=2).run(400)  # the fd path of lambda_hat, every step
     path = free.lambda_hat[:, 0]
     low, high = path.min(axis=0) - 1e-9, path.max(axis=0) + 1e-9  # plant 0's whole path is inside
-    inside = ClosedLoop(grid, lam, backend="neural", kernel_function=tisim.solve_kernel, log_every=10,
+    inside = ClosedLoop(grid, lam, source="neural", kernel_function=tisim.solve_kernel, log_every=10,
                         lambda_hat_range=(low, high)).run(400)
     assert inside.out_of_range.tolist() == [False, False]
     narrow_high = high.copy()
     narrow_high[5] = path[200, 5] - 1e-9  # the path crosses it by step 200
     crossing = int(np.argmax(path[:, 5] > narrow_high[5]))
-    flagged = ClosedLoop(grid, lam, backend="neural", kernel_function=tisim.solve_kernel, log_every=10,
+    flagged = ClosedLoop(grid, lam, source="neural", kernel_function=tisim.solve_kernel, log_every=10,
                          lambda_hat_range=(low, narrow_high)).run(400)
     assert flagged.out_of_range.tolist() == [True, True]
     assert flagged.out_of_range_time[0] == pytest.approx(crossing * grid.dt)  # refreshed every step
@@ -427,7 +427,7 @@ def test_out_of_range_is_in_the_recording(tmp_path):
     nx = 21
     lam = tisim.families.chebyshev(nx, np.array([9.0]))
     grid = tisim.Grid(nx, dt=1e-4)
-    loop = ClosedLoop(grid, lam, backend="neural", kernel_function=tisim.solve_kernel, log_every=10,
+    loop = ClosedLoop(grid, lam, source="neural", kernel_function=tisim.solve_kernel, log_every=10,
                       lambda_hat_range=(np.full(nx, 0.0), np.full(nx, 25.5)))
     logs = loop.run(200)
     assert logs.out_of_range[0]

@@ -138,7 +138,7 @@ def test_a_diverging_plant_is_terminated_alone():
 def test_zero_action_is_the_controller_alone(controller, backend, frame_skip):
     """frame_skip 1 without a controller: the plant-by-plant path on the state itself; 20: the lanes."""
     scenario = {"grid": {"nx": 21, "dt": 1e-4, "t_end": 0.02}, "plant": {"g_range": [8.5, 9.5], "seed": 5}}
-    result = tisim.simulate(scenario, plants=3, kernel={"backend": backend})
+    result = tisim.simulate(scenario, plants=3, kernel={"source": backend})
     env = ReactionDiffusionVectorEnv(3, scenario=scenario, frame_skip=frame_skip, controller=controller)
     episode = 200 // frame_skip
     obs, _, _, truncated = rollout(env, episode, seed=5)

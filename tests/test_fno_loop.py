@@ -62,7 +62,7 @@ def _by_hand(model_dir):
 
 def test_simulate_api_runs_the_fno_and_logs_its_error(fno_model):
     assert json.loads((fno_model / "model.json").read_text())["kind"] == "fno"
-    kernel = {"backend": "neural", "model": str(fno_model), "reference": True}
+    kernel = {"source": "neural", "model": str(fno_model), "reference": True}
     run = tisim.simulate(SCENARIO, kernel=kernel, output={"log_every": 20})
     by_hand, scheme = _by_hand(fno_model), tisim.loop.scenario.resolve(SCENARIO)["kernel"]["scheme"]
     for entry in (0, len(run.logs.time) // 2, -1):  # the logged error is this FNO's against FD
@@ -105,7 +105,7 @@ def test_sweep_with_the_fno_api_and_cli(fno_model, tmp_path):
     report = run_sweep(fno_model, tmp_path / "sweep", plants=4, t_end=0.005, neural_update_every=5, log=lambda m: None)
     assert report["nx"] == 21
     neural = report["results"]["chebyshev/neural"]
-    kernel = {"backend": "neural", "scheme": "seed", "quadrature": "seed", "reference": True,
+    kernel = {"source": "neural", "scheme": "seed", "quadrature": "seed", "reference": True,
               "model": str(fno_model), "update_every": 5}
     run = tisim.simulate("seed", grid={"t_end": 0.005, "nx": 21}, kernel=kernel,
                          output={"log_every": 1000, "field_plants": 2}, **sweep_families(4)["chebyshev"])
@@ -160,7 +160,7 @@ def test_the_range_flag_has_a_tolerance_of_the_models_input_std(fno_model):
         loaded.info = {**loaded.info, "lambda_hat_range": {"min": path.min(axis=0).tolist(),
                                                            "max": np.maximum(path.max(axis=0) - below_max,
                                                                               path.min(axis=0)).tolist()}}
-        return bool(ClosedLoop(grid, lam, backend="neural", kernel_function=tisim.solve_kernel, log_every=10,
+        return bool(ClosedLoop(grid, lam, source="neural", kernel_function=tisim.solve_kernel, log_every=10,
                                lambda_hat_range=loaded.flagged_range()).run(200).out_of_range[0])
 
     assert not flagged(1e-4)

@@ -155,7 +155,7 @@ def test_bad_recipes_refused():
     with pytest.raises(ScenarioError, match="samples_per_plant"):
         resolve_recipe({**TINY, "dataset": {"samples_per_plant": 10**6}})
     with pytest.raises(ScenarioError, match="backend"):
-        resolve_recipe({"kernel": {"backend": "frozen"}})
+        resolve_recipe({"kernel": {"source": "frozen"}})
 
 
 def test_resume_after_kill_gives_the_same_bytes(tmp_path):

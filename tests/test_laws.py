@@ -23,7 +23,7 @@ def _kernel_of(backend, run, lambda_hat):
 def test_the_logged_lyapunov_functional_is_recomputed_from_the_logged_fields(backend):
     """V = 1/2 log(1 + ||w_hat||^2) + ||lambda - lambda_hat||^2 / (2 gain), w_hat the transform of the logged u
     by the kernel the source used (u itself without one), the norms dx sum over the nodes."""
-    run = tisim.simulate("seed", plants=3, grid={"t_end": 0.02}, kernel={"backend": backend},
+    run = tisim.simulate("seed", plants=3, grid={"t_end": 0.02}, kernel={"source": backend},
                          output={"log_every": 100, "field_plants": 3})
     logs, config = run.logs, run.config
     gain, quadrature = config["adaptation"]["gain"], config["kernel"]["quadrature"]
@@ -55,7 +55,7 @@ def test_a_plant_reset_mid_period_runs_on_its_own_kernel_at_once(backend, every,
         (np.stack([3 + 0 * x, -1 + 0 * x]), 5 * np.cos(3 * np.arccos(x)))
     solve = (lambda a: tisim.solve_kernel(a)) if pde == "reaction_diffusion" else \
         (lambda a: tisim.solve_transport_kernel(a))
-    options = dict(plant=pde, backend=backend, update_every=every, lambda_hat0=2.0, u0=1.0, gain=5.0,
+    options = dict(plant=pde, source=backend, update_every=every, lambda_hat0=2.0, u0=1.0, gain=5.0,
                    kernel_function=solve if backend == "neural" else None)
     both = tisim.ClosedLoop(grid, old, **options).start()
     both.advance(5)
@@ -82,7 +82,7 @@ def test_the_range_flag_is_raised_at_the_first_refresh_past_either_edge(edge):
     lam = np.stack([np.full(nx, 60.0), np.full(nx, -10.0), np.full(nx, 25.0)])
     low = {"low": 24.0, "both": 24.0}.get(edge, -1e6)
     high = {"high": 26.0, "both": 26.0}.get(edge, 1e6)
-    loop = tisim.ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="neural", kernel_function=tisim.solve_kernel,
+    loop = tisim.ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, source="neural", kernel_function=tisim.solve_kernel,
                             update_every=every, log_every=every, lambda_hat_range=(np.full(nx, low), np.full(nx, high)),
                             lambda_hat0=25.0, u0=20.0, gain=50.0)
     logs = loop.run(2000)

@@ -72,7 +72,7 @@ def test_sweep_counts_kernel_failed_plants():
         return k
 
     with pytest.warns(RuntimeWarning, match="kernel_failed"):
-        logs = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="neural", kernel_function=kernels).run(100)
+        logs = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, source="neural", kernel_function=kernels).run(100)
     final = [None if failed else 1e-3 for failed in logs.kernel_failed]
     figures = sweep._figures(np.arange(3), final, logs.diverged, logs.series("u_l2")[0], None, logs.kernel_failed)
     entry = sweep._sweep_entry(figures, 1.0, 100)

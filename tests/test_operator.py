@@ -125,7 +125,7 @@ def test_wrong_grid_and_damaged_files_refused(tiny_model, tmp_path):
 def test_neural_backend_runs_in_the_loop(tiny_model):
     root, _ = tiny_model
     run = tisim.simulate({**{k: v for k, v in TINY.items() if k != "dataset"}},
-                         kernel={"backend": "neural", "model": str(root / "model"), "reference": True},
+                         kernel={"source": "neural", "model": str(root / "model"), "reference": True},
                          plant={"plants": 2}, output={"log_every": 50})
     assert run.summary["plants"] == 2 and not any(run.summary["diverged"])
     # the logged kernel error is the model's error against FD at the logged estimates, recomputed here
@@ -136,13 +136,13 @@ def test_neural_backend_runs_in_the_loop(tiny_model):
         np.testing.assert_allclose(run.logs.kernel_error[entry], expected, rtol=1e-5)
     assert run.summary["kernel_rel_l2_mean"] == pytest.approx(float(np.nanmean(run.logs.kernel_error)))
     with pytest.raises(OperatorError, match="nx = 21"):
-        tisim.simulate("seed", kernel={"backend": "neural", "model": str(root / "model")}, grid={"t_end": 0.001})
+        tisim.simulate("seed", kernel={"source": "neural", "model": str(root / "model")}, grid={"t_end": 0.001})
     # the in-place path (into the loop's own buffer) runs the same loop as the plain callable
     function = load_operator(root / "model").kernel_function()
     scenario = {k: v for k, v in TINY.items() if k != "dataset"}
-    plain = tisim.simulate(scenario, kernel={"backend": "neural"}, plant={"plants": 2},
+    plain = tisim.simulate(scenario, kernel={"source": "neural"}, plant={"plants": 2},
                            kernel_function=lambda a: function(a))
-    fast = tisim.simulate(scenario, kernel={"backend": "neural"}, plant={"plants": 2}, kernel_function=function)
+    fast = tisim.simulate(scenario, kernel={"source": "neural"}, plant={"plants": 2}, kernel_function=function)
     np.testing.assert_array_equal(plain.logs.final_u, fast.logs.final_u)
     np.testing.assert_array_equal(plain.logs.scalars, fast.logs.scalars)
 
@@ -176,7 +176,7 @@ def test_sweep_experiment_with_the_tiny_model(tiny_model, tmp_path):
     assert set(report["results"]) == {f"{f}/{b}" for f in ("chebyshev", "random_smooth") for b in ("fd", "neural", "frozen")}
     # each entry's figures, recomputed from a run of the same plants outside the sweep
     overrides = sweep_families(6)["chebyshev"]
-    kernel = {"backend": "neural", "scheme": "seed", "quadrature": "seed", "reference": True,
+    kernel = {"source": "neural", "scheme": "seed", "quadrature": "seed", "reference": True,
               "model": str(root / "model"), "update_every": 5}
     run = tisim.simulate("seed", grid={"t_end": 0.005, "nx": 21}, kernel=kernel,
                          output={"log_every": 1000, "field_plants": 3}, **overrides)

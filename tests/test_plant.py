@@ -104,11 +104,20 @@ def test_a_finite_state_is_returned_as_before():
     assert np.isfinite(stepper.advance(u, 100)).all()
 
 
-@pytest.mark.parametrize("steps", [-1, 2.0, True, np.float64(3), "5", None])
-def test_step_counts_that_are_not_counts_are_refused(steps):
+@pytest.mark.parametrize("steps, message", [(-1, "steps must be >= 0"), (2.5, "steps must be an integer"),
+                                            (True, "steps must be an integer"), ("5", "steps must be an integer"),
+                                            (None, "steps must be an integer"), (np.inf, "finite integer")])
+def test_step_counts_that_are_not_counts_are_refused(steps, message):
     stepper = tisim.PlantStepper(tisim.Grid(11, dt=1e-3), np.zeros(11))
-    with pytest.raises(ValueError, match="steps must be a non-negative integer"):
+    with pytest.raises(ValueError, match=message):
         stepper.advance(stepper.initial_state(1.0), steps)
+
+
+def test_a_whole_float_step_count_is_taken_as_the_integer():
+    """One integer rule for every count (tisim.core.options.as_integer): 3.0 is 3, as in ClosedLoop.run."""
+    stepper = tisim.PlantStepper(tisim.Grid(11, dt=1e-3), np.zeros(11))
+    u0 = stepper.initial_state(1.0)
+    assert np.array_equal(stepper.advance(u0.copy(), np.float64(3)), stepper.advance(u0.copy(), 3))
 
 
 @pytest.mark.parametrize("boundary", ["held", "per step"])

@@ -37,10 +37,10 @@ def recordings(tmp_path_factory):
     out = tmp_path_factory.mktemp("rec")
     grid = {"t_end": 0.02}
     runs = {
-        "open": tisim.simulate("seed", kernel={"backend": "open"}, grid=grid),
+        "open": tisim.simulate("seed", kernel={"source": "open"}, grid=grid),
         "fd": tisim.simulate("seed", grid=grid),
         "neural": tisim.simulate("seed", plants=2, grid=grid, output={"field_plants": 2}, kernel_function=_scaled_fd,
-                                 kernel={"backend": "neural", "reference": True,
+                                 kernel={"source": "neural", "reference": True,
                                          "update_every": 10}),
     }
     facts = {name: record_simulation(run, out / f"{name}.rrd", plants=[0, 1] if name == "neural" else [0],

@@ -110,7 +110,7 @@ def test_environment_variables_are_checked_naming_the_variable(monkeypatch, vari
 @pytest.mark.parametrize("length", [10_000, 5_000_000])
 def test_a_value_too_long_to_echo_is_cut_and_its_length_said(tmp_path, length):
     model = "x" * length
-    result = CliRunner().invoke(main, ["simulate", "seed", "--set", "kernel.backend='neural'", "--set",
+    result = CliRunner().invoke(main, ["simulate", "seed", "--set", "kernel.source='neural'", "--set",
                                        f"kernel.model='{model}'", "--out", str(tmp_path / "o")])
     line = result.output.strip().splitlines()[-1]
     assert result.exit_code == 1 and line.startswith("Error: model directory xxx")

@@ -47,9 +47,9 @@ REFUSED = [
     ({"plant": {"lambda": {"family": "constant", "c": 5.0}, "g_range": [1.0, 2.0]}},
      "plant.g_range has no effect unless plant.lambda.family = 'chebyshev'"),
     ({"plant": {"c_range": [1.0, 2.0]}}, "plant.c_range has no effect unless plant.lambda.family = 'constant'"),
-    ({"kernel": {"backend": "fd", "model": "models/seed"}},
-     "kernel.model has no effect unless kernel.backend = 'neural'"),
-    ({"kernel": {"backend": "frozen", "update_every": 5}}, "kernel.update_every has no effect"),
+    ({"kernel": {"source": "fd", "model": "models/seed"}},
+     "kernel.model has no effect unless kernel.source = 'neural'"),
+    ({"kernel": {"source": "frozen", "update_every": 5}}, "kernel.update_every has no effect"),
 ]
 
 
@@ -70,7 +70,7 @@ ACCEPTED = [
     ({"adaptation": {"lambda_hat0": np.full(101, 20.0)}}, ("adaptation", "lambda_hat0"), [20.0] * 101),
     ({"plant": {"u0": np.float16(2.0)}}, ("plant", "u0"), 2.0),
     ({"kernel": {"update_every": INT32_MAX}}, ("kernel", "update_every"), INT32_MAX),
-    ({"kernel": {"backend": "frozen", "update_every": 1}}, ("kernel", "update_every"), 1),  # the default: unset
+    ({"kernel": {"source": "frozen", "update_every": 1}}, ("kernel", "update_every"), 1),  # the default: unset
 ]
 
 
@@ -192,21 +192,21 @@ def test_a_kernel_function_is_never_silently_ignored():
     def kernels(lambda_hat):
         return np.zeros(lambda_hat.shape + lambda_hat.shape[-1:])
 
-    with pytest.raises(InputError, match="kernel_function has no effect unless kernel.backend = 'neural'"):
+    with pytest.raises(InputError, match="kernel_function has no effect unless kernel.source = 'neural'"):
         tisim.simulate("seed", grid={"t_end": 0.001}, kernel_function=kernels)
     with pytest.raises(InputError, match="kernel_function has no effect"):
         ReactionDiffusionVectorEnv(2, scenario=ENV_SHORT, frame_skip=10, controller="adaptive_fd",
                                    kernel_function=kernels)
     # the function is the neural backend's kernel: no kernel.model needed, and one beside it is refused
-    run = tisim.simulate("seed", grid={"t_end": 0.001}, kernel={"backend": "neural"},
+    run = tisim.simulate("seed", grid={"t_end": 0.001}, kernel={"source": "neural"},
                          kernel_function=lambda lambda_hat: tisim.solve_kernel(lambda_hat, "seed"))
     np.testing.assert_array_equal(run.logs.final_u, tisim.simulate("seed", grid={"t_end": 0.001}).logs.final_u)
     for model in ("unused", "models/seed"):
         with pytest.raises(InputError, match=f"kernel.model \\('{model}'\\) has no effect beside kernel_function"):
-            tisim.simulate("seed", grid={"t_end": 0.001}, kernel={"backend": "neural", "model": model},
+            tisim.simulate("seed", grid={"t_end": 0.001}, kernel={"source": "neural", "model": model},
                            kernel_function=kernels)
     with pytest.raises(InputError, match="kernel_function returned dtype complex128"):
-        tisim.simulate("seed", grid={"t_end": 0.001}, kernel={"backend": "neural"},
+        tisim.simulate("seed", grid={"t_end": 0.001}, kernel={"source": "neural"},
                        kernel_function=lambda lambda_hat: tisim.solve_kernel(lambda_hat).astype(complex))
 
 

@@ -135,7 +135,7 @@ def test_sweep_results_of_another_model_are_not_reused(tmp_path, monkeypatch):
         pass
 
     def first_run(sections, executor):
-        raise Ran(sections["kernel"]["backend"])
+        raise Ran(sections["kernel"]["source"])
 
     monkeypatch.setattr("tisim.neural.operator.model_digest", lambda model: "b" * 64)  # retrained: another digest
     monkeypatch.setattr("tisim.neural.operator.load_operator",

@@ -60,9 +60,9 @@ def _sources(nx, batch):
     x = np.linspace(0, 1, nx)
     phi = np.repeat(np.tril(np.outer(x, np.cos(0.5 * np.pi * x)))[None], batch, axis=0)
     relative = np.arange(batch) % 2 == 0
-    return [("swept", {}), ("periodic", {"update_every": 3}), ("frozen", {"backend": "frozen"}),
-            ("exact", {"backend": "exact"}), ("open", {"backend": "open"}),
-            ("neural", {"backend": "neural", "kernel_function": tisim.solve_kernel, "update_every": 4}),
+    return [("swept", {}), ("periodic", {"update_every": 3}), ("frozen", {"source": "frozen"}),
+            ("exact", {"source": "exact"}), ("open", {"source": "open"}),
+            ("neural", {"source": "neural", "kernel_function": tisim.solve_kernel, "update_every": 4}),
             ("perturbed", {"perturbation": Perturbation(eps=np.linspace(-0.2, 0.3, batch), relative=relative,
                                                         fields=phi)})]
 
@@ -198,7 +198,7 @@ def test_an_open_loop_in_short_chunks_is_the_same_on_its_own_state():
     lam[4] = 3000.0
     states = []
     for chunk in (1, 3 * DIRECT_STEPS_BELOW):
-        state = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, backend="open", divergence_bound=1e6).start()
+        state = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, source="open", divergence_bound=1e6).start()
         state.inputs[:] = np.linspace(-2.0, 2.0, 11)
         for _ in range(72 // chunk):
             state.advance(chunk)

@@ -51,7 +51,7 @@ def test_the_transport_recipe_is_the_adaptive_papers_dataset():
     assert plant["pde"] == "transport" and plant["plants"] == 10 and plant["g_range"] == [2.7, 3.2]
     assert plant["lambda"] == {"family": "chebyshev", "g": 3.0, "amplitude": 5.0, "offset": 0.0}  # 5 cos(g arccos x)
     assert plant["u0"] == 1.0 and adaptation["lambda_hat0"] == 1.0 and adaptation["gain"] == 0.5
-    assert config["kernel"]["backend"] == "fd"
+    assert config["kernel"]["source"] == "fd"
     assert dataset["sample_every"] == 20 and dataset["samples_per_plant"] == 1000
     plan = estimate_dataset(config)
     assert plan["pairs"] == 10000 and plan["bytes_raw"] == 10000 * (8 * 3 * 101 + 16)  # kernels of N values

@@ -214,7 +214,7 @@ def test_sb3_checkers_and_adapter():
 
 @pytest.mark.parametrize("controller,backend", [("exact", "exact"), ("adaptive_fd", "fd")])
 def test_zero_action_is_the_controller_alone(controller, backend):
-    result = tisim.simulate("transport-gym", plants=2, grid={"t_end": 0.5}, kernel={"backend": backend})
+    result = tisim.simulate("transport-gym", plants=2, grid={"t_end": 0.5}, kernel={"source": backend})
     env = TransportVectorEnv(2, controller=controller, u0_range=None, scenario="transport-gym",
                              overrides={"grid": {"t_end": 0.5}})
     env.reset(seed=0)

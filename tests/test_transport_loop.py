@@ -35,8 +35,7 @@ def test_matches_the_independent_numpy_loop(rule, source):
     steps, dt = 400, 2e-3
     beta = chebyshev_beta(NX, [2.7, 3.0, 3.2])
     u0 = 1.0 + 0.5 * np.sin(3.0 * np.linspace(0.0, 1.0, NX))
-    backend = {"fd": "fd"}.get(source, source)
-    loop = transport_loop(beta, dt=dt, rule=rule, u0=u0, gain=2.0, lambda_bar=10.0, backend=backend, log_every=100)
+    loop = transport_loop(beta, dt=dt, rule=rule, u0=u0, gain=2.0, lambda_bar=10.0, source=source, log_every=100)
     logs = loop.run(steps, chunk_steps=70)
     ref = reference.transport_loop_numpy(beta, dt, steps, u0=u0, source=source, rule=rule, gain=2.0, beta_hat0=1.0,
                                          beta_bar=10.0, log_every=100)
@@ -71,9 +70,9 @@ def test_the_projection_engages_and_releases_at_both_bounds_as_the_reference_doe
 
 def test_a_plant_gives_the_same_bits_alone_in_any_batch_and_layout():
     beta = chebyshev_beta(NX, np.linspace(2.7, 3.2, 11))
-    together = transport_loop(beta, backend="fd", log_every=50).run(300)
+    together = transport_loop(beta, source="fd", log_every=50).run(300)
     for layout in ({}, {"layout": "gpu"}, {"lanes": 4}):
-        alone = transport_loop(beta[5:6], backend="fd", log_every=50).run(300, **layout)
+        alone = transport_loop(beta[5:6], source="fd", log_every=50).run(300, **layout)
         assert np.array_equal(alone.final_u[0], together.final_u[5])
         assert np.array_equal(alone.final_lambda_hat[0], together.final_lambda_hat[5])
         assert np.array_equal(alone.scalars[:, 0], together.scalars[:, 5])
@@ -83,7 +82,7 @@ def test_the_loops_kernel_is_the_solvers_bit_for_bit():
     """periodic fd (sweep into the stored kernel, read in between) equals fd every step at update_every = 1,
     and a stored (supplied) kernel equal to the solver's gives the fd loop's bits."""
     beta = chebyshev_beta(NX, [2.8, 3.1])
-    swept = transport_loop(beta, backend="fd").run(200)
+    swept = transport_loop(beta, source="fd").run(200)
     stored = transport_loop(beta, source=FdSweep(1, store=True)).run(200)
     assert np.array_equal(swept.final_u, stored.final_u)
     solver = lambda beta_hat: tisim.solve_transport_kernel(beta_hat, "trapezoid")  # noqa: E731
@@ -94,13 +93,13 @@ def test_the_loops_kernel_is_the_solvers_bit_for_bit():
 
 def test_perturbed_kernel_with_eps_zero_is_the_fd_loop_and_eps_moves_it():
     beta = chebyshev_beta(NX, [2.8, 3.1])
-    fd = transport_loop(beta, backend="fd").run(200)
+    fd = transport_loop(beta, source="fd").run(200)
     zero = transport_loop(beta, source=Perturbed(FdSweep(), eps=0.0)).run(200)
     assert np.array_equal(fd.final_u, zero.final_u)
     moved = transport_loop(beta, source=Perturbed(FdSweep(), eps=0.05)).run(200)
     assert not np.array_equal(fd.final_u, moved.final_u)
     loop = transport_loop(beta, source=Perturbed(FdSweep(), eps=0.05))
-    kernels = loop.backend_kernels(np.ones((2, NX)), np.arange(2))
+    kernels = loop.source_kernels(np.ones((2, NX)), np.arange(2))
     np.testing.assert_allclose(kernels, 1.05 * tisim.solve_transport_kernel(np.ones((2, NX)), "trapezoid"))
 
 
@@ -124,8 +123,8 @@ def test_gym_plant_with_the_exact_kernel_is_regulated_while_the_open_loop_grows(
     """PDEControlGym's TransportPDE1D settings (dx = 0.01, dt = 1e-4, beta = 5 cos(7.35 arccos x), u0 = 5)."""
     beta = chebyshev_beta(101, 7.35)
     kwargs = dict(dt=1e-4, rule="first_order", u0=5.0, log_every=10000)
-    exact = transport_loop(beta, backend="exact", **kwargs).run(50000)
-    opened = transport_loop(beta, backend="open", **kwargs).run(30000)
+    exact = transport_loop(beta, source="exact", **kwargs).run(50000)
+    opened = transport_loop(beta, source="open", **kwargs).run(30000)
     u = exact.series("u_l2")[:, 0]
     assert u[-1] < 0.01 * u[0]
     np.testing.assert_allclose(opened.series("u_l2")[1:, 0], [3.77, 11.82, 30.03], rtol=2e-3)
@@ -133,16 +132,16 @@ def test_gym_plant_with_the_exact_kernel_is_regulated_while_the_open_loop_grows(
 
 def test_f32_follows_f64(reinit):
     beta = chebyshev_beta(NX, [2.9])
-    f64 = transport_loop(beta, backend="fd").run(300)
+    f64 = transport_loop(beta, source="fd").run(300)
     reinit(arch=ARCH, precision="f32")
-    f32 = transport_loop(beta, backend="fd").run(300)
+    f32 = transport_loop(beta, source="fd").run(300)
     assert f32.final_u.dtype == np.float32
     np.testing.assert_allclose(f32.final_u, f64.final_u, rtol=2e-4, atol=2e-5)
 
 
 def test_a_diverging_plant_stops_alone():
     beta = chebyshev_beta(NX, [3.0, 3.0])
-    loop = transport_loop(beta, backend="fd", gain=1.0, u0=np.stack([np.ones(NX), np.full(NX, 1e7)]),
+    loop = transport_loop(beta, source="fd", gain=1.0, u0=np.stack([np.ones(NX), np.full(NX, 1e7)]),
                           divergence_bound=1e6, log_every=10)
     logs = loop.run(100)
     assert logs.diverged.tolist() == [False, True]
@@ -151,7 +150,7 @@ def test_a_diverging_plant_stops_alone():
 
 def test_source_arguments_beside_source_are_refused():
     beta = chebyshev_beta(NX, [3.0])
-    for extra in ({"backend": "fd"}, {"update_every": 2}, {"store_kernels": True}, {"kernel_function": np.zeros},
+    for extra in ({"update_every": 2}, {"store_kernels": True}, {"kernel_function": np.zeros},
                   {"lambda_hat_range": (np.zeros(NX), np.ones(NX))}):
         with pytest.raises(tisim.errors.InputError, match=f"{next(iter(extra))} has no effect beside source="):
             transport_loop(beta, source=Fixed("exact"), **extra)
@@ -178,7 +177,7 @@ def test_a_scenario_runs_end_to_end_for_the_transport_class():
     assert result.summary["config"]["plant"]["pde"] == "transport"
     assert result.logs.series("u_l2")[-1, 0] < 0.5 * result.logs.series("u_l2")[0, 0]
     assert result.summary["memory_per_plant_bytes"] < ClosedLoop(
-        Grid(21, dt=1e-3), np.zeros(21), backend="exact").memory_per_plant_bytes(1000)  # (N,) kernels, not (N, N)
+        Grid(21, dt=1e-3), np.zeros(21), source="exact").memory_per_plant_bytes(1000)  # (N,) kernels, not (N, N)
 
 
 def test_the_grid_bound_is_the_classs():
@@ -198,13 +197,13 @@ def test_the_adaptive_loop_regulates_the_benchmark_plants_with_a_small_transient
     config = resolve("transport")
     gain, bar = config["adaptation"]["gain"], config["adaptation"]["lambda_bar"]
     beta = chebyshev_beta(101, [2.7, 2.85, 3.0, 3.2])
-    logs = transport_loop(beta, dt=5e-4, backend="fd", gain=gain, lambda_bar=bar, log_every=200).run(60000)
+    logs = transport_loop(beta, dt=5e-4, source="fd", gain=gain, lambda_bar=bar, log_every=200).run(60000)
     u = logs.series("u_l2")
     assert not logs.diverged.any()
     assert (u.max(axis=0) < 10 * u[0]).all(), u.max(axis=0) / u[0]
     assert (u[np.searchsorted(logs.time, 12.0)] < 0.01 * u[0]).all()
     assert (u[-1] < 0.01 * u[0]).all()
-    loose = transport_loop(beta, dt=5e-4, backend="fd", gain=5.0, lambda_bar=10.0, log_every=200,
+    loose = transport_loop(beta, dt=5e-4, source="fd", gain=5.0, lambda_bar=10.0, log_every=200,
                            divergence_bound=1e6).run(20000)
     assert loose.diverged.all()  # the large gain without a tight bound: the instability of section 8.3
 
@@ -219,7 +218,7 @@ def test_the_stop_step_is_the_first_step_a_free_run_passes_the_bound(pde, chunk)
     lam, dt = (np.full(nx, 3.0), 1e-2) if pde == "transport" else (np.full(nx, 40.0), 1e-3)
 
     def start(bound):
-        return ClosedLoop(Grid(nx, dt=dt, pde=pde), lam, plant=pde, backend="open", u0=1.0, lambda_hat0=0.0,
+        return ClosedLoop(Grid(nx, dt=dt, pde=pde), lam, plant=pde, source="open", u0=1.0, lambda_hat0=0.0,
                           divergence_bound=bound).start()
 
     free = start(1e300)
@@ -240,6 +239,6 @@ def test_the_stop_step_is_the_first_step_a_free_run_passes_the_bound(pde, chunk)
             first_seen = stopped.step
     assert first_seen == -(-expected // chunk) * chunk  # flagged by the chunk holding the expected step
     np.testing.assert_array_equal(np.abs(stopped.u[0]).max(), peaks[expected - 1])  # and stopped at that step
-    logs = ClosedLoop(Grid(nx, dt=dt, pde=pde), lam, plant=pde, backend="open", u0=1.0, lambda_hat0=0.0,
+    logs = ClosedLoop(Grid(nx, dt=dt, pde=pde), lam, plant=pde, source="open", u0=1.0, lambda_hat0=0.0,
                       divergence_bound=bound, log_every=chunk).run(steps, chunk_steps=chunk)
     assert logs.diverged[0] and logs.diverged_time[0] == pytest.approx(expected * dt, rel=1e-12)

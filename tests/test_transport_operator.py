@@ -205,7 +205,7 @@ def test_the_neural_kernel_runs_the_transport_loop(models):
     """The plug-in in the closed loop: the stored kernels are the model's (B, N) of the running estimate."""
     loaded = load_operator(models / "tiny", device=CPU)
     scenario = {k: v for k, v in TINY.items() if k != "dataset"}
-    run = tisim.simulate(scenario, kernel={"backend": "neural", "model": str(models / "tiny"), "reference": True},
+    run = tisim.simulate(scenario, kernel={"source": "neural", "model": str(models / "tiny"), "reference": True},
                          plant={"plants": 2}, output={"log_every": 10})
     assert run.summary["plants"] == 2 and not any(run.summary["diverged"])
     function = loaded.kernel_function()

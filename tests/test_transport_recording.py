@@ -39,7 +39,7 @@ def runs(tmp_path_factory):
     runs = {
         "fd": tisim.simulate("transport", grid=GRID, output=OUTPUT),
         "neural": tisim.simulate("transport", plants=2, grid=GRID, output=OUTPUT, kernel_function=_scaled_solver,
-                                 kernel={"backend": "neural", "reference": True,
+                                 kernel={"source": "neural", "reference": True,
                                          "update_every": 10}),
     }
     for name, run in runs.items():
@@ -51,7 +51,7 @@ def runs(tmp_path_factory):
 def _used(run, p):
     """The kernels the loop's backend used at plant ``p``'s logged estimates (the neural function maps a
     batch a plant to a row: one estimate per call)."""
-    return np.stack([run.loop.backend_kernels(row[None], np.array([p]))[0] for row in run.logs.lambda_hat[:, p]])
+    return np.stack([run.loop.source_kernels(row[None], np.array([p]))[0] for row in run.logs.lambda_hat[:, p]])
 
 
 def _temporal(path, entity, component):

@@ -24,7 +24,8 @@ from .core.kernel import SCHEMES, solve_kernel, solve_kernel_boundary  # noqa: E
 from .core.plant import PlantStepper  # noqa: E402
 from .core.transforms import QUADRATURES, adjoint_integral, backstepping_transform  # noqa: E402
 from .core.transport import solve_transport_kernel  # noqa: E402
-from .loop.closed_loop import BACKENDS, ClosedLoop  # noqa: E402
+from .errors import renamed_module_names  # noqa: E402
+from .loop.closed_loop import SOURCE_NAMES, ClosedLoop  # noqa: E402
 from .loop.plants import PLANT_NAMES  # noqa: E402
 from .loop.simulate import SimulationResult, simulate  # noqa: E402
 from .testing import validation  # noqa: E402
@@ -43,10 +44,12 @@ __all__ = [
     "backstepping_transform",
     "adjoint_integral",
     "ClosedLoop",
-    "BACKENDS",
+    "SOURCE_NAMES",
     "simulate",
     "SimulationResult",
     "families",
     "validation",
     "__version__",
 ]
+
+__getattr__ = renamed_module_names(__name__, {"BACKENDS": ("SOURCE_NAMES", SOURCE_NAMES)})

@@ -27,11 +27,34 @@ import shutil
 import signal
 import threading
 import traceback
+import warnings
 from collections.abc import Iterator
 
 __all__ = ["TisimError", "InputError", "SizeError", "NonFiniteError", "TrainingError", "UseAfterClose", "EnvironmentFault",
            "describe", "environment_fault", "during", "ACTIVITIES", "library_write_failure", "one_line", "interrupted",
-           "Terminated", "sigterm_as_interrupt"]
+           "Terminated", "sigterm_as_interrupt", "deprecated", "renamed_module_names"]
+
+
+def deprecated(old: str, new: str, *, stacklevel: int = 3, category: type[Warning] = DeprecationWarning) -> None:
+    """The one message for a name kept for one release after its rename: ``old`` still works and says
+    ``new``.  Python names warn with ``DeprecationWarning``; names a user types (scenario keys) with
+    ``FutureWarning``, which Python shows by default."""
+    warnings.warn(f"{old} is deprecated and will be removed in the next release; use {new}", category,
+                  stacklevel=stacklevel)
+
+
+def renamed_module_names(module: str, renames: dict[str, tuple[str, object]]):
+    """A module ``__getattr__`` (PEP 562) for names renamed in ``module``: ``renames`` maps each old
+    name to (its new name, the value); using an old name warns once per use (:func:`deprecated`)."""
+
+    def __getattr__(name: str):
+        if name not in renames:
+            raise AttributeError(f"module {module!r} has no attribute {name!r}")
+        new, value = renames[name]
+        deprecated(f"{module}.{name}", f"{module}.{new}")
+        return value
+
+    return __getattr__
 
 
 class TisimError(ValueError):

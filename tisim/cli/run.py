@@ -37,7 +37,7 @@ def _record_plants(text: str, field_plants: int) -> list[int]:
 @click.argument("scenario")
 @click.option("--plants", type=SchemaParam("--plants"), default=None, help="Number of plants (overrides plant.plants).")
 @click.option("--set", "assignments", multiple=True, metavar="SECTION.KEY=VALUE",
-              help="Override a scenario value (TOML syntax), e.g. --set kernel.backend=frozen. Repeatable.")
+              help="Override a scenario value (TOML syntax), e.g. --set kernel.source=frozen. Repeatable.")
 @click.option("--out", "out_dir", type=PathParam("output folder"), required=True,
               help="Folder for summary.json and trajectory.npz.")
 @click.option("--record", "record_path", type=PathParam("output file"), default=None,

@@ -16,7 +16,7 @@ Rules, each a kind of hole closed:
 - every number is finite (``nan``, ``inf`` refused), and every integer that reaches a compiled
   kernel is bounded by what the kernel takes (a 32-bit argument: :data:`INT32_MAX`);
 - an option that has no effect under the other settings is refused when the user set it
-  (``plant.g_range`` on a constant family, ``kernel.model`` with ``kernel.backend = 'fd'``), and
+  (``plant.g_range`` on a constant family, ``kernel.model`` with ``kernel.source = 'fd'``), and
   its checks do not run against its default when it is switched off (``dataset.early_every``
   without ``dataset.early_until``).
 """
@@ -222,13 +222,13 @@ SCENARIO: dict[str, Option] = {o.key: o for o in [
     Option("adaptation.gain", "float", 0.0, low_open=True),
     Option("adaptation.lambda_hat0", "float"),
     Option("adaptation.lambda_bar", "float", 0.0, low_open=True, none_ok=True),
-    Option("kernel.backend", "choice"),
+    Option("kernel.source", "choice"),
     Option("kernel.scheme", "choice"),
     Option("kernel.quadrature", "choice"),
     Option("kernel.update_every", "int", 1, INT32_MAX, feeds=_KERNEL_I32,
-           applies=lambda c: c["kernel"]["backend"] in ("fd", "neural"), when="kernel.backend is 'fd' or 'neural'"),
-    Option("kernel.model", "text", none_ok=True, applies=lambda c: c["kernel"]["backend"] == "neural",
-           when="kernel.backend = 'neural'"),
+           applies=lambda c: c["kernel"]["source"] in ("fd", "neural"), when="kernel.source is 'fd' or 'neural'"),
+    Option("kernel.model", "text", none_ok=True, applies=lambda c: c["kernel"]["source"] == "neural",
+           when="kernel.source = 'neural'"),
     Option("kernel.reference", "bool"),
     Option("output.log_every", "int", 1, INT32_MAX, feeds=_KERNEL_I32),
     Option("output.field_plants", "int", 0, INT32_MAX, none_ok=True, feeds=_KERNEL_I32),

@@ -94,9 +94,7 @@ class PlantStepper:
         batch = self.batch if self.batch > 1 else u.shape[0]
         if u.shape != (batch, self.grid.nx):
             raise InputError(f"u must have shape {(batch, self.grid.nx)}, got {u.shape}")
-        if isinstance(steps, (bool, np.bool_)) or not isinstance(steps, (int, np.integer)) or steps < 0:
-            raise InputError(f"steps must be a non-negative integer, got {steps!r}")
-        steps = int(steps)  # a Python int: a count beyond 2^31 is launched in pieces, never wrapped
+        steps = as_integer(steps, "steps", 0)  # a Python int: a count beyond 2^31 is launched in pieces, never wrapped
         values = checks.as_real_array(boundary, "boundary", self._dtype)
         per_step = False
         if values.ndim == 0:

@@ -79,8 +79,27 @@ def _units(config: dict) -> list[tuple[dict, np.ndarray, int]]:
     return units
 
 
+#: Keys renamed since stores were first made, hashed under their old spelling (new -> old) so a
+#: store keeps its fingerprint (and resumes) across the rename: kernel.backend became kernel.source.
+FINGERPRINT_SPELLING = {"source": "backend"}
+
+
+def _as_fingerprinted(config):
+    """``config`` with every ``kernel`` section's renamed keys spelled as when the fingerprint was defined."""
+    if isinstance(config, list):
+        return [_as_fingerprinted(item) for item in config]
+    if not isinstance(config, dict):
+        return config
+    spelled = {key: _as_fingerprinted(value) for key, value in config.items()}
+    kernel = spelled.get("kernel")
+    if isinstance(kernel, dict):
+        spelled["kernel"] = {FINGERPRINT_SPELLING.get(key, key): value for key, value in kernel.items()}
+    return spelled
+
+
 def _fingerprint(config: dict) -> str:
-    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
+    """The recipe's fingerprint: sha256 of its resolved config (old key spellings: :data:`FINGERPRINT_SPELLING`)."""
+    return hashlib.sha256(json.dumps(_as_fingerprinted(config), sort_keys=True).encode()).hexdigest()[:16]
 
 
 def _kernel_values(config: dict) -> int:

@@ -154,8 +154,8 @@ def _resolve_single(source, *, plants: int | None = None, overrides: dict | None
     config = resolve(raw, plants=plants, overrides=overrides)
     dataset = resolve_dataset({**given, **extra}, DATASET_DEFAULTS, given=set(given) | set(extra),  # tisim.core.options
                               steps=steps_of(config), t_end=config["grid"]["t_end"], error=ScenarioError)
-    if config["kernel"]["backend"] != "fd":
-        raise ScenarioError("datasets are generated with kernel.backend = 'fd'")
+    if config["kernel"]["source"] != "fd":
+        raise ScenarioError("datasets are generated with kernel.source = 'fd'")
     for key, default in _OPTIONAL_DEFAULTS.items():
         if dataset[key] == default:
             del dataset[key]

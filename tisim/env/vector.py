@@ -60,7 +60,7 @@ from .rewards import reward_of
 
 __all__ = ["CONTROLLERS", "PDEVectorEnv", "ReactionDiffusionVectorEnv", "autoreset_mode_of", "env_memory_estimate"]
 
-#: Controller name -> the closed loop's kernel backend.
+#: Controller name -> the closed loop's kernel source (kernel.source).
 CONTROLLERS = {"none": "open", "adaptive_fd": "fd", "adaptive_neural": "neural", "exact": "exact"}
 
 
@@ -70,7 +70,7 @@ def env_memory_estimate(config: dict, num_envs: int) -> int:
     reset coefficients, the initial states, the observation and the per-slot bookkeeping, from the
     configuration alone."""
     nx, kernel = config["grid"]["nx"], config["kernel"]
-    source = source_of(kernel["backend"], update_every=kernel["update_every"], estimate=True)
+    source = source_of(kernel["source"], update_every=kernel["update_every"], estimate=True)
     pde = plant_class(config["plant"].get("pde", DEFAULT_PLANT))
     loop = loop_memory_per_plant(nx, 1, components=pde.components, stored_bytes=source.memory_per_plant(cells=pde.cells(nx)),
                                  field_fraction=0.0)
@@ -162,7 +162,7 @@ class PDEVectorEnv(VectorEnv):
                                      float(self.sensors is None)], dtype=loop.lam.dtype)
 
     def _configure(self, scenario, plants, overrides, controller, model, kernel_function) -> dict:
-        """The resolved scenario with the controller's backend (and the model directory for neural)."""
+        """The resolved scenario with the controller's kernel source (and the model directory for neural)."""
         config = resolve(scenario, plants=plants, overrides=overrides)
         pde = config["plant"]["pde"]
         if self.PLANT is not None and pde != self.PLANT:
@@ -172,7 +172,7 @@ class PDEVectorEnv(VectorEnv):
             config["kernel"]["model"] = model or config["kernel"]["model"]
             if kernel_function is None and not config["kernel"]["model"]:
                 raise InputError("controller 'adaptive_neural' needs model= (a model directory) or kernel_function=")
-        config["kernel"]["backend"] = CONTROLLERS[controller]
+        config["kernel"]["source"] = CONTROLLERS[controller]
         return config
 
     def _spaces(self, nx: int, sensors, action_bounds) -> None:

@@ -68,7 +68,7 @@ def margin_scenario(family: str, plants: int, *, nx: int = 101, dt: float | None
         if family == "chebyshev":
             plant["g_range"] = [2.7, 3.2]
         grid = {"nx": nx, "dt": 5e-4 if dt is None else dt}
-        return {"grid": grid, "plant": plant, "kernel": {"backend": "fd"}, "output": {"log_every": 2000,
+        return {"grid": grid, "plant": plant, "kernel": {"source": "fd"}, "output": {"log_every": 2000,
                                                                                     "field_plants": plants}}
     lam = ({"family": "chebyshev", "amplitude": 25.0, "offset": 25.0} if family == "chebyshev"
            else {"family": "random_smooth", "modes": 8, "bound": 50.0, "mean": 25.0})
@@ -76,7 +76,7 @@ def margin_scenario(family: str, plants: int, *, nx: int = 101, dt: float | None
     if family == "chebyshev":
         plant["g_range"] = [8.5, 9.5]
     return {"grid": {"nx": nx, "dt": 4e-5 if dt is None else dt, "t_end": 1.0}, "plant": plant,
-            "kernel": {"backend": "fd", "scheme": "seed", "quadrature": "seed"},
+            "kernel": {"source": "fd", "scheme": "seed", "quadrature": "seed"},
             "output": {"log_every": 500, "field_plants": plants}}
 
 

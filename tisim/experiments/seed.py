@@ -59,7 +59,7 @@ def _record(shots: OutputFolder, run, name: str) -> float:
 
 
 def _open_loop(quick: bool):
-    run = simulate("seed", kernel={"backend": "open"}, grid={"t_end": 0.1 if quick else 0.5}, output={"field_plants": 1})
+    run = simulate("seed", kernel={"source": "open"}, grid={"t_end": 0.1 if quick else 0.5}, output={"field_plants": 1})
     u = run.logs.series("u_l2")[:, 0]
     return run, {"t_end": run.summary["t_end"], "u_l2_t0": float(u[0]), "final_u_l2": run.summary["final_u_l2"][0],
                  "growth_factor": float(u[-1] / u[0])}
@@ -110,7 +110,7 @@ def _training(data_path: Path, model_dir: Path, name: str, quick: bool, max_minu
 def _neural_loop(model_dir: Path, quick: bool, u_l2_t0: float):
     """The adaptive loop with the neural kernel on the unseen g = 9 plant, its kernel compared with FD
     along its own lambda_hat path at every log time."""
-    run = simulate("seed" if quick else "seed-T1", kernel={"backend": "neural", "model": str(model_dir), "reference": True},
+    run = simulate("seed" if quick else "seed-T1", kernel={"source": "neural", "model": str(model_dir), "reference": True},
                    grid={"t_end": 0.05} if quick else {}, output={"field_plants": 1})
     errors = run.logs.kernel_error[:, 0]
     final = run.summary["final_u_l2"][0]

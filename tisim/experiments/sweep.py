@@ -60,7 +60,7 @@ def run_sweep(model: str | Path, out_dir: str | Path = "runs/sweep", *, plants: 
     recordings = OutputFolder(recordings_dir if recordings_dir is not None else out, "--recordings")
     folder = OutputFolder(out)
     families = sweep_families(plants)
-    runs = [f"{family}/{backend}" for family in families for backend in ("fd", "neural", "frozen")]
+    runs = [f"{family}/{source}" for family in families for source in ("fd", "neural", "frozen")]
     folder.claim(["sweep.json", "report.md", *(f"plants-{key.replace('/', '-')}.npz" for key in runs)])
     recordings.claim(f"sweep-{family}-worst.rrd" for family in families)
     out.mkdir(parents=True, exist_ok=True)
@@ -79,22 +79,22 @@ def run_sweep(model: str | Path, out_dir: str | Path = "runs/sweep", *, plants: 
     for family, overrides in families.items():
         if overrides["plant"]["plants"] == 0:
             continue
-        for backend in ("fd", "neural", "frozen"):
-            key = f"{family}/{backend}"
+        for source in ("fd", "neural", "frozen"):
+            key = f"{family}/{source}"
             if key in report["results"]:
                 log(f"sweep: {key} done in an earlier run, kept")
                 continue
-            log(f"sweep: {family} x {overrides['plant']['plants']} plants, {backend} kernel")
-            kernel = {"backend": backend, "scheme": "seed", "quadrature": "seed", "reference": backend == "neural"}
-            if backend == "neural":
+            log(f"sweep: {family} x {overrides['plant']['plants']} plants, {source} kernel")
+            kernel = {"source": source, "scheme": "seed", "quadrature": "seed", "reference": source == "neural"}
+            if source == "neural":
                 kernel.update(model=str(model), update_every=neural_update_every)
             sections = {"grid": {"t_end": t_end, "nx": nx}, "kernel": kernel,
                         "output": {"log_every": 1000, "field_plants": overrides["plant"]["plants"]}, **overrides}
             entry, figures, record = _run(sections, executor)
-            if backend == "neural":
+            if source == "neural":
                 record(recordings.folder / f"sweep-{family}-worst.rrd", entry["worst_plant"])
                 recordings.adopt([recordings.folder / f"sweep-{family}-worst.rrd"])
-            folder.write(f"plants-{family}-{backend}.npz", functools.partial(_save_plants, figures=figures))
+            folder.write(f"plants-{family}-{source}.npz", functools.partial(_save_plants, figures=figures))
             report["results"][key] = entry
             folder.write_text("sweep.json", json.dumps(report, indent=2))
     lines = ["# tisim sweep", "", f"{plants} unseen plants to t = {t_end} on N = {nx}; neural kernel refreshed every"
@@ -170,8 +170,8 @@ class _Shifted:
     def __init__(self, loop, first: int) -> None:
         self.loop, self.first = loop, first
 
-    def backend_kernels(self, lambda_hat: np.ndarray, plants: np.ndarray) -> np.ndarray:
-        return self.loop.backend_kernels(lambda_hat, np.asarray(plants) - self.first)
+    def source_kernels(self, lambda_hat: np.ndarray, plants: np.ndarray) -> np.ndarray:
+        return self.loop.source_kernels(lambda_hat, np.asarray(plants) - self.first)
 
 
 def _record(run: SimulationResult, path: Path, plant: int, first: int = 0) -> None:

@@ -77,7 +77,7 @@ def _loop_figures(run) -> dict:
 def _open_loop(quick: bool):
     """U = 0 on the scenario's plant: ||u|| and its growth rate, a least-squares slope of log ||u|| over the
     second half of the run (after the transient of the first passes)."""
-    run = simulate("transport", kernel={"backend": "open"}, grid={"t_end": 10.0 if quick else 20.0},
+    run = simulate("transport", kernel={"source": "open"}, grid={"t_end": 10.0 if quick else 20.0},
                    output={"field_plants": 1})
     u, t = run.logs.series("u_l2")[:, 0], run.logs.time
     half = t >= t[-1] / 2
@@ -141,7 +141,7 @@ def _neural_loop(model_dir: Path, quick: bool, g: float, g_train: list[float]):
     """The adaptive loop with the model's kernel on the unseen plant, its kernel compared with FD along its
     own beta_hat path at every log time."""
     run = simulate("transport", plant=_chebyshev(g), grid={"t_end": 1.0} if quick else {},
-                   kernel={"backend": "neural", "model": str(model_dir), "reference": True},
+                   kernel={"source": "neural", "model": str(model_dir), "reference": True},
                    output={"field_plants": 1})
     errors = run.logs.kernel_error[:, 0]
     figures = _loop_figures(run)

@@ -23,19 +23,20 @@ from ..core import checks
 from ..core.backend import ensure_initialized
 from ..core.grid import Grid
 from ..core.options import INT32_MAX, as_integer, as_real
-from ..errors import InputError
+from ..errors import InputError, deprecated, renamed_module_names
 from .plants import DEFAULT_PLANT, PlantClass, plant_class
-from .sources import BACKENDS, FdSweep, KernelSource, Perturbation, Perturbed, source_of
+from .sources import SOURCE_NAMES, FdSweep, KernelSource, Perturbation, Perturbed, source_of
 from .state import LoopLogs, LoopState, RunState, loop_memory_per_plant
 from .step import SCALARS
 
-__all__ = ["BACKENDS", "SCALARS", "ClosedLoop", "LoopLogs", "LoopState", "Perturbation", "KernelFunction",
+__all__ = ["SOURCE_NAMES", "SCALARS", "ClosedLoop", "LoopLogs", "LoopState", "Perturbation", "KernelFunction",
            "loop_memory_per_plant"]
 
 KernelFunction = Callable[[np.ndarray], np.ndarray]
 
-#: The arguments that say which kernel source to build; with ``source=`` given they must stay unset.
-_SOURCE_ARGUMENTS = ("backend", "update_every", "kernel_function", "store_kernels", "lambda_hat_range")
+#: The arguments that say how to build a kernel source from its name; with a built source they must stay unset.
+_SOURCE_ARGUMENTS = ("update_every", "kernel_function", "store_kernels", "lambda_hat_range")
+__getattr__ = renamed_module_names(__name__, {"BACKENDS": ("SOURCE_NAMES", SOURCE_NAMES)})
 
 
 class ClosedLoop:
@@ -50,12 +51,13 @@ class ClosedLoop:
         lambda_bar: projection bound (None: no projection, the seed's choice).
         plant: the plant class (:data:`tisim.loop.plants.PLANTS`): "reaction_diffusion" (default) or
             "transport".
-        backend: one of :data:`BACKENDS` (default "fd"; mapped to a kernel source by
-            :func:`tisim.loop.sources.source_of`); for "neural" pass ``kernel_function``.
-        source: a :class:`tisim.loop.sources.KernelSource` instead of ``backend`` (``FdSweep(every)``,
-            ``Fixed("frozen")``, ``Supplied(fn, every)``, ``Open()``, ``Perturbed(FdSweep(), eps, shape)``);
-            the arguments that build a source (backend, update_every, kernel_function, store_kernels,
-            lambda_hat_range) are refused beside it.
+        source: the kernel source: one of :data:`SOURCE_NAMES` (default "fd"; built by
+            :func:`tisim.loop.sources.source_of` with ``update_every``, ``kernel_function`` (for
+            "neural"), ``store_kernels``, ``lambda_hat_range``), or a built
+            :class:`tisim.loop.sources.KernelSource` (``FdSweep(every)``, ``Fixed("frozen")``,
+            ``Supplied(fn, every)``, ``Open()``, ``Perturbed(FdSweep(), eps, phi)``), beside which those
+            arguments are refused.
+        backend: the deprecated name of ``source`` (a name); it warns (DeprecationWarning).
         scheme, quadrature: the class's kernel rule and quadrature (reaction-diffusion: see
             :mod:`tisim.core.kernel`, :mod:`tisim.core.transforms`; transport: "first_order" |
             "trapezoid" for both, :mod:`tisim.core.transport`); default the class's second-order ones.
@@ -64,7 +66,7 @@ class ClosedLoop:
         field_plants: how many plants (the first ones) get u and lambda_hat logged (default min(B, 64)).
         divergence_bound: max |u| above which a plant is stopped and flagged.
         store_kernels: fd: keep each plant's (N, N) kernel even for update_every = 1 (the same bits).
-        perturbation: a :class:`Perturbation` of the FD kernel (the fd backend; the source becomes
+        perturbation: a :class:`Perturbation` of the FD kernel (the fd source; the source becomes
             :class:`~tisim.loop.sources.Perturbed`).
         lambda_hat_range: (low, high), each (N,), the lambda_hat a neural model was trained on: a plant
             whose estimate leaves it at a kernel refresh is flagged (``out_of_range``, and when).
@@ -79,7 +81,7 @@ class ClosedLoop:
                  field_plants: int | None = None, divergence_bound: float = 1e8,
                  kernel_function: KernelFunction | None = None, store_kernels: bool | None = None,
                  perturbation: Perturbation | None = None, lambda_hat_range=None,
-                 source: KernelSource | None = None, plant: str | PlantClass = DEFAULT_PLANT) -> None:
+                 source: str | KernelSource | None = None, plant: str | PlantClass = DEFAULT_PLANT) -> None:
         runtime = ensure_initialized()
         self.dtype = runtime.dtype
         self.plant = plant_class(plant)
@@ -112,15 +114,21 @@ class ClosedLoop:
         self.scheme_id = self.plant.scheme_code(self.scheme)
         self.quadrature_id = self.plant.quadrature_code(self.quadrature)
         self.step_parts = self.plant.step(self.scheme_id, self.quadrature_id)
-        given = {"backend": backend, "update_every": update_every, "kernel_function": kernel_function,
+        given = {"update_every": update_every, "kernel_function": kernel_function,
                  "store_kernels": store_kernels, "lambda_hat_range": lambda_hat_range}
-        if source is None:
+        if backend is not None:
+            deprecated("ClosedLoop(backend=...)", "ClosedLoop(source=...) (the kernel source's name)")
+            if source is not None:
+                raise InputError("give source or backend (its deprecated name), not both")
+            source = backend
+        if source is None or isinstance(source, str):
             update_every = 1 if update_every is None else update_every
-            source = source_of("fd" if backend is None else backend, update_every=update_every,
+            source = source_of("fd" if source is None else source, update_every=update_every,
                                kernel_function=kernel_function, lambda_hat_range=lambda_hat_range,
                                store_kernels=bool(store_kernels))
         elif not isinstance(source, KernelSource):
-            raise InputError(f"source must be a KernelSource, got {type(source).__name__}")
+            raise InputError(f"source must be a name ({list(SOURCE_NAMES)}) or a KernelSource,"
+                             f" got {type(source).__name__}")
         else:
             unused = [name for name in _SOURCE_ARGUMENTS if given[name] is not None]
             if unused:
@@ -147,9 +155,15 @@ class ClosedLoop:
         return array
 
     @property
+    def source_name(self) -> str:
+        """The scenario name of the kernel source (:data:`SOURCE_NAMES`: fd, frozen, exact, open, neural)."""
+        return self.source.scenario_name
+
+    @property
     def backend(self) -> str:
-        """The scenario name of the kernel source (fd, frozen, exact, open, neural)."""
-        return self.source.name
+        """Deprecated name of :attr:`source_name`."""
+        deprecated("ClosedLoop.backend", "ClosedLoop.source_name")
+        return self.source_name
 
     @property
     def update_every(self) -> int:
@@ -171,7 +185,7 @@ class ClosedLoop:
             self.source = base
             return
         if not isinstance(base, FdSweep):
-            raise ValueError(f"a kernel perturbation needs the fd backend, not {base.name!r}")
+            raise ValueError(f"a kernel perturbation needs the fd source, not {base.name!r}")
         perturbed = Perturbed(base, value.eps, value.fields, relative=value.relative)
         perturbed.check(self.batch, self.grid.nx, self.plant.kernel_shape(self.grid.nx))
         self.source = perturbed
@@ -223,9 +237,14 @@ class ClosedLoop:
         """A persistent :class:`LoopState` of these plants at their initial state (for stepping, not logging)."""
         return LoopState(self, **layout)
 
-    def backend_kernels(self, lambda_hat: np.ndarray, plants: np.ndarray) -> np.ndarray:
+    def source_kernels(self, lambda_hat: np.ndarray, plants: np.ndarray) -> np.ndarray:
         """The kernels (len(plants), *kernel_shape) the source uses when the estimates of ``plants`` are ``lambda_hat``."""
         return self.source.kernels(self, lambda_hat, np.asarray(plants))
+
+    def backend_kernels(self, lambda_hat: np.ndarray, plants: np.ndarray) -> np.ndarray:
+        """Deprecated name of :meth:`source_kernels`."""
+        deprecated("ClosedLoop.backend_kernels", "ClosedLoop.source_kernels")
+        return self.source_kernels(lambda_hat, plants)
 
     def _kernel_errors(self, logs: LoopLogs) -> np.ndarray:
         """Relative L2 error of the source's kernel against the class's solver, at the log times (field plants)."""
@@ -234,6 +253,6 @@ class ClosedLoop:
             lambda_hat = logs.lambda_hat[entry]
             ok = np.flatnonzero(np.isfinite(lambda_hat).all(axis=1))
             if len(ok):
-                errors[entry, ok] = self.plant.kernel_error(self.backend_kernels(lambda_hat[ok], ok),
+                errors[entry, ok] = self.plant.kernel_error(self.source_kernels(lambda_hat[ok], ok),
                                                             self.plant.solve(lambda_hat[ok], self.scheme))
         return errors

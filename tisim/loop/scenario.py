@@ -25,7 +25,7 @@ Schema (every key optional; the defaults are the seed's values)::
     lambda_bar = 100.0  # projection bound; absent means no projection (the seed)
 
     [kernel]
-    backend = "fd"      # fd | frozen | exact | open | neural
+    source = "fd"       # the kernel source: fd | frozen | exact | open | neural (was: backend)
     scheme = "second_order"   # reaction_diffusion: second_order | seed; transport: trapezoid | first_order
     quadrature = "trapezoid"  # reaction_diffusion: trapezoid | seed; transport: trapezoid | first_order
     update_every = 1    # steps between kernel updates (fd, neural)
@@ -59,8 +59,8 @@ import tomllib
 from ..core.grid import Grid
 from ..core.options import SCENARIO, check_steps
 from ..core.paths import Kind, classify
-from ..errors import InputError
-from .closed_loop import BACKENDS
+from ..errors import InputError, deprecated
+from .closed_loop import SOURCE_NAMES
 from .plants import DEFAULT_PLANT, PLANT_NAMES, plant_class
 
 __all__ = ["DEFAULTS", "BUILTIN", "load_scenario", "resolve", "parse_assignment", "steps_of", "ScenarioError"]
@@ -82,7 +82,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "seed": 0,
     },
     "adaptation": {"gain": 50.0, "lambda_hat0": 25.0, "lambda_bar": None},
-    "kernel": {"backend": "fd", "scheme": "second_order", "quadrature": "trapezoid", "update_every": 1,
+    "kernel": {"source": "fd", "scheme": "second_order", "quadrature": "trapezoid", "update_every": 1,
                "model": None, "reference": False},
     "output": {"log_every": 100, "field_plants": None, "divergence_bound": 1e8},
 }
@@ -92,7 +92,7 @@ BUILTIN: dict[str, dict[str, dict[str, Any]]] = {
     "seed-T1": {"grid": {"t_end": 1.0}, "kernel": {"scheme": "seed", "quadrature": "seed"}},
     "transport": {"plant": {"pde": "transport"}},
     "transport-gym": {"plant": {"pde": "transport", "lambda": {"family": "chebyshev", "g": 7.35}, "u0": 5.0},
-                      "grid": {"dt": 1e-4, "t_end": 5.0}, "kernel": {"backend": "exact", "scheme": "first_order",
+                      "grid": {"dt": 1e-4, "t_end": 5.0}, "kernel": {"source": "exact", "scheme": "first_order",
                                                                        "quadrature": "first_order"}},
 }
 
@@ -143,6 +143,31 @@ def _user_keys(update: dict) -> set[str]:
                 if key == "lambda" and isinstance(value, dict):
                     keys |= {f"plant.lambda.{name}" for name in value}
     return keys
+
+
+#: Scenario keys renamed, old -> new (section, key): the old spelling is read for one release, with a
+#: FutureWarning (a key the user types: Python shows it by default).
+RENAMED_KEYS = {("kernel", "backend"): ("kernel", "source")}
+
+
+def _renamed(update, where: str = ""):
+    """``update`` with every renamed key (:data:`RENAMED_KEYS`) under its new name, each old one warned about."""
+    if not isinstance(update, dict):
+        return update
+    update = dict(update)
+    for (section, old), (new_section, new) in RENAMED_KEYS.items():
+        values = update.get(section)
+        if isinstance(values, dict) and old in values:
+            if new in values:
+                raise ScenarioError(f"{section}.{old}{where} is the deprecated name of {new_section}.{new}; give"
+                                    f" only {new_section}.{new}")
+            deprecated(f"scenario key {section}.{old}{where}", f"{new_section}.{new}", stacklevel=4,
+                       category=FutureWarning)
+            values = dict(values)
+            value = values.pop(old)
+            update[section] = values
+            update[new_section] = {**update.get(new_section, {}), new: value}
+    return update
 
 
 def _merge(base: dict, update: dict, where: str = "") -> None:
@@ -235,7 +260,7 @@ def resolve(source: str | Path | dict, *, plants: int | None = None, overrides: 
             kernel_function: bool = False) -> dict:
     """The scenario with every default filled in and every value checked (:mod:`tisim.core.options`).
 
-    ``overrides`` is a dict of sections (``{"kernel": {"backend": "exact"}}``), applied
+    ``overrides`` is a dict of sections (``{"kernel": {"source": "exact"}}``), applied
     after the scenario; ``plants`` overrides ``plant.plants``.  A key the user set that has no
     effect under the other settings (``plant.g_range`` on a constant family) is refused.
     ``kernel_function``: the caller supplies the neural kernel itself, so ``kernel.model`` is not needed.
@@ -244,6 +269,7 @@ def resolve(source: str | Path | dict, *, plants: int | None = None, overrides: 
     raw = load_scenario(source)
     if not isinstance(raw, dict):
         raise ScenarioError(f"a scenario must be a table of sections, got {type(raw).__name__}")
+    raw, overrides = _renamed(raw), _renamed(overrides, " (in the overrides)")
     pde = _pde_of(raw, overrides)
     _merge(config, plant_class(pde).scenario_defaults)  # the class's own defaults, under the user's values
     _merge(config, raw)
@@ -288,13 +314,13 @@ def resolve(source: str | Path | dict, *, plants: int | None = None, overrides: 
     adaptation["gain"] = _check("adaptation.gain", adaptation["gain"])
     adaptation["lambda_hat0"] = _profile(adaptation["lambda_hat0"], "adaptation.lambda_hat0", grid["nx"])
     adaptation["lambda_bar"] = _check("adaptation.lambda_bar", adaptation["lambda_bar"])
-    for key, options in (("backend", BACKENDS), ("scheme", pde.schemes), ("quadrature", pde.quadratures)):
+    for key, options in (("source", SOURCE_NAMES), ("scheme", pde.schemes), ("quadrature", pde.quadratures)):
         kernel[key] = _check(f"kernel.{key}", kernel[key], choices=tuple(options))
     kernel["update_every"] = _check("kernel.update_every", kernel["update_every"])
     kernel["model"] = _check("kernel.model", None if kernel["model"] is None else str(kernel["model"])
                              if isinstance(kernel["model"], Path) else kernel["model"])
-    if kernel["backend"] == "neural" and not kernel["model"] and not kernel_function:
-        raise ScenarioError("kernel.model must name a model directory when kernel.backend = 'neural' (or give"
+    if kernel["source"] == "neural" and not kernel["model"] and not kernel_function:
+        raise ScenarioError("kernel.model must name a model directory when kernel.source = 'neural' (or give"
                             " kernel_function= in Python)")
     kernel["reference"] = _check("kernel.reference", kernel["reference"])
     for key in ("log_every", "field_plants", "divergence_bound"):

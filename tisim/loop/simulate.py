@@ -1,7 +1,7 @@
 """Running a scenario: resolve it, build the plants and the loop, run, summarise, save.
 
     result = tisim.simulate("seed")                                   # the paper's run
-    result = tisim.simulate("seed", plants=100, plant={"g_range": [8.5, 9.5]}, kernel={"backend": "frozen"})
+    result = tisim.simulate("seed", plants=100, plant={"g_range": [8.5, 9.5]}, kernel={"source": "frozen"})
     result.save("runs/seed")                                          # summary.json + trajectory.npz
 """
 
@@ -76,25 +76,25 @@ def build_plants(config: dict, indices=None) -> tuple[np.ndarray, dict]:
 def build_loop(config: dict, kernel_function: Callable | None = None, *, indices=None,
                log_every: int | None = None, field_plants: int | None = None) -> tuple[ClosedLoop, np.ndarray, dict]:
     """The :class:`ClosedLoop` of a resolved scenario for plants ``indices`` (with their coefficient and
-    parameters): its kernel source made from ``kernel.backend`` by :func:`~tisim.loop.sources.source_of`."""
+    parameters): its kernel source made from ``kernel.source`` by :func:`~tisim.loop.sources.source_of`."""
     pde = config["plant"]["pde"]
     grid = Grid(config["grid"]["nx"], dt=config["grid"]["dt"], pde=pde)
     lam, parameters = build_plants(config, indices)
     kernel, output, adaptation = config["kernel"], config["output"], config["adaptation"]
     training_range = None
-    if kernel_function is not None and kernel["backend"] != "neural":  # never silently ignored (tisim.core.options)
-        raise InputError(f"kernel_function has no effect unless kernel.backend = 'neural' (the env's controller"
-                         f" 'adaptive_neural'), got {kernel['backend']!r}; remove it")
+    if kernel_function is not None and kernel["source"] != "neural":  # never silently ignored (tisim.core.options)
+        raise InputError(f"kernel_function has no effect unless kernel.source = 'neural' (the env's controller"
+                         f" 'adaptive_neural'), got {kernel['source']!r}; remove it")
     if kernel_function is not None and kernel["model"]:  # one of the two says where the kernels come from
         raise InputError(f"kernel.model ({kernel['model']!r}) has no effect beside kernel_function, which gives the"
                          " kernels itself; remove one of them")
-    if kernel["backend"] == "neural" and kernel_function is None:
+    if kernel["source"] == "neural" and kernel_function is None:
         from ..neural.operator import load_operator  # torch only when asked for
 
         loaded = load_operator(kernel["model"], nx=grid.nx, pde=pde)
         kernel_function = loaded.kernel_function()
         training_range = loaded.flagged_range()  # recorded by the trainer, with a tolerance
-    source = source_of(kernel["backend"], update_every=kernel["update_every"], kernel_function=kernel_function,
+    source = source_of(kernel["source"], update_every=kernel["update_every"], kernel_function=kernel_function,
                        lambda_hat_range=training_range)
     loop = ClosedLoop(
         grid, lam, plant=pde, source=source,
@@ -117,11 +117,12 @@ def memory_estimate(config: dict, *, plants: int | None = None) -> int:
     nx, kernel, output = config["grid"]["nx"], config["kernel"], config["output"]
     field = min(plants, 64) if output["field_plants"] is None else min(output["field_plants"], plants)
     entries = steps_of(config) // output["log_every"] + 1
-    source = source_of(kernel["backend"], update_every=kernel["update_every"], estimate=True)
+    source = source_of(kernel["source"], update_every=kernel["update_every"], estimate=True)
     pde = plant_class(config["plant"].get("pde", DEFAULT_PLANT))
     per_plant = loop_memory_per_plant(nx, entries, components=pde.components,
                                       stored_bytes=source.memory_per_plant(cells=pde.cells(nx)), field_fraction=field / plants)
-    transient = 3 * field * nx * nx * 8 if kernel["reference"] else 0  # FD and backend kernels at one log time
+    # the reference and the source's kernels at one log time (float64, the class's kernel cells)
+    transient = 3 * field * pde.cells(nx) * 8 if kernel["reference"] else 0
     return plants * (per_plant + 4 * nx * 8) + transient  # plus lambda, lambda_hat0, u0 and the final copies
 
 
@@ -194,9 +195,9 @@ def simulate(scenario="seed", *, plants: int | None = None, overrides: dict | No
              **sections) -> SimulationResult:
     """Run a scenario (built-in name, TOML path or dict) and return a :class:`SimulationResult`.
 
-    Section keywords override the scenario: ``simulate("seed", kernel={"backend": "exact"})``.
-    ``kernel_function`` (lambda_hat (B, N) -> kernels) is the neural backend's kernel, given instead of
-    ``kernel.model``: ``simulate("seed", kernel={"backend": "neural"}, kernel_function=fn)``.
+    Section keywords override the scenario: ``simulate("seed", kernel={"source": "exact"})``.
+    ``kernel_function`` (lambda_hat (B, N) -> kernels) is the neural source's kernel, given instead of
+    ``kernel.model``: ``simulate("seed", kernel={"source": "neural"}, kernel_function=fn)``.
     ``progress(steps_done, steps_total)`` is called as chunks finish.
     """
     merged = dict(overrides or {})

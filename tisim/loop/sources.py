@@ -5,14 +5,16 @@
     Supplied(fn, every)     a callable lambda_hat (B, N) -> kernels (B, N, N) (a neural operator), its
                             triangles written into the loop's stored kernels every ``every`` steps
     Open()                  no kernel: U = 0 (FTCS and the boundary input only)
-    Perturbed(source, eps, shape)   an FdSweep's kernel, perturbed after every sweep (the margin experiment)
+    Perturbed(source, eps, phi)     an FdSweep's kernel, perturbed after every sweep (the margin experiment)
 
 Each source answers what the step and the run need: the step's compile-time kernel mode
 (:data:`tisim.loop.passes.BEHAVIOURS`), whether the estimate adapts and the controller acts, the
 refresh period, what it stores per plant (the memory estimate), the kernels it would use for
 given estimates (the reference error, the recordings), and the host's part (solving a fixed
 kernel at a reset, calling a supplied function).  :func:`source_of` is the one place the
-scenario's ``kernel.backend`` names (:data:`BACKENDS`) become sources.
+scenario's ``kernel.source`` names (:data:`SOURCE_NAMES`) become sources.  (Until this release the key and
+the names were ``kernel.backend`` and ``BACKENDS``; "backend" now means only where the numerics
+run: Taichi's arch, :mod:`tisim.core.backend`.)
 """
 
 from __future__ import annotations
@@ -24,14 +26,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.options import INT32_MAX, as_integer
-from ..errors import InputError
+from ..errors import InputError, renamed_module_names
 
-__all__ = ["BACKENDS", "KernelSource", "FdSweep", "Fixed", "Supplied", "Open", "Perturbed", "Perturbation",
+__all__ = ["SOURCE_NAMES", "KernelSource", "FdSweep", "Fixed", "Supplied", "Open", "Perturbed", "Perturbation",
            "source_of", "stored_memory_per_plant"]
 
-#: The scenario's kernel.backend names: fd (sweep), frozen (k of lambda_hat(0)), exact (k of lambda),
+#: The scenario's kernel.source names: fd (sweep), frozen (k of lambda_hat(0)), exact (k of lambda),
 #: open (U = 0), neural (a Python callable lambda_hat (B, N) -> kernels (B, N, N)).
-BACKENDS = ("fd", "frozen", "exact", "open", "neural")
+SOURCE_NAMES = ("fd", "frozen", "exact", "open", "neural")
+__getattr__ = renamed_module_names(__name__, {"BACKENDS": ("SOURCE_NAMES", SOURCE_NAMES)})
 
 
 def _period(every) -> int:
@@ -48,7 +51,7 @@ def stored_memory_per_plant(cells: int, components: int, itemsize: int = 8) -> i
 class KernelSource:
     """What every source answers (the defaults: a source that stores nothing and has no host part)."""
 
-    name = ""  #: the scenario's kernel.backend name
+    name = ""  #: the source's name (for a source of the scenario, its kernel.source name)
     mode = "swept"  #: the step's compile-time kernel mode (:data:`tisim.loop.passes.BEHAVIOURS`)
     every = 1  #: steps between kernel updates
     adapts = True  #: the update law runs (lambda_hat changes)
@@ -59,6 +62,12 @@ class KernelSource:
     @property
     def stored(self) -> bool:
         return self.components > 0
+
+    @property
+    def scenario_name(self) -> str:
+        """The scenario's name of this source (:data:`SOURCE_NAMES`): its :attr:`name`, but for a source that
+        is an option of another (:class:`Perturbed`: the fd source's)."""
+        return self.name
 
     def memory_per_plant(self, *, cells: int, itemsize: int = 8) -> int:
         """Bytes of stored kernels per plant of ``cells`` values (0 for a source that stores none)."""
@@ -154,7 +163,7 @@ class Supplied(KernelSource):
 
     def __init__(self, fn: Callable[[np.ndarray], np.ndarray], every: int = 1, *, lambda_hat_range=None) -> None:
         if not callable(fn):
-            raise InputError("backend 'neural' needs kernel_function (lambda_hat (B, N) -> kernels (B, N, N))")
+            raise InputError("source 'neural' needs kernel_function (lambda_hat (B, N) -> kernels (B, N, N))")
         self.fn, self.every = fn, _period(every)
         self.kernel_shape: tuple = ()  # set by check(): (N, N) or (N,)
         self.lambda_hat_range = None
@@ -250,38 +259,56 @@ class Perturbation:
 
 class Perturbed(KernelSource):
     """``source``'s FD kernel (an :class:`FdSweep`), perturbed after every sweep:
-    k_hat = k_fd + eps ||k_fd||_inf phi, phi the plant's ``shape`` (B, N, N), or k_fd / ||k_fd||_inf
-    where ``relative`` (B,) is true.  The step sweeps into the stored kernel, perturbs it and reads
-    it, so eps = 0 gives the fd loop's bits."""
+    k_hat = k_fd + eps ||k_fd||_inf phi, phi the plant's field ``phi`` (B, *kernel_shape), or
+    k_fd / ||k_fd||_inf where ``relative`` (B,) is true.  The step sweeps into the stored kernel,
+    perturbs it and reads it, so eps = 0 gives the fd loop's bits.  Its own :attr:`name` is
+    ``"perturbed"``; its :attr:`scenario_name` is its sweep's (``"fd"``: a perturbation is an option of
+    the fd source)."""
 
-    name = "fd"
+    name = "perturbed"
     mode = "perturbed"
     components = 2
 
-    def __init__(self, source: KernelSource, eps, shape=None, relative=None) -> None:
+    def __init__(self, source: KernelSource, eps, phi=None, relative=None, *, shape=None) -> None:
+        if shape is not None:
+            warnings.warn("Perturbed(shape=...) is deprecated: the field is phi (Perturbed(source, eps, phi=...))",
+                          DeprecationWarning, stacklevel=2)
+            if phi is not None:
+                raise InputError("give phi or shape (its deprecated name), not both")
+            phi = shape
         if not isinstance(source, FdSweep):
-            raise InputError(f"a kernel perturbation needs the fd backend, not {source.name!r}")
+            raise InputError(f"a kernel perturbation needs the fd source, not {source.name!r}")
         self.source, self.every = source, source.every
         self.eps = np.asarray(eps, dtype=np.float64)
-        self.relative = np.asarray(shape is None if relative is None else relative, dtype=bool)
-        self.shape = None if shape is None else np.asarray(shape, dtype=np.float64)
+        self.relative = np.asarray(phi is None if relative is None else relative, dtype=bool)
+        self.phi = None if phi is None else np.asarray(phi, dtype=np.float64)
         if not np.isfinite(self.eps).all():
             raise InputError("perturbation.eps must be finite")
+
+    @property
+    def scenario_name(self) -> str:
+        return self.source.scenario_name
+
+    @property
+    def shape(self) -> np.ndarray | None:
+        """Deprecated name of :attr:`phi` (the perturbation field, not a shape)."""
+        warnings.warn("Perturbed.shape is deprecated: use Perturbed.phi", DeprecationWarning, stacklevel=2)
+        return self.phi
 
     def check(self, batch, nx, kernel_shape=()):
         kernel_shape = tuple(kernel_shape) or (nx, nx)
         self.eps = np.broadcast_to(self.eps, (batch,)).copy()
         self.relative = np.broadcast_to(self.relative, (batch,)).copy()
-        if self.shape is not None:
-            if self.shape.shape != (batch, *kernel_shape) or not np.isfinite(self.shape).all():
+        if self.phi is not None:
+            if self.phi.shape != (batch, *kernel_shape) or not np.isfinite(self.phi).all():
                 raise InputError(f"perturbation.fields must be finite with shape {(batch, *kernel_shape)},"
-                                 f" got {self.shape.shape}")
+                                 f" got {self.phi.shape}")
         elif not self.relative.all():
             raise InputError("perturbation.fields is needed where relative is false")
 
     @property
     def perturbation(self) -> Perturbation:
-        return Perturbation(eps=self.eps, relative=self.relative, fields=self.shape)
+        return Perturbation(eps=self.eps, relative=self.relative, fields=self.phi)
 
     def kernels(self, loop, lambda_hat, plants):
         mask = loop.plant.cell_mask(loop.grid.nx)  # the cells the step reads (the triangle, or every node)
@@ -290,8 +317,8 @@ class Perturbed(KernelSource):
         index = (slice(None),) + (None,) * (k.ndim - 1)
         sup = np.abs(k).max(axis=axes, keepdims=True)
         eps, relative = self.eps[plants][index], self.relative[plants][index]
-        phi = k / np.where(sup > 0, sup, 1.0) if self.shape is None else \
-            np.where(relative, k / np.where(sup > 0, sup, 1.0), self.shape[plants] * mask)
+        phi = k / np.where(sup > 0, sup, 1.0) if self.phi is None else \
+            np.where(relative, k / np.where(sup > 0, sup, 1.0), self.phi[plants] * mask)
         return (k + eps * sup * phi) * mask
 
     def prepare(self, loop, run, plants, step):
@@ -302,22 +329,22 @@ class Perturbed(KernelSource):
         return f"Perturbed({self.source!r}, eps=..., relative={int(self.relative.sum())} plants)"
 
 
-def source_of(backend: str, *, update_every: int = 1, kernel_function=None, lambda_hat_range=None,
+def source_of(name: str, *, update_every: int = 1, kernel_function=None, lambda_hat_range=None,
               store_kernels: bool = False, estimate: bool = False) -> KernelSource:
-    """The kernel source of a scenario's ``kernel.backend`` name (the one place these names are read).
+    """The kernel source of a scenario's ``kernel.source`` name (the one place these names are read).
     ``estimate``: a source for the memory estimate only (neural without its function yet)."""
-    if backend not in BACKENDS:
-        raise InputError(f"unknown kernel backend {backend!r}; expected one of {list(BACKENDS)}")
-    if backend == "fd":
+    if name not in SOURCE_NAMES:
+        raise InputError(f"unknown kernel source {name!r}; expected one of {list(SOURCE_NAMES)}")
+    if name == "fd":
         return FdSweep(update_every, store=store_kernels)
-    if backend in ("frozen", "exact"):
-        return Fixed(backend)
-    if backend == "open":
+    if name in ("frozen", "exact"):
+        return Fixed(name)
+    if name == "open":
         return Open()
     if kernel_function is None and estimate:
         kernel_function = _unavailable
     if kernel_function is None:
-        raise InputError("backend 'neural' needs kernel_function (lambda_hat (B, N) -> kernels (B, N, N))")
+        raise InputError("source 'neural' needs kernel_function (lambda_hat (B, N) -> kernels (B, N, N))")
     return Supplied(kernel_function, update_every, lambda_hat_range=lambda_hat_range)
 
 

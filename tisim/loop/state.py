@@ -3,13 +3,15 @@ and a persistent run stepped from outside (:class:`LoopState`, for the RL enviro
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..core import checks
+from ..core.options import as_integer
 from .group import ChunkKernel, field_memory_per_plant
-from .sources import warn_failed
+from .sources import stored_memory_per_plant, warn_failed
 from .step import FLOAT_FIELDS, INT_FIELDS, SCALARS
 
 __all__ = ["LoopLogs", "RunState", "LoopState", "StepParameters", "loop_memory_per_plant"]
@@ -20,9 +22,10 @@ def loop_memory_per_plant(nx: int, log_entries: int, *, components: int = 8, sto
     """Bytes one plant needs in the loop: state and copies (4N), its lane-field share (``components``
     vectors a node: the plant class's), the stored kernels (``stored_bytes``, from the source's
     :meth:`~tisim.loop.sources.KernelSource.memory_per_plant`; ``stored=True`` alone counts one
-    N x N kernel) and its logs (the SCALARS per entry, plus u and the estimate for the field plants)."""
+    N x N kernel, by the same formula, :func:`~tisim.loop.sources.stored_memory_per_plant`) and its
+    logs (the SCALARS per entry, plus u and the estimate for the field plants)."""
     if stored_bytes is None:
-        stored_bytes = 2 * nx * nx * itemsize if stored else 0
+        stored_bytes = stored_memory_per_plant(nx * nx, 1, itemsize) if stored else 0
     logs = log_entries * (len(SCALARS) + 2 * nx * field_fraction)
     return int(itemsize * (4 * nx + logs) + field_memory_per_plant(nx, components, itemsize=itemsize) + stored_bytes)
 
@@ -63,11 +66,11 @@ class LoopLogs:
     diverged_time: np.ndarray
     final_u: np.ndarray  # (B, N) state at the end of the run
     final_lambda_hat: np.ndarray  # (B, N)
-    kernel_failed: np.ndarray | None = None  # (B,) stopped because the backend's kernel was not finite
+    kernel_failed: np.ndarray | None = None  # (B,) stopped because the source's kernel was not finite
     kernel_failed_time: np.ndarray | None = None  # (B,) when (NaN where it did not fail)
     out_of_range: np.ndarray | None = None  # (B,) lambda_hat left the neural model's training range
     out_of_range_time: np.ndarray | None = None  # (B,) the first kernel refresh outside it (NaN: never)
-    kernel_error: np.ndarray | None = None  # (L, field plants) rel. L2 of the backend's kernel vs FD, when asked
+    kernel_error: np.ndarray | None = None  # (L, field plants) rel. L2 of the source's kernel vs FD, when asked
 
     def series(self, name: str) -> np.ndarray:
         """One logged scalar, shape (L, B)."""
@@ -75,8 +78,9 @@ class LoopLogs:
 
 
 class RunState:
-    """The arrays of one run: state, stored kernels, parameters, status and logs, allocated once;
-    :meth:`launch` runs the chunk kernel on them."""
+    """The arrays of one run: state, stored gain kernels (:attr:`kernels`), parameters, status and logs,
+    allocated once; :meth:`launch` runs the compiled chunk kernel (:attr:`chunk`, a
+    :class:`~tisim.loop.group.ChunkKernel`) on them."""
 
     def __init__(self, loop, steps: int, *, layout: str | None = None, lanes: int | None = None,
                  outputs: bool = False) -> None:
@@ -94,8 +98,8 @@ class RunState:
             self.phi = np.zeros_like(self.kernels)
             self.perturb = np.zeros((batch, 2), dtype=dtype)
             self.perturb[:, 0], self.perturb[:, 1] = source.eps, source.relative
-            if source.shape is not None:
-                self.phi[:] = source.shape
+            if source.phi is not None:
+                self.phi[:] = source.phi
         self.log_scalars = np.full(self.entries * batch * len(SCALARS), np.nan, dtype=dtype)
         self.log_u = np.full(max(self.entries * loop.field_plants * n, 1), np.nan, dtype=dtype)
         self.log_lambda_hat = np.full_like(self.log_u, np.nan)
@@ -109,7 +113,7 @@ class RunState:
                                      divergence_bound=loop.divergence_bound, log_every=loop.log_every,
                                      adapt=int(source.adapts), control=int(source.controls),
                                      field_plants=loop.field_plants, update_every=source.every, logging=1)
-        self.kernel = ChunkKernel(loop.step_parts, plant.components, source.mode, layout=layout, lanes=lanes,
+        self.chunk = ChunkKernel(loop.step_parts, plant.components, source.mode, layout=layout, lanes=lanes,
                                   outputs=outputs)
         stored = () if self.kernels is None else (self.kernels.reshape(batch, -1),)
         if self.phi is not None:
@@ -123,6 +127,13 @@ class RunState:
         """(B,) bool: the stopped plants (diverged or kernel failed)."""
         return self.stopped_flags == 1
 
+    @property
+    def kernel(self) -> ChunkKernel:
+        """Deprecated name of :attr:`chunk` (the compiled chunk kernel; the gain kernels are :attr:`kernels`)."""
+        warnings.warn("RunState.kernel is deprecated: the compiled chunk kernel is RunState.chunk (the gain"
+                      " kernels are RunState.kernels)", DeprecationWarning, stacklevel=2)
+        return self.chunk
+
     def set_chunk(self, n0: int, n1: int, *, final: bool) -> None:
         self.params.set(n0=n0, n1=n1, final=int(final))
 
@@ -130,10 +141,10 @@ class RunState:
         """One launch of the chunk kernel over the steps :meth:`set_chunk` set (``lam``: the true
         coefficient, default the loop's; ``outputs``: the environment's arrays, for a state built with them)."""
         arrays = self._arrays if lam is None else (self._arrays[0], lam, *self._arrays[2:])
-        if self.kernel.outputs != bool(outputs):
+        if self.chunk.outputs != bool(outputs):
             raise ValueError("a kernel built with outputs=True takes (obs, reward, done, sensors, env_params, effort),"
                              " and only it")
-        self.kernel(self.batch, self.cells, *arrays, *outputs)
+        self.chunk(self.batch, self.cells, *arrays, *outputs)
 
     def stop_failed(self, bad: np.ndarray, step: int, name: str) -> None:
         """Stop and flag the plants ``bad`` whose kernel is not finite; the others go on."""
@@ -208,11 +219,10 @@ class LoopState:
         ``outputs`` = (obs (B, S) float32, reward (B,), done (B,) uint8, sensors (S,) int32,
         env_params (control_cost, dt_control, bound[, form]), effort (B,): sum |U| over the launch)
         for a state built with ``outputs=True`` (:class:`tisim.loop.step.EnvArrays`)."""
-        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
-            raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
+        steps = as_integer(steps, "steps", 0)
         loop, run, source = self.loop, self._run, self.loop.source
         every = source.every
-        end = self.step + int(steps)
+        end = self.step + steps
         effort, carried = (outputs[5] if len(outputs) > 5 else None), None
         while self.step < end:
             chunk_end = end

@@ -25,7 +25,7 @@ class Panels:
     plants: tuple[int, ...]
     nx: int  # grid points (the heatmaps' pixel height)
     kernel: bool  # the loop used a kernel (not the open loop)
-    error: bool  # a reference kernel was computed (and the backend is not its own reference)
+    error: bool  # a reference kernel was computed (and the source is not its own reference)
     view: object  # the plant class's view (:class:`tisim.viz.plant_views.PlantView`)
 
 

@@ -20,7 +20,7 @@ transport ``kernel/estimate`` k_hat(x) (and ``kernel/fd``, k_fd(x)) and ``kernel
 k_hat(x) - k_fd(x) at every log time, and ``kernel_spacetime/image`` k_hat over (t, x).
 
 The open loop (no kernel) has no kernel entities; a run without a reference kernel (or the fd
-backend, its own reference) has no reference or error entities.  The scenario goes in as static
+source, its own reference) has no reference or error entities.  The scenario goes in as static
 metadata (``scenario``); the default blueprint (:mod:`tisim.viz.blueprint`) shows only what was logged.
 """
 
@@ -74,25 +74,25 @@ def _pde(result) -> str:
 
 def _panels(result, plants: list[int]) -> Panels:
     kernel = result.config["kernel"]
-    has_kernel = kernel["backend"] != "open"
-    error = has_kernel and bool(kernel["reference"]) and kernel["backend"] != "fd" and result.logs.kernel_error is not None
+    has_kernel = kernel["source"] != "open"
+    error = has_kernel and bool(kernel["reference"]) and kernel["source"] != "fd" and result.logs.kernel_error is not None
     return Panels(plants=tuple(plants), nx=int(result.x.size), kernel=has_kernel, error=error,
                   view=plant_view(_pde(result)))
 
 
 def recorded_kernels(result, lambda_hat: np.ndarray, plant: int) -> np.ndarray:
-    """The kernels (len(lambda_hat), *kernel_shape) plant ``plant``'s backend used at estimates ``lambda_hat``.
+    """The kernels (len(lambda_hat), *kernel_shape) plant ``plant``'s kernel source used at estimates ``lambda_hat``.
 
-    Asks the run's loop (anything with ``backend_kernels``; without one, the class's solver).  The
+    Asks the run's loop (anything with ``source_kernels``; without one, the class's solver).  The
     neural function maps the loop's whole batch at once, a plant to a row, so each log entry goes in
     on its own there (the same plant repeated in one call would keep only the last estimate).
     """
     loop = result.loop
     if loop is None:
         return plant_class(_pde(result)).solve(lambda_hat, result.config["kernel"]["scheme"])
-    if result.config["kernel"]["backend"] != "neural":
-        return loop.backend_kernels(lambda_hat, np.full(len(lambda_hat), plant))
-    return np.stack([loop.backend_kernels(row[None], np.array([plant]))[0] for row in lambda_hat])
+    if result.config["kernel"]["source"] != "neural":
+        return loop.source_kernels(lambda_hat, np.full(len(lambda_hat), plant))
+    return np.stack([loop.source_kernels(row[None], np.array([plant]))[0] for row in lambda_hat])
 
 
 def _log_series(recording, base: str, index, series: dict[str, tuple[str, np.ndarray]]) -> None:
