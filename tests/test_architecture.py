@@ -383,3 +383,116 @@ def test_no_reach_into_private_members_across_modules():
             if attr in others:
                 wrong.append(f"{name}:{node.lineno} reaches into .{attr}")
     assert not wrong, "private members used across modules: " + "; ".join(wrong)
+
+
+#: Sphinx-style cross references in docstrings and comments: :func:`name`, :class:`~tisim.x.Y`, ...
+_REFERENCE = re.compile(r":(func|mod|class|meth|data|attr|exc):`~?\.?([A-Za-z_][\w.]*)`")
+
+
+def _names_of(tree: ast.Module, package: str) -> tuple[dict, dict]:
+    """A module's top-level names (each: None, or the dotted target it imports) and its classes'
+    members (methods, class attributes, the ``self.x`` it assigns)."""
+    names: dict[str, str | None] = {}
+    classes: dict[str, set[str]] = {}
+    bases: dict[str, list[str]] = {}
+    for node in tree.body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            names[node.name] = None
+        elif isinstance(node, ast.ClassDef):
+            names[node.name] = None
+            bases[node.name] = [ast.unparse(base) for base in node.bases]
+            members = classes.setdefault(node.name, set())
+            for sub in ast.walk(node):
+                if isinstance(sub, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    members.add(sub.name)
+                elif isinstance(sub, ast.Name) and isinstance(sub.ctx, ast.Store):
+                    members.add(sub.id)
+                elif isinstance(sub, ast.Attribute) and isinstance(sub.ctx, ast.Store):
+                    members.add(sub.attr)
+                elif isinstance(sub, ast.AnnAssign) and isinstance(sub.target, ast.Name):
+                    members.add(sub.target.id)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".")
+                base = ".".join(parts[: len(parts) - node.level + 1] + ([node.module] if node.module else []))
+            for alias in node.names:
+                names[alias.asname or alias.name] = f"{base}.{alias.name}"
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                names[alias.asname or alias.name.split(".")[0]] = alias.name if alias.asname else alias.name.split(".")[0]
+        else:
+            for sub in ast.walk(node):
+                if isinstance(sub, ast.Name) and isinstance(sub.ctx, ast.Store):
+                    names.setdefault(sub.id, None)
+        targets = [t.id for t in getattr(node, "targets", []) if isinstance(t, ast.Name)]
+        if "_EXPORTS" in targets and isinstance(node.value, ast.Dict):  # a package's lazy re-exports
+            for key, value in zip(node.value.keys, node.value.values, strict=True):
+                names[key.value] = f"{package}.{value.value}.{key.value}"
+        elif "__all__" in targets and isinstance(node.value, ast.List):  # public names, some made on first use
+            for item in node.value.elts:
+                names.setdefault(item.value, None)
+    classes["__bases__"] = bases  # type: ignore[assignment]
+    return names, classes
+
+
+def _reference_index() -> dict:
+    index = {}
+    for name, path in _modules():
+        package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+        index[name] = (*_names_of(ast.parse(path.read_text()), package), path.read_text())
+    return index
+
+
+def _resolves(index: dict, dotted: str, seen: frozenset = frozenset()) -> bool:
+    """Whether ``tisim....`` names a module, a top-level name of one, or a member of one's class."""
+    if dotted in seen:
+        return False
+    parts = dotted.split(".")
+    for cut in range(len(parts), 0, -1):
+        module = ".".join(parts[:cut])
+        if module in index:
+            break
+    else:
+        return False
+    rest = parts[cut:]
+    if not rest:
+        return True
+    names, classes, _text = index[module]
+    if rest[0] not in names:
+        submodule = f"{module}.{rest[0]}"
+        return submodule in index and _resolves(index, ".".join([submodule] + rest[1:]), seen | {dotted})
+    target = names[rest[0]]
+    if target is not None:  # imported: follow it when it is tisim's
+        return not target.startswith("tisim") or _resolves(index, ".".join([target] + rest[1:]), seen | {dotted})
+    if len(rest) == 1 or rest[0] not in classes:
+        return True
+    if rest[1] in classes[rest[0]] or rest[1].startswith("__"):
+        return True
+    return any(_resolves(index, ".".join([module, base] + rest[1:]), seen | {dotted})  # inherited
+               for base in classes["__bases__"].get(rest[0], []))
+
+
+def test_docstring_references_resolve():
+    """Every :func:`...`, :mod:`...`, :class:`...`, :meth:`...`, :data:`...`, :attr:`...` in tisim names
+    something that exists: a tisim module, a name of one, a member of one of its classes (qualified),
+    or a name of the module it is written in (unqualified; a bare method or attribute: of one of its
+    classes).  References to other packages (numpy, torch, gymnasium) are not checked."""
+    index = _reference_index()
+    wrong = []
+    for module, (names, classes, text) in index.items():
+        for line_number, line in enumerate(text.splitlines(), 1):
+            for role, target in _REFERENCE.findall(line):
+                head = target.split(".")[0]
+                if head == "tisim":
+                    ok = _resolves(index, target)
+                elif head in names:
+                    ok = _resolves(index, f"{module}.{target}")
+                elif "." not in target:  # a bare name: the module's own, or a bare method of one of its classes
+                    ok = role in ("meth", "attr") and any(target in members for name, members in classes.items()
+                                                          if name != "__bases__")
+                else:  # another package's (pathlib.Path, torch.nn.Module), unless it spells a tisim layer
+                    ok = head not in ALLOWED
+                if not ok:
+                    wrong.append(f"{module}:{line_number} :{role}:`{target}`")
+    assert not wrong, "docstring references that name nothing: " + "; ".join(wrong)

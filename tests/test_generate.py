@@ -154,7 +154,7 @@ def test_bad_recipes_refused():
         resolve_recipe({"dataset": {"bogus": 1}})
     with pytest.raises(ScenarioError, match="samples_per_plant"):
         resolve_recipe({**TINY, "dataset": {"samples_per_plant": 10**6}})
-    with pytest.raises(ScenarioError, match="backend"):
+    with pytest.raises(ScenarioError, match="kernel.source"):
         resolve_recipe({"kernel": {"source": "frozen"}})
 
 

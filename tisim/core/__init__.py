@@ -1,6 +1,9 @@
-"""Numerics: the Taichi backend, the grid, lambda families, the kernel sweep, the plant and the transforms.
+"""Numerics and the shared services under them: the Taichi backend, the grid, lambda families, the
+kernel sweep, the plant and the transforms; the option schema and the checks; and the one file
+writer (:mod:`tisim.core.files`: atomic writes, the flock writer lock), the output ledger
+(:mod:`tisim.core.outputs`), paths and size checks, which every layer above writes through.
 
-Nothing here orchestrates a run or touches a file; everything above builds on it.  The public
+Nothing here orchestrates a run or chooses what to write; everything above builds on it.  The public
 names below are re-exported (``from tisim.core import Grid``); ``tisim.core.families`` is a module.
 """
 

@@ -4,17 +4,19 @@
     k(x, 0) = 0,   k(x, x) = -1/2 int_0^x lambda_hat(s) ds
 
 ``k[..., i, j]`` approximates ``k(x_i, y_j)`` for ``j <= i`` (zero above the
-diagonal).  Row ``i + 1`` depends on rows ``i`` and ``i - 1`` only, so a sweep
-needs three rows of storage.
+diagonal).  Row ``i + 1`` depends on rows ``i`` and ``i - 1`` only: the solver's rolling
+buffer (:func:`solve_kernel_boundary`, :func:`~tisim.core.sweep.sweep_rolling`) keeps those two
+and the row being written, three rows; the closed loop keeps two, writing row ``i + 1`` over row
+``i - 1`` in place (:mod:`tisim.loop.rd_rows`).
 
 Parallelism: one thread per plant (the outermost loop, over the batch), each
 thread sweeping its whole triangle serially.  Per-row parallel launches would be
 launch-bound (a launch costs 10-35 us, a whole N = 101 sweep about 5 us).
 
 The building blocks (:func:`kernel_first_rows`, :func:`kernel_next_row`, the formula
-helpers) are ``ti.func`` in :mod:`tisim.core.sweep`, imported here under the same names,
-so that other kernels (the closed loop) run the same sweep inside their own per-plant
-loop, on a rolling three-row buffer.
+helpers) are ``ti.func`` in :mod:`tisim.core.sweep`, imported here under the same names;
+the closed loop's row pass (:mod:`tisim.loop.rd_rows`, two rows in vector lanes) reuses the
+formula helpers (the first diagonal, the row ends), so both give the same values.
 """
 
 
@@ -324,9 +326,9 @@ def solve_kernel(lambda_hat, scheme: str = "second_order", *, triangle: bool = F
 def solve_kernel_boundary(lambda_hat, scheme: str = "second_order") -> np.ndarray:
     """Only the last row ``k(1, y_j)``, shape (N,) or (B, N): the gain of the control law.
 
-    The same sweep as :func:`solve_kernel` (identical values), run on a rolling
-    three-row buffer per plant instead of writing the (B, N, N) triangle, so large
-    batches stay in cache.
+    The same sweep as :func:`solve_kernel` (identical values), run on a rolling buffer
+    per plant (4 N values: the interior factors and three rows, rows i - 1 and i and the row
+    i + 1 being written) instead of writing the (B, N, N) triangle, so large batches stay in cache.
     """
     runtime = ensure_initialized()
     code = scheme_code(scheme)

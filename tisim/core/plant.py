@@ -61,7 +61,7 @@ class PlantStepper:
     """Advances B plants ``u_t = u_xx + lambda_b(x) u`` with explicit FTCS, many steps per launch.
 
     Args:
-        grid: a :class:`~tisim.grid.Grid` with ``dt``; dt is checked against the stability
+        grid: a :class:`~tisim.core.grid.Grid` with ``dt``; dt is checked against the stability
             bound for the most negative ``lam`` value.
         lam: lambda(x) on the grid, shape (N,) (shared by all plants) or (B, N).
 

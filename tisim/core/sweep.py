@@ -1,6 +1,7 @@
 """The gain-kernel sweep's building blocks (``ti.func``): the recursion's formulas, its rows, and the
-whole-triangle sweeps that :mod:`tisim.core.kernel` launches and the closed loop runs inside its own
-per-plant loop (see :mod:`tisim.core.kernel` for the equation and the scheme codes).
+whole-triangle sweeps that :mod:`tisim.core.kernel` launches (see there for the equation and the
+scheme codes); the closed loop's row pass (:mod:`tisim.loop.rd_rows`) reuses the formulas
+(:func:`first_diagonal_of`, :func:`row_end_below`, :func:`row_end_diagonal`) in its vector lanes.
 """
 
 import taichi as ti

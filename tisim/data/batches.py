@@ -102,7 +102,7 @@ def encode_batch(config: dict, indices: np.ndarray, *, layout: ChunkLayout, orig
 
 
 class LocalExecutor:
-    """Runs every batch whole, in this process, one after the other (the default of :func:`generate`).
+    """Runs every batch whole, in this process, one after the other (the default of :func:`tisim.data.generate.generate`).
 
     An executor's ``map(fn, config, batches, align)`` yields, for each batch in order, the list of the
     results of ``fn(config, shard)`` over the shards it split the batch into (here: the batch

@@ -237,7 +237,7 @@ def generate(recipe="seed", out: str | Path = "data/seed.zarr", *, plants: int |
     :class:`tisim.distributed.ray_backend.RayExecutor` runs them on Ray): whichever runs them,
     this process holds the lock, plans the batches and commits them in order, so the store's
     bytes are the same.
-    Raises :class:`SizeError` before any work for a dataset that does not fit, :class:`DatasetError`
+    Raises :class:`~tisim.errors.SizeError` before any work for a dataset that does not fit, :class:`DatasetError`
     for a damaged or foreign store, :class:`tisim.core.files.LockError` while another writer runs.
     """
     config = resolve_recipe(recipe, plants=plants, overrides=overrides)

@@ -147,7 +147,7 @@ def resolve_recipe(source, *, plants: int | None = None, overrides: dict | None 
 
 
 def _resolve_single(source, *, plants: int | None = None, overrides: dict | None = None) -> dict:
-    """A recipe with every default filled in; the scenario part checked by :func:`tisim.scenario.resolve`."""
+    """A recipe with every default filled in; the scenario part checked by :func:`tisim.loop.scenario.resolve`."""
     raw = copy.deepcopy(RECIPES[source]) if isinstance(source, str) and source in RECIPES else load_scenario(source)
     overrides = copy.deepcopy(overrides or {})
     given, extra = raw.pop("dataset", {}), overrides.pop("dataset", {})

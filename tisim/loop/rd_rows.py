@@ -115,10 +115,11 @@ def group_row(layout: ti.template(), at, n, i, dx, w_cur, w2, parity: ti.templat
 def evaluate_group(layout: ti.template(), at, n, dx, scheme: ti.template(), quadrature: ti.template(),
                    how: ti.template()):
     """The group's kernel rows with w_hat and A (:func:`group_row`, ``how`` as there), on the factors
-    and zeroed A that :func:`load_group` or the last :func:`update_law` left.
+    and zeroed A that :func:`tisim.loop.step.load_group` or the last update law
+    (:meth:`tisim.loop.reaction_diffusion.ReactionDiffusionStep.update_law`) left.
 
-    Leaves w_hat and k(1, .) in the lanes and A short of the last row's share, which
-    :func:`update_law` adds as it reads A.  Returns the component holding k(1, .), w_hat(1) and
+    Leaves w_hat and k(1, .) in the lanes and A short of the last row's share, which the update
+    law adds as it reads A.  Returns the component holding k(1, .), w_hat(1) and
     the update law's sum of w_hat^2 (one pass fewer each)."""
     L = ti.static(layout.field)
     last_weight = 0.0 if ti.static(quadrature == 0) else 0.5  # forward, node j = m

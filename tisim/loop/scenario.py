@@ -37,9 +37,10 @@ Schema (every key optional; the defaults are the seed's values)::
     field_plants = 64   # plants whose u and lambda_hat fields are logged (default min(plants, 64))
     divergence_bound = 1e8    # max |u| above which a plant is stopped and flagged
 
-With ``pde = "transport"`` the defaults are the transport benchmark's (:data:`CLASS_DEFAULTS`, from
-the class: nx = 101, dt = 5e-4, t_end = 30, beta = 5 cos(3 arccos x), u0 = 1, beta_hat0 = 1, gain 2.5,
-lambda_bar 2.5, the trapezoid rule and quadrature); a key the user sets wins over them.
+With ``pde = "transport"`` the defaults are the transport benchmark's (the class's
+:attr:`~tisim.loop.plant_class.PlantClass.scenario_defaults`: nx = 101, dt = 5e-4, t_end = 30,
+beta = 5 cos(3 arccos x), u0 = 1, beta_hat0 = 1, gain 2.5, lambda_bar 2.5, the trapezoid rule and
+quadrature); a key the user sets wins over them.
 
 Built-in scenarios: ``seed`` (docs/math.md, section 4: seed scheme and sums, T = 0.5), ``seed-T1``
 (the same to T = 1), ``transport`` (the adaptive transport benchmark, docs/math.md, section 8) and

@@ -12,9 +12,9 @@ Each source answers what the step and the run need: the step's compile-time kern
 refresh period, what it stores per plant (the memory estimate), the kernels it would use for
 given estimates (the reference error, the recordings), and the host's part (solving a fixed
 kernel at a reset, calling a supplied function).  :func:`source_of` is the one place the
-scenario's ``kernel.source`` names (:data:`SOURCE_NAMES`) become sources.  (Until this release the key and
-the names were ``kernel.backend`` and ``BACKENDS``; "backend" now means only where the numerics
-run: Taichi's arch, :mod:`tisim.core.backend`.)
+scenario's ``kernel.source`` names (:data:`SOURCE_NAMES`) become sources.  (Until this release
+the key and the names were ``kernel.backend`` and ``BACKENDS``; "backend" now means only where
+the numerics run: Taichi's arch, :mod:`tisim.core.backend`.)
 """
 
 from __future__ import annotations

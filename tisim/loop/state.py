@@ -178,20 +178,22 @@ class RunState:
 
 
 class LoopState:
-    """A persistent run of a :class:`ClosedLoop`: advanced ``k`` steps at a time, reset plant by plant,
-    nothing logged and nothing re-allocated between calls (from :meth:`ClosedLoop.start`).
+    """A persistent run of a :class:`~tisim.loop.closed_loop.ClosedLoop`: advanced ``k`` steps at a
+    time, reset plant by plant, nothing logged and nothing re-allocated between calls (from
+    :meth:`~tisim.loop.closed_loop.ClosedLoop.start`).
 
     ``u``, ``lambda_hat`` and ``lam`` (B, N) are the live arrays (read them; write only through
     :meth:`reset_plants`).  ``inputs`` (B,) is each plant's boundary input, added to the
     controller's U at every step (write into it in place; zero = the controller alone, the
-    same bits as :meth:`ClosedLoop.run`).  A plant whose state leaves ``divergence_bound`` (or
-    whose kernel is not finite) stops where it is, ``stopped``, until it is reset.
+    same bits as :meth:`~tisim.loop.closed_loop.ClosedLoop.run`).  A plant whose state leaves
+    ``divergence_bound`` (or whose kernel is not finite) stops where it is, ``stopped``, until it
+    is reset.
 
     Kernel updates (``update_every``) fall on multiples of ``update_every`` of :attr:`step`, the
-    steps advanced since :meth:`ClosedLoop.start`; a reset plant gets its source's kernel for
-    its initial estimate at once.  Built with ``outputs=True`` (the environment), every
+    steps advanced since :meth:`~tisim.loop.closed_loop.ClosedLoop.start`; a reset plant gets its
+    source's kernel for its initial estimate at once.  Built with ``outputs=True`` (the environment), every
     :meth:`advance` also writes each plant's observation, reward and stopped flag in the same
-    launch (:func:`tisim.loop.step.env_outputs`).
+    launch (:func:`tisim.loop.plain.env_outputs`).
     """
 
     def __init__(self, loop, **layout) -> None:

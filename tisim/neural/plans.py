@@ -16,7 +16,7 @@ class TrainingPlan:
 
     ``loss``: ``"mse"`` (normalised outputs, the seed's) or ``"relative_l2"`` (per-sample relative L2
     on the triangle, physical units: the metric itself).  ``schedule``: ``"step"`` (StepLR) or
-    ``"cosine"`` (:class:`BudgetCosine`, down to ``final_lr_fraction`` over ``epochs``).  Every plan
+    ``"cosine"`` (:class:`tisim.neural.training.BudgetCosine`, down to ``final_lr_fraction`` over ``epochs``).  Every plan
     is a fixed amount of work (epochs of optimiser steps), so the same command ends with the same
     weights on a loaded machine; ``budget_minutes`` (off in every plan, an ablation's override)
     instead refits the cosine's horizon to a wall-clock budget after every epoch.  ``threads``:
