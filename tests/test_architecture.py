@@ -59,7 +59,7 @@ ALLOWED = {
 #: Edges against the layering that are allowed, each with its reason.
 EXCEPTIONS = {
     ("tisim.loop.simulate", "tisim.neural.operator"):
-        "simulate() turns a scenario's kernel.model directory into the neural backend's callable;"
+        "simulate() turns a scenario's kernel.model directory into the neural source's callable;"
         " the import happens only then (inside the function), so torch stays out of every other run",
 }
 #: Modules whose import is heavy enough to defer to the function that needs it.
@@ -496,3 +496,50 @@ def test_docstring_references_resolve():
                 if not ok:
                     wrong.append(f"{module}:{line_number} :{role}:`{target}`")
     assert not wrong, "docstring references that name nothing: " + "; ".join(wrong)
+
+
+def test_renamed_names_still_work_for_one_release_and_warn(tmp_path):
+    """Each name renamed in issue 29 still works, warns (DeprecationWarning; a scenario key a user types:
+    FutureWarning, shown by default) and gives what its new name gives; tisim itself uses the new names."""
+    import numpy as np
+
+    import tisim
+    from tisim.loop import closed_loop, sources
+    from tisim.loop.scenario import ScenarioError, resolve
+    from tisim.loop.sources import FdSweep, Perturbed
+    from tisim.loop.state import RunState
+
+    for module in (tisim, closed_loop, sources):
+        with pytest.warns(DeprecationWarning, match="SOURCE_NAMES"):
+            assert module.BACKENDS == tisim.SOURCE_NAMES
+    grid, lam = tisim.Grid(11, dt=1e-3), np.zeros(11)
+    loop = tisim.ClosedLoop(grid, lam, source="exact")
+    with pytest.warns(DeprecationWarning, match=r"ClosedLoop\(source=...\)"):
+        old = tisim.ClosedLoop(grid, lam, backend="exact")
+    assert old.source_name == loop.source_name == "exact"
+    with pytest.warns(DeprecationWarning, match="source_name"):
+        assert loop.backend == "exact"
+    estimates = np.ones((1, 11))
+    with pytest.warns(DeprecationWarning, match="source_kernels"):
+        assert np.array_equal(loop.backend_kernels(estimates, [0]), loop.source_kernels(estimates, [0]))
+    run = RunState(loop, 0)
+    with pytest.warns(DeprecationWarning, match="RunState.chunk"):
+        assert run.kernel is run.chunk
+    phi = np.ones((1, 11, 11))
+    perturbed = Perturbed(FdSweep(), 0.1, phi=phi)
+    with pytest.warns(DeprecationWarning, match="Perturbed.phi"):
+        assert perturbed.shape is perturbed.phi
+    with pytest.warns(DeprecationWarning, match="phi"):
+        assert np.array_equal(Perturbed(FdSweep(), 0.1, shape=phi).phi, phi)
+    assert (perturbed.name, perturbed.scenario_name) == ("perturbed", "fd")  # its own name; the scenario's is fd's
+    assert tisim.ClosedLoop(grid, lam, source=perturbed).source_name == "fd"
+    scenario = tmp_path / "old.toml"
+    scenario.write_text('[kernel]\nbackend = "open"\n')
+    for source, overrides, expected in (("seed", {"kernel": {"backend": "frozen"}}, "frozen"), (scenario, None, "open")):
+        with pytest.warns(FutureWarning, match="kernel.backend .*is deprecated.*use kernel.source"):
+            assert resolve(source, overrides=overrides)["kernel"]["source"] == expected
+    with pytest.raises(ScenarioError, match="give only kernel.source"):
+        resolve("seed", overrides={"kernel": {"backend": "open", "source": "open"}})
+    for old in ("backend_kernels", "BACKENDS", "RunState.kernel"):  # only their aliases say the old names
+        users = sorted({name for name, path in _modules() if re.search(rf"\b{re.escape(old)}\b", path.read_text())})
+        assert set(users) <= {"tisim", "tisim.loop.closed_loop", "tisim.loop.sources", "tisim.loop.state"}, (old, users)

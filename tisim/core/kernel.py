@@ -156,7 +156,7 @@ def _make_solve_kernels(scheme: int, triangle: bool, out_dtype, direct: bool, ze
     return Variants(make_direct if direct else make_rolling, SOLVE_SERIAL_BELOW)
 
 
-_SOLVE_KERNELS: dict = {}  # (scheme code, triangle, output dtype, sweep dtype) -> Variants, made on first use
+_SOLVE_KERNELS: dict = {}  # (scheme code, triangle, output dtype, sweep dtype, zeros) -> Variants, made on first use
 
 
 def _solve_kernels(scheme_id: int, triangle: bool, out_dtype, sweep_dtype=np.float64, zeros: bool = True) -> Variants:

@@ -58,7 +58,8 @@ def field_memory_per_plant(nx: int, components: int, *, itemsize: int = 8) -> in
 
 
 _FIELDS: dict = {}  # (generation, kind, precision, lanes, gpu, components) -> (field, capacity, tree)
-_KERNELS: dict = {}  # (generation, plant step, mode, precision, lanes, gpu, capacities, outputs) -> (Variants, step)
+_KERNELS: dict = {}  # (generation, id(plant step), mode, precision, lanes, gpu, node capacity, kernel capacity,
+#                     outputs) -> (Variants, plant step): [3:6] is (precision, lanes, gpu), which lane_field reads
 
 
 def lane_field(kind: str, precision: str, lanes: int, size: int, components: int, gpu: bool = False):

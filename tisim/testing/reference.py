@@ -1,7 +1,8 @@
 """Independent plain-numpy (and pure-Python) implementations of the same schemes.
 
-They share no code with the Taichi kernels: tests compare the two to round-off,
-and the benchmarks use them as baselines.  Slow by design; do not use them in
+They share no code with the Taichi kernels: a second copy of each scheme on purpose (the
+package's one-of-each rule stops here), so that tests compare the two to round-off; the
+benchmarks use them as baselines.  Slow by design; do not use them in
 the loop.
 """
 

@@ -4,7 +4,7 @@
 
 Kernel k(x) = -beta(x) + int_0^x beta(x - y) k(y) dy, transform w = u - int_0^x k(x - y) u(y) dy,
 control U = int_0^1 k(1 - y) u(y) dy, and the adaptive Lyapunov update law of the adaptive paper.
-Nothing here shares code with a Taichi kernel; everything is batched over a leading axis of plants.
+Nothing here shares code with a Taichi kernel (a second copy on purpose, to check them by); everything is batched over a leading axis of plants.
 
 Grid: N nodes x_j = j dx, dx = 1 / (N - 1), both ends included; node N - 1 holds the control value.
 
