@@ -75,8 +75,8 @@ def _transport_loops(nx: int, batch: int) -> dict:
     beta = 5.0 * np.cos(np.linspace(2.7, 3.2, batch)[:, None] * np.arccos(np.linspace(0, 1, nx)))
     common = dict(plant="transport", lambda_hat0=1.0, u0=1.0, gain=2.5, lambda_bar=2.5, log_every=100,
                   field_plants=min(batch, 8))
-    return {f"transport {backend}": ClosedLoop(tisim.Grid(nx, dt=5e-4, pde="transport"), beta, source=backend,
-                                               **common) for backend in ("fd", "exact", "open")}
+    return {f"transport {name}": ClosedLoop(tisim.Grid(nx, dt=5e-4, pde="transport"), beta, source=name,
+                                               **common) for name in ("fd", "exact", "open")}
 
 
 def rates(loops: dict, batch: int, budget_s: float) -> dict:

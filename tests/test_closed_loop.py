@@ -161,7 +161,7 @@ def test_neural_plug_in_point_equals_fd():
         ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, source="neural", kernel_function=broken).run(3)
 
 
-def test_reference_kernels_measure_the_backend_error():
+def test_reference_kernels_measure_the_source_error():
     """The kernel error is computed for every source (none is assumed to be its own reference): a
     uniform 1% error reads 1%; a shifted estimate's error is what an independent numpy sweep and
     norm give from the logged lambda_hat; frozen's grows from 0 as lambda_hat moves away."""
@@ -232,7 +232,7 @@ def test_loop_refusals():
     lam = np.zeros(11)
     with pytest.raises(ValueError, match="gain"):
         ClosedLoop(grid, lam, gain=0.0)
-    with pytest.raises(ValueError, match="backend"):
+    with pytest.raises(ValueError, match="unknown kernel source"):
         ClosedLoop(grid, lam, source="magic")
     with pytest.raises(ValueError, match="lambda_bar"):
         ClosedLoop(grid, lam, lambda_bar=10.0, lambda_hat0=25.0)
@@ -263,7 +263,7 @@ def test_example_scenarios_resolve():
         assert short.summary["steps"] == 10 and all(v is not None for v in short.summary["final_u_l2"])
 
 
-def test_neural_backend_survives_a_diverging_plant():
+def test_neural_source_survives_a_diverging_plant():
     nx = 21
     lam = np.stack([tisim.families.chebyshev(nx, 9.0), np.full(nx, 3000.0)])
     loop = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, source="neural", divergence_bound=1e6,
@@ -280,29 +280,29 @@ def test_f32_loop_close_to_f64(reinit):
     runs = {}
     for precision in ("f64", "f32"):
         reinit(arch="cpu", precision=precision)
-        for backend in ("fd", "frozen"):
-            run = tisim.simulate("seed", kernel={"source": backend}, grid={"t_end": 0.02})
-            runs[precision, backend] = run.logs
-    for backend in ("fd", "frozen"):
-        single, double = runs["f32", backend], runs["f64", backend]
+        for source in ("fd", "frozen"):
+            run = tisim.simulate("seed", kernel={"source": source}, grid={"t_end": 0.02})
+            runs[precision, source] = run.logs
+    for source in ("fd", "frozen"):
+        single, double = runs["f32", source], runs["f64", source]
         assert single.final_u.dtype == np.float32
         scale = np.abs(double.final_u).max()
-        assert np.abs(single.final_u - double.final_u).max() < 1e-4 * scale, backend
+        assert np.abs(single.final_u - double.final_u).max() < 1e-4 * scale, source
         np.testing.assert_allclose(single.final_lambda_hat, double.final_lambda_hat, rtol=1e-4)
 
 
-@pytest.mark.parametrize("backend", ["frozen", "exact"])
-def test_stored_kernel_backends_match_the_numpy_loop(backend):
+@pytest.mark.parametrize("name", ["frozen", "exact"])
+def test_stored_kernel_sources_match_the_numpy_loop(name):
     """frozen: the kernel of lambda_hat(0) throughout, no adaptation; exact: the kernel of the true
     lambda.  The numpy loop with that fixed kernel (``kernel_of``) and gain 0 is the same loop."""
     nx, steps, dt = 21, 400, 1e-4
     lam = tisim.families.chebyshev(nx, np.array([8.6, 9.4]))
     u0 = 20.0 * np.sin(np.linspace(0, 1, nx) * 2.0) + 5.0
     for scheme, quadrature in (("seed", "seed"), ("second_order", "trapezoid")):
-        logs = ClosedLoop(tisim.Grid(nx, dt=dt), lam, lambda_hat0=25.0, u0=u0, gain=50.0, source=backend,
+        logs = ClosedLoop(tisim.Grid(nx, dt=dt), lam, lambda_hat0=25.0, u0=u0, gain=50.0, source=name,
                           scheme=scheme, quadrature=quadrature, log_every=100).run(steps)
         for b in range(2):
-            source = np.full(nx, 25.0) if backend == "frozen" else lam[b]
+            source = np.full(nx, 25.0) if name == "frozen" else lam[b]
             fixed = reference.kernel_numpy(source, scheme)
             u_ref, a_ref = reference.closed_loop_numpy(lam[b], source, u0, gain=0.0, dt=dt, steps=steps, scheme=scheme,
                                                        quadrature=quadrature, kernel_of=lambda _a, k=fixed: k)
@@ -352,8 +352,8 @@ def test_perturbed_loop_with_eps_zero_is_the_fd_loop_bitwise(scheme, quadrature)
 def test_a_loop_runs_twice_from_its_initial_state():
     """run() starts from u0 and lambda_hat0 each time (it does not write into the loop's arrays)."""
     lam = tisim.families.chebyshev(21, np.array([8.7, 9.3]))
-    for backend in ("fd", "exact"):
-        loop = ClosedLoop(tisim.Grid(21, dt=1e-4), lam, source=backend)
+    for name in ("fd", "exact"):
+        loop = ClosedLoop(tisim.Grid(21, dt=1e-4), lam, source=name)
         before = loop.lambda_hat0.copy()
         first, second = loop.run(60), loop.run(60)
         np.testing.assert_array_equal(first.final_u, second.final_u)
@@ -393,7 +393,7 @@ def test_a_large_uniform_kernel_error_destabilises():
         assert logs.diverged[b] or u_l2[-1, b] > u_l2[0, b]
     with pytest.raises(ValueError, match="fields"):
         ClosedLoop(grid, lam, perturbation=Perturbation(eps=np.zeros(3), relative=np.zeros(3, bool)))
-    with pytest.raises(ValueError, match="fd backend"):
+    with pytest.raises(ValueError, match="fd source"):
         ClosedLoop(grid, lam, source="exact", perturbation=perturbation)
 
 

@@ -133,12 +133,12 @@ def test_a_diverging_plant_is_terminated_alone():
     np.testing.assert_array_equal(obs[2, 1], np.full(21, 20.0, np.float32))  # autoreset: slot 1 from u0 again
 
 
-@pytest.mark.parametrize("controller,backend,frame_skip", [("adaptive_fd", "fd", 20), ("exact", "exact", 20),
+@pytest.mark.parametrize("controller,source,frame_skip", [("adaptive_fd", "fd", 20), ("exact", "exact", 20),
                                                           ("none", "open", 20), ("none", "open", 1)])
-def test_zero_action_is_the_controller_alone(controller, backend, frame_skip):
+def test_zero_action_is_the_controller_alone(controller, source, frame_skip):
     """frame_skip 1 without a controller: the plant-by-plant path on the state itself; 20: the lanes."""
     scenario = {"grid": {"nx": 21, "dt": 1e-4, "t_end": 0.02}, "plant": {"g_range": [8.5, 9.5], "seed": 5}}
-    result = tisim.simulate(scenario, plants=3, kernel={"source": backend})
+    result = tisim.simulate(scenario, plants=3, kernel={"source": source})
     env = ReactionDiffusionVectorEnv(3, scenario=scenario, frame_skip=frame_skip, controller=controller)
     episode = 200 // frame_skip
     obs, _, _, truncated = rollout(env, episode, seed=5)

@@ -89,7 +89,7 @@ g_range = [8.5, 9.5]
 seed = 4
 
 [kernel]
-backend = "neural"
+source = "neural"
 model = "{fno_model}"
 ''')
     result = CliRunner().invoke(main, ["simulate", str(scenario), "--out", str(tmp_path / "out"), "--arch", "cpu"])

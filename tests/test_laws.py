@@ -7,30 +7,30 @@ import pytest
 import tisim
 
 
-def _kernel_of(backend, run, lambda_hat):
+def _kernel_of(source, run, lambda_hat):
     scheme, config = run.config["kernel"]["scheme"], run.config
-    if backend == "fd":
+    if source == "fd":
         return tisim.solve_kernel(lambda_hat, scheme)
-    if backend == "exact":
+    if source == "exact":
         return tisim.solve_kernel(run.lam, scheme)
-    if backend == "frozen":
+    if source == "frozen":
         start = np.broadcast_to(np.asarray(config["adaptation"]["lambda_hat0"], dtype=np.float64), lambda_hat.shape)
         return tisim.solve_kernel(np.ascontiguousarray(start), scheme)
     return None
 
 
-@pytest.mark.parametrize("backend", ["fd", "exact", "frozen", "open"])
-def test_the_logged_lyapunov_functional_is_recomputed_from_the_logged_fields(backend):
+@pytest.mark.parametrize("source", ["fd", "exact", "frozen", "open"])
+def test_the_logged_lyapunov_functional_is_recomputed_from_the_logged_fields(source):
     """V = 1/2 log(1 + ||w_hat||^2) + ||lambda - lambda_hat||^2 / (2 gain), w_hat the transform of the logged u
     by the kernel the source used (u itself without one), the norms dx sum over the nodes."""
-    run = tisim.simulate("seed", plants=3, grid={"t_end": 0.02}, kernel={"source": backend},
+    run = tisim.simulate("seed", plants=3, grid={"t_end": 0.02}, kernel={"source": source},
                          output={"log_every": 100, "field_plants": 3})
     logs, config = run.logs, run.config
     gain, quadrature = config["adaptation"]["gain"], config["kernel"]["quadrature"]
     dx = 1.0 / (run.x.size - 1)
     for entry in range(len(logs.time)):
         lambda_hat, u = logs.lambda_hat[entry], logs.u[entry]
-        kernel = _kernel_of(backend, run, lambda_hat)
+        kernel = _kernel_of(source, run, lambda_hat)
         w = u if kernel is None else tisim.backstepping_transform(kernel, u, quadrature)
         w2, e2 = dx * (w**2).sum(axis=-1), dx * ((run.lam - lambda_hat) ** 2).sum(axis=-1)
         np.testing.assert_allclose(logs.series("lyapunov")[entry], 0.5 * np.log1p(w2) + e2 / (2 * gain), rtol=1e-12)
@@ -42,9 +42,9 @@ def test_the_logged_lyapunov_functional_is_recomputed_from_the_logged_fields(bac
 SOURCES = [("fd", 1), ("fd", 10), ("exact", 1), ("frozen", 1), ("neural", 10)]  # neural every 1: fd every 1
 
 
-@pytest.mark.parametrize("backend, every", SOURCES)
+@pytest.mark.parametrize("source, every", SOURCES)
 @pytest.mark.parametrize("pde", ["reaction_diffusion", "transport"])
-def test_a_plant_reset_mid_period_runs_on_its_own_kernel_at_once(backend, every, pde):
+def test_a_plant_reset_mid_period_runs_on_its_own_kernel_at_once(source, every, pde):
     """Reset plant 0 to a new plant at step 5 of a period of ``every``: its next steps are those of the new
     plant started alone (the kernel of its own initial estimate, or its own true coefficient), never the
     stale kernel of the plant it replaced; the other plant is untouched."""
@@ -55,8 +55,8 @@ def test_a_plant_reset_mid_period_runs_on_its_own_kernel_at_once(backend, every,
         (np.stack([3 + 0 * x, -1 + 0 * x]), 5 * np.cos(3 * np.arccos(x)))
     solve = (lambda a: tisim.solve_kernel(a)) if pde == "reaction_diffusion" else \
         (lambda a: tisim.solve_transport_kernel(a))
-    options = dict(plant=pde, source=backend, update_every=every, lambda_hat0=2.0, u0=1.0, gain=5.0,
-                   kernel_function=solve if backend == "neural" else None)
+    options = dict(plant=pde, source=source, update_every=every, lambda_hat0=2.0, u0=1.0, gain=5.0,
+                   kernel_function=solve if source == "neural" else None)
     both = tisim.ClosedLoop(grid, old, **options).start()
     both.advance(5)
     untouched = both.u[1].copy()

@@ -1,4 +1,4 @@
-"""DeepONet: shapes, gradients, a tiny training run, checkpoints, and the neural backend in the loop."""
+"""DeepONet: shapes, gradients, a tiny training run, checkpoints, and the neural source in the loop."""
 
 import json
 
@@ -122,7 +122,7 @@ def test_wrong_grid_and_damaged_files_refused(tiny_model, tmp_path):
         load_operator(tmp_path)
 
 
-def test_neural_backend_runs_in_the_loop(tiny_model):
+def test_neural_source_runs_in_the_loop(tiny_model):
     root, _ = tiny_model
     run = tisim.simulate({**{k: v for k, v in TINY.items() if k != "dataset"}},
                          kernel={"source": "neural", "model": str(root / "model"), "reference": True},

@@ -33,7 +33,7 @@ pytestmark = pytest.mark.usefixtures("rerun_strict")
 
 @pytest.fixture(scope="module")
 def recordings(tmp_path_factory):
-    """Three small runs and their recordings: open loop, fd (no reference), a 'neural' backend with reference."""
+    """Three small runs and their recordings: open loop, fd (no reference), a 'neural' source with reference."""
     out = tmp_path_factory.mktemp("rec")
     grid = {"t_end": 0.02}
     runs = {
@@ -125,7 +125,7 @@ def test_curves_hold_the_logged_fields_at_every_log_time(recordings):
         np.testing.assert_array_equal(_static(path, f"{base}/lambda/true", "BarChart:values").as_py()[0]["buffer"],
                                       run.lam[p])
         np.testing.assert_allclose(_static(path, f"{base}/u", "BarChart:abscissa").as_py()[0]["buffer"], run.x)
-        # the kernel row at each log time is the backend's kernel of that time's estimate
+        # the kernel row at each log time is the source's kernel of that time's estimate
         fd = solve_kernel(logs.lambda_hat[:, p], "seed")
         _, row = _temporal(path, f"{base}/kernel_row/estimate", "BarChart:values")
         np.testing.assert_allclose(_bars(row), SCALE * fd[:, -1, :], rtol=1e-12)

@@ -197,7 +197,7 @@ def test_a_kernel_function_is_never_silently_ignored():
     with pytest.raises(InputError, match="kernel_function has no effect"):
         ReactionDiffusionVectorEnv(2, scenario=ENV_SHORT, frame_skip=10, controller="adaptive_fd",
                                    kernel_function=kernels)
-    # the function is the neural backend's kernel: no kernel.model needed, and one beside it is refused
+    # the function is the neural source's kernel: no kernel.model needed, and one beside it is refused
     run = tisim.simulate("seed", grid={"t_end": 0.001}, kernel={"source": "neural"},
                          kernel_function=lambda lambda_hat: tisim.solve_kernel(lambda_hat, "seed"))
     np.testing.assert_array_equal(run.logs.final_u, tisim.simulate("seed", grid={"t_end": 0.001}).logs.final_u)

@@ -212,9 +212,9 @@ def test_sb3_checkers_and_adapter():
     assert venv.vector_env.episodes.tolist() == [1, 0, 1]
 
 
-@pytest.mark.parametrize("controller,backend", [("exact", "exact"), ("adaptive_fd", "fd")])
-def test_zero_action_is_the_controller_alone(controller, backend):
-    result = tisim.simulate("transport-gym", plants=2, grid={"t_end": 0.5}, kernel={"source": backend})
+@pytest.mark.parametrize("controller,source", [("exact", "exact"), ("adaptive_fd", "fd")])
+def test_zero_action_is_the_controller_alone(controller, source):
+    result = tisim.simulate("transport-gym", plants=2, grid={"t_end": 0.5}, kernel={"source": source})
     env = TransportVectorEnv(2, controller=controller, u0_range=None, scenario="transport-gym",
                              overrides={"grid": {"t_end": 0.5}})
     env.reset(seed=0)

@@ -33,7 +33,7 @@ pytestmark = pytest.mark.usefixtures("rerun_strict")
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """Two short transport runs and their recordings: fd (its own reference) and a 'neural' backend
+    """Two short transport runs and their recordings: fd (its own reference) and a 'neural' source
     (two plants, a reference kernel)."""
     out = tmp_path_factory.mktemp("transport-rec")
     runs = {
@@ -49,7 +49,7 @@ def runs(tmp_path_factory):
 
 
 def _used(run, p):
-    """The kernels the loop's backend used at plant ``p``'s logged estimates (the neural function maps a
+    """The kernels the loop's source used at plant ``p``'s logged estimates (the neural function maps a
     batch a plant to a row: one estimate per call)."""
     return np.stack([run.loop.source_kernels(row[None], np.array([p]))[0] for row in run.logs.lambda_hat[:, p]])
 
@@ -123,7 +123,7 @@ def test_kernel_curves_are_the_loops_kernels_beside_the_solvers(runs):
         np.testing.assert_allclose(error, used - solver, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(_static(path, f"/plant_{p}/kernel/estimate", "BarChart:abscissa").as_py()[0]["buffer"],
                                    run.x)
-    # the fd backend is its own reference: its kernel is the solver's, with no reference or error curves
+    # the fd source is its own reference: its kernel is the solver's, with no reference or error curves
     run, path = runs["fd"]
     _, k_hat = _curves(path, "/plant_0/kernel/estimate")
     np.testing.assert_allclose(k_hat, TRANSPORT.solve(run.logs.lambda_hat[:, 0], "trapezoid"), rtol=1e-12, atol=1e-12)
