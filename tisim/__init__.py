@@ -1,7 +1,8 @@
 """tisim: adaptive boundary control of PDEs with neural-operator gain kernels, for two plant classes:
 reaction-diffusion (u_t = u_xx + lambda(x) u) and transport with recirculation (u_t = u_x + beta(x) u(0, t)).
 
-Numerics run in Taichi; :func:`init` picks the backend (nothing starts Taichi at import).
+Numerics run in Taichi; :func:`init` picks the backend (nothing starts Taichi at import, and nothing
+imports it: each public name is loaded on first use).
 """
 
 import os
@@ -17,17 +18,49 @@ if not os.environ.get("HOME") and not os.environ.get("XDG_CACHE_HOME"):
     os.environ["XDG_CACHE_HOME"] = os.path.join(tempfile.gettempdir(), f"tisim-cache-{os.getuid()}")
 
 from ._version import __version__  # noqa: E402
-from .core import families  # noqa: E402
-from .core.backend import init  # noqa: E402
-from .core.grid import Grid, max_stable_dt  # noqa: E402
-from .core.kernel import SCHEMES, solve_kernel, solve_kernel_boundary  # noqa: E402
-from .core.plant import PlantStepper  # noqa: E402
-from .core.transforms import QUADRATURES, adjoint_integral, backstepping_transform  # noqa: E402
-from .core.transport import solve_transport_kernel  # noqa: E402
-from .loop.closed_loop import BACKENDS, ClosedLoop  # noqa: E402
-from .loop.plants import PLANT_NAMES  # noqa: E402
-from .loop.simulate import SimulationResult, simulate  # noqa: E402
-from .testing import validation  # noqa: E402
+
+# Public names are imported on first use (PEP 562), so that ``import tisim`` (and ``tisim --help``)
+# loads neither Taichi nor the loop: each name -> (its module, its attribute; None for a module).
+_EXPORTS = {
+    "init": ("core.backend", "init"),
+    "Grid": ("core.grid", "Grid"),
+    "max_stable_dt": ("core.grid", "max_stable_dt"),
+    "solve_kernel": ("core.kernel", "solve_kernel"),
+    "solve_kernel_boundary": ("core.kernel", "solve_kernel_boundary"),
+    "SCHEMES": ("core.kernel", "SCHEMES"),
+    "solve_transport_kernel": ("core.transport", "solve_transport_kernel"),
+    "PlantStepper": ("core.plant", "PlantStepper"),
+    "QUADRATURES": ("core.transforms", "QUADRATURES"),
+    "backstepping_transform": ("core.transforms", "backstepping_transform"),
+    "adjoint_integral": ("core.transforms", "adjoint_integral"),
+    "ClosedLoop": ("loop.closed_loop", "ClosedLoop"),
+    "BACKENDS": ("loop.closed_loop", "BACKENDS"),
+    "PLANT_NAMES": ("loop.plants", "PLANT_NAMES"),
+    "simulate": ("loop.simulate", "simulate"),
+    "SimulationResult": ("loop.simulate", "SimulationResult"),
+    "families": ("core.families", None),
+    "validation": ("testing.validation", None),
+}
+
+
+def __getattr__(name: str):
+    import importlib
+
+    entry = _EXPORTS.get(name)
+    if entry is None:  # a subpackage (tisim.core after a bare import tisim), else AttributeError
+        from .core.lazy import submodule
+
+        return submodule(__name__, name)
+
+    module = importlib.import_module(f"{__name__}.{entry[0]}")
+    value = module if entry[1] is None else getattr(module, entry[1])
+    globals()[name] = value  # looked up once
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
+
 
 __all__ = [
     "init",

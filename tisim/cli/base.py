@@ -15,7 +15,6 @@ import click
 from ..core.options import COMMAND
 from ..core.paths import require
 from ..errors import InputError, Terminated, interrupted, one_line, sigterm_as_interrupt
-from ..loop.scenario import parse_assignment
 
 __all__ = ["main", "Checked", "PathParam", "SchemaParam", "RenamedChoice", "overrides_of", "Progress", "ARCH", "RAY",
            "PRECISION", "Group", "start_backend", "executor_for"]
@@ -47,6 +46,8 @@ def SchemaParam(key: str, **changes) -> Checked:  # noqa: N802 (a click type)
 
 
 def overrides_of(assignments: tuple[str, ...]) -> dict:
+    from ..loop.scenario import parse_assignment  # the loop's modules (Taichi) only for a command that runs one
+
     merged: dict = {}
     for section, key, value in map(parse_assignment, assignments):
         merged.setdefault(section, {})[key] = value

@@ -67,7 +67,7 @@ def simulate(scenario, plants, assignments, out_dir, record_path, record_plants,
         record_simulation(result, record_path, plants=indices)
     out = result.save(out_dir)
     summary = result.summary
-    click.echo(f"{summary['plants']} plant(s), {summary['steps']} steps in {summary['wall_s']:.3f} s "
+    click.echo(f"{summary['plants']} plant(s), {summary['steps']} steps in {summary['wall_s']:.3f} s (+ {summary['compile_s']:.3f} s compiling) "
                f"({summary['plant_steps_per_s']:.3g} plant-steps/s); diverged: {sum(summary['diverged'])}"
                + (f"; kernel failed: {sum(summary['kernel_failed'])}" if any(summary["kernel_failed"]) else ""))
     finals = [v for v in summary["final_u_l2"] if v is not None]

@@ -20,6 +20,7 @@ import warnings
 import numpy as np
 
 from . import backend
+from .compiling import timed_first_call
 
 try:  # Taichi 1.7's internals; without them every call takes Taichi's own path
     from taichi.lang import impl as _impl
@@ -42,6 +43,7 @@ class Launcher:
         self._kernel = kernel
         self._entry = None  # (generation, context, compiled kernel, program)
         self._fast = True
+        self._called = None  # the backend generation of this launcher's first call (its compile)
 
     def __call__(self, *arrays: np.ndarray) -> None:
         entry = self._entry
@@ -54,7 +56,13 @@ class Launcher:
             prog.launch_kernel(compiled, context)
             return
         runtime = backend.ensure_initialized()
-        self._kernel(*arrays)  # compiles, runs, checks the arguments
+        if self._called != backend.generation():
+            # compiles (LLVM makes the machine code at the first launch), runs, checks the arguments: on
+            # the compile clock (tisim.core.compiling), which a run's compile_s reads
+            self._called = backend.generation()
+            timed_first_call(self._kernel, *arrays)
+        else:  # Taichi's own path (CUDA, or after a fallback): compiled already
+            self._kernel(*arrays)
         if self._fast and runtime.arch == "cpu":
             self._entry = self._capture(arrays)
 

@@ -9,7 +9,20 @@ from __future__ import annotations
 import importlib
 import sys
 
-__all__ = ["lazy_exports"]
+__all__ = ["lazy_exports", "submodule"]
+
+
+def submodule(package: str, name: str):
+    """``package.name`` imported, as an attribute lookup would find it had it been imported already
+    (``tisim.core.backend`` after a bare ``import tisim``); AttributeError where there is no such module."""
+    if name.startswith("__"):
+        raise AttributeError(f"module {package!r} has no attribute {name!r}")
+    try:
+        return importlib.import_module(f"{package}.{name}")
+    except ModuleNotFoundError as error:
+        if error.name != f"{package}.{name}":
+            raise  # the module exists and one of its own imports is missing
+        raise AttributeError(f"module {package!r} has no attribute {name!r}") from None
 
 
 def lazy_exports(package: str, exports: dict[str, str]):
@@ -22,7 +35,7 @@ def lazy_exports(package: str, exports: dict[str, str]):
     def __getattr__(name: str):
         module = exports.get(name)
         if module is None:
-            raise AttributeError(f"module {package!r} has no attribute {name!r}")
+            return submodule(package, name)
         value = getattr(importlib.import_module(f"{package}.{module}"), name)
         setattr(sys.modules[package], name, value)
         return value

@@ -197,6 +197,11 @@ class ClosedLoop:
         source = self.source
         state = RunState(self, steps, **layout)
         source.prepare(self, state, np.arange(self.batch), 0)
+        # a launch of no steps first: Taichi compiles the chunk kernel at its first call (and LLVM makes its
+        # machine code at its first launch), so that compiling is timed apart from the steps (the compile
+        # clock, compile_s in summary.json); it loads the plants into the lanes and stores them back as they are
+        state.set_chunk(0, 0, final=False)
+        state.launch()
         # chunk boundaries: a source refreshed on the host returns to Python every update_every steps
         chunk = source.every if source.refreshes_on_host else max(1, int(chunk_steps))
         done = 0

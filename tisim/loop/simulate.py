@@ -18,6 +18,7 @@ import numpy as np
 from .._version import __version__
 from ..core import families
 from ..core.backend import ensure_initialized
+from ..core.compiling import compile_seconds
 from ..core.grid import Grid
 from ..core.outputs import OutputFolder
 from ..core.paths import require
@@ -208,9 +209,10 @@ def simulate(scenario="seed", *, plants: int | None = None, overrides: dict | No
     loop, lam, parameters = build_loop(config, kernel_function)
     steps = steps_of(config)
     callback = (lambda done: progress(done, steps)) if progress else None
-    start = time.perf_counter()
+    compiled, start = compile_seconds(), time.perf_counter()
     logs = loop.run(steps, progress=callback, reference_kernels=config["kernel"]["reference"])
-    wall = time.perf_counter() - start
+    compile_s = compile_seconds() - compiled  # the kernels' first calls in this run (tisim.core.compiling)
+    wall = max(0.0, time.perf_counter() - start - compile_s)
     final_u, final_lambda_hat = logs.final_u, logs.final_lambda_hat
     diverged = logs.diverged
     stopped = diverged | logs.kernel_failed  # their final state is from when they stopped: no final figures
@@ -218,7 +220,8 @@ def simulate(scenario="seed", *, plants: int | None = None, overrides: dict | No
         "plants": loop.batch,
         "steps": steps,
         "t_end": config["grid"]["t_end"],
-        "wall_s": wall,
+        "wall_s": wall,  # the run's own time: loop.run (steps, host refreshes, logs, reference kernels) less compile_s
+        "compile_s": compile_s,
         "plant_steps_per_s": loop.batch * steps / wall if wall > 0 else None,
         "final_u_l2": _finite_or_none(l2_norm(final_u), stopped),
         "final_u_max": _finite_or_none(np.abs(final_u).max(axis=-1), stopped),

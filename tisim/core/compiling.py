@@ -1,0 +1,140 @@
+"""What a command pays before its first useful work: Taichi's compiling (issue 28).
+
+Three things live here:
+
+- :func:`cache_directory`: where Taichi's offline cache of compiled kernels lives.  One stable folder
+  per user, ``$XDG_CACHE_HOME/tisim/taichi`` (``~/.cache/tisim/taichi``), unless
+  ``TI_OFFLINE_CACHE_FILE_PATH`` names another.  Taichi's own default (``~/.cache/taichi/ticache``)
+  is shared with every other Taichi program and worktree, and Taichi trims it to 100 MB by least
+  recent use, so a warm second run could find its kernels evicted.
+- :func:`speed_up_front_end`: Taichi 1.7's Python front end (the kernel's AST turned into Taichi's IR)
+  runs in every process, the offline cache only skipping what comes after.  Much of that time
+  re-reads and re-formats source text that does not change: each inlined ``@ti.func`` call reads its
+  function's source again (``inspect.getsourcelines``, a ``textwrap.fill`` per line), and each AST node
+  formats its position for error messages (a ``TextWrapper`` per node).  Both are memoised here, per
+  function (and the file's modification time) and per node position: the same strings, so the same IR,
+  the same offline-cache key and the same machine code; error messages are unchanged.  About a third of
+  the front end's time on the seed's chunk kernel.  ``TISIM_TAICHI_FRONT_END_CACHE=0`` leaves Taichi as
+  it is (the benchmark's "before"); a Taichi without these internals is left alone.
+- the compile clock (:func:`compile_seconds`): the seconds spent in the first call of each kernel
+  signature through :class:`tisim.core.launch.Launcher` (Taichi's front end, its back end or the offline
+  cache, and LLVM's machine code, made at a kernel's first launch), so that a run can report its compile
+  time apart from its own (``compile_s`` and ``wall_s`` in summary.json).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+__all__ = ["cache_directory", "speed_up_front_end", "compile_seconds", "add_compile_seconds", "front_end_cached"]
+
+_compile_seconds = 0.0
+_patched = False
+
+
+def cache_directory() -> str:
+    """Taichi's offline cache folder: ``TI_OFFLINE_CACHE_FILE_PATH`` if set, else ``$XDG_CACHE_HOME/tisim/taichi``
+    (``XDG_CACHE_HOME`` defaulting to ``~/.cache``)."""
+    named = os.environ.get("TI_OFFLINE_CACHE_FILE_PATH")
+    if named:
+        return named
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "tisim", "taichi")
+
+
+def compile_seconds() -> float:
+    """Seconds spent so far in this process in kernels' first calls (their compiling); a run takes the difference."""
+    return _compile_seconds
+
+
+def add_compile_seconds(seconds: float) -> None:
+    global _compile_seconds
+    _compile_seconds += seconds
+
+
+def front_end_cached() -> bool:
+    """Whether :func:`speed_up_front_end` is in effect."""
+    return _patched
+
+
+def speed_up_front_end() -> bool:
+    """Memoise the source reading and position formatting of Taichi 1.7's front end (see the module's
+    docstring); returns whether it is in effect.  Idempotent."""
+    global _patched
+    if _patched:
+        return True
+    if os.environ.get("TISIM_TAICHI_FRONT_END_CACHE", "1").strip().lower() in ("0", "false", "no", "off"):
+        return False
+    try:
+        import ast
+        import textwrap
+
+        from taichi.lang import kernel_impl
+        from taichi.lang.ast import ast_transformer_utils
+
+        context_class = ast_transformer_utils.ASTTransformerContext
+        original_pos_info = context_class.get_pos_info
+        get_source_file, get_source_lines = kernel_impl.getsourcefile, kernel_impl.getsourcelines
+        global_vars, context = kernel_impl._get_global_vars, kernel_impl.ASTTransformerContext
+        if not callable(kernel_impl._get_tree_and_ctx):
+            return False
+    except (ImportError, AttributeError):  # another Taichi: its front end as it is
+        return False
+
+    sources: dict = {}  # function -> (file's mtime, file, source lines, start line, dedented text)
+
+    def _source(func):
+        entry = sources.get(func)
+        file = entry[1] if entry else get_source_file(func)
+        try:
+            stamp = os.stat(file).st_mtime_ns if file else None
+        except OSError:
+            stamp = None
+        if entry is None or entry[0] != stamp or stamp is None:
+            src, start = get_source_lines(func)
+            src = [textwrap.fill(line, tabsize=4, width=9999) for line in src]  # as Taichi does
+            entry = sources[func] = (stamp, file, src, start, textwrap.dedent("\n".join(src)))
+        return entry
+
+    def _get_tree_and_ctx(self, excluded_parameters=(), is_kernel=True, arg_features=None, args=None,
+                          ast_builder=None, is_real_function=False):
+        # Taichi 1.7.4's _get_tree_and_ctx with the source read once per function (the tree is parsed
+        # afresh: the transformer writes into it)
+        _, file, src, start_lineno, text = _source(self.func)
+        tree = ast.parse(text)
+        tree.body[0].decorator_list = []
+        variables = global_vars(self.func)
+        if is_kernel or is_real_function:
+            for i in self.template_slot_locations:  # template parameters into the globals
+                variables[self.arguments[i].name] = args[i]
+        return tree, context(excluded_parameters=excluded_parameters, is_kernel=is_kernel, func=self,
+                             arg_features=arg_features, global_vars=variables, argument_data=args, src=list(src),
+                             start_lineno=start_lineno, file=file, ast_builder=ast_builder,
+                             is_real_function=is_real_function)
+
+    positions: dict = {}
+
+    def get_pos_info(self, node):
+        body = getattr(node, "body", None)
+        key = (self.file, self.lineno_offset, self.func.func.__name__, self.indent, type(node).__name__,
+               node.lineno, node.end_lineno, node.col_offset, node.end_col_offset,
+               body[0].lineno if isinstance(body, list) and body else None, len(self.src))
+        message = positions.get(key)
+        if message is None:
+            message = positions[key] = original_pos_info(self, node)
+        return message
+
+    kernel_impl._get_tree_and_ctx = _get_tree_and_ctx
+    context_class.get_pos_info = get_pos_info
+    _patched = True
+    return True
+
+
+def timed_first_call(call, *args):
+    """``call(*args)``, its duration added to the compile clock."""
+    start = time.perf_counter()
+    try:
+        return call(*args)
+    finally:
+        add_compile_seconds(time.perf_counter() - start)
