@@ -141,9 +141,21 @@ class TriangleModel(nn.Module):
         n = lambda_hat.shape[-1]
         if n == self.nx:
             return self.forward_packed(lambda_hat)
-        mean = resample_output(self.output_mean, self.layout, self.nx, n)
-        std = resample_output(self.output_std.expand_as(self.output_mean), self.layout, self.nx, n)
+        mean, std = self._normalisation_on(n)
         return self.normalised_on_grid(lambda_hat) * std + mean
+
+    def _normalisation_on(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The output mean and std resampled to the grid of n points, once per grid (and per version of
+        the buffers: a new normalisation, in place or not, resamples again)."""
+        mean, std = self.output_mean, self.output_std
+        key = (n, id(mean), mean._version, id(std), std._version, mean.device, mean.dtype)
+        cache = self.__dict__.setdefault("_normalisation_cache", {})
+        entry = cache.get(n)
+        if entry is None or entry[0] != key:
+            with torch.inference_mode(False), torch.no_grad():  # plain tensors, usable in and out of inference mode
+                entry = cache[n] = (key, resample_output(mean, self.layout, self.nx, n),
+                                    resample_output(std.expand_as(mean), self.layout, self.nx, n))
+        return entry[1], entry[2]
 
     def forward_grid(self, lambda_hat: torch.Tensor) -> torch.Tensor:
         """Kernels on the grid of ``lambda_hat``'s own n points: (B, n, n), zero above the diagonal, or (B, n)."""

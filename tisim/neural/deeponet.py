@@ -3,8 +3,8 @@
     G(lambda_hat)(x_i, y_j) = sum_p branch_p(lambda_hat) trunk_p(x_i, y_j) + bias
 
 Outputs are restricted to the triangle j <= i: the trunk is evaluated at the N (N+1)/2
-triangle points only (half the work of the full grid), once, and cached outside training
-(:meth:`DeepONet.trunk_basis`).  A transport model (``pde = "transport"``) is the same network
+triangle points only (half the work of the full grid), once per grid, and cached outside training
+(:meth:`DeepONet.trunk_on`: what does not depend on lambda_hat is not computed per call).  A transport model (``pde = "transport"``) is the same network
 for a kernel of one variable, G(beta_hat)(x_i) = sum_p branch_p(beta_hat) trunk_p(x_i) + bias: its
 trunk takes one coordinate and is evaluated at the N grid points.  Inputs and outputs are normalised with statistics stored with
 the weights.  On another grid (:meth:`DeepONet.normalised_on_grid`) the branch reads
@@ -114,7 +114,7 @@ class DeepONet(TriangleModel):
         self.register_buffer("input_std", torch.ones(nx if pointwise else ()))
         self.register_buffer("output_mean", torch.zeros(size))
         self.register_buffer("output_std", torch.ones(size if pointwise else ()))
-        self._cached_trunk = None
+        self._trunk_cache: dict = {}  # (n, device, dtype) -> (the trunk weights' versions, basis): see trunk_on
 
     def _trunk_at(self, points: torch.Tensor) -> torch.Tensor:
         """The trunk's basis at ``points`` (P, 2) (or (P, 1) on a line), transposed: (p, P)."""
@@ -126,15 +126,28 @@ class DeepONet(TriangleModel):
 
     def trunk_basis(self) -> torch.Tensor:
         """Trunk outputs at the output points, transposed: (p, N (N+1)/2) or (p, N); cached outside training."""
-        if self.training or self._cached_trunk is None or self._cached_trunk.device != self.tri_points.device:
-            basis = self._trunk_at(self.tri_points)
-            if self.training:
-                return basis
-            self._cached_trunk = basis.detach().contiguous()
-        return self._cached_trunk
+        if self.training:
+            return self._trunk_at(self.tri_points)
+        return self.trunk_on(self.nx, self.tri_points.device, self.tri_points.dtype, lambda: self.tri_points,
+                             contiguous=True)
+
+    def trunk_on(self, n: int, device, dtype, points, *, contiguous: bool = False) -> torch.Tensor:
+        """The trunk's basis at the output points of the grid of ``n`` points (``points()`` makes them),
+        computed once per grid, device and dtype outside training: it does not depend on lambda_hat.  A
+        change of the trunk's weights in place (``load_state_dict``) bumps their versions and makes it again.
+        ``contiguous``: stored as a contiguous (p, P) array rather than the transposed view (the model's own
+        grid has always been; another grid's merge keeps the view, and with it its bits)."""
+        key = (n, torch.device(device), dtype, contiguous)
+        versions = tuple(parameter._version for parameter in self.trunk.parameters())
+        entry = self._trunk_cache.get(key)
+        if entry is None or entry[0] != versions:
+            with torch.inference_mode(False), torch.no_grad():  # a plain tensor, usable in and out of inference mode
+                basis = self._trunk_at(points())
+                entry = self._trunk_cache[key] = (versions, basis.contiguous() if contiguous else basis)
+        return entry[1]
 
     def train(self, mode: bool = True):
-        self._cached_trunk = None
+        self._trunk_cache = {}
         return super().train(mode)
 
     def forward_normalised(self, lambda_hat: torch.Tensor, points: torch.Tensor | None = None) -> torch.Tensor:
@@ -145,8 +158,10 @@ class DeepONet(TriangleModel):
     def normalised_on_grid(self, lambda_hat: torch.Tensor) -> torch.Tensor:
         """The normalised packed kernel on the grid of lambda_hat's own n points: the branch reads
         lambda_hat interpolated to the model's sensors, the trunk the new grid's output points."""
-        points = output_points(self.layout, lambda_hat.shape[-1], lambda_hat.device, lambda_hat.dtype)
-        return self._merge(resample_line(lambda_hat, self.nx), self._trunk_at(points))
+        n, device, dtype = lambda_hat.shape[-1], lambda_hat.device, lambda_hat.dtype
+        basis = self._trunk_at(output_points(self.layout, n, device, dtype)) if self.training else \
+            self.trunk_on(n, device, dtype, lambda: output_points(self.layout, n, device, dtype))
+        return self._merge(resample_line(lambda_hat, self.nx), basis)
 
     def set_normalisation(self, lambda_hat: torch.Tensor, packed_kernels: torch.Tensor) -> None:
         """Input mean/std, output mean (per triangle point) and std from training data: scalars, or
