@@ -175,7 +175,7 @@ def _worker(profiled: bool) -> dict:
                                "back_end_s": back_s, "first_launch_rest_s": first - second - front_s - back_s}
     if profiled:
         import taichi as ti
-        ti.profiler.clear_kernel_profiler()
+        ti.profiler.clear_kernel_profiler_info()
         calls = 200
         for _ in range(calls):
             tisim.solve_kernel(lam)

@@ -55,6 +55,36 @@ def test_trunk_is_cached_in_eval_mode():
     assert model.trunk_basis() is not first
 
 
+def test_the_trunk_runs_once_per_model_and_grid_in_the_loop_and_on_another_grid():
+    """What does not depend on lambda_hat (the trunk on the grid's points) is evaluated once per model and
+    grid, not per call: a spy on the trunk counts its forward passes (issue 28, item 6)."""
+    from tisim.neural.base import output_points, resample_line
+    from tisim.neural.operator import NeuralKernels
+
+    torch.manual_seed(0)
+    model = DeepONet(21, ARCHITECTURES["tiny"]).double().eval()
+    passes = []
+    model.trunk.register_forward_hook(lambda module, inputs, output: passes.append(inputs[0].shape[0]))
+    function = NeuralKernels(model, torch.device("cpu"))
+    run = tisim.simulate("seed", grid={"nx": 21, "t_end": 2e-4}, kernel={"backend": "neural"}, kernel_function=function)
+    assert run.summary["steps"] == 20 and passes == [21 * 22 // 2]  # 21 refreshes, one trunk pass
+    lam = torch.as_tensor(tisim.families.chebyshev(41, np.linspace(8.5, 9.5, 3)))
+    with torch.inference_mode():
+        first, again = model.packed_on_grid(lam), model.packed_on_grid(lam)
+    assert passes == [231, 41 * 42 // 2]  # another grid: its own pass, once
+    # the same bits as the pass made afresh
+    points = output_points(model.layout, 41, lam.device, lam.dtype)
+    with torch.inference_mode():
+        fresh = model._merge(resample_line(lam, 21), model._trunk_at(points))
+    mean, std = model._normalisation_on(41)
+    assert torch.equal(first, again) and torch.equal(first, fresh * std + mean)
+    with torch.no_grad():  # new weights in place (a load_state_dict): the basis is made again
+        model.trunk[0].weight.mul_(2.0)
+    with torch.inference_mode():
+        model.packed_on_grid(lam)
+    assert passes[-1] == 861 and len(passes) == 3
+
+
 def test_split_is_by_plant():
     ids = np.repeat(np.arange(20), 5)
     train_rows, test_rows = split_by_plant(ids, 0.1, seed=0)
