@@ -72,18 +72,24 @@ def _process(tree: str, arguments: list[str], cache: str | None, *, probe: bool 
     if probe:  # the same command, run through runpy, then its sys.modules listed
         code = ("import runpy, sys, json\nsys.argv = ['tisim', *json.loads(sys.argv[1])]\ntry:\n"
                 " runpy.run_module('tisim.cli', run_name='__main__')\nexcept SystemExit:\n pass\n"
-                f"print('\\nHEAVY', json.dumps([m for m in {list(HEAVY)!r} if m in sys.modules]))")
+                f"print('\\nHEAVY', json.dumps([m for m in {list(HEAVY)!r} if m in sys.modules]))\n"
+                "print('TISIM', sys.modules['tisim'].__file__)")
         command = [sys.executable, "-c", code, json.dumps(arguments)]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    done = subprocess.run(command, env=_environment(tree, cache), capture_output=True, text=True)
+    # cwd: not a checkout (``python -m`` puts the working directory first on sys.path, before PYTHONPATH)
+    done = subprocess.run(command, env=_environment(tree, cache), capture_output=True, text=True,
+                          cwd=tempfile.gettempdir())
     seconds = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if done.returncode:
         raise SystemExit(f"{' '.join(arguments)} in {tree} failed: {done.stderr.strip().splitlines()[-3:]}")
     result = {"s": seconds, "cpu_s": (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)}
     if probe:
-        result["heavy"] = json.loads(done.stdout.rsplit("HEAVY", 1)[1])
+        heavy, where = done.stdout.rsplit("HEAVY", 1)[1].split("TISIM")
+        result["heavy"] = json.loads(heavy)
+        if not where.strip().startswith(str(Path(tree).resolve())):
+            raise SystemExit(f"the process for {tree} imported tisim from {where.strip()}")
     return result
 
 
@@ -115,7 +121,8 @@ def _together(tree: str, count: int, scratch: Path, label: str) -> dict:
     started, children = time.perf_counter(), []
     for index in range(count):
         command = [sys.executable, "-m", "tisim.cli", "simulate", "seed", "--out", str(scratch / f"together-{label}-{index}")]
-        children.append(subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        children.append(subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                         cwd=tempfile.gettempdir()))
     walls, cpus = [], []
     pending = {child.pid for child in children}
     while pending:
@@ -227,7 +234,7 @@ def _in_process(tree: str, profiled: bool) -> dict:
     if profiled:
         env["TI_KERNEL_PROFILER"] = "1"
     done = subprocess.run([sys.executable, __file__, "--worker", "profiled" if profiled else "plain"], env=env,
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, cwd=tempfile.gettempdir())
     if done.returncode:
         raise SystemExit(f"the worker in {tree} failed: {done.stderr.strip().splitlines()[-3:]}")
     return json.loads(done.stdout.strip().splitlines()[-1])

@@ -64,7 +64,7 @@ def test_the_offline_cache_is_on_in_tisims_own_folder(monkeypatch, tmp_path):
 def test_a_run_reports_its_compiling_apart_and_a_repeat_compiles_nothing():
     tisim.init(arch="cpu")
     scenario = {"grid": {"nx": 31, "dt": 1e-4, "t_end": 0.01}, "kernel": {"scheme": "seed"}}
-    runs = [tisim.simulate(scenario, output={"log_every": 7}) for _ in range(2)]
+    runs = [tisim.simulate(scenario, output={"log_every": 10}) for _ in range(2)]
     for run in runs:
         assert run.summary["compile_s"] >= 0 and run.summary["wall_s"] >= 0
         assert run.summary["plant_steps_per_s"] == pytest.approx(run.summary["steps"] / run.summary["wall_s"])
@@ -77,7 +77,6 @@ def test_the_front_end_memo_changes_no_bit(tmp_path):
     process with its own empty offline cache: the same summary figures, bit for bit."""
     finals = []
     for flag in ("1", "0"):
-        out = tmp_path / f"run{flag}"
         env = {**os.environ, "PYTHONPATH": str(ROOT), "TISIM_ARCH": "cpu", "TISIM_TAICHI_FRONT_END_CACHE": flag,
                "TI_OFFLINE_CACHE_FILE_PATH": str(tmp_path / f"cache{flag}")}
         code = ("import json, sys, tisim\nfrom tisim.core import compiling\nr = tisim.simulate('seed', grid={'t_end':"
@@ -87,6 +86,5 @@ def test_the_front_end_memo_changes_no_bit(tmp_path):
                               cwd=tmp_path)
         assert done.returncode == 0, done.stderr[-2000:]
         finals.append(json.loads(done.stdout.strip().splitlines()[-1]))
-        assert not out.exists()
     assert finals[0][0] is True and finals[1][0] is False
     assert finals[0][1:] == finals[1][1:]

@@ -41,6 +41,9 @@ class Runtime:
         return _PRECISIONS[self.precision]
 
 
+# Taichi's front end memoised (tisim.core.compiling) before the loop's modules decorate their ti.funcs
+speed_up_front_end()
+
 _runtime: Runtime | None = None
 _generation = 0  # bumped by every init(): compiled kernels from before are invalid
 

@@ -11,9 +11,11 @@ Three things live here:
   runs in every process, the offline cache only skipping what comes after.  Much of that time
   re-reads and re-formats source text that does not change: each inlined ``@ti.func`` call reads its
   function's source again (``inspect.getsourcelines``, a ``textwrap.fill`` per line), and each AST node
-  formats its position for error messages (a ``TextWrapper`` per node).  Both are memoised here, per
-  function (and the file's modification time) and per node position: the same strings, so the same IR,
-  the same offline-cache key and the same machine code; error messages are unchanged.  About a third of
+  formats its position for error messages (a ``TextWrapper`` per node), and each ``@ti.func`` decoration
+  asks ``inspect.getframeinfo`` whether it sits in a class body.  They are memoised here, per function
+  (and the file's modification time), per node position and per line, and the class test reads its line
+  from ``linecache`` directly: the same strings and answers, so the same IR, the same offline-cache key
+  and the same machine code; error messages are unchanged.  About a third of
   the front end's time on the seed's chunk kernel.  ``TISIM_TAICHI_FRONT_END_CACHE=0`` leaves Taichi as
   it is (the benchmark's "before"); a Taichi without these internals is left alone.
 - the compile clock (:func:`compile_seconds`): the seconds spent in the first call of each kernel
@@ -68,6 +70,8 @@ def speed_up_front_end() -> bool:
         return False
     try:
         import ast
+        import linecache
+        import sys
         import textwrap
 
         from taichi.lang import kernel_impl
@@ -77,7 +81,8 @@ def speed_up_front_end() -> bool:
         original_pos_info = context_class.get_pos_info
         get_source_file, get_source_lines = kernel_impl.getsourcefile, kernel_impl.getsourcelines
         global_vars, context = kernel_impl._get_global_vars, kernel_impl.ASTTransformerContext
-        if not callable(kernel_impl._get_tree_and_ctx):
+        if not (callable(kernel_impl._get_tree_and_ctx) and callable(kernel_impl._inside_class)
+                and kernel_impl._KERNEL_CLASS_STACKFRAME_STMT_RES and ast_transformer_utils.TextWrapper):
             return False
     except (ImportError, AttributeError):  # another Taichi: its front end as it is
         return False
@@ -125,8 +130,33 @@ def speed_up_front_end() -> bool:
             message = positions[key] = original_pos_info(self, node)
         return message
 
+    class _MemoWrapper(textwrap.TextWrapper):  # get_pos_info's TextWrapper(width=80): a line wraps the same every time
+        _lines: dict = {}
+
+        def wrap(self, text):
+            key = (self.width, text)
+            lines = self._lines.get(key)
+            if lines is None:
+                lines = self._lines[key] = tuple(super().wrap(text))
+            return list(lines)
+
+    patterns = kernel_impl._KERNEL_CLASS_STACKFRAME_STMT_RES
+
+    def _inside_class(level_of_class_stackframe):
+        # Taichi's test at each @ti.func / @ti.kernel decoration (is it in a class body?) reads the decorating
+        # frame's line through inspect.getframeinfo, which scans sys.modules for the frame's module; the line
+        # itself, from linecache, is the same
+        try:
+            frame = sys._getframe(level_of_class_stackframe)
+            first = linecache.getline(frame.f_code.co_filename, frame.f_lineno).strip()
+            return any(pattern.match(first) for pattern in patterns)
+        except Exception:  # as Taichi's: any failure means "not in a class"
+            return False
+
     kernel_impl._get_tree_and_ctx = _get_tree_and_ctx
+    kernel_impl._inside_class = _inside_class
     context_class.get_pos_info = get_pos_info
+    ast_transformer_utils.TextWrapper = _MemoWrapper
     _patched = True
     return True
 
