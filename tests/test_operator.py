@@ -78,11 +78,12 @@ def test_the_trunk_runs_once_per_model_and_grid_in_the_loop_and_on_another_grid(
         fresh = model._merge(resample_line(lam, 21), model._trunk_at(points))
     mean, std = model._normalisation_on(41)
     assert torch.equal(first, again) and torch.equal(first, fresh * std + mean)
-    with torch.no_grad():  # new weights in place (a load_state_dict): the basis is made again
+    del passes[2:]  # the test's own pass above
+    with torch.no_grad():  # new weights in place (a load_state_dict): the basis is made again, once
         model.trunk[0].weight.mul_(2.0)
     with torch.inference_mode():
-        model.packed_on_grid(lam)
-    assert passes[-1] == 861 and len(passes) == 3
+        model.packed_on_grid(lam), model.packed_on_grid(lam)
+    assert passes == [231, 861, 861]
 
 
 def test_split_is_by_plant():
