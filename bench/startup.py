@@ -19,7 +19,7 @@ Taichi's kernel profiler on (``TI_KERNEL_PROFILER=1``) gives the kernel's own ti
 
 The neural loop: the seed scenario's loop (N = 101, B = 1, the kernel every step) with an untrained
 DeepONet (``accurate``: the main job's size) against the FD loop, per step, each the second run in its
-process (no compiling in it); and the DeepONet's call on another grid (N = 201 from a model of 101:
+process (no compiling in it), the best of three; and the DeepONet's call on another grid (N = 201 from a model of 101:
 :meth:`packed_on_grid`, the operators table's resolution transfer).
 
 ``--before DIR`` runs every figure for another checkout too (``git archive <rev> | tar -x -C DIR``),
@@ -219,9 +219,9 @@ def _neural(tisim, np) -> dict:
     steps = 1000
     figures = {}
     for name, options in (("fd", {}), ("neural", {"kernel": {"backend": "neural"}, "kernel_function": function})):
-        for _ in range(2):  # the second: no compiling in it
-            result = tisim.simulate("seed", grid={"t_end": steps * 1e-5}, **options)
-        figures[f"{name}_step_s"] = result.summary["wall_s"] / result.summary["steps"]
+        tisim.simulate("seed", grid={"t_end": steps * 1e-5}, **options)  # compiles
+        runs = [tisim.simulate("seed", grid={"t_end": steps * 1e-5}, **options).summary for _ in range(3)]
+        figures[f"{name}_step_s"] = min(run["wall_s"] / run["steps"] for run in runs)  # the best of three
     fine = torch.as_tensor(tisim.families.chebyshev(201, np.linspace(8.5, 9.5, 8)))
     with torch.inference_mode():
         model.packed_on_grid(fine)

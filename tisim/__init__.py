@@ -17,7 +17,10 @@ if not os.environ.get("HOME") and not os.environ.get("XDG_CACHE_HOME"):
 
     os.environ["XDG_CACHE_HOME"] = os.path.join(tempfile.gettempdir(), f"tisim-cache-{os.getuid()}")
 
+import importlib  # noqa: E402
+
 from ._version import __version__  # noqa: E402
+from .core.lazy import submodule  # noqa: E402
 
 # Public names are imported on first use (PEP 562), so that ``import tisim`` (and ``tisim --help``)
 # loads neither Taichi nor the loop: each name -> (its module, its attribute; None for a module).
@@ -44,14 +47,9 @@ _EXPORTS = {
 
 
 def __getattr__(name: str):
-    import importlib
-
     entry = _EXPORTS.get(name)
     if entry is None:  # a subpackage (tisim.core after a bare import tisim), else AttributeError
-        from .core.lazy import submodule
-
         return submodule(__name__, name)
-
     module = importlib.import_module(f"{__name__}.{entry[0]}")
     value = module if entry[1] is None else getattr(module, entry[1])
     globals()[name] = value  # looked up once

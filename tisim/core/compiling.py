@@ -26,8 +26,18 @@ Three things live here:
 
 from __future__ import annotations
 
+import ast
+import linecache
 import os
+import sys
+import textwrap
 import time
+
+try:  # Taichi 1.7's front end; another Taichi is left as it is
+    from taichi.lang import kernel_impl
+    from taichi.lang.ast import ast_transformer_utils
+except ImportError:  # pragma: no cover - a Taichi without these modules
+    kernel_impl = ast_transformer_utils = None
 
 __all__ = ["cache_directory", "speed_up_front_end", "compile_seconds", "add_compile_seconds", "front_end_cached"]
 
@@ -63,102 +73,96 @@ def front_end_cached() -> bool:
 def speed_up_front_end() -> bool:
     """Memoise the source reading and position formatting of Taichi 1.7's front end (see the module's
     docstring); returns whether it is in effect.  Idempotent."""
-    global _patched
+    global _patched, _original_pos_info
     if _patched:
         return True
     if os.environ.get("TISIM_TAICHI_FRONT_END_CACHE", "1").strip().lower() in ("0", "false", "no", "off"):
         return False
-    try:
-        import ast
-        import linecache
-        import sys
-        import textwrap
-
-        from taichi.lang import kernel_impl
-        from taichi.lang.ast import ast_transformer_utils
-
-        context_class = ast_transformer_utils.ASTTransformerContext
-        original_pos_info = context_class.get_pos_info
-        get_source_file, get_source_lines = kernel_impl.getsourcefile, kernel_impl.getsourcelines
-        global_vars, context = kernel_impl._get_global_vars, kernel_impl.ASTTransformerContext
-        if not (callable(kernel_impl._get_tree_and_ctx) and callable(kernel_impl._inside_class)
-                and kernel_impl._KERNEL_CLASS_STACKFRAME_STMT_RES and ast_transformer_utils.TextWrapper):
-            return False
-    except (ImportError, AttributeError):  # another Taichi: its front end as it is
-        return False
-
-    sources: dict = {}  # function -> (file's mtime, file, source lines, start line, dedented text)
-
-    def _source(func):
-        entry = sources.get(func)
-        file = entry[1] if entry else get_source_file(func)
-        try:
-            stamp = os.stat(file).st_mtime_ns if file else None
-        except OSError:
-            stamp = None
-        if entry is None or entry[0] != stamp or stamp is None:
-            src, start = get_source_lines(func)
-            src = [textwrap.fill(line, tabsize=4, width=9999) for line in src]  # as Taichi does
-            entry = sources[func] = (stamp, file, src, start, textwrap.dedent("\n".join(src)))
-        return entry
-
-    def _get_tree_and_ctx(self, excluded_parameters=(), is_kernel=True, arg_features=None, args=None,
-                          ast_builder=None, is_real_function=False):
-        # Taichi 1.7.4's _get_tree_and_ctx with the source read once per function (the tree is parsed
-        # afresh: the transformer writes into it)
-        _, file, src, start_lineno, text = _source(self.func)
-        tree = ast.parse(text)
-        tree.body[0].decorator_list = []
-        variables = global_vars(self.func)
-        if is_kernel or is_real_function:
-            for i in self.template_slot_locations:  # template parameters into the globals
-                variables[self.arguments[i].name] = args[i]
-        return tree, context(excluded_parameters=excluded_parameters, is_kernel=is_kernel, func=self,
-                             arg_features=arg_features, global_vars=variables, argument_data=args, src=list(src),
-                             start_lineno=start_lineno, file=file, ast_builder=ast_builder,
-                             is_real_function=is_real_function)
-
-    positions: dict = {}
-
-    def get_pos_info(self, node):
-        body = getattr(node, "body", None)
-        key = (self.file, self.lineno_offset, self.func.func.__name__, self.indent, type(node).__name__,
-               node.lineno, node.end_lineno, node.col_offset, node.end_col_offset,
-               body[0].lineno if isinstance(body, list) and body else None, len(self.src))
-        message = positions.get(key)
-        if message is None:
-            message = positions[key] = original_pos_info(self, node)
-        return message
-
-    class _MemoWrapper(textwrap.TextWrapper):  # get_pos_info's TextWrapper(width=80): a line wraps the same every time
-        _lines: dict = {}
-
-        def wrap(self, text):
-            key = (self.width, text)
-            lines = self._lines.get(key)
-            if lines is None:
-                lines = self._lines[key] = tuple(super().wrap(text))
-            return list(lines)
-
-    patterns = kernel_impl._KERNEL_CLASS_STACKFRAME_STMT_RES
-
-    def _inside_class(level_of_class_stackframe):
-        # Taichi's test at each @ti.func / @ti.kernel decoration (is it in a class body?) reads the decorating
-        # frame's line through inspect.getframeinfo, which scans sys.modules for the frame's module; the line
-        # itself, from linecache, is the same
-        try:
-            frame = sys._getframe(level_of_class_stackframe)
-            first = linecache.getline(frame.f_code.co_filename, frame.f_lineno).strip()
-            return any(pattern.match(first) for pattern in patterns)
-        except Exception:  # as Taichi's: any failure means "not in a class"
-            return False
-
+    needed = ("_get_tree_and_ctx", "getsourcefile", "getsourcelines", "_get_global_vars", "ASTTransformerContext",
+              "_inside_class", "_KERNEL_CLASS_STACKFRAME_STMT_RES")
+    if kernel_impl is None or not all(hasattr(kernel_impl, name) for name in needed) or not hasattr(
+            getattr(ast_transformer_utils, "ASTTransformerContext", None), "get_pos_info") or not hasattr(
+            ast_transformer_utils, "TextWrapper"):
+        return False  # another Taichi: its front end as it is
+    _original_pos_info = ast_transformer_utils.ASTTransformerContext.get_pos_info
     kernel_impl._get_tree_and_ctx = _get_tree_and_ctx
     kernel_impl._inside_class = _inside_class
-    context_class.get_pos_info = get_pos_info
+    ast_transformer_utils.ASTTransformerContext.get_pos_info = _get_pos_info
     ast_transformer_utils.TextWrapper = _MemoWrapper
     _patched = True
     return True
+
+
+_sources: dict = {}  # function -> (its file's mtime, file, source lines, start line, dedented text)
+_positions: dict = {}  # a node's position -> Taichi's message for it
+_original_pos_info = None
+
+
+def _source(func):
+    entry = _sources.get(func)
+    file = entry[1] if entry else kernel_impl.getsourcefile(func)
+    try:
+        stamp = os.stat(file).st_mtime_ns if file else None
+    except OSError:
+        stamp = None
+    if entry is None or entry[0] != stamp or stamp is None:
+        src, start = kernel_impl.getsourcelines(func)
+        src = [textwrap.fill(line, tabsize=4, width=9999) for line in src]  # as Taichi does
+        entry = _sources[func] = (stamp, file, src, start, textwrap.dedent("\n".join(src)))
+    return entry
+
+
+def _get_tree_and_ctx(self, excluded_parameters=(), is_kernel=True, arg_features=None, args=None, ast_builder=None,
+                      is_real_function=False):
+    # Taichi 1.7.4's _get_tree_and_ctx with the source read once per function (the tree is parsed afresh:
+    # the transformer writes into it)
+    _, file, src, start_lineno, text = _source(self.func)
+    tree = ast.parse(text)
+    tree.body[0].decorator_list = []
+    variables = kernel_impl._get_global_vars(self.func)
+    if is_kernel or is_real_function:
+        for i in self.template_slot_locations:  # template parameters into the globals
+            variables[self.arguments[i].name] = args[i]
+    return tree, kernel_impl.ASTTransformerContext(
+        excluded_parameters=excluded_parameters, is_kernel=is_kernel, func=self, arg_features=arg_features,
+        global_vars=variables, argument_data=args, src=list(src), start_lineno=start_lineno, file=file,
+        ast_builder=ast_builder, is_real_function=is_real_function)
+
+
+def _get_pos_info(self, node):
+    body = getattr(node, "body", None)
+    key = (self.file, self.lineno_offset, self.func.func.__name__, self.indent, type(node).__name__, node.lineno,
+           node.end_lineno, node.col_offset, node.end_col_offset,
+           body[0].lineno if isinstance(body, list) and body else None, len(self.src))
+    message = _positions.get(key)
+    if message is None:
+        message = _positions[key] = _original_pos_info(self, node)
+    return message
+
+
+class _MemoWrapper(textwrap.TextWrapper):
+    """get_pos_info's ``TextWrapper(width=80)``: a line wraps the same every time."""
+
+    _lines: dict = {}
+
+    def wrap(self, text):
+        key = (self.width, text)
+        lines = self._lines.get(key)
+        if lines is None:
+            lines = self._lines[key] = tuple(super().wrap(text))
+        return list(lines)
+
+
+def _inside_class(level_of_class_stackframe):
+    """Taichi's test at each ``@ti.func`` / ``@ti.kernel`` decoration (is it in a class body?) reads the
+    decorating frame's line through ``inspect.getframeinfo``, which scans sys.modules for the frame's
+    module; the line itself, from linecache, is the same."""
+    try:
+        frame = sys._getframe(level_of_class_stackframe)
+        first = linecache.getline(frame.f_code.co_filename, frame.f_lineno).strip()
+        return any(pattern.match(first) for pattern in kernel_impl._KERNEL_CLASS_STACKFRAME_STMT_RES)
+    except Exception:  # as Taichi's: any failure means "not in a class"
+        return False
 
 
 def timed_first_call(call, *args):
