@@ -66,7 +66,7 @@ def test_the_trunk_runs_once_per_model_and_grid_in_the_loop_and_on_another_grid(
     passes = []
     model.trunk.register_forward_hook(lambda module, inputs, output: passes.append(inputs[0].shape[0]))
     function = NeuralKernels(model, torch.device("cpu"))
-    run = tisim.simulate("seed", grid={"nx": 21, "t_end": 2e-4}, kernel={"backend": "neural"}, kernel_function=function)
+    run = tisim.simulate("seed", grid={"nx": 21, "t_end": 2e-4}, kernel={"source": "neural"}, kernel_function=function)
     assert run.summary["steps"] == 20 and passes == [21 * 22 // 2]  # 21 refreshes, one trunk pass
     lam = torch.as_tensor(tisim.families.chebyshev(41, np.linspace(8.5, 9.5, 3)))
     with torch.inference_mode():
