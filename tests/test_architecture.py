@@ -428,7 +428,11 @@ def _names_of(tree: ast.Module, package: str) -> tuple[dict, dict]:
         targets = [t.id for t in getattr(node, "targets", []) if isinstance(t, ast.Name)]
         if "_EXPORTS" in targets and isinstance(node.value, ast.Dict):  # a package's lazy re-exports
             for key, value in zip(node.value.keys, node.value.values, strict=True):
-                names[key.value] = f"{package}.{value.value}.{key.value}"
+                if isinstance(value, ast.Tuple):  # (its module, its attribute; None for the module itself)
+                    module, attribute = (element.value for element in value.elts)
+                    names[key.value] = f"{package}.{module}" + ("" if attribute is None else f".{attribute}")
+                else:
+                    names[key.value] = f"{package}.{value.value}.{key.value}"
         elif "__all__" in targets and isinstance(node.value, ast.List):  # public names, some made on first use
             for item in node.value.elts:
                 names.setdefault(item.value, None)

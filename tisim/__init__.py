@@ -21,6 +21,7 @@ import importlib  # noqa: E402
 
 from ._version import __version__  # noqa: E402
 from .core.lazy import submodule  # noqa: E402
+from .errors import deprecated  # noqa: E402
 
 # Public names are imported on first use (PEP 562), so that ``import tisim`` (and ``tisim --help``)
 # loads neither Taichi nor the loop: each name -> (its module, its attribute; None for a module).
@@ -51,8 +52,6 @@ _RENAMED = {"BACKENDS": "SOURCE_NAMES"}
 
 def __getattr__(name: str):
     if name in _RENAMED:  # an old name, kept for one release: warns
-        from .errors import deprecated
-
         deprecated(f"{__name__}.{name}", f"{__name__}.{_RENAMED[name]}")
         return __getattr__(_RENAMED[name])
     entry = _EXPORTS.get(name)
