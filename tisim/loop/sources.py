@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.options import INT32_MAX, as_integer
-from ..errors import InputError, renamed_module_names
+from ..errors import InputError, deprecated, renamed_module_names
 
 __all__ = ["SOURCE_NAMES", "KernelSource", "FdSweep", "Fixed", "Supplied", "Open", "Perturbed", "Perturbation",
            "source_of", "stored_memory_per_plant"]
@@ -271,8 +271,7 @@ class Perturbed(KernelSource):
 
     def __init__(self, source: KernelSource, eps, phi=None, relative=None, *, shape=None) -> None:
         if shape is not None:
-            warnings.warn("Perturbed(shape=...) is deprecated: the field is phi (Perturbed(source, eps, phi=...))",
-                          DeprecationWarning, stacklevel=2)
+            deprecated("Perturbed(shape=...)", "Perturbed(source, eps, phi=...) (the field is phi)")
             if phi is not None:
                 raise InputError("give phi or shape (its deprecated name), not both")
             phi = shape
@@ -292,7 +291,7 @@ class Perturbed(KernelSource):
     @property
     def shape(self) -> np.ndarray | None:
         """Deprecated name of :attr:`phi` (the perturbation field, not a shape)."""
-        warnings.warn("Perturbed.shape is deprecated: use Perturbed.phi", DeprecationWarning, stacklevel=2)
+        deprecated("Perturbed.shape", "Perturbed.phi")
         return self.phi
 
     def check(self, batch, nx, kernel_shape=()):

@@ -3,13 +3,13 @@ and a persistent run stepped from outside (:class:`LoopState`, for the RL enviro
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..core import checks
 from ..core.options import as_integer
+from ..errors import deprecated
 from .group import ChunkKernel, field_memory_per_plant
 from .sources import stored_memory_per_plant, warn_failed
 from .step import FLOAT_FIELDS, INT_FIELDS, SCALARS
@@ -130,8 +130,7 @@ class RunState:
     @property
     def kernel(self) -> ChunkKernel:
         """Deprecated name of :attr:`chunk` (the compiled chunk kernel; the gain kernels are :attr:`kernels`)."""
-        warnings.warn("RunState.kernel is deprecated: the compiled chunk kernel is RunState.chunk (the gain"
-                      " kernels are RunState.kernels)", DeprecationWarning, stacklevel=2)
+        deprecated("RunState.kernel", "RunState.chunk (the compiled chunk kernel; the gain kernels are RunState.kernels)")
         return self.chunk
 
     def set_chunk(self, n0: int, n1: int, *, final: bool) -> None:
