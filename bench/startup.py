@@ -53,6 +53,19 @@ ISSUE = {  # issue 28's figures ("today"), and its targets
 }
 
 
+def _cpu() -> str:
+    """The CPU's model name (/proc/cpuinfo), else the platform's machine name."""
+    try:
+        with open("/proc/cpuinfo") as handle:
+            for line in handle:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+    return platform.machine()
+
+
 def _load() -> str:
     with open("/proc/loadavg") as handle:
         return ", ".join(handle.read().split()[:3])
@@ -269,8 +282,11 @@ def _rows(results: dict, labels: list[str]) -> list[list[str]]:
         ["four `simulate seed` at once, each", *ISSUE["four_together_s"],
          *each(lambda t: together[t]["each_s"])],
         ["four at once, CPU each", "1.7 s", "-", *each(lambda t: together[t]["each_cpu_s"])],
-        ["import tisim + tisim.init", *ISSUE["import_init_s"],
+        ["import tisim + tisim.init (lazy: without the loop's modules)", *ISSUE["import_init_s"],
          *each(lambda t: inproc[t]["import_s"] + inproc[t]["init_s"])],
+        ["import + init + the first simulate, one process", "-", "-",
+         *each(lambda t: inproc[t]["import_s"] + inproc[t]["init_s"] + inproc[t]["simulate"][0]["total_s"])],
+        ["first simulate, the whole call", "-", "-", *each(lambda t: inproc[t]["simulate"][0]["total_s"])],
         ["first simulate: wall_s", "0.97-1.07 s", "-", *each(lambda t: inproc[t]["simulate"][0]["wall_s"])],
         ["first simulate: compile_s", "-", "-", *each(lambda t: inproc[t]["simulate"][0]["compile_s"])],
         ["first simulate: Taichi front end", "-", "-", *each(lambda t: inproc[t]["simulate"][0]["front_end_s"])],
@@ -333,7 +349,7 @@ def main() -> None:
     labels = list(trees)
     from tisim.experiments.timing import machine, write_json
     load_after = _load()
-    print(f"Start-up (issue 28): {os.cpu_count()} CPUs, {machine()['processor'] or machine()['machine']}; load average"
+    print(f"Start-up (issue 28): {os.cpu_count()} CPUs, {_cpu()}; load average"
           f" {load_before} before, {load_after} after; process figures the median of {repeats}; "
           f"before: {args.before or 'not run'}")
     headers = ["what", "today (issue's figure)", "target", *labels]
@@ -346,7 +362,8 @@ def main() -> None:
     for label in labels:
         print(f"{label}: heavy modules imported (torch, rerun, gymnasium): " +
               "; ".join(f"{name} {sorted(found) or 'none'}" for name, found in imports[label].items()))
-    path = write_json(args.out, {"benchmark": "startup", "machine": machine(), "load_before": load_before,
+    path = write_json(args.out, {"benchmark": "startup", "machine": {**machine(), "cpu": _cpu()},
+                                 "load_before": load_before,
                                  "load_after": load_after, "repeats": repeats, "trees": trees, **results})
     print(f"wrote {path}")
 
