@@ -114,7 +114,8 @@ class DeepONet(TriangleModel):
         self.register_buffer("input_std", torch.ones(nx if pointwise else ()))
         self.register_buffer("output_mean", torch.zeros(size))
         self.register_buffer("output_std", torch.ones(size if pointwise else ()))
-        self._trunk_cache: dict = {}  # (n, device, dtype) -> (the trunk weights' versions, basis): see trunk_on
+        self._trunk_cache: dict = {}  # (n, device, dtype, contiguous) -> (the weights' versions, basis): trunk_on
+        self._trunk_parameters = None  # (the trunk, its parameters), whose versions key the cache
 
     def _trunk_at(self, points: torch.Tensor) -> torch.Tensor:
         """The trunk's basis at ``points`` (P, 2) (or (P, 1) on a line), transposed: (p, P)."""
@@ -137,8 +138,10 @@ class DeepONet(TriangleModel):
         change of the trunk's weights in place (``load_state_dict``) bumps their versions and makes it again.
         ``contiguous``: stored as a contiguous (p, P) array rather than the transposed view (the model's own
         grid has always been; another grid's merge keeps the view, and with it its bits)."""
-        key = (n, torch.device(device), dtype, contiguous)
-        versions = tuple(parameter._version for parameter in self.trunk.parameters())
+        key = (n, device, dtype, contiguous)
+        if self._trunk_parameters is None or self._trunk_parameters[0] is not self.trunk:
+            self._trunk_parameters = (self.trunk, tuple(self.trunk.parameters()))  # a call costs 3 us, not 20
+        versions = tuple(parameter._version for parameter in self._trunk_parameters[1])
         entry = self._trunk_cache.get(key)
         if entry is None or entry[0] != versions:
             with torch.inference_mode(False), torch.no_grad():  # a plain tensor, usable in and out of inference mode
