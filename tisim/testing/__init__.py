@@ -6,16 +6,11 @@
 
 __all__ = ["reference", "validation"]
 
-import importlib as _importlib
+import importlib  # noqa: E402
 
 
 def __getattr__(name: str):
-    """``tisim.testing.reference`` and ``tisim.testing.validation`` after a bare ``import tisim.testing``
-    (the references import nothing of tisim's, so this package does not use :mod:`tisim.core.lazy`)."""
-    if name not in __all__:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return _importlib.import_module(f"{__name__}.{name}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+    """The two modules, imported on first use (``tisim.testing.validation`` after a bare ``import tisim.testing``)."""
+    if name in __all__:
+        return importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
