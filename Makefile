@@ -1,11 +1,15 @@
 # `make run`: set up a virtual environment and run the main job (CPU by default).
 # `make test`: set up the same environment and run the test suite.
+# `make mutate`: mutation testing of the numerics (bench/mutation/REPORT.md); MUTANTS sites per module.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test bench lint clean
+# Mutation sites sampled per module by `make mutate` (0: every site; the sample is seeded, deterministic)
+MUTANTS ?= 8
+
+.PHONY: run test bench lint mutate clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,6 +31,11 @@ bench: $(STAMP)
 	$(BIN)/python bench/closed_loop.py
 	$(BIN)/python bench/generate.py
 	$(BIN)/python bench/kernel_vs_operator.py
+
+# Not part of `make test`: one mutant at a time, tens of minutes on 2 cores (bench/mutation/run.py)
+mutate: $(STAMP)
+	$(BIN)/python -m pip install -q -e '.[dev,mutate]'
+	nice -n 19 $(BIN)/python bench/mutation/run.py --per-module $(MUTANTS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check tisim tests bench training
