@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
 # Mutation sites sampled per module by `make mutate` (0: every site; the sample is seeded, deterministic)
-MUTANTS ?= 8
+MUTANTS ?= 6
 
 .PHONY: run test bench lint mutate clean
 

@@ -83,6 +83,7 @@ class Group:
     modules: list[str]
     tests: list[str]
     timeout: float
+    max_per_module: int | None = None  # a slow group's cap on the sample
 
     def test_command(self) -> str:
         return shlex.join([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *self.tests])
@@ -91,8 +92,8 @@ class Group:
 def load_groups(path: Path) -> tuple[dict, list[Group]]:
     spec = tomllib.loads(path.read_text())
     settings = spec.get("settings", {})
-    groups = [Group(g["name"], list(g["modules"]), list(g["tests"]), float(g.get("timeout", settings.get("timeout", 120))))
-              for g in spec["group"]]
+    groups = [Group(g["name"], list(g["modules"]), list(g["tests"]), float(g.get("timeout", settings.get("timeout", 120))),
+                    g.get("max_per_module")) for g in spec["group"]]
     return settings, groups
 
 
@@ -142,6 +143,13 @@ def _inside(pos: tuple[int, int], spans) -> bool:
     return any(start <= tuple(pos) < end for start, end in spans)
 
 
+def group_sample(group: Group, per_module: int) -> int:
+    """Sites per module for ``group``: ``per_module`` (0: all), capped by the group's ``max_per_module``."""
+    if group.max_per_module is None or per_module == 0:
+        return per_module
+    return min(per_module, group.max_per_module)
+
+
 def filter_session(db_path: Path, per_module: int, seed: int) -> dict:
     """Mark SKIPPED every job that is not a sampled, realistic mutant; returns counts per module."""
     from cosmic_ray.work_db import WorkDB, use_db
@@ -183,8 +191,8 @@ def filter_session(db_path: Path, per_module: int, seed: int) -> dict:
                 sites.setdefault((tuple(m.start_pos), tuple(m.end_pos)), []).append(item)
             keys = sorted(sites)
             chosen = set(rng.sample(keys, min(per_module, len(keys)))) if per_module > 0 else set(keys)
-            for key in keys:
-                pick = rng.choice(sites[key]) if key in chosen else None
+            for key in keys:  # one mutant per chosen site, drawn by the site alone (a larger sample keeps it)
+                pick = random.Random(f"{seed}:{module}:{key}").choice(sites[key]) if key in chosen else None
                 for item in sites[key]:
                     if item is not pick:
                         skip.setdefault("not in the sample", []).append(item.job_id)
@@ -222,7 +230,7 @@ def sample_only(group: Group, per_module: int, seed: int) -> dict:
     write_config(group, cfg)
     db.unlink(missing_ok=True)
     _cosmic_ray("init", str(cfg), str(db))
-    return filter_session(db, per_module, seed)
+    return filter_session(db, group_sample(group, per_module), seed)
 
 
 def run_group(group: Group, per_module: int, seed: int, rerun_survivors: bool) -> dict:
@@ -237,7 +245,8 @@ def run_group(group: Group, per_module: int, seed: int, rerun_survivors: bool) -
     else:
         db.unlink(missing_ok=True)
         _cosmic_ray("init", str(cfg), str(db))
-        info["filter"] = filter_session(db, per_module, seed)
+        info["sites_per_module"] = group_sample(group, per_module)
+        info["filter"] = filter_session(db, info["sites_per_module"], seed)
     _cosmic_ray("exec", str(cfg), str(db))
     info["seconds"] = round(time.perf_counter() - t0, 1)
     if not _modules_clean(group.modules):
