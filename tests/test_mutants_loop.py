@@ -1,0 +1,42 @@
+"""Tests that kill survivors of `make mutate` (bench/mutation/REPORT.md) in the closed loop's step.
+
+Each checks an invariant (what a mode must not touch, an independent numpy loop), never a value
+copied from the code."""
+
+import numpy as np
+from conftest import ARCH
+
+import tisim
+from tisim.loop.closed_loop import ClosedLoop
+
+
+def test_stepping_without_logs_writes_no_log_entry_in_debug_mode(reinit):
+    """LoopState (the environment's stepping) has no log arrays: a step that wrote a log entry would
+    index past them, which Taichi's debug mode (bounds checks on every ndarray) refuses.  log_every = 1:
+    every step would be a log step."""
+    nx = 11
+    lam = tisim.families.chebyshev(nx, np.array([8.6, 9.4]))
+    plain = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, log_every=1).start(lanes=1)
+    plain.advance(6)
+    reinit(arch=ARCH, precision="f64", debug=True)
+    state = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, log_every=1).start(lanes=1)
+    state.advance(6)
+    np.testing.assert_array_equal(state.u, plain.u)
+    np.testing.assert_array_equal(state.lambda_hat, plain.lambda_hat)
+
+
+def test_a_periodic_kernel_matches_the_numpy_loop():
+    """update_every = 2: on the steps between two updates the kernel pass runs without the update law,
+    and the adjoint sums it leaves must be cleared (the numpy loop starts them from zero each step)."""
+    from tisim.testing import reference
+
+    nx, steps, dt = 11, 40, 1e-4
+    lam = tisim.families.chebyshev(nx, np.array([8.6, 9.4]))
+    u0 = 20.0 * np.sin(np.linspace(0, 1, nx) * 2.0) + 5.0
+    logs = ClosedLoop(tisim.Grid(nx, dt=dt), lam, lambda_hat0=25.0, u0=u0, gain=50.0, update_every=2,
+                      log_every=10).run(steps)
+    for b in range(2):
+        u_ref, a_ref = reference.closed_loop_numpy(lam[b], np.full(nx, 25.0), u0, gain=50.0, dt=dt, steps=steps,
+                                                   scheme="second_order", quadrature="trapezoid", update_every=2)
+        np.testing.assert_allclose(logs.final_u[b], u_ref, rtol=1e-9, atol=1e-11)
+        np.testing.assert_allclose(logs.final_lambda_hat[b], a_ref, rtol=1e-9, atol=1e-9)
