@@ -19,7 +19,7 @@ def test_terminal_reward_counts_every_plant_steps_boundary_input(frame_skip):
     env = TransportVectorEnv(2, frame_skip=frame_skip, **SHORT)
     env.reset(seed=3)
     effort = np.abs(env.initial_state[:, -1]).astype(np.float64)
-    levels = np.array([0.7, -1.9])
+    levels = np.array([0.2, -0.5])
     reward = None
     for k in range(env.episode_steps):
         action = levels * (1.0 + 0.1 * np.cos(k))
