@@ -239,8 +239,12 @@ def run_group(group: Group, per_module: int, seed: int, rerun_survivors: bool) -
     write_config(group, cfg)
     info: dict = {"group": group.name, "test_command": group.test_command(), "timeout": group.timeout}
     t0 = time.perf_counter()
+    meta = WORK / f"{group.name}.json"
+    rerun = rerun_survivors and db.exists()
+    if rerun and meta.exists():  # keep the first run's figures; add the rerun's
+        info = {**json.loads(meta.read_text()), "test_command": group.test_command(), "timeout": group.timeout}
     info["baseline_s"] = round(baseline(group), 1)
-    if rerun_survivors and db.exists():
+    if rerun:
         info["rerun"] = _forget_survivors(db)
     else:
         db.unlink(missing_ok=True)
@@ -248,10 +252,10 @@ def run_group(group: Group, per_module: int, seed: int, rerun_survivors: bool) -
         info["sites_per_module"] = group_sample(group, per_module)
         info["filter"] = filter_session(db, info["sites_per_module"], seed)
     _cosmic_ray("exec", str(cfg), str(db))
-    info["seconds"] = round(time.perf_counter() - t0, 1)
+    info["rerun_seconds" if rerun else "seconds"] = round(time.perf_counter() - t0, 1)
     if not _modules_clean(group.modules):
         sys.exit(f"group {group.name}: a module was left mutated; `git checkout -- {' '.join(group.modules)}`")
-    (WORK / f"{group.name}.json").write_text(json.dumps(info, indent=1))
+    meta.write_text(json.dumps(info, indent=1))
     return info
 
 
@@ -375,10 +379,12 @@ def write_report(groups: list[Group], settings: dict, run_seconds: float | None)
         return (r["killed"] + r["timeout"]) / denominator if denominator else 1.0
 
     seconds = run_seconds if run_seconds is not None else sum(i.get("seconds", 0) for i in infos.values())
+    rerun_seconds = sum(i.get("rerun_seconds", 0) for i in infos.values())
     data = {
         "tool": "cosmic-ray", "version": _cosmic_ray_version(),
         "date": _dt.date.today().isoformat(), "machine": _machine(), "python": platform.python_version(),
-        "run_seconds": round(seconds, 1), "per_module_sample": settings.get("per_module"), "seed": settings.get("seed"),
+        "run_seconds": round(seconds, 1), "rerun_seconds": round(rerun_seconds, 1),
+        "rerun_mutants": sum(i.get("rerun", 0) for i in infos.values()), "per_module_sample": settings.get("per_module"), "seed": settings.get("seed"),
         "operators": OPERATORS, "groups": infos,
         "modules": {k: {**v, "score": round(score(v), 4)} for k, v in sorted(per_module.items())},
         "total": {**total, "score": round(score(total), 4)},
@@ -404,7 +410,9 @@ def _markdown(d: dict, groups: list[Group]) -> str:
         f"- Tool: cosmic-ray {d['version']} (Python {d['python']})",
         f"- Date: {d['date']}",
         f"- Machine: {d['machine']}",
-        f"- Run time: {d['run_seconds']:.0f} s ({d['run_seconds'] / 60:.1f} min), all groups, niced, one mutant at a time",
+        f"- Run time: {d['run_seconds']:.0f} s ({d['run_seconds'] / 60:.1f} min), all groups, niced, one mutant at a time"
+        + (f"; then the {d['rerun_mutants']} survivors run again with the tests added since "
+           f"(`--rerun-survivors`, {d['rerun_seconds']:.0f} s with the baselines)" if d["rerun_mutants"] else ""),
         f"- Sample: {d['per_module_sample']} mutation sites per module (seed {d['seed']}), one mutant per site, drawn",
         "  from the realistic operators (below) outside strings, error messages and annotations; the rest are",
         "  marked SKIPPED in each session (not a full run: 2 cores cannot run thousands of mutants).",
@@ -422,8 +430,9 @@ def _markdown(d: dict, groups: list[Group]) -> str:
     out += ["", "## Groups and their tests", ""]
     for g in groups:
         info = d["groups"].get(g.name, {})
-        out.append(f"- **{g.name}**: {', '.join(f'`{m}`' for m in g.modules)} <- {', '.join(f'`{x}`' for x in g.tests)} "
-                   f"(timeout {g.timeout:.0f} s; baseline {info.get('baseline_s', '?')} s; group {info.get('seconds', '?')} s)")
+        out.append(f"- **{g.name}**: {', '.join(f'`{m}`' for m in g.modules)} <- {' '.join(f'`{x}`' for x in g.tests)} "
+                   f"(timeout {g.timeout:.0f} s; {info.get('sites_per_module', '?')} sites per module; baseline "
+                   f"{info.get('baseline_s', '?')} s; group {info.get('seconds', '?')} s)")
     out += ["", "## Survivors", ""]
     if not d["survivors"]:
         out.append("None.")
@@ -470,8 +479,8 @@ def main(argv=None) -> int:
         start = time.perf_counter()
         for g in chosen:
             info = run_group(g, settings["per_module"], settings["seed"], args.rerun_survivors)
-            print(f"[mutate] {g.name}: {info['seconds']} s", flush=True)
-        run_seconds = time.perf_counter() - start if not args.group else None
+            print(f"[mutate] {g.name}: {info.get('rerun_seconds', info['seconds'])} s", flush=True)
+        run_seconds = time.perf_counter() - start if not (args.group or args.rerun_survivors) else None
     data = write_report(groups, settings, run_seconds)
     t = data["total"]
     print(f"[mutate] score {t['score']:.1%}: {t['killed'] + t['timeout']} killed of {t['run']} run, "
