@@ -394,6 +394,9 @@ def write_report(groups: list[Group], settings: dict, run_seconds: float | None)
         "incompetent": [{"module": m.module, "line": m.line, "operator": m.operator} for m in mutants
                         if m.outcome == "incompetent"],
     }
+    first = WORK / "first_run.json"
+    if first.exists():
+        data["first_run"] = json.loads(first.read_text())
     (HERE / "report.json").write_text(json.dumps(data, indent=1) + "\n")
     (HERE / "REPORT.md").write_text(_markdown(data, groups))
     return data
@@ -418,6 +421,14 @@ def _markdown(d: dict, groups: list[Group]) -> str:
         "  marked SKIPPED in each session (not a full run: 2 cores cannot run thousands of mutants).",
         f"- **Score: {t['score']:.1%}** = killed / (run - equivalent) = {t['killed'] + t['timeout']} / "
         f"({t['run']} - {t['equivalent']})" + (f", {t['incompetent']} incompetent left out" if t["incompetent"] else ""),
+    ]
+    if "first_run" in d:
+        f = d["first_run"]
+        now = {s["key"] for s in d["survivors"]}
+        out += [f"- First run ({f['date']}, {f['run_seconds']:.0f} s, before the tests added for its survivors): score "
+                f"{f['total']['score']:.1%}, {f['total']['survived']} survivors ({f['total']['equivalent']} marked equivalent); "
+                f"killed since: {sum(s['key'] not in now for s in f['survivors'])} (listed at the end)"]
+    out += [
         "",
         "| module | run | killed | timeouts | survived | equivalent | score |",
         "|---|---:|---:|---:|---:|---:|---:|",
@@ -440,6 +451,13 @@ def _markdown(d: dict, groups: list[Group]) -> str:
         mark = f"equivalent: {s['reason']}" if s["marking"] == "equivalent" else "**not killed** (a gap in the tests)"
         out += [f"### `{s['module']}:{s['line']}` {s['operator'].removeprefix('core/')} ({s['definition']})", "",
                 f"Marking: {mark}", "", "```diff", _hunk(s["diff"]), "```", ""]
+    if "first_run" in d:
+        now = {s["key"] for s in d["survivors"]}
+        killed = [s for s in d["first_run"]["survivors"] if s["key"] not in now]
+        out += ["## Survivors of the first run killed since", ""]
+        out += [f"- `{s['module']}:{s['line']}` {s['operator'].removeprefix('core/')}: `{s['key'].split(' | ')[3]}`"
+                for s in killed] or ["None."]
+        out.append("")
     out += ["## Operators run", ""] + [f"- `{p}`" for p in d["operators"]] + [""]
     return "\n".join(out)
 
@@ -473,6 +491,11 @@ def main(argv=None) -> int:
     if not args.report_only:
         if _cosmic_ray_version() == "not installed":
             sys.exit("cosmic-ray is not installed: pip install -e '.[mutate]' (or `make mutate`)")
+        first = WORK / "first_run.json"
+        if args.rerun_survivors and not first.exists():  # the figures before the tests added since
+            before = write_report(groups, settings, None)
+            first.write_text(json.dumps({k: before[k] for k in ("date", "run_seconds", "total", "modules", "survivors")},
+                                        indent=1))
         modules = [m for g in chosen for m in g.modules]
         if not _modules_clean(modules):
             sys.exit("the modules to mutate have uncommitted changes; commit or stash them first")
