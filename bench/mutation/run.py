@@ -395,8 +395,16 @@ def write_report(groups: list[Group], settings: dict, run_seconds: float | None)
                         if m.outcome == "incompetent"],
     }
     first = WORK / "first_run.json"
-    if first.exists():
-        data["first_run"] = json.loads(first.read_text())
+    if first.exists():  # its score with today's equivalent markings
+        f = data["first_run"] = json.loads(first.read_text())
+        for s in f["survivors"]:
+            module, operator, line, mutated = s["key"].split(" | ", 3)
+            mark = next((e for e in equivalent if e["module"] == module and e["operator"] == operator
+                         and e["line"].strip() == line and e["mutated"].strip() == mutated), None)
+            s["marking"], s["reason"] = ("equivalent", mark["reason"]) if mark else ("not killed", None)
+        ft = f["total"]
+        ft["equivalent"] = sum(s["marking"] == "equivalent" for s in f["survivors"])
+        ft["score"] = round(score(ft), 4)
     (HERE / "report.json").write_text(json.dumps(data, indent=1) + "\n")
     (HERE / "REPORT.md").write_text(_markdown(data, groups))
     return data
