@@ -389,7 +389,7 @@ def write_report(groups: list[Group], settings: dict, run_seconds: float | None)
         "modules": {k: {**v, "score": round(score(v), 4)} for k, v in sorted(per_module.items())},
         "total": {**total, "score": round(score(total), 4)},
         "survivors": [{"module": m.module, "line": m.line, "operator": m.operator, "definition": m.definition,
-                       "key": m.key, "diff": m.diff, "marking": "equivalent" if m.equivalent else "not killed",
+                       "key": m.key, "source_line": m.source_line, "mutated_line": m.mutated_line, "diff": m.diff, "marking": "equivalent" if m.equivalent else "not killed",
                        "reason": m.equivalent} for m in mutants if m.outcome == "survived"],
         "incompetent": [{"module": m.module, "line": m.line, "operator": m.operator} for m in mutants
                         if m.outcome == "incompetent"],
@@ -398,7 +398,9 @@ def write_report(groups: list[Group], settings: dict, run_seconds: float | None)
     if first.exists():  # its score with today's equivalent markings
         f = data["first_run"] = json.loads(first.read_text())
         for s in f["survivors"]:
-            module, operator, line, mutated = s["key"].split(" | ", 3)
+            module, operator = s["module"], s["operator"]
+            line, mutated = (s["source_line"], s["mutated_line"]) if "source_line" in s else s["key"].split(" | ", 3)[2:]
+            line, mutated = line.strip(), mutated.strip()
             mark = next((e for e in equivalent if e["module"] == module and e["operator"] == operator
                          and e["line"].strip() == line and e["mutated"].strip() == mutated), None)
             s["marking"], s["reason"] = ("equivalent", mark["reason"]) if mark else ("not killed", None)
