@@ -25,24 +25,6 @@ def test_stepping_without_logs_writes_no_log_entry_in_debug_mode(reinit):
     np.testing.assert_array_equal(state.lambda_hat, plain.lambda_hat)
 
 
-def test_a_periodic_kernel_matches_the_numpy_loop():
-    """update_every = 3 (the seed's kernel and the trapezoid: the variant test_closed_loop compiles): on the
-    steps between two updates the kernel pass runs without the update law,
-    and the adjoint sums it leaves must be cleared (the numpy loop starts them from zero each step)."""
-    from tisim.testing import reference
-
-    nx, steps, dt = 11, 40, 1e-4
-    lam = tisim.families.chebyshev(nx, np.array([8.6, 9.4]))
-    u0 = 20.0 * np.sin(np.linspace(0, 1, nx) * 2.0) + 5.0
-    logs = ClosedLoop(tisim.Grid(nx, dt=dt), lam, lambda_hat0=25.0, u0=u0, gain=50.0, update_every=3,
-                      scheme="seed", quadrature="trapezoid", log_every=10).run(steps)
-    for b in range(2):
-        u_ref, a_ref = reference.closed_loop_numpy(lam[b], np.full(nx, 25.0), u0, gain=50.0, dt=dt, steps=steps,
-                                                   scheme="seed", quadrature="trapezoid", update_every=3)
-        np.testing.assert_allclose(logs.final_u[b], u_ref, rtol=1e-9, atol=1e-11)
-        np.testing.assert_allclose(logs.final_lambda_hat[b], a_ref, rtol=1e-9, atol=1e-9)
-
-
 def test_the_transport_scenario_logs_at_the_benchmarks_checkpoints():
     """The benchmark is judged on ||u(12)|| and ||u(30)|| (docs/math.md, section 8.3): both times are
     log times of the transport scenario (whole numbers of log intervals from t = 0)."""

@@ -260,12 +260,13 @@ def run_group(group: Group, per_module: int, seed: int, rerun_survivors: bool) -
 
 
 def _forget_survivors(db_path: Path) -> int:
-    """Drop the results of the survivors so that exec runs them again (with the current tests)."""
+    """Drop the results of the survivors and the timeouts so that exec runs them again (with the current tests)."""
     from cosmic_ray.work_db import WorkDB, WorkResultStorage, use_db
     from cosmic_ray.work_item import TestOutcome
 
     with use_db(str(db_path), WorkDB.Mode.open) as db, db._session_maker.begin() as session:  # noqa: SLF001
-        query = session.query(WorkResultStorage).filter(WorkResultStorage.test_outcome == TestOutcome.SURVIVED)
+        query = session.query(WorkResultStorage).filter(
+            (WorkResultStorage.test_outcome == TestOutcome.SURVIVED) | (WorkResultStorage.output == "timeout"))
         n = query.count()
         query.delete()
     return n
@@ -482,7 +483,8 @@ def main(argv=None) -> int:
     parser.add_argument("--per-module", type=int, default=None, help="mutation sites sampled per module (0: all)")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--group", action="append", help="run only these groups (repeatable)")
-    parser.add_argument("--rerun-survivors", action="store_true", help="keep the sessions; run their survivors again")
+    parser.add_argument("--rerun-survivors", action="store_true",
+                        help="keep the sessions; run their survivors (and timeouts) again")
     parser.add_argument("--report-only", action="store_true")
     parser.add_argument("--dry-run", action="store_true", help="init and filter only: print the sample's size")
     args = parser.parse_args(argv)
