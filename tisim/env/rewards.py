@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..core.options import INT64_MAX, as_integer
 from ..errors import InputError
 
 __all__ = ["QuadraticReward", "TunedReward1D", "reward_of", "REWARDS"]
@@ -84,8 +85,7 @@ class TunedReward1D:
         for name, value in (("truncate_penalty", truncate_penalty), ("terminate_reward", terminate_reward)):
             if isinstance(value, bool) or not (isinstance(value, (int, float)) and np.isfinite(value)):
                 raise InputError(f"{name} must be a finite number, got {value!r}")
-        if isinstance(lag, bool) or not isinstance(lag, (int, np.integer)) or lag < 1:
-            raise InputError(f"lag must be an integer >= 1 (plant steps), got {lag!r}")
+        lag = as_integer(lag, "lag (plant steps)", 1, INT64_MAX)
         self.truncate_penalty, self.terminate_reward, self.lag = float(truncate_penalty), float(terminate_reward), int(lag)
 
     def tracker(self, num_envs: int, frame_skip: int, steps: int, bound: float) -> _TunedTracker:

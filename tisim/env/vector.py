@@ -120,12 +120,10 @@ class PDEVectorEnv(VectorEnv):
         frame_skip = preset["frame_skip"] if frame_skip is None else frame_skip
         action_bounds = preset["action_bounds"] if action_bounds is None else action_bounds
         u0_range = preset["u0_range"] if isinstance(u0_range, str) and u0_range == "preset" else u0_range
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise InputError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        num_envs = as_integer(num_envs, "num_envs", 1, INT64_MAX)
         if controller not in CONTROLLERS:
             raise InputError(f"unknown controller {controller!r}; expected one of {list(CONTROLLERS)}")
-        if isinstance(frame_skip, bool) or not isinstance(frame_skip, (int, np.integer)) or frame_skip < 1:
-            raise InputError(f"frame_skip must be an integer >= 1, got {frame_skip!r}")
+        frame_skip = as_integer(frame_skip, "frame_skip", 1, INT64_MAX)
         if render_mode is not None:
             raise InputError(f"render_mode {render_mode!r} is not supported (record episodes with tisim.viz)")
         self.reward = reward_of(preset["reward"] if reward is None else reward, control_cost)
