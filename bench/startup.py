@@ -231,7 +231,8 @@ def _neural(tisim, np) -> dict:
     function = NeuralKernels(model, torch.device("cpu"))
     steps = 1000
     figures = {}
-    for name, options in (("fd", {}), ("neural", {"kernel": {"source": "neural"}, "kernel_function": function})):
+    key = "source" if hasattr(tisim, "SOURCE_NAMES") else "backend"  # the kernel source's key (issue 29's rename)
+    for name, options in (("fd", {}), ("neural", {"kernel": {key: "neural"}, "kernel_function": function})):
         tisim.simulate("seed", grid={"t_end": steps * 1e-5}, **options)  # compiles
         runs = [tisim.simulate("seed", grid={"t_end": steps * 1e-5}, **options).summary for _ in range(3)]
         figures[f"{name}_step_s"] = min(run["wall_s"] / run["steps"] for run in runs)  # the best of three
