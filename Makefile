@@ -4,7 +4,10 @@
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
+# the main job's dependencies, and the test suite's on top of them (make run does not install pytest, Ray,
+# gymnasium or SB3: 26 s of a fresh machine's set-up)
 STAMP := $(VENV)/.installed
+DEV_STAMP := $(VENV)/.installed-dev
 
 # Mutation sites sampled per module by `make mutate` (0: every site; the sample is seeded, deterministic)
 MUTANTS ?= 6
@@ -16,13 +19,17 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q --upgrade pip
 	# torch first, pinned: the local CPU wheel (a looser pin downloads a multi-GB CUDA build)
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e '.[dev]'
+	$(BIN)/python -m pip install -q -e .
 	touch $(STAMP)
+
+$(DEV_STAMP): $(STAMP)
+	$(BIN)/python -m pip install -q -e '.[dev]'
+	touch $(DEV_STAMP)
 
 run: $(STAMP)
 	$(BIN)/tisim experiment seed
 
-test: $(STAMP)
+test: $(DEV_STAMP)
 	$(BIN)/ruff check tisim tests bench training
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
@@ -33,11 +40,11 @@ bench: $(STAMP)
 	$(BIN)/python bench/kernel_vs_operator.py
 
 # Not part of `make test`: one mutant at a time, tens of minutes on 2 cores (bench/mutation/run.py)
-mutate: $(STAMP)
+mutate: $(DEV_STAMP)
 	$(BIN)/python -m pip install -q -e '.[dev,mutate]'
 	nice -n 19 $(BIN)/python bench/mutation/run.py --per-module $(MUTANTS)
 
-lint: $(STAMP)
+lint: $(DEV_STAMP)
 	$(BIN)/ruff check tisim tests bench training
 
 clean:

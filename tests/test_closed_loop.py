@@ -381,6 +381,26 @@ def test_perturbation_is_the_kernel_it_says():
         np.testing.assert_allclose(logs.final_lambda_hat, ref.final_lambda_hat, rtol=1e-10)
 
 
+def test_a_perturbed_kernel_solved_every_few_steps_is_read_perturbed_in_between():
+    """update_every = 3: the perturbed kernel is solved and perturbed at every third step (the perturbed
+    entries written back, the untouched column k(x, 0) and the upper triangle of phi included) and read
+    as it was in between: a Python callable asked every third step gives the same loop."""
+    nx, eps = 22, 0.25
+    phi = np.random.default_rng(7).normal(size=(2, nx, nx))  # nonzero in column 0 and above the diagonal
+    logs, lam, grid = _perturbed(nx=nx, eps=eps, relative=False, fields=phi, steps=200, update_every=3)
+
+    def kernels(lambda_hat):
+        k = tisim.solve_kernel(lambda_hat)
+        sup = np.abs(k).max(axis=(1, 2), keepdims=True)
+        return k + eps * sup * np.tril(phi)
+
+    ref = ClosedLoop(grid, lam, source="neural", kernel_function=kernels, update_every=3, log_every=50).run(200)
+    np.testing.assert_allclose(logs.final_u, ref.final_u, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(logs.final_lambda_hat, ref.final_lambda_hat, rtol=1e-10)
+    every_step = _perturbed(nx=nx, eps=eps, relative=False, fields=phi, steps=200)[0]
+    assert not np.allclose(every_step.final_lambda_hat, logs.final_lambda_hat, rtol=1e-6)
+
+
 def test_a_large_uniform_kernel_error_destabilises():
     grid = tisim.Grid(31, dt=1e-4)
     lam = tisim.families.chebyshev(31, np.array([9.0, 9.0]))

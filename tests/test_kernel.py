@@ -149,6 +149,70 @@ def test_fast_launcher_gives_taichi_own_results_and_a_fallback_is_reported(monke
     np.testing.assert_array_equal(out2.reshape(40, 31, 31), fast)
 
 
+def test_a_launcher_keeping_its_arguments_sets_only_the_arrays_that_changed():
+    """keep_arguments (the loop's chunk kernel): the same array object again is not set again, and
+    still read anew (its values changed in place); another array object, or a new one made after the
+    first died (possibly at its address), is set; the results are those of a launcher that sets all."""
+    import taichi as ti
+
+    from tisim.core import launch
+    from tisim.core.kernel import SCHEMES, _make_solve_kernels
+
+    kernel = _make_solve_kernels(SCHEMES["second_order"], False, ti.f64, direct=True, zeros=True).serial._kernel
+    kept, plain = launch.Launcher(kernel, keep_arguments=True), launch.Launcher(kernel)
+    lam = tisim.families.chebyshev(31, np.array([9.0, 8.7]))
+    out_kept, out_plain = np.zeros(2 * 31 * 31), np.zeros(2 * 31 * 31)
+    kept(lam, out_kept)  # compiles (Taichi's own call), captures the context
+    kept(lam, out_kept)  # the first fast call: sets both
+    sets = []
+
+    class Counting:  # the context, counting the arguments set
+        def __init__(self, context):
+            self.context = context
+
+        def set_arg_external_array_with_shape(self, *args):
+            sets.append(args[0])
+            self.context.set_arg_external_array_with_shape(*args)
+
+        def __getattr__(self, name):
+            return getattr(self.context, name)
+
+    generation, context, compiled, prog, dims = kept._entry
+    kept._entry = (generation, Counting(context), compiled, prog, dims)
+    expected = tisim.solve_kernel(lam).reshape(-1)
+    np.testing.assert_array_equal(out_kept, expected)
+    lam[:] = tisim.families.chebyshev(31, np.array([8.6, 9.4]))  # the same objects, new values
+    kept(lam, out_kept)
+    assert sets == []
+    np.testing.assert_array_equal(out_kept, tisim.solve_kernel(lam).reshape(-1))
+    other = lam[::-1].copy()  # another lambda_hat object: set, the output not
+    kept(other, out_kept)
+    assert sets == [(0,)]
+    plain(other, out_plain)
+    np.testing.assert_array_equal(out_kept, out_plain)
+    del other
+    sets.clear()
+    again = tisim.families.chebyshev(31, np.array([9.2, 8.9]))  # made after the other died
+    kept(again, out_kept)
+    assert sets == [(0,)]
+    np.testing.assert_array_equal(out_kept, tisim.solve_kernel(again).reshape(-1))
+    sets.clear()
+    kept(again, np.zeros(2 * 31 * 31))  # another output object: set
+    assert sets == [(1,)]
+    again.shape = (1, 62)  # the same object, reshaped in place (one plant on 62 points): set
+    sets.clear()
+    wide = np.zeros(62 * 62)
+    kept(again, wide)
+    assert sets == [(0,), (1,)]
+    np.testing.assert_array_equal(wide, tisim.solve_kernel(again[0]).reshape(-1))
+    again.shape = (2, 31)
+    plain(again, out_plain)  # a launcher that does not keep them sets every argument every call
+    plain._entry = (*plain._entry[:1], Counting(plain._entry[1]), *plain._entry[2:])
+    sets.clear()
+    plain(again, out_plain)
+    assert sets == [(0,), (1,)]
+
+
 @pytest.mark.parametrize("scheme", ["seed", "second_order"])
 def test_packed_float32_and_out_buffer_are_the_same_sweep(scheme):
     """triangle=True is the full solve's lower triangle row by row (the store's layout), float32 is its

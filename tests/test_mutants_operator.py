@@ -15,9 +15,9 @@ def test_neural_kernels_run_on_one_torch_thread_on_the_cpu_and_restore_the_count
     seen = []
     forward = model.forward_packed
 
-    def spy(batch):
+    def spy(batch, **options):
         seen.append(torch.get_num_threads())
-        return forward(batch)
+        return forward(batch, **options)
 
     model.forward_packed = spy
     before = torch.get_num_threads()

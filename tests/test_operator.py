@@ -254,3 +254,79 @@ def test_a_plants_neural_kernel_does_not_depend_on_the_batch_it_shares(name):
         for start in (0, 64 - size):
             np.testing.assert_array_equal(function(lambda_hat[start:start + size]), whole[start:start + size],
                                           err_msg=f"batch of {size} from row {start}")
+
+
+@pytest.mark.parametrize("name", ["tiny", "fno-tiny"])
+def test_forward_packed_of_the_first_rows_is_the_whole_outputs_first_rows(name):
+    """``rows=`` (the plug-in's padded blocks): the network runs on the whole block and only the kept
+    rows get the elementwise rest (bias, normalisation); the bits are those of the whole output's rows."""
+    from tisim.neural.registry import ARCHITECTURES, build_model
+
+    torch.manual_seed(4)
+    model = build_model(21, ARCHITECTURES[name]).eval()
+    with torch.no_grad():  # a normalisation that is not the identity, and a bias
+        model.output_mean.uniform_(-1, 1)
+        model.output_std.uniform_(0.5, 2)
+        if hasattr(model, "bias"):
+            model.bias.fill_(0.3)
+    block = torch.as_tensor(np.random.default_rng(1).uniform(-20, 20, (8, 21)), dtype=torch.float32)
+    with torch.inference_mode():
+        whole = model.forward_packed(block)
+        for rows in (1, 3, 7, 8):
+            kept = model.forward_packed(block, rows=rows)
+            assert kept.shape == (rows, whole.shape[1])
+            assert torch.equal(kept, whole[:rows])
+
+
+def test_the_test_figure_is_watched_every_few_epochs_and_changes_no_weight(tiny_model):
+    """Trainer(monitor_every=3): the test figure at epochs 3 and 6 and at the last, the same values as
+    a run that watches every epoch, and the same weights (watching buys no accuracy, and costs none)."""
+    from tisim.data.store import KernelStore
+    from tisim.neural.registry import ARCHITECTURES, build_model
+    from tisim.neural.training import Trainer, TrainingData
+
+    root, _ = tiny_model
+    split = TrainingData(KernelStore(root / "tiny.zarr"), test_fraction=0.1, seed=0)
+
+    def trained(every):
+        torch.manual_seed(0)
+        model = build_model(21, ARCHITECTURES["tiny"])
+        model.set_normalisation(split.train_lambda_hat, split.train_kernels)
+        optimizer = torch.optim.Adam(model.parameters(), lr=1e-3, foreach=True)
+        trainer = Trainer(model, split, optimizer, torch.optim.lr_scheduler.StepLR(optimizer, 2), batch_size=16,
+                          monitor_every=every)
+        shown = []
+        trainer.fit(7, progress=lambda epoch, total, loss, test: shown.append(test))
+        return model, [h["test_rel_l2_mean"] for h in trainer.history], shown
+
+    every, figures, _ = trained(1)
+    sparse, watched, shown = trained(3)
+    assert all(f is not None for f in figures)
+    assert [f is not None for f in watched] == [False, False, True, False, False, True, True]
+    assert [watched[i] for i in (2, 5, 6)] == [figures[i] for i in (2, 5, 6)]
+    assert np.isnan(shown[:2]).all() and shown[2:5] == [figures[2]] * 3 and shown[5:] == figures[5:]
+    for (name, a), (_, b) in zip(every.state_dict().items(), sparse.state_dict().items(), strict=True):
+        assert torch.equal(a, b), name
+
+
+def test_adam_over_all_tensors_at_once_gives_the_per_tensor_weights():
+    """train() builds Adam with foreach=True (its updates in a few calls): the weights of torch's
+    per-tensor loop, bit for bit, with and without weight decay."""
+    from tisim.neural.registry import ARCHITECTURES, build_model
+
+    torch.manual_seed(5)
+    start = build_model(21, ARCHITECTURES["tiny"])
+    lam = torch.randn(32, 21)
+    for decay in (0.0, 1e-4):
+        results = []
+        for foreach in (False, True):
+            model = build_model(21, ARCHITECTURES["tiny"])
+            model.load_state_dict(start.state_dict())
+            optimizer = torch.optim.Adam(model.parameters(), lr=1e-2, weight_decay=decay, foreach=foreach)
+            for _ in range(5):
+                optimizer.zero_grad()
+                (model.forward_normalised(lam) ** 2).mean().backward()
+                optimizer.step()
+            results.append(model.state_dict())
+        for name in results[0]:
+            assert torch.equal(results[0][name], results[1][name]), (decay, name)

@@ -103,6 +103,27 @@ def test_perturbed_kernel_with_eps_zero_is_the_fd_loop_and_eps_moves_it():
     np.testing.assert_allclose(kernels, 1.05 * tisim.solve_transport_kernel(np.ones((2, NX)), "trapezoid"))
 
 
+def test_a_perturbed_kernel_is_the_kernel_it_says():
+    """k_hat = k_fd + eps ||k_fd||_inf phi (a shape per plant) and (1 + eps) k_fd (relative), against the
+    same kernels from a Python callable."""
+    beta = chebyshev_beta(NX, [2.8, 3.1])
+    phi = np.random.default_rng(3).normal(size=(2, NX))
+    eps = np.array([0.05, 0.08])
+    for relative in (False, True):
+        source = Perturbed(FdSweep(), eps=eps, phi=None if relative else phi, relative=np.full(2, relative))
+        logs = transport_loop(beta, source=source).run(300)
+
+        def kernels(beta_hat, relative=relative):
+            k = tisim.solve_transport_kernel(beta_hat, "trapezoid")
+            if relative:
+                return k + eps[:, None] * k
+            return k + eps[:, None] * np.abs(k).max(axis=1, keepdims=True) * phi
+
+        ref = transport_loop(beta, source=Supplied(kernels)).run(300)
+        np.testing.assert_allclose(logs.final_u, ref.final_u, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(logs.final_lambda_hat, ref.final_lambda_hat, rtol=1e-10, atol=1e-12)
+
+
 def test_open_loop_is_pure_transport_when_beta_is_zero():
     """beta = 0, U = 0: u(x, t) = u0(x + t) (zero past the inlet); first-order upwind converges at rate ~1."""
     errors = []

@@ -16,6 +16,7 @@ does not replicate, so CUDA always takes Taichi's call.
 """
 
 import warnings
+import weakref
 
 import numpy as np
 
@@ -37,19 +38,33 @@ class Launcher:
     Each call site passes arrays of fixed ndim and of the running precision, so the
     compiled kernel is keyed on the backend's generation alone (a new ``tisim.init``
     recompiles).  The launch context is built once and refilled on every call.
+
+    ``keep_arguments``: an argument that is the very array object of the previous call, of the same
+    shape, is not set again (the context keeps it; 2-4 us an argument).  Only for callers whose arrays are their own
+    and never resized in place (the closed loop's state, passed to every chunk of a run): an array
+    object is recognised by a weak reference, so its memory is not kept alive, and a new array at a
+    recycled address is set anew.
     """
 
-    def __init__(self, kernel) -> None:
+    def __init__(self, kernel, *, keep_arguments: bool = False) -> None:
         self._kernel = kernel
-        self._entry = None  # (generation, context, compiled kernel, program)
+        self._entry = None  # (generation, context, compiled kernel, program, element dims)
         self._fast = True
         self._called = None  # the backend generation of this launcher's first call (its compile)
+        self._keep = keep_arguments
+        self._last: list = []  # keep_arguments: (weak reference, shape) of each array the context holds, or None
 
     def __call__(self, *arrays: np.ndarray) -> None:
         entry = self._entry
         if entry is not None and entry[0] == backend.generation():
             _, context, compiled, prog, element_dims = entry
+            last = self._last if self._keep else None
             for index, array in enumerate(arrays):
+                if last is not None:
+                    held = last[index]
+                    if held is not None and held[0]() is array and held[1] == array.shape:
+                        continue
+                    last[index] = (weakref.ref(array), array.shape)
                 # the array's own shape, without the element dims of a vector/matrix dtype (as Taichi does)
                 shape = array.shape[: array.ndim - element_dims[index]] if element_dims[index] else array.shape
                 context.set_arg_external_array_with_shape((index,), array.ctypes.data, array.nbytes, shape, 0)
@@ -65,6 +80,7 @@ class Launcher:
             self._kernel(*arrays)
         if self._fast and runtime.arch == "cpu":
             self._entry = self._capture(arrays)
+            self._last = [None] * len(arrays)  # the next call sets every argument into the new context
 
     @property
     def fast(self) -> bool:
@@ -103,10 +119,12 @@ class Launcher:
 
 class Variants:
     """A kernel built twice, serialised and parallel: the CPU runs batches below ``serial_below``
-    on one thread (the pool's wake-up costs more than it gives them); CUDA always runs parallel."""
+    on one thread (the pool's wake-up costs more than it gives them); CUDA always runs parallel.
+    ``keep_arguments``: see :class:`Launcher`."""
 
-    def __init__(self, make, serial_below: int) -> None:
-        self.serial, self.parallel = Launcher(make(True)), Launcher(make(False))
+    def __init__(self, make, serial_below: int, *, keep_arguments: bool = False) -> None:
+        self.serial = Launcher(make(True), keep_arguments=keep_arguments)
+        self.parallel = Launcher(make(False), keep_arguments=keep_arguments)
         self.serial_below = serial_below
 
     def __call__(self, batch: int, *arrays: np.ndarray) -> None:

@@ -171,7 +171,7 @@ def _make_kernel(parts: Parts, stores: int, outputs: bool) -> Variants:
                     LogArrays(scalars, log_u, log_estimate), StoredArrays(kernels, phi, perturb))))
         return run
 
-    return Variants(make, 2)
+    return Variants(make, 2, keep_arguments=True)  # the loop passes its own state arrays to every chunk
 
 
 class ChunkKernel:

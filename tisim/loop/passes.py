@@ -4,14 +4,18 @@ The step (:mod:`tisim.loop.step`) asks the source's behaviour for the kernel pas
 (``kernel_pass(parts, at, n, dx, step, params, arrays, transforms)``) and reads its compile-time answers: does the step run a kernel pass at all
 (``kernel``), how many stored (cells) arrays per plant it reads (``stores``: 0, 1 the kernel, 2 the
 kernel and a perturbed loop's phi) and whether the step writes the stored kernel back
-(``rewrites``).  The pass itself is the plant class's (``plant.kernel_pass(layout, at, n, dx, how)``),
+(``rewrites``).  The pass itself is the plant class's (``plant.kernel_pass(layout, at, n, dx, how, change)``),
 in one of the variants :data:`HOWS`:
 
-    SWEEP        solve the kernel on the fly, with the transforms (nothing stored)
-    SWEEP_STORE  solve it into the stored kernel, with the transforms
-    SWEEP_ONLY   solve it into the stored kernel, no transforms
-    LOAD         read the stored kernel, with the transforms
-    GAINS_ONLY   read only what the control law needs (no transforms)
+    SWEEP           solve the kernel on the fly, with the transforms (nothing stored)
+    SWEEP_STORE     solve it into the stored kernel, with the transforms
+    SWEEP_ONLY      solve it into the stored kernel, no transforms; returns its sup-norm |k| (per lane)
+                    in the place of the sum of w_hat^2
+    LOAD            read the stored kernel, with the transforms
+    GAINS_ONLY      read only what the control law needs (no transforms)
+    LOAD_PERTURBED  read the stored kernel and phi, perturb each entry as it is read
+                    (:func:`perturbed`, ``change`` = (eps, relative, eps ||k||_inf) per lane), write it back,
+                    with the transforms: a perturbed loop's two passes (the sweep, then this) instead of four
 
 A class's LOAD is its SWEEP with the recursion replaced by a load, so a stored kernel equal to the
 solver's gives the solver's bits.
@@ -24,41 +28,39 @@ read) and ``absent`` (no kernel: the plant step and the boundary input only).
 
 import taichi as ti
 
-from .layout import cell
+__all__ = ["HOWS", "SWEEP", "SWEEP_STORE", "SWEEP_ONLY", "LOAD", "GAINS_ONLY", "LOAD_PERTURBED", "BEHAVIOURS",
+           "behaviour", "perturbed", "perturbation_of", "unchanged"]
 
-__all__ = ["HOWS", "SWEEP", "SWEEP_STORE", "SWEEP_ONLY", "LOAD", "GAINS_ONLY", "BEHAVIOURS", "behaviour",
-           "perturb_group"]
-
-HOWS = ("sweep", "sweep_store", "sweep_only", "load", "gains_only")
-SWEEP, SWEEP_STORE, SWEEP_ONLY, LOAD, GAINS_ONLY = range(len(HOWS))
+HOWS = ("sweep", "sweep_store", "sweep_only", "load", "gains_only", "load_perturbed")
+SWEEP, SWEEP_STORE, SWEEP_ONLY, LOAD, GAINS_ONLY, LOAD_PERTURBED = range(len(HOWS))
 
 
 @ti.func
-def perturb_group(parts: ti.template(), at, n, arrays: ti.template()):
-    """k_hat = k + eps ||k||_inf phi on the group's stored kernels, lane by lane: each running plant's eps
-    and relative flag (``arrays.stored.perturb[b]``; 0 in absent and stopped lanes); relative
-    != 0: phi = k / ||k||_inf, i.e. k_hat = k + eps k; otherwise phi is component 1 of the stored
-    kernel.  eps = 0 leaves every bit (k + 0 = k)."""
-    layout, plant = ti.static((parts.layout, parts.plant))
-    K = ti.static(layout.kernels)
-    eps, relative = layout.vec(0.0), layout.vec(0.0)
-    for k in ti.static(range(layout.lanes)):
-        b = at[2] * layout.lanes + k
+def perturbed(k, phi, change):
+    """One stored entry k and its phi perturbed: k_hat = k + eps ||k||_inf phi, or with ``relative`` != 0
+    k + eps k (phi = k / ||k||_inf); ``change`` = (eps, relative, eps ||k||_inf), per lane.  eps = 0 leaves
+    every bit (k + 0 = k)."""
+    eps, relative, scale = change
+    return ti.select(relative != 0, k + eps * k, k + scale * phi)
+
+
+@ti.func
+def perturbation_of(parts: ti.template(), at, arrays: ti.template()):
+    """Each running plant's eps and relative flag (``arrays.stored.perturb[b]``; 0 in absent and stopped lanes)."""
+    eps, relative = parts.layout.vec(0.0), parts.layout.vec(0.0)
+    for k in ti.static(range(parts.layout.lanes)):
+        b = at[2] * parts.layout.lanes + k
         if b < arrays.state.u.shape[0]:
             if arrays.state.stopped[b] == 0:
                 eps[k] = arrays.stored.perturb[b, 0]
                 relative[k] = arrays.stored.perturb[b, 1]
-    cells = plant.cells(n)
-    sup = layout.vec(0.0)
-    for i in range(plant.stored_rows(n)):
-        for j in range(plant.row_cells(i, n)):
-            sup = ti.max(sup, ti.abs(K[cell(layout, at, cells, plant.cell_index(i, j, n)), 0]))
-    scale = eps * sup
-    for i in range(plant.stored_rows(n)):
-        for j in range(plant.row_cells(i, n)):
-            row = cell(layout, at, cells, plant.cell_index(i, j, n))
-            k = K[row, 0]
-            K[row, 0] = ti.select(relative != 0, k + eps * k, k + scale * K[row, 1])
+    return eps, relative
+
+
+@ti.func
+def unchanged(layout: ti.template()):
+    """The ``change`` of every pass but LOAD_PERTURBED (unread there)."""
+    return layout.vec(0.0), layout.vec(0.0), layout.vec(0.0)
 
 
 class _Behaviour:
@@ -73,7 +75,7 @@ class Swept(_Behaviour):
 
     @ti.func
     def kernel_pass(self, parts: ti.template(), at, n, dx, step, params, arrays: ti.template(), transforms):
-        return parts.plant.kernel_pass(parts.layout, at, n, dx, SWEEP)
+        return parts.plant.kernel_pass(parts.layout, at, n, dx, SWEEP, unchanged(parts.layout))
 
 
 @ti.data_oriented
@@ -87,9 +89,9 @@ class Periodic(_Behaviour):
         layout, plant = ti.static((parts.layout, parts.plant))
         gains, w_end, w_norm = 0, layout.vec(0.0), layout.vec(0.0)
         if step % params.update_every == 0:
-            gains, w_end, w_norm = plant.kernel_pass(layout, at, n, dx, SWEEP_STORE)
+            gains, w_end, w_norm = plant.kernel_pass(layout, at, n, dx, SWEEP_STORE, unchanged(layout))
         else:
-            gains, w_end, w_norm = plant.kernel_pass(layout, at, n, dx, LOAD)
+            gains, w_end, w_norm = plant.kernel_pass(layout, at, n, dx, LOAD, unchanged(layout))
         return gains, w_end, w_norm
 
 
@@ -104,25 +106,31 @@ class Read(_Behaviour):
         layout, plant = ti.static((parts.layout, parts.plant))
         gains, w_end, w_norm = 0, layout.vec(0.0), layout.vec(0.0)
         if transforms:
-            gains, w_end, w_norm = plant.kernel_pass(layout, at, n, dx, LOAD)
+            gains, w_end, w_norm = plant.kernel_pass(layout, at, n, dx, LOAD, unchanged(layout))
         else:
-            gains, w_end, w_norm = plant.kernel_pass(layout, at, n, dx, GAINS_ONLY)
+            gains, w_end, w_norm = plant.kernel_pass(layout, at, n, dx, GAINS_ONLY, unchanged(layout))
         return gains, w_end, w_norm
 
 
 @ti.data_oriented
 class Perturbed(_Behaviour):
-    """fd every ``every`` steps into the stored kernel, perturbed there (:func:`perturb_group`), then read."""
+    """fd every ``every`` steps into the stored kernel (its sup-norm on the way), then read and perturbed
+    entry by entry as the transforms read it (:func:`perturbed`), the perturbed kernel written back;
+    read in between.  Two passes over the kernel where it is solved."""
 
     stores, rewrites = 2, True
 
     @ti.func
     def kernel_pass(self, parts: ti.template(), at, n, dx, step, params, arrays: ti.template(), transforms):
         layout, plant = ti.static((parts.layout, parts.plant))
+        gains, w_end, w_norm = 0, layout.vec(0.0), layout.vec(0.0)
         if step % params.update_every == 0:
-            plant.kernel_pass(layout, at, n, dx, SWEEP_ONLY)
-            perturb_group(parts, at, n, arrays)
-        return plant.kernel_pass(layout, at, n, dx, LOAD)
+            swept, end, sup = plant.kernel_pass(layout, at, n, dx, SWEEP_ONLY, unchanged(layout))
+            eps, relative = perturbation_of(parts, at, arrays)
+            gains, w_end, w_norm = plant.kernel_pass(layout, at, n, dx, LOAD_PERTURBED, (eps, relative, eps * sup))
+        else:
+            gains, w_end, w_norm = plant.kernel_pass(layout, at, n, dx, LOAD, unchanged(layout))
+        return gains, w_end, w_norm
 
 
 @ti.data_oriented

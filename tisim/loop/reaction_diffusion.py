@@ -71,14 +71,14 @@ class ReactionDiffusionStep:
         return i * n + j
 
     @ti.func
-    def kernel_pass(self, layout: ti.template(), at, n, dx, how: ti.template()):
-        """The rows (swept, stored, or read) with w_hat and A; returns (the component holding k(1, .),
-        w_hat(1), the update law's sum of w_hat^2)."""
+    def kernel_pass(self, layout: ti.template(), at, n, dx, how: ti.template(), change: ti.template()):
+        """The rows (swept, stored, read, or read perturbed by ``change``) with w_hat and A; returns (the
+        component holding k(1, .), w_hat(1), the update law's sum of w_hat^2; SWEEP_ONLY: max |k| there)."""
         gains, w_end, w_norm = 0, layout.vec(0.0), layout.vec(0.0)
         if ti.static(how == GAINS_ONLY):
             gains = last_row_only(layout, at, n)
         else:
-            gains, w_end, w_norm = evaluate_group(layout, at, n, dx, self.scheme, self.quadrature, how)
+            gains, w_end, w_norm = evaluate_group(layout, at, n, dx, self.scheme, self.quadrature, how, change)
         return gains, w_end, w_norm
 
     @ti.func

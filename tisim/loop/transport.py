@@ -25,7 +25,7 @@ import taichi as ti
 from ..core.metrics import rel_l2
 from ..core.transport import RULES, solve_transport_kernel, transport_start, transport_value
 from .layout import cell, node
-from .passes import GAINS_ONLY, LOAD, SWEEP_ONLY, SWEEP_STORE
+from .passes import GAINS_ONLY, LOAD, LOAD_PERTURBED, SWEEP_ONLY, SWEEP_STORE, perturbed
 from .plain import diverged
 from .plant_class import PlantClass
 
@@ -95,13 +95,21 @@ class TransportStep:
         return j
 
     @ti.func
-    def kernel_pass(self, layout: ti.template(), at, n, dx, how: ti.template()):
-        """k_hat (solved, stored or read) and, but for ``GAINS_ONLY`` and ``SWEEP_ONLY``, the transforms;
-        returns (the component holding k_hat, w_hat(1), int_0^1 e^y w_hat^2 dy)."""
+    def kernel_pass(self, layout: ti.template(), at, n, dx, how: ti.template(), change: ti.template()):
+        """k_hat (solved, stored, read, or read perturbed by ``change`` and written back) and, but for
+        ``GAINS_ONLY`` and ``SWEEP_ONLY``, the transforms; returns (the component holding k_hat, w_hat(1),
+        int_0^1 e^y w_hat^2 dy; SWEEP_ONLY: max |k_hat| there)."""
         L = ti.static(layout.field)
+        sup = layout.vec(0.0)
         if ti.static(how in (LOAD, GAINS_ONLY)):
             for i in range(n):
                 L[node(layout, at, i), _K] = layout.kernels[cell(layout, at, n, i), 0]
+        elif ti.static(how == LOAD_PERTURBED):
+            for i in range(n):
+                c = cell(layout, at, n, i)
+                value = perturbed(layout.kernels[c, 0], layout.kernels[c, 1], change)
+                layout.kernels[c, 0] = value
+                L[node(layout, at, i), _K] = value
         else:
             beta_0 = L[node(layout, at, 0), _ESTIMATE]
             k_0 = -beta_0
@@ -115,9 +123,13 @@ class TransportStep:
             if ti.static(how in (SWEEP_STORE, SWEEP_ONLY)):
                 for i in range(n):
                     layout.kernels[cell(layout, at, n, i), 0] = L[node(layout, at, i), _K]
+                    if ti.static(how == SWEEP_ONLY):
+                        sup = ti.max(sup, ti.abs(L[node(layout, at, i), _K]))
         w_end, w_norm = layout.vec(0.0), layout.vec(0.0)
         if ti.static(how not in (GAINS_ONLY, SWEEP_ONLY)):
             w_end, w_norm = self.transforms(layout, at, n, dx)
+        if ti.static(how == SWEEP_ONLY):
+            w_norm = sup
         return _K, w_end, w_norm
 
     @ti.func

@@ -117,10 +117,13 @@ class TriangleModel(nn.Module):
             self.register_buffer("tri_cols", cols, persistent=False)
         return kernel_size(self.layout, nx)
 
-    def forward_packed(self, lambda_hat: torch.Tensor) -> torch.Tensor:
+    def forward_packed(self, lambda_hat: torch.Tensor, *, rows: int | None = None) -> torch.Tensor:
         """Packed kernels in physical units: triangles (B, N (N+1)/2), row by row as in the dataset store,
-        or lines (B, N)."""
-        return self.forward_normalised(lambda_hat) * self.output_std + self.output_mean
+        or lines (B, N).  ``rows``: those of the first ``rows`` inputs only, the others padding a block that
+        is evaluated whole for its bits (the loop's plug-in, :data:`tisim.neural.operator.ROW_BLOCK`): the
+        network runs on every row, the elementwise rest (bias, normalisation) on the kept ones, with the
+        same values as the whole output's first rows."""
+        return self.forward_normalised(lambda_hat, rows=rows) * self.output_std + self.output_mean
 
     def _unpack(self, packed: torch.Tensor, n: int) -> torch.Tensor:
         if self.layout == "line":

@@ -121,9 +121,11 @@ class DeepONet(TriangleModel):
         """The trunk's basis at ``points`` (P, 2) (or (P, 1) on a line), transposed: (p, P)."""
         return self.trunk_activation(self.trunk(points)).T
 
-    def _merge(self, lambda_hat: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
-        """The Cartesian-product merge ``sum_p branch_p trunk_p + bias``: one matrix product."""
-        return self.branch((lambda_hat - self.input_mean) / self.input_std) @ basis + self.bias
+    def _merge(self, lambda_hat: torch.Tensor, basis: torch.Tensor, rows: int | None = None) -> torch.Tensor:
+        """The Cartesian-product merge ``sum_p branch_p trunk_p + bias``: one matrix product (of the first
+        ``rows`` rows only after it, where the others pad a block: :meth:`TriangleModel.forward_packed`)."""
+        product = self.branch((lambda_hat - self.input_mean) / self.input_std) @ basis
+        return (product if rows is None else product[:rows]) + self.bias
 
     def trunk_basis(self) -> torch.Tensor:
         """Trunk outputs at the output points, transposed: (p, N (N+1)/2) or (p, N); cached outside training."""
@@ -153,10 +155,13 @@ class DeepONet(TriangleModel):
         self._trunk_cache = {}
         return super().train(mode)
 
-    def forward_normalised(self, lambda_hat: torch.Tensor, points: torch.Tensor | None = None) -> torch.Tensor:
+    def forward_normalised(self, lambda_hat: torch.Tensor, points: torch.Tensor | None = None, *,
+                           rows: int | None = None) -> torch.Tensor:
         """The network's own output: the normalised, packed triangle (B, N (N+1)/2) (or line (B, N)), or
-        its entries ``points`` only (training on random points: the trunk and merge cost that fraction)."""
-        return self._merge(lambda_hat, self.trunk_basis() if points is None else self._trunk_at(self.tri_points[points]))
+        its entries ``points`` only (training on random points: the trunk and merge cost that fraction);
+        ``rows``: the first rows only (:meth:`TriangleModel.forward_packed`)."""
+        basis = self.trunk_basis() if points is None else self._trunk_at(self.tri_points[points])
+        return self._merge(lambda_hat, basis, rows)
 
     def normalised_on_grid(self, lambda_hat: torch.Tensor) -> torch.Tensor:
         """The normalised packed kernel on the grid of lambda_hat's own n points: the branch reads

@@ -206,11 +206,15 @@ class FNO(TriangleModel):
                 v = self.activation(v)
         return self.project(v[..., :n, :n] if self.dims == 2 else v[..., :n])[:, 0]
 
-    def forward_normalised(self, lambda_hat: torch.Tensor) -> torch.Tensor:
-        """Normalised packed triangles (B, N (N+1)/2), or lines (B, N)."""
+    def forward_normalised(self, lambda_hat: torch.Tensor, *, rows: int | None = None) -> torch.Tensor:
+        """Normalised packed triangles (B, N (N+1)/2), or lines (B, N); ``rows``: of the first rows only
+        (:meth:`TriangleModel.forward_packed`)."""
+        square = self._square(lambda_hat)
+        if rows is not None:
+            square = square[:rows]
         if self.dims == 1:
-            return self._square(lambda_hat)
-        return self._square(lambda_hat)[:, self.tri_rows, self.tri_cols]
+            return square
+        return square[:, self.tri_rows, self.tri_cols]
 
     def normalised_on_grid(self, lambda_hat: torch.Tensor) -> torch.Tensor:
         """Normalised packed kernels on the grid of lambda_hat's own n points (the network is grid-free)."""

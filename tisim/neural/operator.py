@@ -332,11 +332,12 @@ class NeuralKernels:
         with torch.inference_mode(), pinned_threads(1 if self.device.type == "cpu" else torch.get_num_threads()):
             for start in range(0, len(lambda_hat), self.chunk):
                 rows = lambda_hat[start:start + self.chunk]
-                short = -len(rows) % ROW_BLOCK  # pad to whole blocks: a plant's kernel is the same in any batch
+                kept = len(rows)
+                short = -kept % ROW_BLOCK  # pad to whole blocks: a plant's kernel is the same in any batch
                 if short:
                     rows = np.concatenate([rows, np.repeat(rows[-1:], short, axis=0)])
                 batch = torch.as_tensor(rows, dtype=self.dtype, device=self.device)
-                packed = self.model.forward_packed(batch)[:len(rows) - short].to(target.dtype).cpu()
+                packed = self.model.forward_packed(batch, rows=kept if short else None).to(target.dtype).cpu()
                 target[start:start + self.chunk].index_copy_(1, self._flat_index, packed)
         return out
 

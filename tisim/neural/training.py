@@ -144,27 +144,32 @@ class Trainer:
     ``loss.physical = True`` (:func:`relative_l2_loss`).  ``points_per_step`` (DeepONet) trains each
     step on that many triangle points drawn at random (from the epoch's generator);
     ``samples_per_epoch`` ends an epoch after that many shuffled rows (a model too slow for whole
-    epochs in its budget); each epoch's test figure is on ``monitor_rows`` evenly spaced test rows.  ``checkpoint`` (optional) is
-    restored at construction and saved after every epoch.
+    epochs in its budget); the test figure is on ``monitor_rows`` evenly spaced test rows, every
+    ``monitor_every`` epochs and at the last epoch of a :meth:`fit` (it is only watched: the weights are
+    the same whatever the interval; every epoch's cost 5% of `accurate`'s training).  ``checkpoint``
+    (optional) is restored at construction and saved after every epoch.
     """
 
     def __init__(self, model: TriangleModel, data: TrainingData, optimizer: torch.optim.Optimizer,
                  scheduler: torch.optim.lr_scheduler.LRScheduler, *, batch_size: int, seed: int = 0,
                  device: torch.device | None = None, checkpoint: Checkpoint | None = None,
                  loss: LossFunction = mse_loss, points_per_step: int | None = None,
-                 samples_per_epoch: int | None = None, monitor_rows: int = 256) -> None:
+                 samples_per_epoch: int | None = None, monitor_rows: int = 256, monitor_every: int = 10) -> None:
         self.model, self.data, self.optimizer, self.scheduler = model, data, optimizer, scheduler
         self.points_per_step, self.samples_per_epoch = points_per_step, samples_per_epoch
         step = max(1, -(-len(data.test_lambda_hat) // monitor_rows))  # every epoch's test figure: evenly spaced rows
         self._monitor = (data.test_lambda_hat[::step], data.test_kernels[::step])
+        self.monitor_every = as_integer(monitor_every, "monitor_every", 1)
+        self._last_test = None  # the latest test figure (the progress shows it between monitored epochs)
         self.batch_size, self.seed, self.loss, self.checkpoint = batch_size, seed, loss, checkpoint
         self.device = device or next(model.parameters()).device
         self.epoch, self.history = 0, []
         if checkpoint is not None:
             checkpoint.restore(self)
 
-    def run_epoch(self) -> dict:
-        """One pass over the training rows; returns its history entry (and checkpoints it)."""
+    def run_epoch(self, monitor: bool = True) -> dict:
+        """One pass over the training rows; returns its history entry (and checkpoints it); ``monitor``:
+        with the test figure (else None in the entry)."""
         started = time.perf_counter()
         generator = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)  # resume == no stop
         self.model.train()
@@ -190,7 +195,9 @@ class Trainer:
             if self.samples_per_epoch is not None and seen >= self.samples_per_epoch:
                 break
         self.scheduler.step()
-        test = evaluate(self.model, *self._monitor)["mean"]
+        test = evaluate(self.model, *self._monitor)["mean"] if monitor else None
+        if test is not None:
+            self._last_test = test
         self.epoch += 1
         entry = {"epoch": self.epoch, "train_loss": total / max(count, 1), "test_rel_l2_mean": test,
                  "seconds": time.perf_counter() - started}
@@ -204,9 +211,9 @@ class Trainer:
         """Epochs up to ``epochs`` in total (a resumed run continues); stops early after ``max_minutes``."""
         started = time.perf_counter()
         while self.epoch < epochs:
-            entry = self.run_epoch()
+            entry = self.run_epoch(monitor=(self.epoch + 1) % self.monitor_every == 0 or self.epoch + 1 >= epochs)
             if progress is not None:
-                test = entry["test_rel_l2_mean"]
+                test = self._last_test
                 progress(self.epoch, epochs, entry["train_loss"], float("nan") if test is None else test)
             if max_minutes is not None and time.perf_counter() - started > 60 * max_minutes:
                 break
@@ -326,7 +333,9 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
         model = build_model(store.nx, named_architecture(plan.architecture or config), pde=store.pde)
         model.set_normalisation(split.train_lambda_hat, split.train_kernels)
         model.to(device)
-        optimizer = torch.optim.Adam(model.parameters(), lr=plan.learning_rate, weight_decay=plan.weight_decay)
+        # foreach: the parameters' updates in a few calls, not ten per tensor (the same weights, bit for bit)
+        optimizer = torch.optim.Adam(model.parameters(), lr=plan.learning_rate, weight_decay=plan.weight_decay,
+                                     foreach=True)
         scheduler = (BudgetCosine(optimizer, epochs, plan.final_lr_fraction) if plan.schedule == "cosine" else
                      torch.optim.lr_scheduler.StepLR(optimizer, step_size=plan.step_size, gamma=plan.gamma))
         checkpoint = Checkpoint(out / "train_state.pt", fingerprint=store.fingerprint(),
