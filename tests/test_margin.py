@@ -100,3 +100,28 @@ def test_margin_runs_for_the_transport_class_without_a_model(tmp_path):
     # eps = 0 is the fd loop itself: it regulates the benchmark plant (so eps_crit > 0 is measurable)
     config = resolve(margin.margin_scenario("chebyshev", 1, nx=21, pde="transport"))
     assert margin._regulated(config, np.array([0]), np.array([0.0]), np.zeros((1, 21)), np.zeros(1, dtype=int)).all()
+
+
+def test_a_round_split_into_batches_gives_the_same_eps_crit(monkeypatch):
+    """The grid round and the bisections run every (plant, shape, eps) of a round in one batch; split into
+    batches of one to three runs (BATCH_BYTES), each plant's eps_crit is the same to the bit."""
+    config = resolve(margin.margin_scenario("chebyshev", 2, nx=21, dt=1e-4))
+    fields_of = {"uniform": np.zeros((2, 21, 21)), "smooth": np.repeat(margin._smooth_shape(21)[None], 2, 0)}
+    shapes = ("uniform", "smooth")
+    whole = margin._bisect(config, fields_of, 2, lambda m: None, shapes)
+    assert any(margin.GRID[0] <= c < margin.GRID[-1] for c in whole["smooth"])  # a bracket the bisection splits
+    per_plant = margin.stored_memory_per_plant(21 * 21, 2, 8)
+    regulated, sizes = margin._regulated, []
+
+    def spy(config, shapes, eps, fields, plant_index):
+        sizes.append(len(eps))
+        return regulated(config, shapes, eps, fields, plant_index)
+
+    monkeypatch.setattr(margin, "_regulated", spy)
+    for runs in (1, 3):
+        monkeypatch.setattr(margin, "BATCH_BYTES", runs * per_plant)
+        sizes.clear()
+        split = margin._bisect(config, fields_of, 2, lambda m: None, shapes)
+        assert max(sizes) == runs and sum(sizes) >= 4 * len(margin.GRID)  # every row at every grid eps
+        for key in whole:
+            np.testing.assert_array_equal(split[key], whole[key], err_msg=f"{key}, batches of {runs}")

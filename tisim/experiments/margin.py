@@ -9,7 +9,7 @@ experiment measures the margin instead: the adaptive loop runs with a perturbed 
 (the perturbation applied inside the Taichi loop at every step, on the current FD kernel) for
 fixed shapes phi, and for each plant a bisection on eps finds eps_crit, the largest eps that still
 regulates (final ||u|| below 1% of the initial by T = 1).  Every plant, shape and eps of a round
-runs as one batch.  Shapes:
+runs in one batch (several where it would exceed ``BATCH_BYTES``).  Shapes:
 
 - ``uniform``: phi = k_fd / ||k_fd||_inf (a uniform relative error, k_hat = (1 + eps) k_fd);
 - ``smooth``: phi(x, y) = x cos(pi y / 2) (sup 1 at (1, 0));
@@ -44,6 +44,7 @@ from ..errors import InputError
 from ..loop.closed_loop import Perturbation
 from ..loop.plants import DEFAULT_PLANT, plant_class
 from ..loop.scenario import resolve, steps_of
+from ..loop.sources import stored_memory_per_plant
 from ..loop.simulate import SimulationResult, build_loop, l2_norm, simulate
 from ._report import fmt, quantiles
 
@@ -54,6 +55,9 @@ SHAPES = ("uniform", "smooth", "model")
 FAMILIES = ("chebyshev", "random_smooth")
 #: The first round's eps values (relative to ||k_fd||_inf); the bisection then halves the bracket geometrically.
 GRID = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
+#: The most memory one batch of a round's runs may take (their stored kernels and shapes); a larger round runs
+#: in several batches.
+BATCH_BYTES = 256 * 2**20
 
 
 def margin_scenario(family: str, plants: int, *, nx: int = 101, dt: float | None = None,
@@ -121,26 +125,37 @@ def _regulated(config: dict, shapes: np.ndarray, eps: np.ndarray, fields: np.nda
 
 
 def _bisect(config: dict, fields_of: dict[str, np.ndarray], rounds: int, log, shapes=SHAPES) -> dict[str, np.ndarray]:
-    """eps_crit per plant for each shape: the grid round, then ``rounds`` geometric bisections, each one batch."""
+    """eps_crit per plant for each shape: the grid round (every row at every grid eps), then ``rounds``
+    geometric bisections of the rows whose bracket is open; each round's runs in as few batches as
+    :data:`BATCH_BYTES` allows (a plant's run does not depend on its batch-mates: the same bits)."""
     plants = config["plant"]["plants"]
     rows = [(SHAPES.index(s), b) for s in shapes for b in range(plants)]
     shape_of, plant_of = np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
+    fields = np.stack([fields_of[SHAPES[s]][b] for s, b in rows])
+    per_batch = max(1, BATCH_BYTES // stored_memory_per_plant(fields[0].size, 2, fields.itemsize))
 
-    def batch(eps_per_row):
-        fields = np.stack([fields_of[SHAPES[s]][b] for s, b in rows])
-        return _regulated(config, shape_of, eps_per_row, fields, plant_of)
+    def batch(eps, which):
+        """Whether row ``which[i]`` regulates with ``eps[i]``."""
+        ok = np.empty(len(which), dtype=bool)
+        for start in range(0, len(which), per_batch):
+            part = slice(start, start + per_batch)
+            rows_here = which[part]
+            ok[part] = _regulated(config, shape_of[rows_here], eps[part], fields[rows_here], plant_of[rows_here])
+        return ok
 
-    grid = np.array(GRID)
-    ok = np.stack([batch(np.full(len(rows), e)) for e in grid], axis=1)  # (rows, grid)
-    log(f"margin: grid round done ({len(rows) * len(grid)} runs)")
+    grid, n = np.array(GRID), len(rows)
+    ok = batch(np.tile(grid, n), np.repeat(np.arange(n), len(grid))).reshape(n, len(grid))  # (rows, grid)
+    log(f"margin: grid round done ({n * len(grid)} runs)")
     first_bad = np.where((~ok).any(axis=1), np.argmax(~ok, axis=1), len(grid))
     lo = np.where(first_bad > 0, grid[np.maximum(first_bad - 1, 0)], 0.0)
     hi = np.where(first_bad < len(grid), grid[np.minimum(first_bad, len(grid) - 1)], np.inf)
     for r in range(rounds):
-        open_ = (lo > 0) & np.isfinite(hi)
-        mid = np.where(open_, np.sqrt(np.where(open_, lo * hi, 1.0)), lo)
-        good = batch(mid)
-        lo, hi = np.where(open_ & good, mid, lo), np.where(open_ & ~good, mid, hi)
+        open_ = np.flatnonzero((lo > 0) & np.isfinite(hi))
+        if open_.size:
+            mid = np.sqrt(lo[open_] * hi[open_])
+            good = batch(mid, open_)
+            lo[open_] = np.where(good, mid, lo[open_])
+            hi[open_] = np.where(good, hi[open_], mid)
         log(f"margin: bisection {r + 1}/{rounds} done")
     crit = {}
     for name in shapes:
