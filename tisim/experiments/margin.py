@@ -44,8 +44,8 @@ from ..errors import InputError
 from ..loop.closed_loop import Perturbation
 from ..loop.plants import DEFAULT_PLANT, plant_class
 from ..loop.scenario import resolve, steps_of
-from ..loop.sources import stored_memory_per_plant
 from ..loop.simulate import SimulationResult, build_loop, l2_norm, simulate
+from ..loop.sources import stored_memory_per_plant
 from ._report import fmt, quantiles
 
 __all__ = ["run_margin", "SHAPES", "margin_scenario"]

@@ -4,7 +4,8 @@
 FD kernel, the dataset (the ``seed-varied`` recipe for the default configuration ``accurate``:
 the paper's ``seed`` plants and loop, plants whose loop has another adaptation gain or u0 beside
 them, the early transient sampled too; ``seed`` for ``light`` and ``paper``), training for the
-plan's fixed number of epochs (one pinned torch thread: the same weights on every run on this machine, idle or loaded), the adaptive loop with the neural kernel
+plan's fixed number of epochs (one pinned torch thread and torch's AVX2 kernels: the same weights on every
+run, idle or loaded, on every x86-64 CPU with AVX2: :mod:`tisim.neural.cpu_kernels`), the adaptive loop with the neural kernel
 on the unseen g = 9 plant, the margin, and the kernel timing table; Rerun recordings of each
 loop and ``report.md`` / ``report.json`` that put each figure beside the paper's.  Every step is
 resumable: the dataset and the training continue where they stopped.  ``max_train_minutes``
@@ -103,7 +104,8 @@ def _training(data_path: Path, model_dir: Path, name: str, quick: bool, max_minu
     info = json.loads((model_dir / "model.json").read_text())
     return {"name": name, "model": str(model_dir), "epochs_done": metrics["epochs_done"],
             "epochs_planned": metrics["epochs_planned"], "train_s": metrics["train_seconds"],
-            "cut_short": metrics["cut_short"], "threads": metrics["threads"], "weights_sha256": info["weights_sha256"],
+            "cut_short": metrics["cut_short"], "threads": metrics["threads"],
+            "cpu_kernels": metrics.get("cpu_kernels"), "weights_sha256": info["weights_sha256"],
             "epochs_this_run": metrics["epochs_this_call"], "test": metrics["test"], "train": metrics["train"]}
 
 
@@ -204,6 +206,7 @@ def _markdown(report: dict) -> str:
         f"| dataset ({d['recipe']}): {d['pairs']} pairs | {'reused from an earlier run' if d.get('reused') else format(d['wall_s'], '.1f') + ' s'}"
         " | over 1 hour (GPU) |",
         f"| training ({tr['name']}, {tr['epochs_done']}/{tr['epochs_planned']} epochs, {tr['threads']} torch thread(s)"
+        f"{', ' + tr['cpu_kernels'] + ' kernels' if tr.get('cpu_kernels') else ''}"
         f"{'' if tr.get('epochs_this_run', tr['epochs_done']) == tr['epochs_done'] else ', ' + str(tr['epochs_this_run']) + ' in this run'})"
         f" | {tr['train_s']:.0f} s | |",
         f"| whole adaptive run, FD kernel | {f['wall_s']:.2f} s ({f['t_end']} s simulated) | 297 s |",
@@ -212,7 +215,8 @@ def _markdown(report: dict) -> str:
         + " / ".join(f"{m['safety_factor']:.3g} ({m['plants']} plants)" for m in report["margin"].values())
         + " | Theorem 2: eps* underflows for lambda_bar = 50 |",
         "",
-        f"Weights sha256 {tr['weights_sha256'][:16]}... (the same on every run of this command on this machine).",
+        f"Weights sha256 {tr['weights_sha256'][:16]}... (the same on every run of this command"
+        f"{' on every CPU whose torch kernels are ' + tr['cpu_kernels'] if tr.get('cpu_kernels') else ' on this machine'}).",
         *([f"**Training was cut short by --max-train-minutes after {tr['epochs_done']} of {tr['epochs_planned']} "
            "epochs: the neural figures above are not the plan's model's. Run the same command again to finish "
            "training.**"] if tr["cut_short"] else []),

@@ -1,10 +1,14 @@
 """Neural operators (torch): the DeepONet and the FNO, their model directories, and the trainer.
 
 Public names are re-exported (``from tisim.neural import load_operator, train``), each imported on
-first use: ``import tisim.neural`` does not load torch.
+first use: ``import tisim.neural`` does not load torch. It pins torch's CPU kernels to AVX2 before
+torch's first operation (:mod:`tisim.neural.cpu_kernels`: the same weights on every x86-64 CPU).
 """
 
 from ..core.lazy import lazy_exports
+from .cpu_kernels import pin
+
+pin()
 
 _EXPORTS = {
     "DeepONet": "operator", "ARCHITECTURES": "operator", "load_operator": "operator", "save_operator": "operator",

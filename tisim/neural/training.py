@@ -27,6 +27,7 @@ from ..data.store import KernelStore
 from ..data.torch_dataset import ChunkShuffleSampler, KernelTorchDataset
 from .base import OperatorError, TriangleModel, pinned_threads
 from .checkpoint import Checkpoint, TrainingError
+from .cpu_kernels import check_pinned
 from .operator import default_device, save_operator
 from .plans import PLANS, TrainingPlan, checked_numbers
 from .registry import RENAMED, build_model, named_architecture
@@ -325,6 +326,8 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
                             f"{plan.pde} store")
     out = require(out, "output folder", "out")
     out.mkdir(parents=True, exist_ok=True)
+    # torch's CPU kernels (tisim.neural.cpu_kernels: AVX2 on every x86-64 CPU, for the same weights)
+    cpu_kernels = check_pinned() if torch.device(device).type == "cpu" else None
     with WriterLock(out / "writer.lock", f"model directory {out}"), pinned_threads(plan.threads):
         torch.manual_seed(seed)
         split = TrainingData(store, test_fraction=test_fraction, seed=seed, in_memory_limit_bytes=in_memory_limit_bytes,
@@ -354,7 +357,8 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
                    "test": evaluate(model, split.test_lambda_hat, split.test_kernels) if len(split.test_rows) else None,
                    "epochs_done": trainer.epoch, "epochs_planned": epochs, "epochs_this_call": trainer.epoch - start,
                    # stopped by max_minutes before the planned work was done: not the plan's model yet
-                   "cut_short": trainer.epoch < epochs, "threads": plan.threads, "dropped_rows": split.dropped_rows,
+                   "cut_short": trainer.epoch < epochs, "threads": plan.threads, "cpu_kernels": cpu_kernels,
+                   "dropped_rows": split.dropped_rows,
                    # every epoch's time, over the calls that made them (a resumed run counts the earlier ones too)
                    "train_seconds": sum(h.get("seconds", 0.0) for h in history), "history": history}
         save_operator(model, out, metadata={"config": config, "data": str(data), "data_fingerprint": store.fingerprint(),
