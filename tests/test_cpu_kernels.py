@@ -1,4 +1,4 @@
-"""torch's CPU kernels pinned to AVX2 (tisim.neural.cpu_kernels): the same weights on every x86-64 CPU.
+"""torch's CPU kernels pinned to AVX2 (tisim.core.cpu_kernels): the same weights on every x86-64 CPU.
 
 Each case runs in a fresh Python process, since torch chooses its kernels once, at its first operation.
 On an AVX-512 machine these tests show that the pin takes effect (without it torch picks AVX512); on an
@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from tisim.neural import cpu_kernels
+from tisim.core import cpu_kernels
 
 UNPINNED = {name: value for name, value in os.environ.items() if name not in cpu_kernels.PINS}
 
@@ -28,7 +28,7 @@ def _native() -> str:
 
 
 def test_import_tisim_neural_pins_torch_to_avx2_before_its_first_operation():
-    code = ("import torch, os; import tisim.neural; from tisim.neural import cpu_kernels; "
+    code = ("import torch, os; import tisim.neural; from tisim.core import cpu_kernels; "
             "torch.ones(3).exp(); print(cpu_kernels.check_pinned()); "
             "print(*(os.environ[k] for k in cpu_kernels.PINS))")
     done = _python(code)
@@ -45,7 +45,7 @@ def test_import_tisim_neural_pins_torch_to_avx2_before_its_first_operation():
 def test_a_users_own_setting_is_kept():
     env = {**UNPINNED, "ATEN_CPU_CAPABILITY": "default", "ONEDNN_MAX_CPU_ISA": "ALL"}
     done = _python("import os, torch; import tisim.neural; torch.ones(2).exp(); "
-                   "from tisim.neural import cpu_kernels; print(cpu_kernels.check_pinned()); "
+                   "from tisim.core import cpu_kernels; print(cpu_kernels.check_pinned()); "
                    "print(os.environ['ATEN_CPU_CAPABILITY'], os.environ['ONEDNN_MAX_CPU_ISA'], os.environ['MKL_CBWR'])",
                    env)
     chosen, values = done.stdout.splitlines()
@@ -57,6 +57,6 @@ def test_a_pin_that_came_too_late_is_said_once():
     if not _native().upper().startswith("AVX512"):
         pytest.skip("this CPU has no AVX-512: torch's choice is AVX2 with or without the pin")
     done = _python("import torch, warnings; torch.ones(3).exp(); import tisim.neural; "
-                   "from tisim.neural import cpu_kernels; print(cpu_kernels.check_pinned()); cpu_kernels.check_pinned()")
+                   "from tisim.core import cpu_kernels; print(cpu_kernels.check_pinned()); cpu_kernels.check_pinned()")
     assert done.stdout.strip().startswith("AVX512")
     assert done.stderr.count("RuntimeWarning") == 1 and "import tisim.neural first" in done.stderr

@@ -6,10 +6,10 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from ..neural.cpu_kernels import pin
+from ..core.cpu_kernels import pin
 from .store import KernelStore, unpack_triangle
 
-pin()  # torch's CPU kernels are chosen at its first operation, not at its import (tisim.neural.cpu_kernels)
+pin()  # torch's CPU kernels are chosen at its first operation, not at its import (tisim.core.cpu_kernels)
 
 
 class KernelTorchDataset(Dataset):

@@ -5,7 +5,7 @@ FD kernel, the dataset (the ``seed-varied`` recipe for the default configuration
 the paper's ``seed`` plants and loop, plants whose loop has another adaptation gain or u0 beside
 them, the early transient sampled too; ``seed`` for ``light`` and ``paper``), training for the
 plan's fixed number of epochs (one pinned torch thread and torch's AVX2 kernels: the same weights on every
-run, idle or loaded, on every x86-64 CPU with AVX2: :mod:`tisim.neural.cpu_kernels`), the adaptive loop with the neural kernel
+run, idle or loaded, on every x86-64 CPU with AVX2: :mod:`tisim.core.cpu_kernels`), the adaptive loop with the neural kernel
 on the unseen g = 9 plant, the margin, and the kernel timing table; Rerun recordings of each
 loop and ``report.md`` / ``report.json`` that put each figure beside the paper's.  Every step is
 resumable: the dataset and the training continue where they stopped.  ``max_train_minutes``

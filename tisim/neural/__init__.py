@@ -2,11 +2,11 @@
 
 Public names are re-exported (``from tisim.neural import load_operator, train``), each imported on
 first use: ``import tisim.neural`` does not load torch. It pins torch's CPU kernels to AVX2 before
-torch's first operation (:mod:`tisim.neural.cpu_kernels`: the same weights on every x86-64 CPU).
+torch's first operation (:mod:`tisim.core.cpu_kernels`: the same weights on every x86-64 CPU).
 """
 
+from ..core.cpu_kernels import pin
 from ..core.lazy import lazy_exports
-from .cpu_kernels import pin
 
 pin()
 

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..core.cpu_kernels import check_pinned
 from ..core.files import WriterLock
 from ..core.options import COMMAND, INT32_MAX, as_integer, as_real
 from ..core.paths import require
@@ -27,7 +28,6 @@ from ..data.store import KernelStore
 from ..data.torch_dataset import ChunkShuffleSampler, KernelTorchDataset
 from .base import OperatorError, TriangleModel, pinned_threads
 from .checkpoint import Checkpoint, TrainingError
-from .cpu_kernels import check_pinned
 from .operator import default_device, save_operator
 from .plans import PLANS, TrainingPlan, checked_numbers
 from .registry import RENAMED, build_model, named_architecture
@@ -326,7 +326,7 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
                             f"{plan.pde} store")
     out = require(out, "output folder", "out")
     out.mkdir(parents=True, exist_ok=True)
-    # torch's CPU kernels (tisim.neural.cpu_kernels: AVX2 on every x86-64 CPU, for the same weights)
+    # torch's CPU kernels (tisim.core.cpu_kernels: AVX2 on every x86-64 CPU, for the same weights)
     cpu_kernels = check_pinned() if torch.device(device).type == "cpu" else None
     with WriterLock(out / "writer.lock", f"model directory {out}"), pinned_threads(plan.threads):
         torch.manual_seed(seed)
