@@ -11,7 +11,7 @@ from tisim.core.metrics import triangle_rel_l2
 from tisim.data.generate import generate
 from tisim.experiments.sweep import run_sweep, sweep_families
 from tisim.neural.operator import ARCHITECTURES, ROW_BLOCK, DeepONet, OperatorError, load_operator
-from tisim.neural.training import split_by_plant, train
+from tisim.neural.training import pinned_threads, split_by_plant, train
 
 TINY = {
     "grid": {"nx": 21, "dt": 1e-4, "t_end": 0.05},
@@ -184,7 +184,7 @@ def test_neural_kernels_into_a_buffer(tiny_model):
     function, model = loaded.kernel_function(), loaded.model
     lam = np.random.default_rng(3).uniform(0, 50, (3, model.nx))
     padded = np.concatenate([lam, np.repeat(lam[-1:], ROW_BLOCK - len(lam), axis=0)])  # the plug-in's block
-    with torch.no_grad():
+    with torch.no_grad(), pinned_threads(1):  # the plug-in's one thread: a product's bits depend on the count
         expected = model(torch.as_tensor(padded, dtype=torch.float32)).double().numpy()[:len(lam)]
     np.testing.assert_array_equal(function(lam), expected)
     out = np.full((3, model.nx, model.nx), 7.0)
