@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from tisim.neural.base import pinned_threads
 from tisim.neural.fno import FNO, FNOArchitecture, SpectralConv2d
 from tisim.neural.operator import ARCHITECTURES, DeepONet, OperatorError, load_operator, save_operator
 from tisim.neural.registry import architecture_from_dict, named_architecture
@@ -101,7 +102,7 @@ def test_save_and_load_operator_round_trip_is_bitwise(tmp_path):
     for (name, a), (_, b) in zip(model.state_dict().items(), loaded.model.state_dict().items(), strict=True):
         assert torch.equal(a, b), name
     lam = torch.randn(4, 13) * 3 + 20
-    with torch.no_grad():
+    with torch.no_grad(), pinned_threads(1):  # the plug-in's one thread: a product's bits depend on the count
         expected = model(lam)
         assert torch.equal(expected, loaded.model(lam))
     function = loaded.kernel_function()

@@ -12,7 +12,7 @@ import tisim
 from tisim.data.generate import generate
 from tisim.data.store import KernelStore
 from tisim.loop.plants import plant_class
-from tisim.neural.base import OperatorError
+from tisim.neural.base import OperatorError, pinned_threads
 from tisim.neural.deeponet import DeepONet
 from tisim.neural.fno import FNO, SpectralConv
 from tisim.neural.operator import ROW_BLOCK, NeuralKernels, json_digest, load_operator
@@ -113,7 +113,7 @@ def test_a_transport_store_trains_a_transport_model(models, store, config):
         f"{directory} is a model of the transport plant class, but the loop's plant is reaction_diffusion (plant.pde);"
         " train one for this class (tisim train on a reaction_diffusion store)")
     beta = KernelStore(store).lambda_hat()[:5]
-    with torch.no_grad():
+    with torch.no_grad(), pinned_threads(1):  # the plug-in's one thread: a product's bits depend on the count
         padded = np.concatenate([beta, np.repeat(beta[-1:], ROW_BLOCK - 5, axis=0)])
         expected = loaded.model(torch.as_tensor(padded, dtype=torch.float32)).double().numpy()[:5]
     function = loaded.kernel_function()
