@@ -1,4 +1,4 @@
-"""The same torch arithmetic on every x86-64 CPU: torch's CPU kernels pinned to AVX2.
+"""torch's CPU kernels pinned to AVX2: one instruction set's arithmetic on every x86-64 CPU.
 
 torch chooses its CPU kernels by the processor's instruction set, once per process, at its first
 operation: oneDNN's matrix products (the DeepONet's linear layers), MKL's BLAS and ATen's vectorised
@@ -9,6 +9,8 @@ and the main job's safety factor, whose minimum moves by 10x with the weights' r
 with them. Measured with 40 epochs of ``accurate`` on the seed-varied store: weights f500db8b... on an
 AVX-512 AMD EPYC and 04f9260e... on an AVX2 one; pinned, 04f9260e... on both (oneDNN's cap alone made
 the difference there; the other two pins cover the products and elementwise kernels it does not do).
+The instruction set is one cause of such differences, not the only one: the main job's 400 epochs still
+end with other weights on the two machines (92631f80... and b8b0d9ff...; docs/operators.md).
 
 :func:`pin` sets the three libraries' own variables, where the user has not set them, before torch's
 first operation; ``import tisim.neural`` calls it. A user who wants the AVX-512 kernels sets the

@@ -4,8 +4,8 @@
 FD kernel, the dataset (the ``seed-varied`` recipe for the default configuration ``accurate``:
 the paper's ``seed`` plants and loop, plants whose loop has another adaptation gain or u0 beside
 them, the early transient sampled too; ``seed`` for ``light`` and ``paper``), training for the
-plan's fixed number of epochs (one pinned torch thread and torch's AVX2 kernels: the same weights on every
-run, idle or loaded, on every x86-64 CPU with AVX2: :mod:`tisim.core.cpu_kernels`), the adaptive loop with the neural kernel
+plan's fixed number of epochs (one pinned torch thread, and torch's CPU kernels pinned to AVX2 by
+:mod:`tisim.core.cpu_kernels`: the same weights on every run of one machine, idle or loaded), the adaptive loop with the neural kernel
 on the unseen g = 9 plant, the margin, and the kernel timing table; Rerun recordings of each
 loop and ``report.md`` / ``report.json`` that put each figure beside the paper's.  Every step is
 resumable: the dataset and the training continue where they stopped.  ``max_train_minutes``
@@ -215,8 +215,7 @@ def _markdown(report: dict) -> str:
         + " / ".join(f"{m['safety_factor']:.3g} ({m['plants']} plants)" for m in report["margin"].values())
         + " | Theorem 2: eps* underflows for lambda_bar = 50 |",
         "",
-        f"Weights sha256 {tr['weights_sha256'][:16]}... (the same on every run of this command"
-        f"{' on every CPU whose torch kernels are ' + tr['cpu_kernels'] if tr.get('cpu_kernels') else ' on this machine'}).",
+        f"Weights sha256 {tr['weights_sha256'][:16]}... (the same on every run of this command on this machine).",
         *([f"**Training was cut short by --max-train-minutes after {tr['epochs_done']} of {tr['epochs_planned']} "
            "epochs: the neural figures above are not the plan's model's. Run the same command again to finish "
            "training.**"] if tr["cut_short"] else []),

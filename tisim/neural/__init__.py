@@ -2,7 +2,7 @@
 
 Public names are re-exported (``from tisim.neural import load_operator, train``), each imported on
 first use: ``import tisim.neural`` does not load torch. It pins torch's CPU kernels to AVX2 before
-torch's first operation (:mod:`tisim.core.cpu_kernels`: the same weights on every x86-64 CPU).
+torch's first operation (:mod:`tisim.core.cpu_kernels`: one instruction set's arithmetic on every x86-64 CPU).
 """
 
 from ..core.cpu_kernels import pin

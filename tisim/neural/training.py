@@ -326,7 +326,7 @@ def train(data: str | Path, config: str, out: str | Path, *, epochs: int | None 
                             f"{plan.pde} store")
     out = require(out, "output folder", "out")
     out.mkdir(parents=True, exist_ok=True)
-    # torch's CPU kernels (tisim.core.cpu_kernels: AVX2 on every x86-64 CPU, for the same weights)
+    # torch's CPU kernels (tisim.core.cpu_kernels: AVX2 on every x86-64 CPU), recorded with the metrics
     cpu_kernels = check_pinned() if torch.device(device).type == "cpu" else None
     with WriterLock(out / "writer.lock", f"model directory {out}"), pinned_threads(plan.threads):
         torch.manual_seed(seed)
