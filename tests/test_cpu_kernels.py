@@ -1,4 +1,4 @@
-"""torch's CPU kernels pinned to AVX2 (tisim.core.cpu_kernels): the same weights on every x86-64 CPU.
+"""torch's CPU kernels pinned to AVX2 (tisim.core.cpu_kernels): one instruction set's arithmetic on every x86-64 CPU.
 
 Each case runs in a fresh Python process, since torch chooses its kernels once, at its first operation.
 On an AVX-512 machine these tests show that the pin takes effect (without it torch picks AVX512); on an
