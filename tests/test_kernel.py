@@ -149,6 +149,25 @@ def test_fast_launcher_gives_taichi_own_results_and_a_fallback_is_reported(monke
     np.testing.assert_array_equal(out2.reshape(40, 31, 31), fast)
 
 
+def test_the_launchers_data_address_is_numpys_for_every_kind_of_array():
+    """data_address (the launcher's 0.35 us read of an array's address) is ``ctypes.data`` for plain,
+    offset, read-only, empty and scalar arrays, and a read-only lambda_hat (which the buffer protocol
+    refuses to export writable) is solved like a writable one."""
+    from tisim.core.launch import data_address
+
+    base = np.arange(24.0).reshape(4, 6)
+    frozen = base.copy()
+    frozen.flags.writeable = False
+    for array in (base, base[1:], base[2], frozen, np.zeros(0), np.zeros(()), np.frombuffer(b"12345678")):
+        assert data_address(array) == array.ctypes.data
+    lam = tisim.families.chebyshev(31, np.array([9.0, 8.6]))
+    readonly = lam.copy()
+    readonly.flags.writeable = False
+    for _ in range(2):  # the second call takes the captured launch
+        np.testing.assert_array_equal(tisim.solve_kernel(readonly), tisim.solve_kernel(lam))
+        np.testing.assert_array_equal(tisim.solve_kernel(readonly[1]), tisim.solve_kernel(lam[1]))
+
+
 def test_a_launcher_keeping_its_arguments_sets_only_the_arrays_that_changed():
     """keep_arguments (the loop's chunk kernel): the same array object again is not set again, and
     still read anew (its values changed in place); another array object, or a new one made after the

@@ -17,6 +17,7 @@ does not replicate, so CUDA always takes Taichi's call.
 
 import warnings
 import weakref
+from ctypes import addressof, c_char
 
 import numpy as np
 
@@ -29,7 +30,17 @@ try:  # Taichi 1.7's internals; without them every call takes Taichi's own path
 except ImportError:  # pragma: no cover - a Taichi without these modules
     _impl = _primitive_types = None
 
-__all__ = ["Launcher", "Variants"]
+__all__ = ["Launcher", "Variants", "data_address"]
+
+
+def data_address(array: np.ndarray) -> int:
+    """The address of ``array``'s first byte: ``array.ctypes.data``, which costs 1 us a read (numpy builds a
+    Python ``_ctypes`` object for it), read through the buffer protocol in 0.35 us; a read-only or empty
+    array (which ``from_buffer`` refuses) takes ``ctypes.data``."""
+    try:
+        return addressof(c_char.from_buffer(array))
+    except (TypeError, ValueError):  # read-only (TypeError) or of no bytes (ValueError)
+        return array.ctypes.data
 
 
 class Launcher:
@@ -67,7 +78,7 @@ class Launcher:
                     last[index] = (weakref.ref(array), array.shape)
                 # the array's own shape, without the element dims of a vector/matrix dtype (as Taichi does)
                 shape = array.shape[: array.ndim - element_dims[index]] if element_dims[index] else array.shape
-                context.set_arg_external_array_with_shape((index,), array.ctypes.data, array.nbytes, shape, 0)
+                context.set_arg_external_array_with_shape((index,), data_address(array), array.nbytes, shape, 0)
             prog.launch_kernel(compiled, context)
             return
         runtime = backend.ensure_initialized()
