@@ -61,6 +61,33 @@ def test_the_offline_cache_is_on_in_tisims_own_folder(monkeypatch, tmp_path):
     assert compiling.cache_directory() == str(tmp_path / "mine")
 
 
+def test_tisims_cache_folder_holds_a_gibibyte_unless_the_environment_chooses(reinit, monkeypatch, tmp_path):
+    """Taichi's 100 MB cap, past which it deletes the least recently used quarter at exit, holds about 200
+    compiled kernels: tisim's own folder gets 1 GiB; a folder or cap the environment names is Taichi's.
+    (``reinit`` first: its restore runs after the environment's, in the suite's own cache folder.)"""
+    import taichi as ti
+
+    monkeypatch.delenv("TI_OFFLINE_CACHE_FILE_PATH", raising=False)
+    monkeypatch.delenv("TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert compiling.CACHE_MAX_BYTES == 2**30
+    assert compiling.cache_settings() == {"offline_cache_file_path": str(tmp_path / "tisim" / "taichi"),
+                                          "offline_cache_max_size_of_files": 2**30}
+    reinit(arch="cpu")
+    config = ti.lang.impl.current_cfg()
+    assert (config.offline_cache_file_path, config.offline_cache_max_size_of_files) == \
+        (str(tmp_path / "tisim" / "taichi"), 2**30)
+    monkeypatch.setenv("TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES", "5000000")  # the user's cap: Taichi reads it
+    assert compiling.cache_settings() == {"offline_cache_file_path": str(tmp_path / "tisim" / "taichi")}
+    reinit(arch="cpu")
+    assert ti.lang.impl.current_cfg().offline_cache_max_size_of_files == 5000000
+    monkeypatch.setenv("TI_OFFLINE_CACHE_FILE_PATH", str(tmp_path / "mine"))  # the user's folder: Taichi's
+    assert compiling.cache_settings() == {}
+    reinit(arch="cpu")
+    config = ti.lang.impl.current_cfg()
+    assert (config.offline_cache_file_path, config.offline_cache_max_size_of_files) == (str(tmp_path / "mine"), 5000000)
+
+
 def test_a_run_reports_its_compiling_apart_and_a_repeat_compiles_nothing():
     tisim.init(arch="cpu")
     scenario = {"grid": {"nx": 31, "dt": 1e-4, "t_end": 0.01}, "kernel": {"scheme": "seed"}}

@@ -19,7 +19,7 @@ import numpy as np
 import taichi as ti
 
 from ..errors import InputError
-from .compiling import cache_directory, speed_up_front_end
+from .compiling import cache_settings, speed_up_front_end
 from .options import as_flag, environment_choice
 
 __all__ = ["init", "ensure_initialized", "runtime", "generation", "Runtime"]
@@ -72,9 +72,9 @@ def init(arch: str = "auto", precision: str = "f64", *, debug: bool = False) -> 
         arch = "cuda" if _cuda_driver_present() else "cpu"
     ti_arch = ti.cuda if arch == "cuda" else ti.cpu
     speed_up_front_end()
-    # the offline cache in tisim's own folder (tisim.core.compiling); TI_OFFLINE_CACHE_FILE_PATH, read by
-    # Taichi itself, names another
-    cache = {} if os.environ.get("TI_OFFLINE_CACHE_FILE_PATH") else {"offline_cache_file_path": cache_directory()}
+    # the offline cache in tisim's own folder, capped at 1 GiB (tisim.core.compiling); TI_OFFLINE_CACHE_FILE_PATH,
+    # read by Taichi itself, names another
+    cache = cache_settings()
     default_fp = ti.f64 if precision == "f64" else ti.f32
     # ti.init prints "[Taichi] Starting on arch=..." unconditionally: keep it off stdout
     with contextlib.redirect_stdout(sys.stderr):

@@ -6,7 +6,11 @@ Three things live here:
   per user, ``$XDG_CACHE_HOME/tisim/taichi`` (``~/.cache/tisim/taichi``), unless
   ``TI_OFFLINE_CACHE_FILE_PATH`` names another.  Taichi's own default (``~/.cache/taichi/ticache``)
   is shared with every other Taichi program and worktree, and Taichi trims it to 100 MB by least
-  recent use, so a warm second run could find its kernels evicted.
+  recent use, so a warm second run could find its kernels evicted.  :func:`cache_settings` also raises
+  the folder's cap to :data:`CACHE_MAX_BYTES` (1 GiB): Taichi's 100 MB holds about 200 of tisim's
+  compiled kernels (0.47 MB each), fewer than the test suite and the main job make between them, and
+  past the cap Taichi deletes the least recently used quarter when a process exits: the main job's
+  margin, run after the benchmarks, compiled again for 52 s of its 58.
 - :func:`speed_up_front_end`: Taichi 1.7's Python front end (the kernel's AST turned into Taichi's IR)
   runs in every process, the offline cache only skipping what comes after.  Much of that time
   re-reads and re-formats source text that does not change: each inlined ``@ti.func`` call reads its
@@ -39,7 +43,11 @@ try:  # Taichi 1.7's front end; another Taichi is left as it is
 except ImportError:  # pragma: no cover - a Taichi without these modules
     kernel_impl = ast_transformer_utils = None
 
-__all__ = ["cache_directory", "speed_up_front_end", "compile_seconds", "add_compile_seconds", "front_end_cached"]
+__all__ = ["cache_directory", "cache_settings", "CACHE_MAX_BYTES", "speed_up_front_end", "compile_seconds",
+           "add_compile_seconds", "front_end_cached"]
+
+#: the cap on tisim's offline cache folder (Taichi's default is 100 MB, for every folder)
+CACHE_MAX_BYTES = 2**30
 
 _compile_seconds = 0.0
 _patched = False
@@ -53,6 +61,19 @@ def cache_directory() -> str:
         return named
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return os.path.join(base, "tisim", "taichi")
+
+
+def cache_settings() -> dict:
+    """``ti.init``'s offline-cache arguments: tisim's folder (:func:`cache_directory`) and its cap
+    (:data:`CACHE_MAX_BYTES`), each only where the environment does not choose it
+    (``TI_OFFLINE_CACHE_FILE_PATH``, ``TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES``, which Taichi reads itself); a
+    folder the user named keeps Taichi's cap unless that is set too."""
+    if os.environ.get("TI_OFFLINE_CACHE_FILE_PATH"):
+        return {}
+    settings = {"offline_cache_file_path": cache_directory()}
+    if not os.environ.get("TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES"):
+        settings["offline_cache_max_size_of_files"] = CACHE_MAX_BYTES
+    return settings
 
 
 def compile_seconds() -> float:
