@@ -190,7 +190,7 @@ def test_persistent_stepping_with_boundary_inputs_is_the_same_in_every_layout():
 def test_an_open_loop_in_short_chunks_is_the_same_on_its_own_state():
     """Without a kernel, chunks of fewer than DIRECT_STEPS_BELOW steps run plant by plant on the state
     itself (not in the lanes): one step at a time gives the bits of the whole run in one launch, a
-    boundary input and a diverging plant included."""
+    boundary input, a diverging plant and a NaN input (found by the sum |u|, not the max) included."""
     from tisim.loop.step import DIRECT_STEPS_BELOW
 
     nx = 21
@@ -200,9 +200,11 @@ def test_an_open_loop_in_short_chunks_is_the_same_on_its_own_state():
     for chunk in (1, 3 * DIRECT_STEPS_BELOW):
         state = ClosedLoop(tisim.Grid(nx, dt=1e-4), lam, source="open", divergence_bound=1e6).start()
         state.inputs[:] = np.linspace(-2.0, 2.0, 11)
+        state.inputs[6] = np.nan  # stopped at its first step, its interior still finite
         for _ in range(72 // chunk):
             state.advance(chunk)
         states.append((state.u.copy(), state.stopped.copy()))
-    assert states[0][1][4] and not states[0][1][3]
+    assert states[0][1][4] and states[0][1][6] and not states[0][1][3]
+    assert np.isfinite(states[0][0][6, :-1]).all() and np.isnan(states[0][0][6, -1])
     for a, b in zip(*states, strict=True):
         np.testing.assert_array_equal(a, b)

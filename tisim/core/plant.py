@@ -31,14 +31,20 @@ LAUNCH_STEPS = 2**31 - 1
 
 @ti.func
 def ftcs_interior(u: ti.template(), lam: ti.template(), b, n, ratio, dt):
-    """One FTCS step of the interior of plant ``b`` in place (``ratio = dt / dx^2``)."""
+    """One FTCS step of the interior of plant ``b`` in place (``ratio = dt / dx^2``); returns the max and
+    the sum of |u_j| over the new interior, j = 1 .. n - 2 in order, of the stored values (the stop test's,
+    taken in the same pass; a caller that drops them pays nothing: the compiler removes them)."""
     left = u[b, 0]
     middle = u[b, 1]
+    peak, size = 0.0, 0.0
     for j in range(1, n - 1):
         right = u[b, j + 1]
         u[b, j] = middle + ratio * (left - 2.0 * middle + right) + dt * lam[b, j] * middle
+        peak = ti.max(peak, ti.abs(u[b, j]))  # the stored value (rounded to the state's precision)
+        size += ti.abs(u[b, j])
         left = middle
         middle = right
+    return peak, size
 
 
 @ti.kernel

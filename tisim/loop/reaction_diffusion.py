@@ -209,13 +209,13 @@ class ReactionDiffusionStep:
             residual = state.inputs[b]
         for step in range(params.n0, params.n1):
             if state.stopped[b] == 0:
-                ftcs_interior(state.u, state.coefficient, b, n, ratio, dt)
+                # the stop test's max and sum |u| over j = 0 .. n - 1, in order, the interior's taken in the
+                # step's own pass (|u_0| = 0 adds nothing)
+                peak, size = ftcs_interior(state.u, state.coefficient, b, n, ratio, dt)
                 state.u[b, 0] = 0.0
                 state.u[b, n - 1] = residual
-                peak, size = 0.0, 0.0
-                for j in range(n):
-                    peak = ti.max(peak, ti.abs(state.u[b, j]))
-                    size += ti.abs(state.u[b, j])
+                peak = ti.max(peak, ti.abs(state.u[b, n - 1]))
+                size += ti.abs(state.u[b, n - 1])
                 if diverged(peak, size, params.divergence_bound):
                     state.stopped[b] = 1
                     state.stopped_at[b] = step + 1
