@@ -3,12 +3,14 @@
 import gymnasium
 import numpy as np
 import pytest
+from conftest import ARCH
 from gymnasium.utils.env_checker import check_env
 
 import tisim
 import tisim.env
 from tisim.env import ReactionDiffusionVectorEnv, draw_lambda, episode_stream
 from tisim.errors import InputError
+from tisim.loop import group
 from tisim.loop.scenario import resolve
 from tisim.loop.simulate import build_plants
 
@@ -136,7 +138,7 @@ def test_a_diverging_plant_is_terminated_alone():
 @pytest.mark.parametrize("controller,source,frame_skip", [("adaptive_fd", "fd", 20), ("exact", "exact", 20),
                                                           ("none", "open", 20), ("none", "open", 1)])
 def test_zero_action_is_the_controller_alone(controller, source, frame_skip):
-    """frame_skip 1 without a controller: the plant-by-plant path on the state itself; 20: the lanes."""
+    """Every controller at frame_skip 20, and the open loop at 1 too (its state resident in the lanes)."""
     scenario = {"grid": {"nx": 21, "dt": 1e-4, "t_end": 0.02}, "plant": {"g_range": [8.5, 9.5], "seed": 5}}
     result = tisim.simulate(scenario, plants=3, kernel={"source": source})
     env = ReactionDiffusionVectorEnv(3, scenario=scenario, frame_skip=frame_skip, controller=controller)
@@ -146,6 +148,95 @@ def test_zero_action_is_the_controller_alone(controller, source, frame_skip):
     np.testing.assert_array_equal(env.state.u, result.logs.final_u)
     np.testing.assert_array_equal(env.lambda_hat, result.logs.final_lambda_hat)
     np.testing.assert_array_equal(obs[-1], result.logs.final_u.astype(np.float32))
+
+
+def _copied(env):
+    """``env`` stepping a state copied into the lanes and back at every launch (not resident)."""
+    env.state = env.loop.start(outputs=True, resident=False)
+    return env
+
+
+def _episodes(env, steps, seed=2, read_every=5):
+    """Every output of ``steps`` steps with random actions (kicks of up to 50 on every sixth), by kind,
+    and the state read every ``read_every`` steps (a resident env stores it back from the lanes there)."""
+    rng = np.random.default_rng(seed)
+    out = {"obs": [env.reset(seed=seed)[0]], "reward": [], "terminated": [], "truncated": [], "final": [], "u": []}
+    for i in range(steps):
+        actions = rng.uniform(-1.0, 1.0, (env.num_envs, 1)) * (50.0 if i % 6 == 0 else 5.0)
+        obs, reward, terminated, truncated, info = env.step(actions)
+        for name, value in (("obs", obs), ("reward", reward), ("terminated", terminated), ("truncated", truncated)):
+            out[name].append(value)
+        if "final_obs" in info:
+            out["final"].append(np.stack([o for o in info["final_obs"] if o is not None]))
+        if i % read_every == read_every - 1:
+            out["u"].append(env.state.u.copy())
+    return out
+
+
+def _assert_same(a, b):
+    assert a.keys() == b.keys()
+    for name in a:
+        assert len(a[name]) == len(b[name]), name
+        for x, y in zip(a[name], b[name], strict=True):
+            np.testing.assert_array_equal(x, y, err_msg=name)
+
+
+@pytest.mark.parametrize("frame_skip,options", [(1, {}), (3, {"sensors": [0, 7, 20, 3]}), (2, {"reward": "tuned"}),
+                                                (1, {"autoreset_mode": "SameStep"}), (9, {"u0_range": (-2.0, 2.0)})])
+def test_the_open_loop_resident_in_the_lanes_gives_the_copied_states_bits(frame_skip, options):
+    """controller="none": each slot's state stays in the lanes between steps (no copy in or out per launch;
+    the arrays lag behind until read), with the bits of a state copied in and out at every launch:
+    observations, rewards, flags, the final observations and the state read back, through divergences
+    (the bound 40 against kicks of up to 50), truncations and autoresets, 21 slots (a partial group)."""
+    scenario = {"grid": {"nx": 21, "dt": 1e-4, "t_end": 0.0036}, "plant": {"g_range": [8.5, 9.5], "seed": 3},
+                "output": {"divergence_bound": 40.0}}
+    resident = make(21, scenario=scenario, frame_skip=frame_skip, **options)
+    copied = _copied(make(21, scenario=scenario, frame_skip=frame_skip, **options))
+    assert resident.state.resident and not copied.state.resident
+    a, b = _episodes(resident, 60), _episodes(copied, 60)
+    diverged, truncated = np.sum(b["terminated"]), np.sum(b["truncated"])
+    assert diverged >= 5 and (truncated >= 1 or "reward" in options)  # (tuned: ||u|| >= 40 ends every episode)
+    _assert_same(a, b)
+    resident.reset(seed=9)
+    before = resident.state.u.copy()
+    resident.step(np.zeros((21, 1)))
+    lagged = resident.state._run.u.copy()  # the arrays, not read through ``u``: not stored back
+    np.testing.assert_array_equal(lagged, before)
+    assert not np.array_equal(resident.state.u, before)  # the step ran in the lanes
+
+
+def test_resident_states_survive_other_launches_a_grown_field_and_a_new_init(reinit):
+    """Two resident envs stepped in turn, a closed-loop run, a batch that grows the lane field and a
+    new ``tisim.init`` in between: each takes the field from the other, its state stored back to its arrays
+    first, and every env gives the bits it gives alone."""
+    scenario = {"grid": {"nx": 21, "dt": 1e-4, "t_end": 0.003}, "plant": {"g_range": [8.5, 9.5], "seed": 4},
+                "output": {"divergence_bound": 40.0}}
+    alone = [_episodes(make(11, scenario=scenario, frame_skip=f), 12, seed=f) for f in (1, 2)]
+    envs = [make(11, scenario=scenario, frame_skip=f) for f in (1, 2)]
+    rngs = [np.random.default_rng(f) for f in (1, 2)]
+    outs = [{"obs": [env.reset(seed=f)[0]], "reward": [], "terminated": [], "truncated": [], "final": [], "u": []}
+            for env, f in zip(envs, (1, 2), strict=True)]
+    for i in range(12):
+        for env, rng, out in zip(envs, rngs, outs, strict=True):
+            actions = rng.uniform(-1.0, 1.0, (env.num_envs, 1)) * (50.0 if i % 6 == 0 else 5.0)
+            obs, reward, terminated, truncated, _ = env.step(actions)
+            for name, value in (("obs", obs), ("reward", reward), ("terminated", terminated),
+                                ("truncated", truncated)):
+                out[name].append(value)
+            if i % 5 == 4:
+                out["u"].append(env.state.u.copy())
+        if i == 3:
+            reinit(arch=ARCH, precision="f64")
+        if i == 6:
+            tisim.simulate(scenario, plants=3, kernel={"source": "open"})
+        if i == 9:  # a batch past the field's capacity: it grows (the old field freed)
+            capacity = max(entry[1] for key, entry in group._FIELDS.items() if key[1] == "nodes")
+            batch = (capacity // 21 + 1) * 8
+            tisim.ClosedLoop(tisim.Grid(21, dt=1e-4), np.full((batch, 21), 9.0), source="open").run(2)
+            assert max(entry[1] for key, entry in group._FIELDS.items() if key[1] == "nodes") > capacity
+    assert np.sum(alone[0]["terminated"]) >= 1
+    for out, reference in zip(outs, alone, strict=True):
+        _assert_same(out, reference)
 
 
 def test_neural_controller_takes_a_kernel_function():

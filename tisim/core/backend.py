@@ -22,7 +22,7 @@ from ..errors import InputError
 from .compiling import cache_settings, speed_up_front_end
 from .options import as_flag, environment_choice
 
-__all__ = ["init", "ensure_initialized", "runtime", "generation", "Runtime"]
+__all__ = ["init", "ensure_initialized", "runtime", "generation", "before_init", "Runtime"]
 
 _ARCHES = ("auto", "cpu", "cuda")
 _PRECISIONS = {"f64": np.float64, "f32": np.float32}
@@ -46,6 +46,13 @@ speed_up_front_end()
 
 _runtime: Runtime | None = None
 _generation = 0  # bumped by every init(): compiled kernels from before are invalid
+_BEFORE_INIT: list = []  # called before a new ti.init drops the fields (a resident run's state stored back)
+
+
+def before_init(hook) -> None:
+    """Call ``hook()`` before every later :func:`init` restarts Taichi (while the old fields still exist)."""
+    if hook not in _BEFORE_INIT:
+        _BEFORE_INIT.append(hook)
 
 
 def _cuda_driver_present() -> bool:
@@ -75,6 +82,9 @@ def init(arch: str = "auto", precision: str = "f64", *, debug: bool = False) -> 
     # the offline cache in tisim's own folder, capped at 1 GiB (tisim.core.compiling); TI_OFFLINE_CACHE_FILE_PATH,
     # read by Taichi itself, names another
     cache = cache_settings()
+    if _runtime is not None:
+        for hook in _BEFORE_INIT:
+            hook()
     default_fp = ti.f64 if precision == "f64" else ti.f32
     # ti.init prints "[Taichi] Starting on arch=..." unconditionally: keep it off stdout
     with contextlib.redirect_stdout(sys.stderr):

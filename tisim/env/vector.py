@@ -339,10 +339,9 @@ class PDEVectorEnv(VectorEnv):
         self._episodes[slots] += 1
         lam, levels = episode_draws(self.config, self._seeds[slots], slots, self._episodes[slots], self.u0_range)
         if levels is None:
-            self.state.reset_plants(slots, lam)
+            self._u0[slots] = self.state.reset_plants(slots, lam)
         else:
-            self.state.reset_plants(slots, lam, np.repeat(levels[:, None], self.state.u.shape[1], axis=1))
-        self._u0[slots] = self.state.u[slots]
+            self._u0[slots] = self.state.reset_plants(slots, lam, np.repeat(levels[:, None], self._u0.shape[1], axis=1))
         self._tracker.start(slots, self._u0[slots])
         self._elapsed[slots] = 0
         present = np.zeros(self.num_envs, dtype=bool)
@@ -356,7 +355,8 @@ class PDEVectorEnv(VectorEnv):
         return info
 
     def _observe(self, slots=None) -> np.ndarray:
-        u = self.state.u if slots is None else self.state.u[slots]
+        """Every slot's observation now, or (``slots``, just reset) their initial ones."""
+        u = self.state.u if slots is None else self._u0[slots]
         return (u if self.sensors is None else u[:, self.sensors]).astype(np.float32)
 
 

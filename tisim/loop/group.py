@@ -7,6 +7,8 @@ step of the chunk) and compiles one per (plant class and its scheme and quadratu
 lanes, layout): :class:`ChunkKernel`.
 """
 
+import weakref
+
 import taichi as ti
 
 from ..core import backend
@@ -28,9 +30,10 @@ from .step import (
     step_params,
 )
 
-__all__ = ["ChunkKernel", "group_lanes", "group_count", "lane_field", "field_memory_per_plant"]
+__all__ = ["ChunkKernel", "group_lanes", "group_count", "lane_field", "field_memory_per_plant", "evict_all"]
 
-_GROUPS = INT_FIELDS.index("groups")
+_GROUPS, _RESIDENT, _KEEP = (INT_FIELDS.index(name) for name in ("groups", "resident", "keep"))
+_INTS = len(StateArrays._fields) + 1  # where a launch's arrays hold the step parameters' ints (after the floats)
 
 #: Smallest lane field, in nodes (the test suite's sizes all fit: one compile per precision).
 _MIN_CAPACITY = 1 << 13
@@ -58,6 +61,10 @@ def field_memory_per_plant(nx: int, components: int, *, itemsize: int = 8) -> in
 
 
 _FIELDS: dict = {}  # (generation, kind, precision, lanes, gpu, components) -> (field, capacity, tree)
+#: field key (as _FIELDS') -> a weak reference to the resident run whose running plants' state the field's lanes
+#: hold, newer than its arrays: a launch of any other run on the field, growing it, or a new ti.init
+#: stores that state back first (:func:`_evict`).
+_TENANTS: dict = {}
 _KERNELS: dict = {}  # (generation, id(plant step), mode, precision, lanes, gpu, node capacity, kernel capacity,
 #                     outputs) -> (Variants, plant step): [3:6] is (precision, lanes, gpu), which lane_field reads
 
@@ -90,6 +97,7 @@ def lane_field(kind: str, precision: str, lanes: int, size: int, components: int
     require_memory(capacity * components * lanes * itemsize,
                    f"the loop's {kind} field ({capacity} rows of {lanes} plants)", "run fewer plants at once")
     if entry is not None:
+        _evict(key)  # a resident run's state back to its arrays before its lanes go
         entry[2].destroy()
         for stale in [k for k in _KERNELS if k[0] == generation and k[3:6] == (precision, lanes, gpu)]:
             del _KERNELS[stale]
@@ -101,6 +109,25 @@ def lane_field(kind: str, precision: str, lanes: int, size: int, components: int
         builder.dense(ti.i, capacity).dense(ti.j, components).place(field)
     _FIELDS[key] = (field, capacity, builder.finalize())
     return field, capacity
+
+
+def _evict(key) -> None:
+    """The lanes of field ``key`` give up the resident run they hold: its running plants' state is stored
+    back to its arrays (one launch of its own of no steps, :meth:`tisim.loop.state.LoopState.store`)."""
+    reference = _TENANTS.get(key)
+    owner = reference() if reference is not None else None
+    if owner is not None:
+        owner.store()
+    _TENANTS.pop(key, None)
+
+
+def evict_all() -> None:
+    """Every resident run's state back to its arrays (before ``ti.init`` drops the fields)."""
+    for key in list(_TENANTS):
+        _evict(key)
+
+
+backend.before_init(evict_all)
 
 
 def _make_kernel(parts: Parts, stores: int, outputs: bool) -> Variants:
@@ -132,42 +159,42 @@ def _make_kernel(parts: Parts, stores: int, outputs: bool) -> Variants:
             ti.types.ndarray(dtype=ti.i32, ndim=1)
         if stores == 0 and not outputs:
             @ti.kernel
-            def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, floats: A1,
-                    ints: I32, scalars: A1, log_u: A1, log_estimate: A1):
+            def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, reload: I32,
+                    floats: A1, ints: I32, scalars: A1, log_u: A1, log_estimate: A1):
                 chunk(floats, ints, ti.static(ChunkArrays(
-                    StateArrays(u, coefficient, estimate, stopped, stopped_at, inputs),
+                    StateArrays(u, coefficient, estimate, stopped, stopped_at, inputs, reload),
                     LogArrays(scalars, log_u, log_estimate))))
         elif stores == 0:
             @ti.kernel
-            def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, floats: A1,
-                    ints: I32, scalars: A1, log_u: A1, log_estimate: A1, obs: F32, reward: A1, done: U8,
+            def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, reload: I32,
+                    floats: A1, ints: I32, scalars: A1, log_u: A1, log_estimate: A1, obs: F32, reward: A1, done: U8,
                     sensors: I32, env_params: A1, effort: A1):
                 chunk(floats, ints, ti.static(ChunkArrays(
-                    StateArrays(u, coefficient, estimate, stopped, stopped_at, inputs),
+                    StateArrays(u, coefficient, estimate, stopped, stopped_at, inputs, reload),
                     LogArrays(scalars, log_u, log_estimate), None,
                     EnvArrays(obs, reward, done, sensors, env_params, effort))))
         elif stores == 1 and not outputs:
             @ti.kernel
-            def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, floats: A1,
-                    ints: I32, scalars: A1, log_u: A1, log_estimate: A1, kernels: A2):
+            def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, reload: I32,
+                    floats: A1, ints: I32, scalars: A1, log_u: A1, log_estimate: A1, kernels: A2):
                 chunk(floats, ints, ti.static(ChunkArrays(
-                    StateArrays(u, coefficient, estimate, stopped, stopped_at, inputs),
+                    StateArrays(u, coefficient, estimate, stopped, stopped_at, inputs, reload),
                     LogArrays(scalars, log_u, log_estimate), StoredArrays(kernels))))
         elif stores == 1:
             @ti.kernel
-            def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, floats: A1,
-                    ints: I32, scalars: A1, log_u: A1, log_estimate: A1, kernels: A2, obs: F32, reward: A1,
+            def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, reload: I32,
+                    floats: A1, ints: I32, scalars: A1, log_u: A1, log_estimate: A1, kernels: A2, obs: F32, reward: A1,
                     done: U8, sensors: I32, env_params: A1, effort: A1):
                 chunk(floats, ints, ti.static(ChunkArrays(
-                    StateArrays(u, coefficient, estimate, stopped, stopped_at, inputs),
+                    StateArrays(u, coefficient, estimate, stopped, stopped_at, inputs, reload),
                     LogArrays(scalars, log_u, log_estimate), StoredArrays(kernels),
                     EnvArrays(obs, reward, done, sensors, env_params, effort))))
         else:
             @ti.kernel
-            def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, floats: A1,
-                    ints: I32, scalars: A1, log_u: A1, log_estimate: A1, kernels: A2, phi: A2, perturb: A2):
+            def run(u: A2, coefficient: A2, estimate: A2, stopped: I32, stopped_at: I32, inputs: A1, reload: I32,
+                    floats: A1, ints: I32, scalars: A1, log_u: A1, log_estimate: A1, kernels: A2, phi: A2, perturb: A2):
                 chunk(floats, ints, ti.static(ChunkArrays(
-                    StateArrays(u, coefficient, estimate, stopped, stopped_at, inputs),
+                    StateArrays(u, coefficient, estimate, stopped, stopped_at, inputs, reload),
                     LogArrays(scalars, log_u, log_estimate), StoredArrays(kernels, phi, perturb))))
         return run
 
@@ -185,7 +212,13 @@ class ChunkKernel:
     fields and the compiled kernel are looked up at each call, so a field grown for a larger loop in
     between is picked up.  ``layout``: "gpu" or "cpu" forces that layout on any arch (the tests run
     CUDA's on the CPU); ``lanes`` forces the plants per group; defaults: the arch's own
-    (:func:`group_lanes`)."""
+    (:func:`group_lanes`).
+
+    ``owner`` (a resident run, :class:`tisim.loop.state.LoopState` of the environment's open loop): its
+    state stays in the lane field between its launches (``resident``, ``keep``), loaded from its arrays
+    only where the field held another run's since, where it does not ``trusts_lanes`` (its arrays were
+    handed out), or for the plants it flagged in ``reload``; its ``keeping`` says whether this launch
+    leaves it there (False: stored back, the arrays current)."""
 
     def __init__(self, plant, components: int, mode: str, layout=None, lanes=None, outputs: bool = False) -> None:
         if layout not in (None, "cpu", "gpu"):
@@ -196,14 +229,22 @@ class ChunkKernel:
         self.source = BEHAVIOURS[mode]
         self.outputs = bool(outputs)
 
-    def __call__(self, batch, cells, *arrays) -> None:
+    def __call__(self, batch, cells, *arrays, owner=None) -> None:
         runtime = backend.ensure_initialized()
         gpu = runtime.arch == "cuda" if self.layout is None else self.layout == "gpu"
         width = self.lanes or group_lanes(runtime.precision, "cuda" if gpu else "cpu", batch)
         groups = group_count(batch, width)
-        arrays[7][_GROUPS] = groups  # the step parameters' ints (the order above): the kernel reads it there
+        ints = arrays[_INTS]  # the step parameters' ints (the order above): the kernel reads these there
+        ints[_GROUPS] = groups
         n = arrays[0].shape[1]
         field, capacity = lane_field("nodes", runtime.precision, width, groups * n, self.components, gpu)
+        field_key = (backend.generation(), "nodes", runtime.precision, width, gpu, self.components)
+        reference = _TENANTS.get(field_key)
+        tenant = reference() if reference is not None else None
+        if tenant is not owner and tenant is not None:
+            _evict(field_key)
+        ints[_RESIDENT] = int(owner is not None and tenant is owner and owner.trusts_lanes)
+        ints[_KEEP] = int(owner is not None and owner.keeping)
         stored, kernel_capacity = None, 0
         stores = self.source.stores
         if stores:
@@ -216,3 +257,7 @@ class ChunkKernel:
             kernel = _KERNELS[key] = (_make_kernel(Parts(layout, self.plant, self.source), stores, self.outputs),
                                       self.plant)
         kernel[0](groups, *arrays)
+        if owner is not None:
+            _TENANTS[field_key] = weakref.ref(owner)
+        elif reference is not None:
+            _TENANTS.pop(field_key, None)  # (its lanes were overwritten: it was evicted above)

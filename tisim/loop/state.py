@@ -106,6 +106,7 @@ class RunState:
         self.stopped_flags = np.zeros(batch, dtype=np.int32)  # 1: the plant stopped
         self.stopped_at = np.zeros(batch, dtype=np.int32)  # the step it stopped at
         self.inputs = np.zeros(batch, dtype=dtype)  # boundary input per plant (used when the inputs flag is set)
+        self.reload = np.zeros(batch, dtype=np.int32)  # 1: the host wrote the plant's state since the lanes took it
         self.kernel_failed = np.zeros(batch, dtype=bool)
         self.out_of_range_step = np.full(batch, -1, dtype=np.int64)
         bar = loop.lambda_bar if loop.lambda_bar is not None else np.finfo(dtype).max  # no projection
@@ -119,8 +120,8 @@ class RunState:
         if self.phi is not None:
             stored += (self.phi.reshape(batch, -1), self.perturb)
         self._arrays = (self.u, self.lam, self.lambda_hat, self.stopped_flags, self.stopped_at, self.inputs,
-                        self.params.floats, self.params.ints, self.log_scalars, self.log_u, self.log_lambda_hat,
-                        *stored)
+                        self.reload, self.params.floats, self.params.ints, self.log_scalars, self.log_u,
+                        self.log_lambda_hat, *stored)
 
     @property
     def stopped(self) -> np.ndarray:
@@ -136,14 +137,15 @@ class RunState:
     def set_chunk(self, n0: int, n1: int, *, final: bool) -> None:
         self.params.set(n0=n0, n1=n1, final=int(final))
 
-    def launch(self, lam: np.ndarray | None = None, outputs: tuple = ()) -> None:
+    def launch(self, lam: np.ndarray | None = None, outputs: tuple = (), owner=None) -> None:
         """One launch of the chunk kernel over the steps :meth:`set_chunk` set (``lam``: the true
-        coefficient, default the loop's; ``outputs``: the environment's arrays, for a state built with them)."""
+        coefficient, default the loop's; ``outputs``: the environment's arrays, for a state built with them;
+        ``owner``: the resident run whose state stays in the lanes, :class:`~tisim.loop.group.ChunkKernel`)."""
         arrays = self._arrays if lam is None else (self._arrays[0], lam, *self._arrays[2:])
         if self.chunk.outputs != bool(outputs):
             raise ValueError("a kernel built with outputs=True takes (obs, reward, done, sensors, env_params, effort),"
                              " and only it")
-        self.chunk(self.batch, self.cells, *arrays, *outputs)
+        self.chunk(self.batch, self.cells, *arrays, *outputs, owner=owner)
 
     def stop_failed(self, bad: np.ndarray, step: int, name: str) -> None:
         """Stop and flag the plants ``bad`` whose kernel is not finite; the others go on."""
@@ -182,7 +184,12 @@ class LoopState:
     :meth:`~tisim.loop.closed_loop.ClosedLoop.start`).
 
     ``u``, ``lambda_hat`` and ``lam`` (B, N) are the live arrays (read them; write only through
-    :meth:`reset_plants`).  ``inputs`` (B,) is each plant's boundary input, added to the
+    :meth:`reset_plants`).  A *resident* state (``resident``; by default the environment's open loop:
+    built with ``outputs=True``, a source without a kernel) keeps its plants' state in the loop's
+    lane field between launches, no copy in or out at each one.  Reading ``u`` stores it back first
+    (one launch), so read ``u`` anew after each :meth:`advance` rather than keep the array; the launch
+    after a read of ``u`` or ``lam`` loads every plant from the arrays again (what was written into
+    them in place is taken).  ``inputs`` (B,) is each plant's boundary input, added to the
     controller's U at every step (write into it in place; zero = the controller alone, the
     same bits as :meth:`~tisim.loop.closed_loop.ClosedLoop.run`).  A plant whose state leaves
     ``divergence_bound`` (or whose kernel is not finite) stops where it is, ``stopped``, until it
@@ -195,20 +202,56 @@ class LoopState:
     launch (:func:`tisim.loop.plain.env_outputs`).
     """
 
-    def __init__(self, loop, **layout) -> None:
+    def __init__(self, loop, *, resident: bool | None = None, **layout) -> None:
         self.loop = loop
         self._run = run = RunState(loop, 0, **layout)
         run.params.set(logging=0, inputs=1)
-        self.u, self.lambda_hat, self.inputs = run.u, run.lambda_hat, run.inputs
-        self.lam = loop.lam.copy()
+        self.lambda_hat, self.inputs = run.lambda_hat, run.inputs
+        #: whether the plants' state stays in the lanes between launches (see the class doc)
+        self.resident = bool(run.chunk.outputs and loop.source.mode == "absent") if resident is None else bool(resident)
+        #: False only while :meth:`store` launches (the state then goes back to the arrays)
+        self.keeping = True
+        #: False once ``u`` or ``lam`` was handed out (the caller may write into them): the next launch loads all
+        self.trusts_lanes = True
+        self._dirty = False  # the lanes hold running plants' state newer than the arrays
+        self._scratch: tuple = ()  # the outputs a storing launch writes (not the caller's)
+        self._lam = loop.lam.copy()
         self.step = 0
         self._refresh = loop.source.refreshes_on_host
         self.reset_plants(np.arange(loop.batch))
 
     @property
+    def u(self) -> np.ndarray:
+        """(B, N) the plants' state (a resident state's stored back from the lanes first)."""
+        if self._dirty:
+            self.store()
+        self.trusts_lanes = False
+        return self._run.u
+
+    @property
+    def lam(self) -> np.ndarray:
+        """(B, N) the plants' true coefficient."""
+        self.trusts_lanes = False
+        return self._lam
+
+    @property
     def stopped(self) -> np.ndarray:
         """(B,) bool: the plants stopped (diverged or kernel failed) since their last reset."""
         return self._run.stopped
+
+    def store(self) -> None:
+        """A resident state's running plants from the lanes back to the arrays (one launch of no steps;
+        the lanes keep them too); nothing where the arrays are current."""
+        if not self._dirty:
+            return
+        run = self._run
+        run.set_chunk(0, 0, final=False)
+        self.keeping = False
+        try:
+            run.launch(self._lam, self._scratch, owner=self)
+        finally:
+            self.keeping = True
+        self._dirty = False
 
     @property
     def kernel_failed(self) -> np.ndarray:
@@ -234,7 +277,13 @@ class LoopState:
                 chunk_end = min(end, (self.step // every + 1) * every)
             phase = self.step % every  # the kernel only needs the step modulo update_every (no logs)
             run.set_chunk(phase, phase + chunk_end - self.step, final=False)
-            run.launch(self.lam, outputs)
+            if self.resident:
+                if outputs and not self._scratch:
+                    self._scratch = (*(np.empty_like(a) for a in outputs[:3]), *outputs[3:5], np.empty_like(outputs[5]))
+                run.launch(self._lam, outputs, owner=self)
+                self._dirty, self.trusts_lanes = True, True
+            else:
+                run.launch(self._lam, outputs)
             self.step = chunk_end
             if effort is not None and self.step < end:  # several launches: effort sums over all of them
                 carried = effort.copy() if carried is None else carried + effort
@@ -244,7 +293,8 @@ class LoopState:
     def reset_plants(self, plants, lam=None, u0=None) -> None:
         """Plants ``plants`` back to the loop's u0 (or ``u0``, (len(plants), N) or (N,): their initial
         states this time) and lambda_hat0 (and, with ``lam`` (len(plants), N) or (N,), a new true
-        lambda), running again; the other plants are untouched."""
+        lambda), running again; the other plants are untouched.  Returns their initial states
+        (len(plants), N), a copy."""
         loop, run, source = self.loop, self._run, self.loop.source
         plants = np.asarray(plants, dtype=np.int64).reshape(-1)
         if plants.size and (plants.min() < 0 or plants.max() >= loop.batch):
@@ -252,13 +302,16 @@ class LoopState:
         if lam is not None:
             values, _ = checks.as_profile_batch(lam, "lam", loop.dtype, nx=loop.grid.nx)
             loop.grid.check_dt(lambda_min=float(values.min()))
-            self.lam[plants] = values
+            self._lam[plants] = values
+        u = run.u  # its other rows may be behind the lanes (resident): only these are written, and flagged
         if u0 is None:
-            self.u[plants] = loop.u0[plants]
+            u[plants] = loop.u0[plants]
         else:
-            self.u[plants], _ = checks.as_profile_batch(u0, "u0", loop.dtype, nx=loop.grid.nx)
-        self.lambda_hat[plants] = source.initial_lambda_hat(loop.lambda_hat0[plants], self.lam[plants])
+            u[plants], _ = checks.as_profile_batch(u0, "u0", loop.dtype, nx=loop.grid.nx)
+        run.reload[plants] = 1
+        self.lambda_hat[plants] = source.initial_lambda_hat(loop.lambda_hat0[plants], self._lam[plants])
         run.stopped_flags[plants] = 0
         run.stopped_at[plants] = 0
         run.kernel_failed[plants] = False
         source.prepare(loop, run, plants, self.step)  # their kernels now (mid-period), the others' kept
+        return u[plants]

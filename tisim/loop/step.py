@@ -46,10 +46,14 @@ _COL = {name: SCALARS.index(name) for name in SCALARS}
 #: ``estimate_bound``: the projection bound; ``adapt`` / ``control``: the update law and the control
 #: law run; ``logging = 0``: nothing is logged (persistent stepping); ``inputs = 1``: inputs[b] is added to U;
 #: ``groups``: the lane groups of the batch, set by the host at each launch
-#: (:func:`tisim.loop.group.group_count`, the one place it is computed).
+#: (:func:`tisim.loop.group.group_count`, the one place it is computed); ``resident = 1``: the lanes hold
+#: the running plants' state from the last launch of the same run (only those flagged in ``reload`` are
+#: loaded); ``keep = 1``: the state stays in the lanes after the chunk, not stored back (the environment's
+#: outputs come from the lanes).  Both are set by the host for a resident run
+#: (:class:`tisim.loop.group.ChunkKernel`, ``owner``), 0 for every other launch.
 FLOAT_FIELDS = ("dt", "gain", "estimate_bound", "divergence_bound")
 INT_FIELDS = ("n0", "n1", "log_every", "update_every", "final", "adapt", "control", "field_plants", "logging",
-              "inputs", "groups")
+              "inputs", "groups", "resident", "keep")
 PARAMETER_FIELDS = FLOAT_FIELDS + INT_FIELDS
 
 #: Without a kernel, chunks shorter than this run on the state itself, not in the lanes (measured at
@@ -60,7 +64,9 @@ DIRECT_STEPS_BELOW = 8
 
 class StateArrays(NamedTuple):
     """The run's state (B, N) and per-plant status: u, the true coefficient, the estimate, the stop
-    flag and step (B,) int32, and the boundary input (B,)."""
+    flag and step (B,) int32, the boundary input (B,), and ``reload`` (B,) int32: 1 where the host
+    wrote a plant's state arrays (a reset) since the lanes took it (read with ``resident``; cleared by
+    the load)."""
 
     u: object
     coefficient: object
@@ -68,6 +74,7 @@ class StateArrays(NamedTuple):
     stopped: object
     stopped_at: object
     inputs: object
+    reload: object
 
 
 class LogArrays(NamedTuple):
@@ -136,7 +143,8 @@ def read_params(kind: ti.template(), floats: ti.template(), ints: ti.template())
     with named fields."""
     return kind(dt=floats[0], gain=floats[1], estimate_bound=floats[2], divergence_bound=floats[3], n0=ints[0],
                 n1=ints[1], log_every=ints[2], update_every=ints[3], final=ints[4], adapt=ints[5], control=ints[6],
-                field_plants=ints[7], logging=ints[8], inputs=ints[9], groups=ints[10])
+                field_plants=ints[7], logging=ints[8], inputs=ints[9], groups=ints[10], resident=ints[11],
+                keep=ints[12])
 
 
 @ti.func
@@ -174,37 +182,52 @@ def log_state(parts: ti.template(), at, entry, n, dx, params, arrays: ti.templat
 
 
 @ti.func
-def load_group(parts: ti.template(), at, n, dx, arrays: ti.template(), batch, logging):
+def load_group(parts: ti.template(), at, n, dx, params, arrays: ti.template(), batch, logging):
     """The group's running plants into the lanes (absent and stopped ones as zeros), with the class's
     per-node set-up (``plant.load_node``) and (storing sources) their stored kernels (and a perturbed
     loop's phi); returns how many run.  Without a kernel only u and the coefficient are loaded (and the
-    estimate for the logs): a launch of a few steps is bound by these copies."""
+    estimate for the logs): a launch of a few steps is bound by these copies.  ``params.resident``
+    (a run without a kernel): the lanes hold the state already, and only the plants flagged in
+    ``reload`` are loaded (a stopped plant's lanes were zeroed when it stopped)."""
     layout, plant, source, state, stored = ti.static((parts.layout, parts.plant, parts.source, arrays.state,
                                                      arrays.stored))
     L = ti.static(layout.field)
-    alive = 0
+    resident = params.resident != 0
+    alive, fresh = 0, 0
     for k in ti.static(range(layout.lanes)):
         b = plant_of(layout, at, k)
         if b < batch:
             if state.stopped[b] == 0:
                 alive += 1
+            if state.reload[b] != 0:
+                fresh += 1
     estimated = ti.static(source.kernel) or logging
-    for j in range(n):
-        vu, vcoefficient, vestimate = layout.vec(0.0), layout.vec(0.0), layout.vec(0.0)
+    if not resident or fresh > 0:
+        for j in range(n):
+            vu, vcoefficient, vestimate = layout.vec(0.0), layout.vec(0.0), layout.vec(0.0)
+            if resident:
+                vu, vcoefficient = L[node(layout, at, j), plant.U], L[node(layout, at, j), plant.TRUE]
+                if estimated:
+                    vestimate = L[node(layout, at, j), plant.ESTIMATE]
+            for k in ti.static(range(layout.lanes)):
+                b = plant_of(layout, at, k)
+                if b < batch:
+                    if state.stopped[b] == 0 and (not resident or state.reload[b] != 0):
+                        vu[k] = state.u[b, j]
+                        vcoefficient[k] = state.coefficient[b, j]
+                        if estimated:
+                            vestimate[k] = state.estimate[b, j]
+            L[node(layout, at, j), plant.U] = vu
+            L[node(layout, at, j), plant.TRUE] = vcoefficient
+            if estimated:
+                L[node(layout, at, j), plant.ESTIMATE] = vestimate
+            if ti.static(source.kernel):  # no kernel pass: nothing to set up
+                plant.load_node(layout, at, j, dx, vestimate)
+    if fresh > 0:
         for k in ti.static(range(layout.lanes)):
             b = plant_of(layout, at, k)
             if b < batch:
-                if state.stopped[b] == 0:
-                    vu[k] = state.u[b, j]
-                    vcoefficient[k] = state.coefficient[b, j]
-                    if estimated:
-                        vestimate[k] = state.estimate[b, j]
-        L[node(layout, at, j), plant.U] = vu
-        L[node(layout, at, j), plant.TRUE] = vcoefficient
-        if estimated:
-            L[node(layout, at, j), plant.ESTIMATE] = vestimate
-        if ti.static(source.kernel):  # no kernel pass: nothing to set up
-            plant.load_node(layout, at, j, dx, vestimate)
+                state.reload[b] = 0
     if ti.static(source.stores > 0):
         cells = plant.cells(n)
         for i in range(plant.stored_rows(n)):
@@ -282,12 +305,79 @@ def lane_inputs(parts: ti.template(), at, params, arrays: ti.template(), batch):
 
 
 @ti.func
+def lane_outputs(parts: ti.template(), at, n, dx, arrays: ti.template(), batch):
+    """The environment's outputs of the group's plants from the lanes, where the state stays (``keep``):
+    the arithmetic of :func:`tisim.loop.plain.env_outputs` (the four partial sums in their order, the
+    reward's form, the observed nodes), lane by lane, so the same bits.  Written for every plant of the
+    group; a stopped plant's are written again from its stored (clipped) state by ``env_outputs``."""
+    if plant_of(parts.layout, at, parts.layout.lanes - 1) < batch:
+        _lane_outputs(parts, at, n, dx, arrays, batch, False)
+    else:  # the last group, partly empty
+        _lane_outputs(parts, at, n, dx, arrays, batch, True)
+
+
+@ti.func
+def _lane_outputs(parts: ti.template(), at, n, dx, arrays: ti.template(), batch, partial: ti.template()):
+    layout, plant, env = ti.static((parts.layout, parts.plant, arrays.env))
+    L = ti.static(layout.field)
+    cost, dt_control = env.env_params[0], env.env_params[1]
+    form, full = 0, 0
+    if env.env_params.shape[0] > 3:
+        form = ti.cast(env.env_params[3], ti.i32)
+    if env.env_params.shape[0] > 4:
+        full = ti.cast(env.env_params[4], ti.i32)
+    e0, e1, e2, e3 = layout.vec(0.0), layout.vec(0.0), layout.vec(0.0), layout.vec(0.0)
+    quads = n // 4
+    for q in range(quads):
+        j = 4 * q
+        v0, v1 = L[node(layout, at, j), plant.U], L[node(layout, at, j + 1), plant.U]
+        v2, v3 = L[node(layout, at, j + 2), plant.U], L[node(layout, at, j + 3), plant.U]
+        e0 += v0 * v0
+        e1 += v1 * v1
+        e2 += v2 * v2
+        e3 += v3 * v3
+        if full != 0:
+            for k in ti.static(range(layout.lanes)):
+                b = plant_of(layout, at, k)
+                if not ti.static(partial) or b < batch:
+                    env.obs[b, j] = ti.cast(v0[k], ti.f32)
+                    env.obs[b, j + 1] = ti.cast(v1[k], ti.f32)
+                    env.obs[b, j + 2] = ti.cast(v2[k], ti.f32)
+                    env.obs[b, j + 3] = ti.cast(v3[k], ti.f32)
+    for j in range(4 * quads, n):
+        value = L[node(layout, at, j), plant.U]
+        e0 += value * value
+        if full != 0:
+            for k in ti.static(range(layout.lanes)):
+                b = plant_of(layout, at, k)
+                if not ti.static(partial) or b < batch:
+                    env.obs[b, j] = ti.cast(value[k], ti.f32)
+    energy = (e0 + e1) + (e2 + e3)
+    boundary = L[node(layout, at, n - 1), plant.U]
+    reward = -(energy * dx + cost * boundary * boundary) * dt_control
+    if form == 1:
+        reward = ti.sqrt(energy)
+    for k in ti.static(range(layout.lanes)):
+        b = plant_of(layout, at, k)
+        if not ti.static(partial) or b < batch:
+            env.reward[b] = reward[k]
+            env.done[b] = ti.cast(0, ti.u8)
+    if full == 0:
+        for s in range(env.sensors.shape[0]):
+            value = L[node(layout, at, env.sensors[s]), plant.U]
+            for k in ti.static(range(layout.lanes)):
+                b = plant_of(layout, at, k)
+                if not ti.static(partial) or b < batch:
+                    env.obs[b, s] = ti.cast(value[k], ti.f32)
+
+
+@ti.func
 def advance_lanes(parts: ti.template(), at, n, params, arrays: ti.template(), batch):
     """The group at ``at`` through the steps [n0, n1) of the chunk (and the final evaluation) in the lanes."""
     layout, plant, source = ti.static((parts.layout, parts.plant, parts.source))
     dx = 1.0 / (n - 1)
     logging = params.logging != 0
-    alive = load_group(parts, at, n, dx, arrays, batch, logging)
+    alive = load_group(parts, at, n, dx, params, arrays, batch, logging)
     residual = lane_inputs(parts, at, params, arrays, batch)
     last_step = params.n1 + (1 if params.final != 0 else 0)
     effort = layout.vec(0.0)  # the environment's sum |U| over the chunk
@@ -320,8 +410,11 @@ def advance_lanes(parts: ti.template(), at, n, params, arrays: ti.template(), ba
         if b < batch:
             if ti.static(layout.outputs):
                 arrays.env.effort[b] = effort[k]
-            if arrays.state.stopped[b] == 0:
+            if arrays.state.stopped[b] == 0 and params.keep == 0:
                 store_plant(parts, at, k, b, n, arrays, False)
+    if ti.static(layout.outputs):
+        if params.keep != 0:  # the state stays in the lanes: the running plants' outputs from there
+            lane_outputs(parts, at, n, dx, arrays, batch)
 
 
 @ti.func
@@ -335,7 +428,8 @@ def advance_group(parts: ti.template(), g, groups, params, arrays: ti.template()
     n = state.u.shape[1]
     direct = False
     if ti.static(not parts.source.kernel):  # a short chunk costs more in copies to the lanes and back than in steps
-        direct = params.logging == 0 and params.n1 - params.n0 < DIRECT_STEPS_BELOW
+        direct = params.logging == 0 and params.n1 - params.n0 < DIRECT_STEPS_BELOW and params.resident == 0 \
+            and params.keep == 0
     if direct:
         for k in range(layout.lanes):
             b = g * layout.lanes + k
@@ -349,4 +443,5 @@ def advance_group(parts: ti.template(), g, groups, params, arrays: ti.template()
         for k in range(layout.lanes):
             b = g * layout.lanes + k
             if b < batch:
-                env_outputs(b, n, 1.0 / (n - 1), state, arrays.env)
+                if params.keep == 0 or state.stopped[b] != 0:  # (kept in the lanes: lane_outputs wrote them)
+                    env_outputs(b, n, 1.0 / (n - 1), state, arrays.env)
