@@ -155,7 +155,7 @@ def _make_kernel(parts: Parts, stores: int, outputs: bool) -> Variants:
                         advance_group(parts, task // spread, groups, params, arrays, batch)
 
         A1, A2 = ti.types.ndarray(ndim=1), ti.types.ndarray(ndim=2)
-        F32, U8, I32 = ti.types.ndarray(dtype=ti.f32, ndim=2), ti.types.ndarray(dtype=ti.u8, ndim=1), \
+        F32, U8, I32 = ti.types.ndarray(dtype=ti.f32, ndim=1), ti.types.ndarray(dtype=ti.u8, ndim=1), \
             ti.types.ndarray(dtype=ti.i32, ndim=1)
         if stores == 0 and not outputs:
             @ti.kernel

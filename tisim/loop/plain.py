@@ -28,7 +28,7 @@ def _clipped(value, bound):
 @ti.func
 def env_outputs(b, n, dx, state: ti.template(), env: ti.template()):
     """The environment's outputs of plant b at the end of a launch: the observation (float32, u at
-    the nodes ``env.sensors``), the reward -(||u||^2 + control_cost U^2) dt_control (``env.env_params`` =
+    the nodes ``env.sensors``, into the flat ``env.obs``), the reward -(||u||^2 + control_cost U^2) dt_control (``env.env_params`` =
     control_cost, dt_control, bound[, form[, full]]; form 1: the Euclidean norm sqrt(sum_j u_j^2)
     instead, :data:`REWARD_FORMS`) and the stopped flag; a stopped plant's u is clipped to +-bound
     first (NaN counts as the bound), so its terminal figures stay finite.  ``full`` = 1: the sensors
@@ -41,6 +41,7 @@ def env_outputs(b, n, dx, state: ti.template(), env: ti.template()):
     if env.env_params.shape[0] > 4:
         full = ti.cast(env.env_params[4], ti.i32)
     stopped = state.stopped[b] != 0
+    row = b * env.sensors.shape[0]  # obs is flat: (B, S) row by row
     e0, e1, e2, e3 = 0.0, 0.0, 0.0, 0.0
     quads = n // 4
     for q in range(quads):
@@ -53,17 +54,17 @@ def env_outputs(b, n, dx, state: ti.template(), env: ti.template()):
         e2 += v2 * v2
         e3 += v3 * v3
         if full != 0:
-            env.obs[b, j] = ti.cast(v0, ti.f32)
-            env.obs[b, j + 1] = ti.cast(v1, ti.f32)
-            env.obs[b, j + 2] = ti.cast(v2, ti.f32)
-            env.obs[b, j + 3] = ti.cast(v3, ti.f32)
+            env.obs[row + j] = ti.cast(v0, ti.f32)
+            env.obs[row + j + 1] = ti.cast(v1, ti.f32)
+            env.obs[row + j + 2] = ti.cast(v2, ti.f32)
+            env.obs[row + j + 3] = ti.cast(v3, ti.f32)
     for j in range(4 * quads, n):
         value = state.u[b, j]
         if stopped:
             value = _clipped(value, bound)
         e0 += value * value
         if full != 0:
-            env.obs[b, j] = ti.cast(value, ti.f32)
+            env.obs[row + j] = ti.cast(value, ti.f32)
     energy = (e0 + e1) + (e2 + e3)
     boundary = state.u[b, n - 1]
     if stopped:
@@ -77,7 +78,7 @@ def env_outputs(b, n, dx, state: ti.template(), env: ti.template()):
             value = state.u[b, env.sensors[s]]
             if stopped:
                 value = _clipped(value, bound)
-            env.obs[b, s] = ti.cast(value, ti.f32)
+            env.obs[row + s] = ti.cast(value, ti.f32)
     env.done[b] = ti.cast(1 if stopped else 0, ti.u8)
 
 

@@ -145,6 +145,10 @@ class RunState:
         if self.chunk.outputs != bool(outputs):
             raise ValueError("a kernel built with outputs=True takes (obs, reward, done, sensors, env_params, effort),"
                              " and only it")
+        if outputs:  # the kernel writes the observations flat: (B, S) row by row
+            if not outputs[0].flags.c_contiguous:
+                raise ValueError("the observations array must be C-contiguous (the kernel writes it flat)")
+            outputs = (outputs[0].reshape(-1), *outputs[1:])
         self.chunk(self.batch, self.cells, *arrays, *outputs, owner=owner)
 
     def stop_failed(self, bad: np.ndarray, step: int, name: str) -> None:

@@ -113,7 +113,7 @@ class Parts:
 
 
 class EnvArrays(NamedTuple):
-    """The environment's outputs: obs (B, S) float32, reward (B,), done (B,) uint8, the sensor nodes
+    """The environment's outputs: obs (B, S) float32, flat (B * S,) (an address per plant, not per value), reward (B,), done (B,) uint8, the sensor nodes
     (S,) int32, (control_cost, dt_control, bound[, form]) and effort (B,): sum |U| over the launch's
     steps (meaningful for the plants that ran to its end)."""
 
@@ -326,6 +326,8 @@ def _lane_outputs(parts: ti.template(), at, n, dx, arrays: ti.template(), batch,
         form = ti.cast(env.env_params[3], ti.i32)
     if env.env_params.shape[0] > 4:
         full = ti.cast(env.env_params[4], ti.i32)
+    width = env.sensors.shape[0]
+    rows = ti.Vector([plant_of(layout, at, k) * width for k in ti.static(range(layout.lanes))])  # obs is flat
     e0, e1, e2, e3 = layout.vec(0.0), layout.vec(0.0), layout.vec(0.0), layout.vec(0.0)
     quads = n // 4
     for q in range(quads):
@@ -340,10 +342,10 @@ def _lane_outputs(parts: ti.template(), at, n, dx, arrays: ti.template(), batch,
             for k in ti.static(range(layout.lanes)):
                 b = plant_of(layout, at, k)
                 if not ti.static(partial) or b < batch:
-                    env.obs[b, j] = ti.cast(v0[k], ti.f32)
-                    env.obs[b, j + 1] = ti.cast(v1[k], ti.f32)
-                    env.obs[b, j + 2] = ti.cast(v2[k], ti.f32)
-                    env.obs[b, j + 3] = ti.cast(v3[k], ti.f32)
+                    env.obs[rows[k] + j] = ti.cast(v0[k], ti.f32)
+                    env.obs[rows[k] + j + 1] = ti.cast(v1[k], ti.f32)
+                    env.obs[rows[k] + j + 2] = ti.cast(v2[k], ti.f32)
+                    env.obs[rows[k] + j + 3] = ti.cast(v3[k], ti.f32)
     for j in range(4 * quads, n):
         value = L[node(layout, at, j), plant.U]
         e0 += value * value
@@ -351,7 +353,7 @@ def _lane_outputs(parts: ti.template(), at, n, dx, arrays: ti.template(), batch,
             for k in ti.static(range(layout.lanes)):
                 b = plant_of(layout, at, k)
                 if not ti.static(partial) or b < batch:
-                    env.obs[b, j] = ti.cast(value[k], ti.f32)
+                    env.obs[rows[k] + j] = ti.cast(value[k], ti.f32)
     energy = (e0 + e1) + (e2 + e3)
     boundary = L[node(layout, at, n - 1), plant.U]
     reward = -(energy * dx + cost * boundary * boundary) * dt_control
@@ -368,7 +370,7 @@ def _lane_outputs(parts: ti.template(), at, n, dx, arrays: ti.template(), batch,
             for k in ti.static(range(layout.lanes)):
                 b = plant_of(layout, at, k)
                 if not ti.static(partial) or b < batch:
-                    env.obs[b, s] = ti.cast(value[k], ti.f32)
+                    env.obs[rows[k] + s] = ti.cast(value[k], ti.f32)
 
 
 @ti.func
