@@ -67,6 +67,9 @@ class _Behaviour:
     kernel = True  #: the step runs a kernel pass
     stores = 0  #: stored arrays per plant the step reads
     rewrites = False  #: the step writes the stored kernel back to the host's array
+    #: without the transforms (no log, no update law) the pass reads only the control law's gains, the
+    #: stored kernel's last row (GAINS_ONLY): a launch that needs no transforms loads only that row
+    gains_alone = False
 
 
 @ti.data_oriented
@@ -99,7 +102,7 @@ class Periodic(_Behaviour):
 class Read(_Behaviour):
     """A stored kernel (fixed or supplied), read; only the control law's gains where no transform is needed."""
 
-    stores = 1
+    stores, gains_alone = 1, True
 
     @ti.func
     def kernel_pass(self, parts: ti.template(), at, n, dx, step, params, arrays: ti.template(), transforms):

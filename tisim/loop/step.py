@@ -186,7 +186,9 @@ def load_group(parts: ti.template(), at, n, dx, params, arrays: ti.template(), b
     """The group's running plants into the lanes (absent and stopped ones as zeros), with the class's
     per-node set-up (``plant.load_node``) and (storing sources) their stored kernels (and a perturbed
     loop's phi); returns how many run.  Without a kernel only u and the coefficient are loaded (and the
-    estimate for the logs): a launch of a few steps is bound by these copies.  ``params.resident``
+    estimate for the logs): a launch of a few steps is bound by these copies; a source whose passes need
+    only the gains (``gains_alone``), in a launch without logs or update law, loads only the stored
+    kernel's last row.  ``params.resident``
     (a run without a kernel): the lanes hold the state already, and only the plants flagged in
     ``reload`` are loaded (a stopped plant's lanes were zeroed when it stopped)."""
     layout, plant, source, state, stored = ti.static((parts.layout, parts.plant, parts.source, arrays.state,
@@ -230,7 +232,11 @@ def load_group(parts: ti.template(), at, n, dx, params, arrays: ti.template(), b
                 state.reload[b] = 0
     if ti.static(source.stores > 0):
         cells = plant.cells(n)
-        for i in range(plant.stored_rows(n)):
+        first = 0  # the first stored row loaded
+        if ti.static(source.gains_alone):
+            if not logging and params.adapt == 0:  # every pass of the launch reads the last row alone
+                first = plant.stored_rows(n) - 1
+        for i in range(first, plant.stored_rows(n)):
             for j in range(plant.row_cells(i, n)):
                 c = plant.cell_index(i, j, n)
                 vk, vphi = layout.vec(0.0), layout.vec(0.0)
