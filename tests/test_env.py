@@ -182,10 +182,13 @@ def _assert_same(a, b):
 
 
 @pytest.mark.parametrize("frame_skip,options", [(1, {}), (3, {"sensors": [0, 7, 20, 3]}), (2, {"reward": "tuned"}),
-                                                (1, {"autoreset_mode": "SameStep"}), (9, {"u0_range": (-2.0, 2.0)})])
+                                                (1, {"autoreset_mode": "SameStep"}), (9, {"u0_range": (-2.0, 2.0)}),
+                                                (1, {"controller": "exact", "u0_range": (-1.0, 1.0)}),
+                                                (4, {"controller": "exact", "u0_range": (-1.0, 1.0)})])
 def test_the_open_loop_resident_in_the_lanes_gives_the_copied_states_bits(frame_skip, options):
-    """controller="none": each slot's state stays in the lanes between steps (no copy in or out per launch;
-    the arrays lag behind until read), with the bits of a state copied in and out at every launch:
+    """controller "none" or "exact": each slot's state (and fixed kernel) stays in the lanes between steps
+    (no copy in or out per launch; the arrays lag behind until read), with the bits of a state copied in
+    and out at every launch:
     observations, rewards, flags, the final observations and the state read back, through divergences
     (the bound 40 against kicks of up to 50), truncations and autoresets, 21 slots (a partial group)."""
     scenario = {"grid": {"nx": 21, "dt": 1e-4, "t_end": 0.0036}, "plant": {"g_range": [8.5, 9.5], "seed": 3},
@@ -205,14 +208,31 @@ def test_the_open_loop_resident_in_the_lanes_gives_the_copied_states_bits(frame_
     assert not np.array_equal(resident.state.u, before)  # the step ran in the lanes
 
 
+@pytest.mark.parametrize("controller", ["none", "exact"])
+@pytest.mark.parametrize("layout", [{"lanes": 1}, {"layout": "gpu"}])
+def test_a_resident_state_in_every_layout_gives_the_copied_states_bits(layout, controller):
+    """One plant a group and CUDA's component-major layout (run on the CPU) keep the state resident with
+    the bits of the copied default layout."""
+    scenario = {"grid": {"nx": 21, "dt": 1e-4, "t_end": 0.0036}, "plant": {"g_range": [8.5, 9.5], "seed": 3},
+                "output": {"divergence_bound": 40.0}}
+    resident = make(11, scenario=scenario, frame_skip=2, controller=controller)
+    resident.state = resident.loop.start(outputs=True, **layout)
+    copied = _copied(make(11, scenario=scenario, frame_skip=2, controller=controller))
+    assert resident.state.resident
+    reference = _episodes(copied, 30)
+    assert np.sum(reference["terminated"]) >= 2
+    _assert_same(_episodes(resident, 30), reference)
+
 def test_resident_states_survive_other_launches_a_grown_field_and_a_new_init(reinit):
-    """Two resident envs stepped in turn, a closed-loop run, a batch that grows the lane field and a
-    new ``tisim.init`` in between: each takes the field from the other, its state stored back to its arrays
+    """Two resident envs (the open loop, the exact controller) stepped in turn, closed-loop runs, a batch
+    that grows the lane field and a new ``tisim.init`` in between: each takes the field from the other, its state stored back to its arrays
     first, and every env gives the bits it gives alone."""
     scenario = {"grid": {"nx": 21, "dt": 1e-4, "t_end": 0.003}, "plant": {"g_range": [8.5, 9.5], "seed": 4},
                 "output": {"divergence_bound": 40.0}}
-    alone = [_episodes(make(11, scenario=scenario, frame_skip=f), 12, seed=f) for f in (1, 2)]
-    envs = [make(11, scenario=scenario, frame_skip=f) for f in (1, 2)]
+    controllers = {1: "none", 2: "exact"}
+    alone = [_episodes(make(11, scenario=scenario, frame_skip=f, controller=controllers[f]), 12, seed=f)
+             for f in (1, 2)]
+    envs = [make(11, scenario=scenario, frame_skip=f, controller=controllers[f]) for f in (1, 2)]
     rngs = [np.random.default_rng(f) for f in (1, 2)]
     outs = [{"obs": [env.reset(seed=f)[0]], "reward": [], "terminated": [], "truncated": [], "final": [], "u": []}
             for env, f in zip(envs, (1, 2), strict=True)]
@@ -227,8 +247,12 @@ def test_resident_states_survive_other_launches_a_grown_field_and_a_new_init(rei
                 out["u"].append(env.state.u.copy())
         if i == 3:
             reinit(arch=ARCH, precision="f64")
-        if i == 6:
+        if i == 6:  # other runs on both lane fields
             tisim.simulate(scenario, plants=3, kernel={"source": "open"})
+            tisim.simulate(scenario, plants=3, kernel={"source": "exact"})
+            # another class's nodes field, the same kernels field (its rows past the env's first plants' last rows)
+            tisim.ClosedLoop(tisim.Grid(21, dt=1e-3, pde="transport"), np.full((200, 21), 1.0), plant="transport",
+                             source="exact").run(2)
         if i == 9:  # a batch past the field's capacity: it grows (the old field freed)
             capacity = max(entry[1] for key, entry in group._FIELDS.items() if key[1] == "nodes")
             batch = (capacity // 21 + 1) * 8

@@ -111,14 +111,21 @@ def lane_field(kind: str, precision: str, lanes: int, size: int, components: int
     return field, capacity
 
 
+def _tenant(key):
+    """The resident run whose state the lanes of field ``key`` hold (None: none, or it is gone)."""
+    reference = _TENANTS.get(key)
+    return reference() if reference is not None else None
+
+
 def _evict(key) -> None:
     """The lanes of field ``key`` give up the resident run they hold: its running plants' state is stored
-    back to its arrays (one launch of its own of no steps, :meth:`tisim.loop.state.LoopState.store`)."""
-    reference = _TENANTS.get(key)
-    owner = reference() if reference is not None else None
+    back to its arrays (one launch of its own of no steps, :meth:`tisim.loop.state.LoopState.store`),
+    and it holds no field any more (its next launch loads everything)."""
+    owner = _tenant(key)
     if owner is not None:
         owner.store()
-    _TENANTS.pop(key, None)
+    for other in [k for k, reference in _TENANTS.items() if k == key or reference() is owner]:
+        del _TENANTS[other]
 
 
 def evict_all() -> None:
@@ -238,17 +245,20 @@ class ChunkKernel:
         ints[_GROUPS] = groups
         n = arrays[0].shape[1]
         field, capacity = lane_field("nodes", runtime.precision, width, groups * n, self.components, gpu)
-        field_key = (backend.generation(), "nodes", runtime.precision, width, gpu, self.components)
-        reference = _TENANTS.get(field_key)
-        tenant = reference() if reference is not None else None
-        if tenant is not owner and tenant is not None:
-            _evict(field_key)
-        ints[_RESIDENT] = int(owner is not None and tenant is owner and owner.trusts_lanes)
-        ints[_KEEP] = int(owner is not None and owner.keeping)
         stored, kernel_capacity = None, 0
         stores = self.source.stores
         if stores:
             stored, kernel_capacity = lane_field("kernels", runtime.precision, width, groups * cells, stores, gpu)
+        fields = [(backend.generation(), "nodes", runtime.precision, width, gpu, self.components)]
+        if stores:
+            fields.append((backend.generation(), "kernels", runtime.precision, width, gpu, stores))
+        tenants = [_tenant(field_key) for field_key in fields]
+        for field_key, tenant in zip(fields, tenants, strict=True):
+            if tenant is not None and tenant is not owner:
+                _evict(field_key)  # the lanes change hands: the resident run's state back to its arrays first
+        held = owner is not None and owner.trusts_lanes and all(tenant is owner for tenant in tenants)
+        ints[_RESIDENT] = int(held)
+        ints[_KEEP] = int(owner is not None and owner.keeping)
         key = (backend.generation(), id(self.plant), self.mode, runtime.precision, width, gpu, capacity,
                kernel_capacity, self.outputs)
         kernel = _KERNELS.get(key)
@@ -257,7 +267,8 @@ class ChunkKernel:
             kernel = _KERNELS[key] = (_make_kernel(Parts(layout, self.plant, self.source), stores, self.outputs),
                                       self.plant)
         kernel[0](groups, *arrays)
-        if owner is not None:
-            _TENANTS[field_key] = weakref.ref(owner)
-        elif reference is not None:
-            _TENANTS.pop(field_key, None)  # (its lanes were overwritten: it was evicted above)
+        for field_key in fields:
+            if owner is not None:
+                _TENANTS[field_key] = weakref.ref(owner)
+            else:
+                _TENANTS.pop(field_key, None)  # (a dead run's reference; a live one was evicted above)

@@ -30,6 +30,7 @@ from typing import NamedTuple
 
 import taichi as ti
 
+from .lane_outputs import lane_outputs
 from .layout import GroupLayout, cell, group_at, node, plant_of
 from .plain import direct_effort, diverged, env_outputs
 
@@ -188,19 +189,22 @@ def load_group(parts: ti.template(), at, n, dx, params, arrays: ti.template(), b
     loop's phi); returns how many run.  Without a kernel only u and the coefficient are loaded (and the
     estimate for the logs): a launch of a few steps is bound by these copies; a source whose passes need
     only the gains (``gains_alone``), in a launch without logs or update law, loads only the stored
-    kernel's last row.  ``params.resident``
-    (a run without a kernel): the lanes hold the state already, and only the plants flagged in
-    ``reload`` are loaded (a stopped plant's lanes were zeroed when it stopped)."""
+    kernel's last row.  ``params.resident`` (a run that neither adapts nor rewrites its kernel): the
+    lanes hold the state (and stored kernels) already, and only the plants flagged in ``reload`` are
+    loaded (a stopped plant's lanes were zeroed when it stopped)."""
     layout, plant, source, state, stored = ti.static((parts.layout, parts.plant, parts.source, arrays.state,
                                                      arrays.stored))
     L = ti.static(layout.field)
     resident = params.resident != 0
     alive, fresh = 0, 0
+    taken = ti.Vector([0] * layout.lanes)  # 1: lane k is loaded from the arrays
     for k in ti.static(range(layout.lanes)):
         b = plant_of(layout, at, k)
         if b < batch:
             if state.stopped[b] == 0:
                 alive += 1
+                if not resident or state.reload[b] != 0:
+                    taken[k] = 1
             if state.reload[b] != 0:
                 fresh += 1
     estimated = ti.static(source.kernel) or logging
@@ -212,13 +216,12 @@ def load_group(parts: ti.template(), at, n, dx, params, arrays: ti.template(), b
                 if estimated:
                     vestimate = L[node(layout, at, j), plant.ESTIMATE]
             for k in ti.static(range(layout.lanes)):
-                b = plant_of(layout, at, k)
-                if b < batch:
-                    if state.stopped[b] == 0 and (not resident or state.reload[b] != 0):
-                        vu[k] = state.u[b, j]
-                        vcoefficient[k] = state.coefficient[b, j]
-                        if estimated:
-                            vestimate[k] = state.estimate[b, j]
+                if taken[k] != 0:
+                    b = plant_of(layout, at, k)
+                    vu[k] = state.u[b, j]
+                    vcoefficient[k] = state.coefficient[b, j]
+                    if estimated:
+                        vestimate[k] = state.estimate[b, j]
             L[node(layout, at, j), plant.U] = vu
             L[node(layout, at, j), plant.TRUE] = vcoefficient
             if estimated:
@@ -236,20 +239,24 @@ def load_group(parts: ti.template(), at, n, dx, params, arrays: ti.template(), b
         if ti.static(source.gains_alone):
             if not logging and params.adapt == 0:  # every pass of the launch reads the last row alone
                 first = plant.stored_rows(n) - 1
-        for i in range(first, plant.stored_rows(n)):
-            for j in range(plant.row_cells(i, n)):
-                c = plant.cell_index(i, j, n)
-                vk, vphi = layout.vec(0.0), layout.vec(0.0)
-                for k in ti.static(range(layout.lanes)):
-                    b = plant_of(layout, at, k)
-                    if b < batch:
-                        if state.stopped[b] == 0:
+        if not resident or fresh > 0:
+            for i in range(first, plant.stored_rows(n)):
+                for j in range(plant.row_cells(i, n)):
+                    c = plant.cell_index(i, j, n)
+                    vk, vphi = layout.vec(0.0), layout.vec(0.0)
+                    if resident:
+                        vk = layout.kernels[cell(layout, at, cells, c), 0]
+                        if ti.static(source.stores == 2):
+                            vphi = layout.kernels[cell(layout, at, cells, c), 1]
+                    for k in ti.static(range(layout.lanes)):
+                        if taken[k] != 0:
+                            b = plant_of(layout, at, k)
                             vk[k] = stored.kernels[b, c]
                             if ti.static(source.stores == 2):
                                 vphi[k] = stored.phi[b, c]
-                layout.kernels[cell(layout, at, cells, c), 0] = vk
-                if ti.static(source.stores == 2):
-                    layout.kernels[cell(layout, at, cells, c), 1] = vphi
+                    layout.kernels[cell(layout, at, cells, c), 0] = vk
+                    if ti.static(source.stores == 2):
+                        layout.kernels[cell(layout, at, cells, c), 1] = vphi
     return alive
 
 
@@ -308,75 +315,6 @@ def lane_inputs(parts: ti.template(), at, params, arrays: ti.template(), batch):
                 if params.inputs != 0:
                     residual[k] = state.inputs[b]
     return residual
-
-
-@ti.func
-def lane_outputs(parts: ti.template(), at, n, dx, arrays: ti.template(), batch):
-    """The environment's outputs of the group's plants from the lanes, where the state stays (``keep``):
-    the arithmetic of :func:`tisim.loop.plain.env_outputs` (the four partial sums in their order, the
-    reward's form, the observed nodes), lane by lane, so the same bits.  Written for every plant of the
-    group; a stopped plant's are written again from its stored (clipped) state by ``env_outputs``."""
-    if plant_of(parts.layout, at, parts.layout.lanes - 1) < batch:
-        _lane_outputs(parts, at, n, dx, arrays, batch, False)
-    else:  # the last group, partly empty
-        _lane_outputs(parts, at, n, dx, arrays, batch, True)
-
-
-@ti.func
-def _lane_outputs(parts: ti.template(), at, n, dx, arrays: ti.template(), batch, partial: ti.template()):
-    layout, plant, env = ti.static((parts.layout, parts.plant, arrays.env))
-    L = ti.static(layout.field)
-    cost, dt_control = env.env_params[0], env.env_params[1]
-    form, full = 0, 0
-    if env.env_params.shape[0] > 3:
-        form = ti.cast(env.env_params[3], ti.i32)
-    if env.env_params.shape[0] > 4:
-        full = ti.cast(env.env_params[4], ti.i32)
-    width = env.sensors.shape[0]
-    rows = ti.Vector([plant_of(layout, at, k) * width for k in ti.static(range(layout.lanes))])  # obs is flat
-    e0, e1, e2, e3 = layout.vec(0.0), layout.vec(0.0), layout.vec(0.0), layout.vec(0.0)
-    quads = n // 4
-    for q in range(quads):
-        j = 4 * q
-        v0, v1 = L[node(layout, at, j), plant.U], L[node(layout, at, j + 1), plant.U]
-        v2, v3 = L[node(layout, at, j + 2), plant.U], L[node(layout, at, j + 3), plant.U]
-        e0 += v0 * v0
-        e1 += v1 * v1
-        e2 += v2 * v2
-        e3 += v3 * v3
-        if full != 0:
-            for k in ti.static(range(layout.lanes)):
-                b = plant_of(layout, at, k)
-                if not ti.static(partial) or b < batch:
-                    env.obs[rows[k] + j] = ti.cast(v0[k], ti.f32)
-                    env.obs[rows[k] + j + 1] = ti.cast(v1[k], ti.f32)
-                    env.obs[rows[k] + j + 2] = ti.cast(v2[k], ti.f32)
-                    env.obs[rows[k] + j + 3] = ti.cast(v3[k], ti.f32)
-    for j in range(4 * quads, n):
-        value = L[node(layout, at, j), plant.U]
-        e0 += value * value
-        if full != 0:
-            for k in ti.static(range(layout.lanes)):
-                b = plant_of(layout, at, k)
-                if not ti.static(partial) or b < batch:
-                    env.obs[rows[k] + j] = ti.cast(value[k], ti.f32)
-    energy = (e0 + e1) + (e2 + e3)
-    boundary = L[node(layout, at, n - 1), plant.U]
-    reward = -(energy * dx + cost * boundary * boundary) * dt_control
-    if form == 1:
-        reward = ti.sqrt(energy)
-    for k in ti.static(range(layout.lanes)):
-        b = plant_of(layout, at, k)
-        if not ti.static(partial) or b < batch:
-            env.reward[b] = reward[k]
-            env.done[b] = ti.cast(0, ti.u8)
-    if full == 0:
-        for s in range(env.sensors.shape[0]):
-            value = L[node(layout, at, env.sensors[s]), plant.U]
-            for k in ti.static(range(layout.lanes)):
-                b = plant_of(layout, at, k)
-                if not ti.static(partial) or b < batch:
-                    env.obs[rows[k] + s] = ti.cast(value[k], ti.f32)
 
 
 @ti.func
