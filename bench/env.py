@@ -5,9 +5,10 @@
 
 The rows of issue 18's table, f64, the ``seed`` scenario's plant (dt = 1e-5): controller
 ``none`` (open loop, U = action) at frame_skip 1 (B = 4096) and 100 (B = 1024, N = 101 and
-201), and ``adaptive_fd`` (the adaptive loop, kernel swept every plant step) at frame_skip 100
-(B = 1024) against the closed loop's own plant-step rate over the same plants
-(``ClosedLoop.run``, timed in the same run) divided by frame_skip.  An env-step is one plant
+201), ``exact`` (backstepping with the true lambda's kernel, for reference) at both, and
+``adaptive_fd`` (the adaptive loop, kernel swept every plant step) at frame_skip 100 (B = 1024)
+against the closed loop's own plant-step rate over the same plants (``ClosedLoop.run``, timed in the
+same run) divided by frame_skip.  An env-step is one plant
 advanced one control period (frame_skip plant steps) with its observation, reward and flags.
 The fixed baseline is what PDEControlGym offers: one numpy plant per ``gymnasium.Env``, the same
 FTCS dynamics, reward and checks, no controller, timed in the same run at the same N and
@@ -50,9 +51,9 @@ try:
 except ImportError:  # an older checkout: no transport env
     TransportVectorEnv = None
 
-#: (controller, N, B, frame_skip, target env-steps/s; None: the loop's rate / frame_skip within 10%)
+#: (controller, N, B, frame_skip, target env-steps/s; None: the loop's rate / frame_skip within 10%; "-": none)
 ROWS = [("none", 101, 4096, 1, 1e7), ("none", 101, 1024, 100, 2e5), ("none", 201, 1024, 100, 1e5),
-        ("adaptive_fd", 101, 1024, 100, None)]
+        ("adaptive_fd", 101, 1024, 100, None), ("exact", 101, 4096, 1, "-"), ("exact", 101, 1024, 100, "-")]
 
 
 class NumpyFTCSEnv(gymnasium.Env):
@@ -294,7 +295,7 @@ def main() -> None:
         rate = _env_rate(controller, nx, batch, frame_skip, args.quick)
         record = {"controller": controller, "nx": nx, "batch": batch, "frame_skip": frame_skip,
                   "env_steps_per_s": rate, "plant_steps_per_s": rate * frame_skip, "numpy_env_steps_per_s": numpy_rate,
-                  "x_numpy_env": rate / numpy_rate, "target_env_steps_per_s": target}
+                  "x_numpy_env": rate / numpy_rate, "target_env_steps_per_s": None if target == "-" else target}
         if target is None:
             loop = _loop_rate(nx, batch, args.quick)
             record["loop_plant_steps_per_s"] = loop
@@ -305,8 +306,9 @@ def main() -> None:
         rows.append([controller, nx, batch, frame_skip, f"{rate:.3g}", f"{rate / numpy_rate:.0f}x",
                      "-" if before is None else f"{before['env_steps_per_s']:.3g}",
                      "-" if before is None else f"{before['x_numpy_env']:.0f}x",
-                     f"{record['target_env_steps_per_s']:.3g}" + ("" if target else " (loop / fs x 0.9)"),
-                     "yes" if rate >= record["target_env_steps_per_s"] else "no"])
+                     "-" if target == "-" else f"{record['target_env_steps_per_s']:.3g}" + (
+                         "" if target else " (loop / fs x 0.9)"),
+                     "-" if target == "-" else "yes" if rate >= record["target_env_steps_per_s"] else "no"])
     load = os.getloadavg()
     print(f"Env-steps/s, {runtime.precision}, Taichi {runtime.arch}; x numpy: against the one-plant numpy env at the same N and"
           f" frame_skip, same run; load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}")
