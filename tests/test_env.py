@@ -225,8 +225,8 @@ def test_a_resident_state_in_every_layout_gives_the_copied_states_bits(layout, c
 
 def test_resident_states_survive_other_launches_a_grown_field_and_a_new_init(reinit):
     """Two resident envs (the open loop, the exact controller) stepped in turn, closed-loop runs, a batch
-    that grows the lane field and a new ``tisim.init`` in between: each takes the field from the other, its state stored back to its arrays
-    first, and every env gives the bits it gives alone."""
+    that grows the lane field and a new ``tisim.init`` in between: each takes the field from the other,
+    its state stored back to its arrays first, and every env gives the bits it gives alone."""
     scenario = {"grid": {"nx": 21, "dt": 1e-4, "t_end": 0.003}, "plant": {"g_range": [8.5, 9.5], "seed": 4},
                 "output": {"divergence_bound": 40.0}}
     controllers = {1: "none", 2: "exact"}

@@ -45,21 +45,15 @@ def _lane_outputs(parts: ti.template(), at, n, dx, arrays: ti.template(), batch,
         e2 += v2 * v2
         e3 += v3 * v3
         if full != 0:
-            for k in ti.static(range(layout.lanes)):
-                b = plant_of(layout, at, k)
-                if not ti.static(partial) or b < batch:
-                    env.obs[rows[k] + j] = ti.cast(v0[k], ti.f32)
-                    env.obs[rows[k] + j + 1] = ti.cast(v1[k], ti.f32)
-                    env.obs[rows[k] + j + 2] = ti.cast(v2[k], ti.f32)
-                    env.obs[rows[k] + j + 3] = ti.cast(v3[k], ti.f32)
+            _observe(layout, env, at, rows, batch, partial, j, v0)
+            _observe(layout, env, at, rows, batch, partial, j + 1, v1)
+            _observe(layout, env, at, rows, batch, partial, j + 2, v2)
+            _observe(layout, env, at, rows, batch, partial, j + 3, v3)
     for j in range(4 * quads, n):
         value = L[node(layout, at, j), plant.U]
         e0 += value * value
         if full != 0:
-            for k in ti.static(range(layout.lanes)):
-                b = plant_of(layout, at, k)
-                if not ti.static(partial) or b < batch:
-                    env.obs[rows[k] + j] = ti.cast(value[k], ti.f32)
+            _observe(layout, env, at, rows, batch, partial, j, value)
     energy = (e0 + e1) + (e2 + e3)
     boundary = L[node(layout, at, n - 1), plant.U]
     reward = -(energy * dx + cost * boundary * boundary) * dt_control
@@ -72,8 +66,13 @@ def _lane_outputs(parts: ti.template(), at, n, dx, arrays: ti.template(), batch,
             env.done[b] = ti.cast(0, ti.u8)
     if full == 0:
         for s in range(env.sensors.shape[0]):
-            value = L[node(layout, at, env.sensors[s]), plant.U]
-            for k in ti.static(range(layout.lanes)):
-                b = plant_of(layout, at, k)
-                if not ti.static(partial) or b < batch:
-                    env.obs[rows[k] + s] = ti.cast(value[k], ti.f32)
+            _observe(layout, env, at, rows, batch, partial, s, L[node(layout, at, env.sensors[s]), plant.U])
+
+
+@ti.func
+def _observe(layout: ti.template(), env: ti.template(), at, rows, batch, partial: ti.template(), column, value):
+    """The lanes' values ``value`` into column ``column`` of their plants' observations (``rows``: where
+    each plant's starts in the flat array; ``partial``: the group is partly empty)."""
+    for k in ti.static(range(layout.lanes)):
+        if not ti.static(partial) or plant_of(layout, at, k) < batch:
+            env.obs[rows[k] + column] = ti.cast(value[k], ti.f32)

@@ -189,13 +189,13 @@ class LoopState:
 
     ``u``, ``lambda_hat`` and ``lam`` (B, N) are the live arrays (read them; write only through
     :meth:`reset_plants`).  A *resident* state (``resident``; by default the environment's open loop
-    and exact controller: built with ``outputs=True``, a source with no kernel or a fixed one) keeps its plants' state in the loop's
-    lane field between launches, no copy in or out at each one.  Reading ``u`` stores it back first
-    (one launch), so read ``u`` anew after each :meth:`advance` rather than keep the array; the launch
-    after a read of ``u`` or ``lam`` loads every plant from the arrays again (what was written into
-    them in place is taken).  ``inputs`` (B,) is each plant's boundary input, added to the
-    controller's U at every step (write into it in place; zero = the controller alone, the
-    same bits as :meth:`~tisim.loop.closed_loop.ClosedLoop.run`).  A plant whose state leaves
+    and exact controller: built with ``outputs=True``, a source with no kernel or a fixed one) keeps
+    its plants' state in the loop's lane field between launches, no copy in or out at each one.
+    Reading ``u`` stores it back first (one launch), so read ``u`` anew after each :meth:`advance`
+    rather than keep the array; the launch after a read of ``u`` or ``lam`` loads every plant from the
+    arrays again (what was written into them in place is taken).  ``inputs`` (B,) is each plant's
+    boundary input, added to the controller's U at every step (write into it in place; zero = the
+    controller alone, the same bits as :meth:`~tisim.loop.closed_loop.ClosedLoop.run`).  A plant whose state leaves
     ``divergence_bound`` (or whose kernel is not finite) stops where it is, ``stopped``, until it
     is reset.
 
@@ -211,12 +211,12 @@ class LoopState:
         self._run = run = RunState(loop, 0, **layout)
         run.params.set(logging=0, inputs=1)
         self.lambda_hat, self.inputs = run.lambda_hat, run.inputs
-        #: whether the plants' state stays in the lanes between launches (see the class doc)
         source = loop.source
         fixed = source.mode in ("absent", "read") and not source.adapts and not source.refreshes_on_host
         if resident and not fixed:
             raise ValueError(f"a {type(source).__name__} source adapts or rewrites its kernel: its state cannot stay"
                              " resident in the lanes (resident=None or False)")
+        #: whether the plants' state stays in the lanes between launches (see the class doc)
         self.resident = bool(run.chunk.outputs and fixed) if resident is None else bool(resident)
         #: False only while :meth:`store` launches (the state then goes back to the arrays)
         self.keeping = True

@@ -114,9 +114,9 @@ class Parts:
 
 
 class EnvArrays(NamedTuple):
-    """The environment's outputs: obs (B, S) float32, flat (B * S,) (an address per plant, not per value), reward (B,), done (B,) uint8, the sensor nodes
-    (S,) int32, (control_cost, dt_control, bound[, form]) and effort (B,): sum |U| over the launch's
-    steps (meaningful for the plants that ran to its end)."""
+    """The environment's outputs: obs (B, S) float32, flat (B * S,) (an address per plant, not per value),
+    reward (B,), done (B,) uint8, the sensor nodes (S,) int32, (control_cost, dt_control, bound[, form])
+    and effort (B,): sum |U| over the launch's steps (meaningful for the plants that ran to its end)."""
 
     obs: object
     reward: object
