@@ -59,7 +59,8 @@ PARAMETER_FIELDS = FLOAT_FIELDS + INT_FIELDS
 
 #: Without a kernel, chunks shorter than this run on the state itself, not in the lanes (measured at
 #: B = 4096, N = 101: one step in the lanes costs about 3x the plant-by-plant step in copies; from
-#: about 8 steps on, the vector FTCS step wins).
+#: about 8 steps on, the vector FTCS step wins).  Not for a resident run (``resident``, ``keep``): its
+#: state is in the lanes already, so every chunk runs there.
 DIRECT_STEPS_BELOW = 8
 
 
