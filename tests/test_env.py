@@ -223,6 +223,32 @@ def test_a_resident_state_in_every_layout_gives_the_copied_states_bits(layout, c
     assert np.sum(reference["terminated"]) >= 2
     _assert_same(_episodes(resident, 30), reference)
 
+def test_a_resident_state_takes_what_is_written_into_its_arrays_and_refuses_what_it_cannot_hold():
+    """u and lambda written in place (the docs say: through reset_plants) are taken by the next step,
+    as by a copied state; an observation array the kernel cannot write flat, and residency for a source
+    that adapts, are refused."""
+    scenario = {"grid": {"nx": 21, "dt": 1e-4, "t_end": 0.0036}, "plant": {"g_range": [8.5, 9.5], "seed": 3},
+                "output": {"divergence_bound": 40.0}}
+    envs = [make(11, scenario=scenario, frame_skip=2), _copied(make(11, scenario=scenario, frame_skip=2))]
+    outs = []
+    for env in envs:
+        env.reset(seed=1)
+        env.step(np.zeros((11, 1)))
+        env.state.lam[3] *= 3.0  # a faster-growing plant, written in place
+        env.step(np.zeros((11, 1)))
+        env.state.u[5] *= 0.5
+        outs.append([env.step(np.zeros((11, 1)))[0] for _ in range(3)])
+    for a, b in zip(*outs, strict=True):
+        np.testing.assert_array_equal(a, b)
+    resident = envs[0].state
+    arrays = (np.empty((21, 11), np.float32).T, np.empty(11), np.empty(11, np.uint8), envs[0]._sensors,
+              envs[0]._env_params, np.empty(11))
+    with pytest.raises(ValueError, match="C-contiguous"):
+        resident.advance(1, arrays)
+    fd = tisim.ClosedLoop(tisim.Grid(21, dt=1e-4), np.full((2, 21), 9.0), source="fd")
+    with pytest.raises(ValueError, match="cannot stay resident"):
+        fd.start(outputs=True, resident=True)
+
 def test_resident_states_survive_other_launches_a_grown_field_and_a_new_init(reinit):
     """Two resident envs (the open loop, the exact controller) stepped in turn, closed-loop runs, a batch
     that grows the lane field and a new ``tisim.init`` in between: each takes the field from the other,

@@ -232,16 +232,20 @@ class LoopState:
     @property
     def u(self) -> np.ndarray:
         """(B, N) the plants' state (a resident state's stored back from the lanes first)."""
-        if self._dirty:
-            self.store()
-        self.trusts_lanes = False
+        self._hand_out()
         return self._run.u
 
     @property
     def lam(self) -> np.ndarray:
         """(B, N) the plants' true coefficient."""
-        self.trusts_lanes = False
+        self._hand_out()
         return self._lam
+
+    def _hand_out(self) -> None:
+        """Before ``u`` or ``lam`` goes to a caller, who may write into it: the arrays made current (the
+        next launch loads every plant from them, so the state in them must be the lanes')."""
+        self.store()
+        self.trusts_lanes = False
 
     @property
     def stopped(self) -> np.ndarray:
