@@ -256,8 +256,8 @@ class ChunkKernel:
         for field_key, tenant in zip(fields, tenants, strict=True):
             if tenant is not None and tenant is not owner:
                 _evict(field_key)  # the lanes change hands: the resident run's state back to its arrays first
-        held = owner is not None and owner.trusts_lanes and all(tenant is owner for tenant in tenants)
-        ints[_RESIDENT] = int(held)
+        # (an owner holds every field it uses or none: _evict drops it from all of them at once)
+        ints[_RESIDENT] = int(owner is not None and owner.trusts_lanes and tenants[0] is owner)
         ints[_KEEP] = int(owner is not None and owner.keeping)
         key = (backend.generation(), id(self.plant), self.mode, runtime.precision, width, gpu, capacity,
                kernel_capacity, self.outputs)

@@ -6,6 +6,7 @@ of :func:`tisim.loop.plain.env_outputs`, which writes them from the state arrays
 import taichi as ti
 
 from .layout import node, plant_of
+from .plain import env_settings, reward_value
 
 __all__ = ["lane_outputs"]
 
@@ -26,12 +27,7 @@ def lane_outputs(parts: ti.template(), at, n, dx, arrays: ti.template(), batch):
 def _lane_outputs(parts: ti.template(), at, n, dx, arrays: ti.template(), batch, partial: ti.template()):
     layout, plant, env = ti.static((parts.layout, parts.plant, arrays.env))
     L = ti.static(layout.field)
-    cost, dt_control = env.env_params[0], env.env_params[1]
-    form, full = 0, 0
-    if env.env_params.shape[0] > 3:
-        form = ti.cast(env.env_params[3], ti.i32)
-    if env.env_params.shape[0] > 4:
-        full = ti.cast(env.env_params[4], ti.i32)
+    cost, dt_control, _, form, full = env_settings(env)
     width = env.sensors.shape[0]
     rows = ti.Vector([plant_of(layout, at, k) * width for k in ti.static(range(layout.lanes))])  # obs is flat
     e0, e1, e2, e3 = layout.vec(0.0), layout.vec(0.0), layout.vec(0.0), layout.vec(0.0)
@@ -56,9 +52,7 @@ def _lane_outputs(parts: ti.template(), at, n, dx, arrays: ti.template(), batch,
             _observe(layout, env, at, rows, batch, partial, j, value)
     energy = (e0 + e1) + (e2 + e3)
     boundary = L[node(layout, at, n - 1), plant.U]
-    reward = -(energy * dx + cost * boundary * boundary) * dt_control
-    if form == 1:
-        reward = ti.sqrt(energy)
+    reward = reward_value(energy, boundary, dx, cost, dt_control, form)
     for k in ti.static(range(layout.lanes)):
         b = plant_of(layout, at, k)
         if not ti.static(partial) or b < batch:

@@ -5,7 +5,7 @@ for every plant class.
 
 import taichi as ti
 
-__all__ = ["env_outputs", "direct_effort", "diverged", "REWARD_FORMS"]
+__all__ = ["env_outputs", "env_settings", "reward_value", "direct_effort", "diverged", "REWARD_FORMS"]
 
 
 @ti.func
@@ -26,20 +26,36 @@ def _clipped(value, bound):
 
 
 @ti.func
-def env_outputs(b, n, dx, state: ti.template(), env: ti.template()):
-    """The environment's outputs of plant b at the end of a launch: the observation (float32, u at
-    the nodes ``env.sensors``, into the flat ``env.obs``), the reward -(||u||^2 + control_cost U^2) dt_control (``env.env_params`` =
-    control_cost, dt_control, bound[, form[, full]]; form 1: the Euclidean norm sqrt(sum_j u_j^2)
-    instead, :data:`REWARD_FORMS`) and the stopped flag; a stopped plant's u is clipped to +-bound
-    first (NaN counts as the bound), so its terminal figures stay finite.  ``full`` = 1: the sensors
-    are every node in order, observed in the same pass as the sum (four partial sums: no chain of
-    dependent additions)."""
-    cost, dt_control, bound = env.env_params[0], env.env_params[1], env.env_params[2]
+def env_settings(env: ti.template()):
+    """The outputs' settings from ``env.env_params`` (control_cost, dt_control, bound[, form[, full]]):
+    (cost, dt_control, bound, form, full), form and full 0 where absent."""
     form, full = 0, 0
     if env.env_params.shape[0] > 3:
         form = ti.cast(env.env_params[3], ti.i32)
     if env.env_params.shape[0] > 4:
         full = ti.cast(env.env_params[4], ti.i32)
+    return env.env_params[0], env.env_params[1], env.env_params[2], form, full
+
+
+@ti.func
+def reward_value(energy, boundary, dx, cost, dt_control, form):
+    """What ``env.reward`` holds (:data:`REWARD_FORMS`) from sum_j u_j^2 and U = u_{N-1}, per plant or per
+    lane: -(energy dx + cost U^2) dt_control, or (form 1) sqrt(energy)."""
+    value = -(energy * dx + cost * boundary * boundary) * dt_control
+    if form == 1:
+        value = ti.sqrt(energy)
+    return value
+
+
+@ti.func
+def env_outputs(b, n, dx, state: ti.template(), env: ti.template()):
+    """The environment's outputs of plant b at the end of a launch: the observation (float32, u at
+    the nodes ``env.sensors``, into the flat ``env.obs``), the reward (:func:`reward_value`, the settings
+    :func:`env_settings`) and the stopped flag; a stopped plant's u is clipped to +-bound
+    first (NaN counts as the bound), so its terminal figures stay finite.  ``full`` = 1: the sensors
+    are every node in order, observed in the same pass as the sum (four partial sums: no chain of
+    dependent additions)."""
+    cost, dt_control, bound, form, full = env_settings(env)
     stopped = state.stopped[b] != 0
     row = b * env.sensors.shape[0]  # obs is flat: (B, S) row by row
     e0, e1, e2, e3 = 0.0, 0.0, 0.0, 0.0
@@ -69,10 +85,7 @@ def env_outputs(b, n, dx, state: ti.template(), env: ti.template()):
     boundary = state.u[b, n - 1]
     if stopped:
         boundary = _clipped(boundary, bound)
-    if form == 1:
-        env.reward[b] = ti.sqrt(energy)
-    else:
-        env.reward[b] = -(energy * dx + cost * boundary * boundary) * dt_control
+    env.reward[b] = reward_value(energy, boundary, dx, cost, dt_control, form)
     if full == 0:
         for s in range(env.sensors.shape[0]):
             value = state.u[b, env.sensors[s]]
