@@ -191,8 +191,8 @@ class LoopState:
     :meth:`reset_plants`).  A *resident* state (``resident``; by default the environment's open loop
     and exact controller: built with ``outputs=True``, a source with no kernel or a fixed one) keeps
     its plants' state in the loop's lane field between launches, no copy in or out at each one.
-    Reading ``u`` stores it back first (one launch), so read ``u`` anew after each :meth:`advance`
-    rather than keep the array; the launch after a read of ``u`` or ``lam`` loads every plant from the
+    Reading ``u`` or ``lam`` stores it back first (one launch), so read ``u`` anew after each
+    :meth:`advance` rather than keep the array; the launch after such a read loads every plant from the
     arrays again (what was written into them in place is taken).  ``inputs`` (B,) is each plant's
     boundary input, added to the controller's U at every step (write into it in place; zero = the
     controller alone, the same bits as :meth:`~tisim.loop.closed_loop.ClosedLoop.run`).  A plant whose state leaves
